@@ -1,0 +1,22 @@
+"""One module per CLI verb; each exposes ``command`` with typer annotations.
+
+Modules here import only typer and the standard library at module level; heavy imports
+go inside the command function. Register a verb by adding one import and one tuple in
+:func:`_register` (order = order in ``pipeodo --help``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+COMMANDS: list[tuple[str, Callable]] = []
+
+
+def _register() -> None:
+    # one import and one tuple per verb, e.g.:
+    #   from pipeodo.commands import info
+    #   COMMANDS.append(("info", info.command))
+    pass
+
+
+_register()
