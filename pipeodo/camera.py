@@ -52,8 +52,19 @@ class FisheyeCamera:
         valid = (theta < np.pi / 2) & (u >= 0) & (u <= self.width - 1) & (v >= 0) & (v <= self.height - 1)
         return uv, valid
 
+    def _theta_d_max(self) -> float:
+        """Largest distorted angle the polynomial reaches while still monotonic (theta <= pi)."""
+        theta = np.linspace(0.0, np.pi, 4097)
+        td = self._distort(theta)
+        falling = np.nonzero(np.diff(td) <= 0)[0]
+        return float(td[falling[0]] if falling.size else td[-1])
+
     def unproject(self, uv: np.ndarray) -> np.ndarray:
-        """(..., 2) pixels -> (..., 3) unit rays in C (Newton inversion of the distortion)."""
+        """(..., 2) pixels -> (..., 3) unit rays in C (Newton inversion of the distortion).
+
+        Pixels beyond the range where the distortion polynomial is invertible (corners of a
+        fisheye image with strong k's) have no ray: they come back as NaN.
+        """
         uv = np.asarray(uv, dtype=np.float64)
         mx = (uv[..., 0] - self.cx) / self.fx
         my = (uv[..., 1] - self.cy) / self.fy
@@ -61,11 +72,15 @@ class FisheyeCamera:
         theta = td.copy()
         if any(self.k):
             k1, k2, k3, k4 = self.k
-            for _ in range(10):
+            td_max = self._theta_d_max()
+            theta = np.minimum(theta, td_max)
+            for _ in range(20):
                 t2 = theta * theta
                 f = theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))) - td
                 df = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
                 theta = theta - f / df
+            bad = (td > td_max) | (np.abs(self._distort(theta) - td) > 1e-9)
+            theta = np.where(bad, np.nan, theta)
         s = np.where(td > 1e-12, np.sin(theta) / np.maximum(td, 1e-12), 1.0)
         return np.stack([mx * s, my * s, np.cos(theta)], axis=-1)
 
