@@ -1,0 +1,223 @@
+"""Write a run log: a rosbag2 directory (version 9) with MCAP storage, via ``rosbags``.
+
+Crash safety. rosbags' MCAP writer keeps the current chunk in memory and writes it out
+when it exceeds 1 MiB, so a slow topic alone could sit in memory for minutes. This
+writer closes the pending chunk and flushes + fsyncs the file whenever ``flush_interval_s``
+of *log time* has passed since the last flush, so a power cut loses at most that much
+(plus the message index and summary, which the reader rebuilds, see
+:mod:`pipeodo.io.mcap_scan`). It calls ``McapWriter.close_chunk()`` of rosbags 0.11, and
+checks that it exists at open.
+
+Header stamps are the measurement times and the bag log time equals the stamp. The robot
+description (/pipeodo/robot), the extrinsics (/tf_static) and the intrinsics
+(/camera/camera_info) are written first, stamped with the time of the first message
+(or ``t0_ns`` if given).
+
+Throughput on the development machine (tools/bench_log_io.py, see BENCHMARKS.md): IMU
+about 20-30 k msg/s written, 640x480 JPEG about 2-4 k msg/s; the rates the crawler logs
+(200 Hz IMU, 60 images/s) use a few percent of one core.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+from pipeodo import types as pt
+from pipeodo.config import RobotDescription, robot_to_toml
+from pipeodo.errors import LogError
+from pipeodo.io import convert as cv
+from pipeodo.io import ros_types as rt
+
+log = logging.getLogger(__name__)
+
+
+def robot_static_transforms(robot: RobotDescription, t_ns: int) -> list[pt.StaticTransform]:
+    """T_BC and T_BL of the robot as /tf_static entries (base_link -> camera, lidar)."""
+    import numpy as np
+
+    out = []
+    for child, ext in ((rt.FRAME_CAMERA, robot.camera.T_BC), (rt.FRAME_LIDAR, robot.lidar.T_BL)):
+        out.append(
+            pt.StaticTransform(
+                t_ns=int(t_ns),
+                parent=rt.FRAME_BODY,
+                child=child,
+                translation=np.array(ext.translation_m, dtype=np.float64),
+                quat_wxyz=np.array(ext.quat_wxyz, dtype=np.float64),
+            )
+        )
+    return out
+
+
+def robot_intrinsics(robot: RobotDescription, t_ns: int) -> pt.CameraIntrinsics:
+    c = robot.camera
+    return pt.CameraIntrinsics(
+        t_ns=int(t_ns),
+        width=c.width,
+        height=c.height,
+        fx=c.fx,
+        fy=c.fy,
+        cx=c.cx,
+        cy=c.cy,
+        model=c.model,
+        distortion=tuple(c.distortion),
+    )
+
+
+def _qos_transient_local():
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+    z = QosTime(0, 0)
+    return [
+        Qos(QosHistory.KEEP_LAST, 1, QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL, z, z,
+            QosLiveliness.AUTOMATIC, z, False)
+    ]
+
+
+class LogWriter:
+    """Write pipeodo measurements into a new rosbag2/MCAP run log at ``path``.
+
+    ``with LogWriter(path, robot) as w: w.write(msg)``; ``write_text(topic, t_ns, text)``
+    for std_msgs/String topics (e.g. /sim/scenario).
+    """
+
+    def __init__(self, path: str | Path, robot: RobotDescription, flush_interval_s: float = 1.0,
+                 t0_ns: int | None = None) -> None:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        self.path = Path(path)
+        self.robot = robot
+        if flush_interval_s <= 0:
+            raise LogError(f"{self.path}: flush_interval_s must be > 0 (got {flush_interval_s})")
+        self.flush_interval_ns = int(round(flush_interval_s * 1e9))
+        if self.path.exists():
+            raise LogError(f"{self.path}: exists already; a run log is written into a new directory")
+        self._store = rt.typestore()
+        self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+        try:
+            self._writer.open()
+        except Exception as exc:  # rosbags WriterError, OSError
+            raise LogError(f"{self.path}: cannot create run log: {exc}") from None
+        storage = self._writer.storage
+        if not (hasattr(storage, "close_chunk") and hasattr(storage, "chunk") and hasattr(storage, "bio")):
+            raise LogError("rosbags' MCAP writer lacks close_chunk(); pipeodo needs rosbags 0.10-0.11 for crash-safe logs")
+        self._storage = storage
+        self._conns: dict[str, object] = {}
+        self._topics = robot.topics
+        self._started = False
+        self._t0_ns = t0_ns
+        self._last_flush_ns: int | None = None
+        self._max_ns = 0
+        self.counts: dict[str, int] = {}
+        self._closed = False
+        if t0_ns is not None:
+            self._start(int(t0_ns))
+
+    # ------------------------------------------------------------ internals
+    def _conn(self, topic: str, msgtype: str):
+        c = self._conns.get(topic)
+        if c is None:
+            qos = _qos_transient_local() if topic in (self._topics.tf_static, self._topics.robot) else ()
+            c = self._writer.add_connection(topic, msgtype, typestore=self._store, offered_qos_profiles=qos)
+            self._conns[topic] = c
+        elif c.msgtype != msgtype:
+            raise LogError(f"{self.path}: topic {topic} was written as {c.msgtype}, cannot also write {msgtype}")
+        return c
+
+    def _start(self, t_ns: int) -> None:
+        self._started = True
+        self._last_flush_ns = t_ns
+        self._put(self._topics.robot, rt.STRING_TYPE, t_ns, cv.string_to_ros(robot_to_toml(self.robot)))
+        self._put(self._topics.tf_static, "tf2_msgs/msg/TFMessage", t_ns,
+                  cv.transforms_to_ros(robot_static_transforms(self.robot, t_ns)))
+        self._put(self._topics.camera_info, "sensor_msgs/msg/CameraInfo", t_ns,
+                  cv.camera_info_to_ros(robot_intrinsics(self.robot, t_ns)))
+        self.flush()
+
+    def _put(self, topic: str, msgtype: str, t_ns: int, ros_msg) -> None:
+        if self._closed:
+            raise LogError(f"{self.path}: run log is closed")
+        t_ns = int(t_ns)
+        if t_ns < 0:
+            raise LogError(f"{self.path}: {topic}: negative stamp {t_ns} ns")
+        if not self._started:
+            self._start(t_ns if self._t0_ns is None else int(self._t0_ns))
+        conn = self._conn(topic, msgtype)
+        self._writer.write(conn, t_ns, self._store.serialize_cdr(ros_msg, msgtype))
+        self.counts[topic] = self.counts.get(topic, 0) + 1
+        if t_ns > self._max_ns:
+            self._max_ns = t_ns
+        if self._max_ns - self._last_flush_ns >= self.flush_interval_ns:
+            self.flush()
+
+    # ------------------------------------------------------------ public
+    def flush(self) -> None:
+        """Close the pending MCAP chunk and force it to disk (fsync)."""
+        if self._storage.chunk.msgs:
+            self._storage.close_chunk()
+        self._storage.bio.flush()
+        try:
+            os.fsync(self._storage.bio.fileno())
+        except OSError:  # pragma: no cover - e.g. a filesystem without fsync
+            log.debug("fsync failed on %s", self.path)
+        self._last_flush_ns = self._max_ns
+
+    def write(self, msg: pt.Measurement) -> None:
+        """Write one measurement on its topic (dispatch on type, see docs/architecture.md)."""
+        T = self._topics
+        if isinstance(msg, pt.ImuSample):
+            self._put(T.imu, "sensor_msgs/msg/Imu", msg.t_ns, cv.imu_to_ros(msg))
+        elif isinstance(msg, pt.ImageFrame):
+            if msg.kind == "visual":
+                topic = T.camera_visual
+            elif msg.kind == "profile":
+                topic = T.camera_profile
+            else:
+                raise LogError(f"image at t={msg.t_ns} ns: kind {msg.kind!r}, expected 'visual' or 'profile'")
+            self._put(topic, "sensor_msgs/msg/CompressedImage", msg.t_ns, cv.image_to_ros(msg))
+        elif isinstance(msg, pt.PointCloud):
+            self._put(T.lidar, "sensor_msgs/msg/PointCloud2", msg.t_ns, cv.pointcloud_to_ros(msg))
+        elif isinstance(msg, pt.CanFrame):
+            self._put(T.can, "can_msgs/msg/Frame", msg.t_ns, cv.can_to_ros(msg))
+        elif isinstance(msg, pt.Pose):
+            self._put(T.ground_truth, "geometry_msgs/msg/PoseStamped", msg.t_ns, cv.pose_to_ros(msg))
+        elif isinstance(msg, pt.Odometry):
+            self._put(T.odometry, "nav_msgs/msg/Odometry", msg.t_ns, cv.odometry_to_ros(msg))
+        elif isinstance(msg, pt.TwistMeasurement):
+            self._put(T.wheel_odometry, "nav_msgs/msg/Odometry", msg.t_ns, cv.twist_to_ros(msg))
+        elif isinstance(msg, pt.GpsFix):
+            self._put(T.gps, "sensor_msgs/msg/NavSatFix", msg.t_ns, cv.gps_to_ros(msg))
+        elif isinstance(msg, pt.CameraIntrinsics):
+            self._put(T.camera_info, "sensor_msgs/msg/CameraInfo", msg.t_ns, cv.camera_info_to_ros(msg))
+        elif isinstance(msg, pt.StaticTransform):
+            self._put(T.tf_static, "tf2_msgs/msg/TFMessage", msg.t_ns, cv.transforms_to_ros([msg]))
+        elif isinstance(msg, pt.RobotDescriptionMessage):
+            self._put(T.robot, rt.STRING_TYPE, msg.t_ns, cv.string_to_ros(msg.toml))
+        else:
+            raise LogError(
+                f"{self.path}: no run-log topic for {type(msg).__name__}"
+                + (" (log the CanFrame it was decoded from)" if isinstance(msg, pt.EncoderReading) else "")
+            )
+
+    def write_text(self, topic: str, t_ns: int, text: str) -> None:
+        """A std_msgs/String message on ``topic`` (e.g. the scenario TOML on /sim/scenario)."""
+        if not topic.startswith("/"):
+            raise LogError(f"{self.path}: topic names start with '/' (got {topic!r})")
+        self._put(topic, rt.STRING_TYPE, t_ns, cv.string_to_ros(text))
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        if not self._started:
+            self._start(0 if self._t0_ns is None else int(self._t0_ns))
+        self._closed = True
+        self._writer.close()
+
+    def __enter__(self) -> "LogWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        # close in every case: a crash of the caller must not cost the data already logged
+        self.close()
