@@ -82,9 +82,11 @@ def so3_log(R) -> np.ndarray:
     R = _as_array(R)
     tr = np.trace(R, axis1=-2, axis2=-1)
     cos_t = np.clip(0.5 * (tr - 1.0), -1.0, 1.0)
-    theta = np.arccos(cos_t)
     w = vee(R)  # antisymmetric part of R: sin(theta) * axis
-    sin_t = np.sin(theta)
+    # atan2 is well conditioned at both ends, where arccos(cos_t) loses half the digits
+    # (an error of ~1e-8 rad near 0 and near pi)
+    sin_t = np.linalg.norm(w, axis=-1)
+    theta = np.arctan2(sin_t, cos_t)
     near_pi = theta > np.pi - 1e-3
     small = theta < 1e-4
     scale = np.where(small, 1.0 + theta * theta / 6.0, theta / np.where(small | near_pi, 1.0, sin_t))
