@@ -1,0 +1,358 @@
+"""Circle and ellipse fits of a laser ring in the laser plane.
+
+A plane cutting a round pipe of radius ``r`` at the angle ``alpha`` between the plane normal
+and the pipe axis gives an ellipse with semi-minor axis ``b = r`` and semi-major axis
+``a = r / cos(alpha)``, its major axis along the projection of the pipe axis into the plane,
+its centre where the axis crosses the plane. So one ring gives the diameter ``2 b``, the
+lateral offset of the camera against the axis (the centre) and the tilt
+``alpha = arccos(b / a)`` of the laser plane (and so of the body) against the pipe axis. The
+sign of the tilt about the minor axis is not observable from one ellipse: both candidates
+``cos(alpha) n +- sin(alpha) u_major`` are returned. ``a + b`` (mean diameter) is also given
+because on an oval (deformed) pipe ``a != b`` holds without tilt; telling ovality from tilt
+needs the body attitude (the estimator) or the LiDAR axis.
+
+Pipeline (:func:`fit_ring`):
+1. RANSAC circle (vectorised circumcircles of random triplets) rejects gross outliers:
+   water-line chords, reflections, stray pixels;
+2. algebraic fits on the inliers: Taubin circle (Chernov's Newton form), Fitzgibbon direct
+   ellipse (Halir-Flusser, numerically stable form) on normalised coordinates;
+3. geometric refinement by ``scipy.optimize.least_squares`` with a Huber loss: orthogonal
+   distance for the circle, first-order (Sampson) orthogonal distance in the ellipse's own
+   frame for the ellipse (exact to second order for the near-circles seen here);
+4. inliers re-classified on the refined ellipse (3 robust sigma) and the ellipse refitted;
+5. covariances ``s^2 (J^T J)^-1`` with ``s^2`` the residual variance of the inliers.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from pipeodo.errors import PipeodoError
+
+log = logging.getLogger(__name__)
+
+
+class FitError(PipeodoError):
+    """A geometric fit got unusable input (wrong shape, too few points, degenerate)."""
+
+
+@dataclass(frozen=True, slots=True)
+class CircleFit:
+    centre: np.ndarray  # (2,)
+    radius: float
+    cov: np.ndarray  # (3, 3) over (cx, cy, r)
+    rms: float
+
+
+@dataclass(frozen=True, slots=True)
+class EllipseFit:
+    centre: np.ndarray  # (2,)
+    semi_major: float
+    semi_minor: float
+    angle: float  # orientation of the major axis against plane axis e1, rad in (-pi/2, pi/2]
+    cov: np.ndarray  # (5, 5) over (cx, cy, a, b, angle)
+    rms: float
+
+
+@dataclass(frozen=True, slots=True)
+class RingFit:
+    """Everything one laser ring tells (plane coordinates, metres, radians)."""
+
+    circle: CircleFit
+    ellipse: EllipseFit
+    inliers: np.ndarray  # (N,) bool over the input points
+    diameter_m: float  # 2 * semi-minor: the pipe diameter if the pipe is round
+    diameter_sigma_m: float
+    mean_diameter_m: float  # a + b
+    centre_xy: np.ndarray  # (2,) where the pipe axis crosses the laser plane
+    centre_cov: np.ndarray  # (2, 2)
+    tilt_rad: float  # angle between plane normal and pipe axis
+    tilt_sigma_rad: float
+    tilt_axis_angle: float  # direction of the major axis in the plane (where the axis leans)
+
+    @property
+    def inlier_fraction(self) -> float:
+        return float(np.mean(self.inliers)) if self.inliers.size else 0.0
+
+    def axis_candidates(self) -> np.ndarray:
+        """(2, 3) unit pipe-axis directions in plane coordinates (e1, e2, normal), both signs of tilt."""
+        c, s = np.cos(self.tilt_rad), np.sin(self.tilt_rad)
+        u = np.array([np.cos(self.tilt_axis_angle), np.sin(self.tilt_axis_angle), 0.0])
+        n = np.array([0.0, 0.0, 1.0])
+        return np.stack([c * n + s * u, c * n - s * u])
+
+
+def _check_xy(xy, min_points: int) -> np.ndarray:
+    xy = np.asarray(xy, dtype=np.float64)
+    if xy.ndim != 2 or xy.shape[1] != 2:
+        raise FitError(f"ring fit: expected (N, 2) plane coordinates, got shape {xy.shape}")
+    if xy.shape[0] < min_points:
+        raise FitError(f"ring fit: need at least {min_points} points, got {xy.shape[0]}")
+    if not np.isfinite(xy).all():
+        raise FitError("ring fit: plane coordinates contain NaN or inf")
+    return xy
+
+
+# --------------------------------------------------------------------------------------
+# circles
+# --------------------------------------------------------------------------------------
+def fit_circle_kasa(xy) -> tuple[np.ndarray, float]:
+    """Algebraic (Kasa) fit: least squares on x^2 + y^2 + D x + E y + F = 0."""
+    xy = _check_xy(xy, 3)
+    m = xy.mean(axis=0)
+    q = xy - m
+    A = np.column_stack([q, np.ones(len(q))])
+    b = -(q * q).sum(axis=1)
+    (D, E, F), *_ = np.linalg.lstsq(A, b, rcond=None)
+    c = -0.5 * np.array([D, E])
+    r = float(np.sqrt(max(c @ c - F, 0.0)))
+    return c + m, r
+
+
+def fit_circle_taubin(xy) -> tuple[np.ndarray, float]:
+    """Taubin's algebraic fit (Chernov's Newton form); nearly unbiased, a good start for LS."""
+    xy = _check_xy(xy, 3)
+    m = xy.mean(axis=0)
+    X, Y = (xy - m).T
+    Z = X * X + Y * Y
+    Mxy, Mxx, Myy = np.mean(X * Y), np.mean(X * X), np.mean(Y * Y)
+    Mxz, Myz, Mzz = np.mean(X * Z), np.mean(Y * Z), np.mean(Z * Z)
+    Mz = Mxx + Myy
+    cov_xy = Mxx * Myy - Mxy * Mxy
+    var_z = Mzz - Mz * Mz
+    A3, A2 = 4 * Mz, -3 * Mz * Mz - Mzz
+    A1 = var_z * Mz + 4 * cov_xy * Mz - Mxz * Mxz - Myz * Myz
+    A0 = Mxz * (Mxz * Myy - Myz * Mxy) + Myz * (Myz * Mxx - Mxz * Mxy) - var_z * cov_xy
+    x, y = 0.0, A0
+    for _ in range(50):
+        dy = A1 + x * (2 * A2 + 3 * A3 * x)
+        if dy == 0:
+            break
+        xn = x - y / dy
+        if not np.isfinite(xn) or xn == x:
+            break
+        yn = A0 + xn * (A1 + xn * (A2 + xn * A3))
+        if abs(yn) >= abs(y):
+            break
+        x, y = xn, yn
+    det = x * x - x * Mz + cov_xy
+    if abs(det) < 1e-300:
+        raise FitError("ring fit: points are collinear, no circle")
+    xc = (Mxz * (Myy - x) - Myz * Mxy) / det / 2
+    yc = (Myz * (Mxx - x) - Mxz * Mxy) / det / 2
+    return np.array([xc, yc]) + m, float(np.sqrt(xc * xc + yc * yc + Mz))
+
+
+def _lsq_cov(res, n_inliers: int, residuals: np.ndarray) -> tuple[np.ndarray, float]:
+    p = res.x.size
+    dof = max(n_inliers - p, 1)
+    s2 = float(residuals @ residuals) / dof
+    J = res.jac
+    try:
+        cov = s2 * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        cov = np.full((p, p), np.inf)
+    return cov, float(np.sqrt(s2 * dof / max(n_inliers, 1)))
+
+
+def fit_circle_geometric(xy, init: tuple[np.ndarray, float] | None = None, f_scale: float = 1e-3) -> CircleFit:
+    """Orthogonal-distance circle fit (Huber loss, scale ``f_scale`` in metres)."""
+    xy = _check_xy(xy, 3)
+    c0, r0 = init if init is not None else fit_circle_taubin(xy)
+
+    def fun(p):
+        return np.hypot(xy[:, 0] - p[0], xy[:, 1] - p[1]) - p[2]
+
+    def jac(p):
+        d = xy - p[:2]
+        rho = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
+        return np.column_stack([-d[:, 0] / rho, -d[:, 1] / rho, -np.ones(len(d))])
+
+    res = least_squares(fun, np.array([c0[0], c0[1], r0]), jac=jac, loss="huber", f_scale=f_scale, x_scale="jac")
+    r = fun(res.x)
+    cov, rms = _lsq_cov(res, len(xy), r)
+    return CircleFit(res.x[:2].copy(), float(res.x[2]), cov, rms)
+
+
+def ransac_circle(xy, threshold: float, iterations: int = 200, rng: np.random.Generator | None = None) -> np.ndarray:
+    """(N,) bool inliers of the circle through 3 random points that gathers most points."""
+    xy = _check_xy(xy, 3)
+    rng = np.random.default_rng(0) if rng is None else rng
+    n = len(xy)
+    idx = np.stack([rng.choice(n, 3, replace=False) for _ in range(iterations)]) if n < 64 else rng.integers(0, n, (iterations, 3))
+    a, b, c = xy[idx[:, 0]], xy[idx[:, 1]], xy[idx[:, 2]]
+    # circumcentre
+    d = 2 * (a[:, 0] * (b[:, 1] - c[:, 1]) + b[:, 0] * (c[:, 1] - a[:, 1]) + c[:, 0] * (a[:, 1] - b[:, 1]))
+    ok = np.abs(d) > 1e-12
+    d = np.where(ok, d, 1.0)
+    a2, b2, c2 = (a * a).sum(1), (b * b).sum(1), (c * c).sum(1)
+    ux = (a2 * (b[:, 1] - c[:, 1]) + b2 * (c[:, 1] - a[:, 1]) + c2 * (a[:, 1] - b[:, 1])) / d
+    uy = (a2 * (c[:, 0] - b[:, 0]) + b2 * (a[:, 0] - c[:, 0]) + c2 * (b[:, 0] - a[:, 0])) / d
+    r = np.hypot(a[:, 0] - ux, a[:, 1] - uy)
+    dist = np.abs(np.hypot(xy[None, :, 0] - ux[:, None], xy[None, :, 1] - uy[:, None]) - r[:, None])
+    counts = np.where(ok, (dist < threshold).sum(axis=1), -1)
+    return dist[int(np.argmax(counts))] < threshold
+
+
+# --------------------------------------------------------------------------------------
+# ellipses
+# --------------------------------------------------------------------------------------
+def fit_ellipse_direct(xy) -> np.ndarray:
+    """Fitzgibbon's direct least-squares ellipse (Halir-Flusser form).
+
+    Returns the conic (A, B, C, D, E, F) of ``A x^2 + B xy + C y^2 + D x + E y + F = 0``.
+    """
+    xy = _check_xy(xy, 5)
+    m = xy.mean(axis=0)
+    s = float(np.sqrt(((xy - m) ** 2).sum(axis=1).mean())) or 1.0
+    x, y = ((xy - m) / s).T
+    D1 = np.column_stack([x * x, x * y, y * y])
+    D2 = np.column_stack([x, y, np.ones_like(x)])
+    S1, S2, S3 = D1.T @ D1, D1.T @ D2, D2.T @ D2
+    try:
+        T = -np.linalg.solve(S3, S2.T)
+    except np.linalg.LinAlgError:
+        raise FitError("ring fit: degenerate point set for an ellipse") from None
+    M = S1 + S2 @ T
+    M = np.array([M[2] / 2, -M[1], M[0] / 2])
+    w, V = np.linalg.eig(M)
+    V = np.real(V)
+    cond = 4 * V[0] * V[2] - V[1] ** 2
+    pos = np.flatnonzero(cond > 0)
+    if pos.size == 0:
+        raise FitError("ring fit: the points do not define an ellipse")
+    a1 = V[:, pos[0]]
+    A, B, C = a1
+    Dn, En, Fn = T @ a1
+    # undo the normalisation x_n = (x - m) / s
+    mx, my = m
+    D = Dn / s - 2 * A * mx / s**2 - B * my / s**2
+    E = En / s - 2 * C * my / s**2 - B * mx / s**2
+    F = Fn + (A * mx * mx + B * mx * my + C * my * my) / s**2 - (Dn * mx + En * my) / s
+    return np.array([A / s**2, B / s**2, C / s**2, D, E, F])
+
+
+def conic_to_ellipse(conic) -> tuple[np.ndarray, float, float, float]:
+    """Conic coefficients -> (centre (2,), semi_major, semi_minor, angle of the major axis)."""
+    A, B, C, D, E, F = np.asarray(conic, dtype=np.float64)
+    if A + C < 0:
+        A, B, C, D, E, F = -A, -B, -C, -D, -E, -F
+    M = np.array([[2 * A, B], [B, 2 * C]])
+    try:
+        centre = np.linalg.solve(M, [-D, -E])
+    except np.linalg.LinAlgError:
+        raise FitError("ring fit: conic has no centre (parabola)") from None
+    F0 = F + 0.5 * (D * centre[0] + E * centre[1])
+    lam, vec = np.linalg.eigh(np.array([[A, B / 2], [B / 2, C]]))
+    if not (lam[0] > 0 and F0 < 0):
+        raise FitError("ring fit: conic is not a real ellipse")
+    a, b = np.sqrt(-F0 / lam[0]), np.sqrt(-F0 / lam[1])  # lam[0] smallest -> major axis
+    u = vec[:, 0]
+    return centre, float(a), float(b), _wrap_half_pi(float(np.arctan2(u[1], u[0])))
+
+
+def _wrap_half_pi(t: float) -> float:
+    t = (t + np.pi / 2) % np.pi - np.pi / 2
+    return t if t > -np.pi / 2 else t + np.pi
+
+
+def ellipse_residuals(params, xy) -> np.ndarray:
+    """First-order orthogonal (Sampson) distances of points to the ellipse (cx, cy, a, b, angle)."""
+    cx, cy, a, b, t = params
+    c, s = np.cos(t), np.sin(t)
+    dx, dy = xy[:, 0] - cx, xy[:, 1] - cy
+    u, v = c * dx + s * dy, -s * dx + c * dy
+    g = (u / a) ** 2 + (v / b) ** 2 - 1.0
+    grad = 2.0 * np.hypot(u / (a * a), v / (b * b))
+    return g / np.maximum(grad, 1e-300)
+
+
+def fit_ellipse_geometric(xy, init=None, f_scale: float = 1e-3) -> EllipseFit:
+    """Geometric ellipse fit started from ``init`` (centre, a, b, angle) or the direct fit."""
+    xy = _check_xy(xy, 6)
+    if init is None:
+        init = conic_to_ellipse(fit_ellipse_direct(xy))
+    centre, a, b, t = init
+    if a - b < 1e-9 * a:  # near circle: the angle is free; keep the solve well posed
+        b = a * (1 - 1e-6)
+    p0 = np.array([centre[0], centre[1], a, b, t])
+    res = least_squares(ellipse_residuals, p0, args=(xy,), loss="huber", f_scale=f_scale, x_scale="jac", method="trf")
+    cx, cy, a, b, t = res.x
+    cov, rms = _lsq_cov(res, len(xy), ellipse_residuals(res.x, xy))
+    if b > a:  # keep a >= b: swap axes and turn the angle by 90 deg (and the covariance)
+        a, b, t = b, a, t + np.pi / 2
+        P = np.eye(5)[[0, 1, 3, 2, 4]]
+        cov = P @ cov @ P.T
+    return EllipseFit(np.array([cx, cy]), float(abs(a)), float(abs(b)), _wrap_half_pi(float(t)), cov, rms)
+
+
+# --------------------------------------------------------------------------------------
+# one ring
+# --------------------------------------------------------------------------------------
+def _tilt(ell: EllipseFit) -> tuple[float, float]:
+    """alpha = arccos(b/a) and its sigma (delta method, bounded near alpha = 0)."""
+    a, b = ell.semi_major, ell.semi_minor
+    c = min(b / a, 1.0)
+    g = np.array([-b / a**2, 1.0 / a])  # d(b/a)/d(a, b)
+    var_c = float(g @ ell.cov[2:4, 2:4] @ g) if np.isfinite(ell.cov[2:4, 2:4]).all() else np.inf
+    sig_c = np.sqrt(max(var_c, 0.0))
+    alpha = float(np.arccos(c))
+    # near alpha = 0, alpha ~ sqrt(2 (1 - c)): the uncertainty grows like sqrt(2 sigma_c)
+    sig = sig_c / max(np.sin(alpha), np.sqrt(2 * sig_c), 1e-12)
+    return alpha, float(sig)
+
+
+def fit_ring(
+    xy,
+    sigma_m: float = 2e-4,
+    ransac_threshold_m: float = 6e-3,
+    ransac_iterations: int = 200,
+    min_points: int = 20,
+    rng: np.random.Generator | None = None,
+) -> RingFit | None:
+    """Fit circle and ellipse to one ring's plane coordinates (N, 2); None if too few inliers.
+
+    ``sigma_m`` is the expected point noise (``laser.stripe_sigma_m``); it sets the Huber scale
+    and the floor of the inlier gate.
+    """
+    xy = _check_xy(xy, 3)
+    if len(xy) < min_points:
+        log.debug("ring fit: %d points < %d, skipped", len(xy), min_points)
+        return None
+    inl = ransac_circle(xy, ransac_threshold_m, ransac_iterations, rng)
+    if inl.sum() < min_points:
+        log.debug("ring fit: %d RANSAC inliers < %d, skipped", int(inl.sum()), min_points)
+        return None
+    f_scale = 3.0 * sigma_m
+    try:
+        ell = fit_ellipse_geometric(xy[inl], f_scale=f_scale)
+        for _ in range(2):  # re-classify on the ellipse, refit
+            r = ellipse_residuals([*ell.centre, ell.semi_major, ell.semi_minor, ell.angle], xy)
+            mad = 1.4826 * np.median(np.abs(r[inl]))
+            new = np.abs(r) < max(3.0 * mad, 3.0 * sigma_m)
+            if new.sum() < min_points:
+                break
+            inl = new
+            ell = fit_ellipse_geometric(xy[inl], init=(ell.centre, ell.semi_major, ell.semi_minor, ell.angle), f_scale=f_scale)
+        circ = fit_circle_geometric(xy[inl], f_scale=f_scale)
+    except FitError as exc:
+        log.debug("ring fit failed: %s", exc)
+        return None
+    alpha, sig_alpha = _tilt(ell)
+    return RingFit(
+        circle=circ,
+        ellipse=ell,
+        inliers=inl,
+        diameter_m=2 * ell.semi_minor,
+        diameter_sigma_m=float(2 * np.sqrt(max(ell.cov[3, 3], 0.0))),
+        mean_diameter_m=ell.semi_major + ell.semi_minor,
+        centre_xy=ell.centre.copy(),
+        centre_cov=ell.cov[:2, :2].copy(),
+        tilt_rad=alpha,
+        tilt_sigma_rad=sig_alpha,
+        tilt_axis_angle=ell.angle,
+    )
