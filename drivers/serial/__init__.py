@@ -1,0 +1,1 @@
+"""Serial devices through pyserial: the camera trigger controller and an NMEA 0183 GPS."""
