@@ -1,0 +1,85 @@
+"""Laser-ring extraction in a profiling frame (LED off, ring laser on).
+
+1. Red dominance ``D = R - max(G, B)`` (clipped at 0): white or grey ambient light (daylight
+   at a pipe end, reflections of other lamps) has R ~ G ~ B and vanishes; a red laser stands
+   out. An absolute floor (``min_dominance``) and a noise gate from the frame itself (median
+   + ``k_mad`` robust sigma of the sampled dominance) decide what counts as stripe.
+2. ``n_bins`` radial scan lines from the image centre (the principal point, where the pipe
+   axis is seen when the crawler runs along it), sampled every ``step_px`` by bilinear
+   interpolation (``cv2.remap``): one profile per angular bin, all bins in one call.
+3. One peak per bin: the strongest sample; the stripe centre is the centre of mass of the
+   profile above half of the peak height within +- 2 stripe widths (unbiased for a symmetric
+   stripe, robust to a saturated, flat-topped stripe, unlike a 3-point Gaussian fit).
+   A bin without a sample above the gate gives no point.
+
+The ring seen by the fisheye is star-shaped around the centre as long as the camera is inside
+the pipe, so every radial line crosses it once; extra crossings (reflections) lose against
+the direct stripe or are removed by the robust ring fit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeodo.errors import PipeodoError
+
+
+@dataclass(frozen=True, slots=True)
+class RingPixels:
+    uv: np.ndarray  # (N, 2) sub-pixel stripe centres (u, v)
+    angle_rad: np.ndarray  # (N,) bin angle around the centre (atan2(v - cy, u - cx))
+    strength: np.ndarray  # (N,) peak red dominance, DN
+    width_px: np.ndarray  # (N,) full width at half maximum along the scan line, px
+
+
+def red_dominance(img_bgr: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 BGR -> (H, W) float32 ``R - max(G, B)`` clipped at 0."""
+    img = np.asarray(img_bgr)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise PipeodoError(f"ring extraction: expected an (H, W, 3) BGR profiling frame, got shape {img.shape}")
+    gb = np.maximum(img[..., 0], img[..., 1]).astype(np.int16)
+    return np.clip(img[..., 2].astype(np.int16) - gb, 0, None).astype(np.float32)
+
+
+def extract_ring(
+    img_bgr: np.ndarray,
+    centre: tuple[float, float],
+    n_bins: int = 720,
+    r_min_px: float = 15.0,
+    r_max_px: float | None = None,
+    step_px: float = 0.25,
+    stripe_width_px: float = 2.5,
+    min_dominance: float = 25.0,
+    k_mad: float = 8.0,
+) -> RingPixels:
+    """Sub-pixel ring pixels of one profiling frame (see module docstring)."""
+    import cv2
+
+    D = red_dominance(img_bgr)
+    h, w = D.shape
+    cx, cy = float(centre[0]), float(centre[1])
+    if r_max_px is None:
+        r_max_px = float(np.hypot(max(cx, w - 1 - cx), max(cy, h - 1 - cy)))
+    radii = np.arange(r_min_px, r_max_px, step_px, dtype=np.float64)
+    ang = np.arange(n_bins) * (2 * np.pi / n_bins)
+    ca, sa = np.cos(ang), np.sin(ang)
+    mx = (cx + ca[:, None] * radii[None, :]).astype(np.float32)
+    my = (cy + sa[:, None] * radii[None, :]).astype(np.float32)
+    prof = cv2.remap(D, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    prof = prof.astype(np.float64)
+    med = np.median(prof)
+    gate = max(min_dominance, med + k_mad * 1.4826 * np.median(np.abs(prof - med)))
+    k = np.argmax(prof, axis=1)
+    peak = prof[np.arange(n_bins), k]
+    half = int(np.ceil(2 * stripe_width_px / step_px))
+    win = np.clip(k[:, None] + np.arange(-half, half + 1)[None, :], 0, len(radii) - 1)
+    vals = np.take_along_axis(prof, win, axis=1)
+    wts = np.clip(vals - 0.5 * peak[:, None], 0, None)
+    sw = wts.sum(axis=1)
+    ok = (peak > gate) & (sw > 0)
+    r_sub = (wts * radii[win]).sum(axis=1) / np.where(sw > 0, sw, 1.0)
+    fwhm = (vals > 0.5 * peak[:, None]).sum(axis=1) * step_px
+    uv = np.column_stack([cx + ca * r_sub, cy + sa * r_sub])
+    return RingPixels(uv[ok], ang[ok], peak[ok], fwhm[ok])
