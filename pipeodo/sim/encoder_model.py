@@ -14,7 +14,8 @@ in ``drivers/``, so that those are checked against it:
   ``(initial_ticks mod counts_per_turn) / counts_per_turn`` turns (a float32 near 2**32 / 4096
   turns would lose centimetres to rounding).
 * **DBC** (``protocol = "dbc"``): ``dbc_signal`` of ``dbc_message`` in ``dbc_file``, encoded with
-  cantools (imported lazily).
+  cantools (imported lazily); the counter is the signal's raw (unscaled) value, wrapped to the
+  signal's length.
 
 Counting: the true metres per tick are ``metres_per_tick * (1 + sim.scale_error)`` (see
 :class:`pipeodo.config.EncoderSimTruth`), so
@@ -104,10 +105,13 @@ class _DbcEncoder:
         if cfg.dbc_signal not in sig_names:
             raise ConfigError(f"{path}: message {cfg.dbc_message!r} has no signal {cfg.dbc_signal!r} (signals: {', '.join(sig_names)})")
         self.signal = cfg.dbc_signal
+        self.bits = next(s.length for s in self.msg.signals if s.name == cfg.dbc_signal)
         self.others = {s.name: 0 for s in self.msg.signals if s.name != cfg.dbc_signal}
 
     def encode(self, ticks: int) -> bytes:
-        return self.msg.encode({self.signal: ticks, **self.others}, strict=False)
+        # the counter is the raw (unscaled) signal value, wrapped to the signal's length
+        raw = int(ticks) % (1 << self.bits)
+        return self.msg.encode({self.signal: raw, **self.others}, scaling=False, strict=False)
 
 
 class EncoderModel:
@@ -196,6 +200,6 @@ class EncoderModel:
             else:
                 dbc = self._dbc
                 assert dbc is not None
-                data = dbc.encode(int(ticks[i]) % (1 << cfg.bits))
+                data = dbc.encode(int(ticks[i]))
                 out.append(CanFrame(t_ns=ti, arbitration_id=dbc.msg.frame_id, data=data, is_extended=dbc.msg.is_extended_frame))
         return out, EncoderTruth(t_ns, d, ticks, dropped)

@@ -139,3 +139,23 @@ def test_bad_dbc_names_are_reported(tmp_path):
     with pytest.raises(ConfigError, match="dbc_file '/nonexistent.dbc' not found"):
         EncoderModel(EncoderConfig(protocol="dbc", dbc_file="/nonexistent.dbc", dbc_message="M", dbc_signal="S"),
                      np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("protocol", ["cia406", "odrive"])
+def test_drivers_decoder_agrees_with_the_independent_encoder(protocol):
+    # cross-check: the decoder in drivers/ (another author) reads the ticks this model counted
+    from drivers.can.decode import EncoderDecoder
+
+    cfg = EncoderConfig(protocol=protocol, bits=32, byte_offset=0, sim=EncoderSimTruth(frame_drop_probability=0.0))
+    model = EncoderModel(cfg, np.random.default_rng(6), error_frame_probability=0.01)
+    t, _, wheel = _profile(10.0)
+    frames, truth = model.frames(t, wheel)
+    dec = EncoderDecoder(cfg)
+    readings = [r for r in (dec.decode(f) for f in frames) if r is not None]
+    assert len(readings) == truth.t_ns.size
+    got = np.array([r.ticks for r in readings], dtype=np.int64)
+    if protocol == "cia406":
+        assert np.array_equal(got, truth.ticks_unwrapped % (1 << 32))
+    else:  # float32 turns: the ODrive counts from its power-up turn
+        expect = truth.ticks_unwrapped - cfg.sim.initial_ticks + cfg.sim.initial_ticks % cfg.counts_per_turn
+        assert np.max(np.abs(got - expect)) <= 1
