@@ -1,0 +1,1 @@
+"""Camera sources: OpenCV capture paired with trigger times; optional RealSense LiDAR."""
