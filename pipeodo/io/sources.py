@@ -1,0 +1,284 @@
+"""Raw message sources behind :func:`pipeodo.io.reader.open_log` (one per container kind).
+
+Every source offers ``topics`` ({topic: TopicInfo}), ``raw(topics, start_ns, stop_ns)``
+yielding ``(topic, msgtype, log_time_ns, rawdata)`` ordered by log time, ``deserialize(raw,
+msgtype)``, ``ros1`` (serialisation of the raw bytes) and ``close()``.
+
+* :class:`AnyReaderSource`: rosbag2 directories (MCAP or sqlite3, with metadata.yaml) and
+  ROS 1 ``.bag`` files through rosbags' AnyReader; per-topic first/last stamps from the
+  MCAP chunk message indexes, the ROS 1 connection indexes or one SQL query.
+* :class:`McapFileSource`: a bare ``.mcap`` file with its summary (rosbags' McapReader).
+* :class:`RecoveredMcapSource`: an MCAP file without a (valid) footer, read by
+  :mod:`pipeodo.io.mcap_scan`.
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+from pathlib import Path
+from typing import NamedTuple
+
+from pipeodo.errors import LogError
+from pipeodo.io import ros_types as rt
+
+log = logging.getLogger(__name__)
+
+
+class TopicInfo(NamedTuple):
+    """One topic of a log: ROS message type, message count, first and last log time (ns)."""
+
+    msgtype: str
+    count: int
+    first_ns: int | None
+    last_ns: int | None
+
+
+def _typestore_with(defs: list[tuple[str, str, str]]):
+    """pipeodo's base types plus the definitions a bag carries ((name, encoding, text))."""
+    from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
+
+    typs = dict(rt.typestore().fielddefs)
+    for name, enc, text in defs:
+        if not text:
+            continue
+        try:
+            if enc == "ros2msg":
+                typs.update(get_types_from_msg(text, name))
+            elif enc in ("ros2idl", "omgidl"):
+                sep = "=" * 80 + "\n"
+                parts = text.split(sep)[1:] if text.startswith(sep + "IDL: ") else [text]
+                for part in parts:
+                    typs.update(get_types_from_idl(part.split("\n", 1)[1] if part.startswith("IDL: ") else part))
+        except Exception as exc:  # noqa: BLE001 - a broken definition only matters if the type is read
+            log.debug("cannot parse the definition of %s: %s", name, exc)
+    store = get_typestore(Stores.EMPTY)
+    store.register(typs)
+    return store
+
+
+def _mcap_first_last(path: Path) -> dict[str, tuple[int, int]]:
+    """{topic: (first, last)} log time from the chunk message indexes of a complete MCAP."""
+    from rosbags.rosbag2.storage_mcap import McapReader
+
+    out: dict[str, tuple[int, int]] = {}
+    reader = McapReader(path)
+    reader.open()
+    try:
+        chunks = reader.chunks
+        with path.open("rb") as f:
+
+            def index_times(offset: int) -> list[int]:
+                f.seek(offset)
+                hdr = f.read(15)
+                if len(hdr) < 15 or hdr[0] != 0x07:
+                    return []
+                (n,) = struct.unpack_from("<I", hdr, 11)
+                data = f.read(n)
+                return [t for t, _ in struct.iter_unpack("<QQ", data)]
+
+            for cid, ch in reader.channels.items():
+                cs = [c for c in chunks if cid in c.message_index_offsets]
+                if not cs:
+                    continue
+                first = 2**63 - 1
+                for c in sorted(cs, key=lambda c: c.message_start_time):
+                    if c.message_start_time > first:
+                        break
+                    first = min([first, *index_times(c.message_index_offsets[cid])])
+                last = -1
+                for c in sorted(cs, key=lambda c: -c.message_end_time):
+                    if c.message_end_time < last:
+                        break
+                    last = max([last, *index_times(c.message_index_offsets[cid])])
+                prev = out.get(ch.topic)
+                if prev:
+                    first, last = min(first, prev[0]), max(last, prev[1])
+                out[ch.topic] = (first, last)
+    finally:
+        reader.close()
+    return out
+
+
+def _sqlite_first_last(paths: list[Path]) -> dict[str, tuple[int, int]]:
+    import sqlite3
+
+    out: dict[str, tuple[int, int]] = {}
+    for p in paths:
+        con = sqlite3.connect(f"file:{p}?mode=ro", uri=True)
+        try:
+            rows = con.execute(
+                "SELECT t.name, MIN(m.timestamp), MAX(m.timestamp) FROM messages m JOIN topics t ON m.topic_id = t.id GROUP BY t.name"
+            ).fetchall()
+        finally:
+            con.close()
+        for name, a, b in rows:
+            prev = out.get(name)
+            out[name] = (min(a, prev[0]), max(b, prev[1])) if prev else (a, b)
+    return out
+
+
+class AnyReaderSource:
+    """rosbag2 directory or ROS 1 bag through rosbags' AnyReader."""
+
+    def __init__(self, path: Path) -> None:
+        from rosbags.highlevel import AnyReader
+
+        self.path = path
+        self.ros1 = path.is_file()
+        self.kind = "ROS 1 bag" if self.ros1 else "rosbag2"
+        try:
+            self._reader = AnyReader([path], default_typestore=rt.typestore())
+            self._reader.open()
+        except Exception as exc:  # AnyReaderError, ReaderError, yaml errors
+            raise LogError(f"{path}: cannot read {self.kind}: {exc}") from None
+        r = self._reader
+        self._conns: dict[str, list] = {}
+        for c in r.connections:
+            self._conns.setdefault(c.topic, []).append(c)
+        first_last = self._first_last()
+        self.topics: dict[str, TopicInfo] = {}
+        for topic, conns in self._conns.items():
+            fl = first_last.get(topic, (None, None))
+            count = sum(c.msgcount for c in conns)
+            self.topics[topic] = TopicInfo(rt.normalize_msgtype(conns[0].msgtype), count, fl[0] if count else None, fl[1] if count else None)
+
+    def _first_last(self) -> dict[str, tuple[int, int]]:
+        r = self._reader
+        out: dict[str, tuple[int, int]] = {}
+        try:
+            if self.ros1:
+                for sub in r.readers:
+                    for c in sub.connections:
+                        idx = sub.indexes.get(c.id)
+                        if idx:
+                            a, b = idx[0].time, idx[-1].time
+                            prev = out.get(c.topic)
+                            out[c.topic] = (min(a, prev[0]), max(b, prev[1])) if prev else (a, b)
+                return out
+            sub = r.readers[0]
+            files = [p for p in sub.paths]
+            if all(p.suffix == ".mcap" for p in files):
+                for p in files:
+                    for topic, (a, b) in _mcap_first_last(p).items():
+                        prev = out.get(topic)
+                        out[topic] = (min(a, prev[0]), max(b, prev[1])) if prev else (a, b)
+                return out
+            if all(p.suffix == ".db3" for p in files):
+                return _sqlite_first_last(files)
+        except Exception as exc:  # noqa: BLE001 - fall back to a scan of the log times
+            log.debug("%s: no index for first/last stamps (%s); scanning", self.path, exc)
+        for topic, conns in self._conns.items():
+            for _, t, _ in r.messages(connections=conns):
+                a, b = out.get(topic, (t, t))
+                out[topic] = (min(a, t), max(b, t))
+        return out
+
+    def raw(self, topics, start_ns=None, stop_ns=None):
+        conns = [c for t in topics for c in self._conns.get(t, [])]
+        if not conns:
+            return
+        try:
+            for c, t, data in self._reader.messages(connections=conns, start=start_ns, stop=stop_ns):
+                yield c.topic, c.msgtype, t, data
+        except Exception as exc:  # rosbags ReaderError on a damaged file
+            raise LogError(f"{self.path}: damaged log, reading stopped: {exc}") from None
+
+    def deserialize(self, data, msgtype):
+        return self._reader.deserialize(data, msgtype)
+
+    def fielddefs(self):
+        return self._reader.typestore.fielddefs
+
+    def close(self) -> None:
+        self._reader.close()
+
+
+class McapFileSource:
+    """A complete bare .mcap file (with summary) through rosbags' storage-level McapReader."""
+
+    kind = "MCAP file"
+    ros1 = False
+
+    def __init__(self, path: Path) -> None:
+        from rosbags.rosbag2.storage_mcap import McapReader
+
+        self.path = path
+        self._reader = McapReader(path)
+        self._reader.open()  # ReaderError propagates: the caller falls back to recovery
+        r = self._reader
+        self._conns: dict[str, list] = {}
+        for c in r.connections:
+            self._conns.setdefault(c.topic, []).append(c)
+        self._store = _typestore_with([(s.name, s.encoding, s.data) for s in r.schemas.values()])
+        fl = _mcap_first_last(path) if r.chunks else {}
+        self.topics = {}
+        for topic, conns in self._conns.items():
+            count = sum(c.msgcount for c in conns)
+            a, b = fl.get(topic, (None, None))
+            self.topics[topic] = TopicInfo(conns[0].msgtype, count, a if count else None, b if count else None)
+
+    def raw(self, topics, start_ns=None, stop_ns=None):
+        conns = [c for t in topics for c in self._conns.get(t, [])]
+        if not conns:
+            return
+        try:
+            for c, t, data in self._reader.messages(conns, start_ns, stop_ns):
+                yield c.topic, c.msgtype, t, data
+        except Exception as exc:
+            raise LogError(f"{self.path}: damaged log, reading stopped: {exc}") from None
+
+    def deserialize(self, data, msgtype):
+        return self._store.deserialize_cdr(data, msgtype)
+
+    def fielddefs(self):
+        return self._store.fielddefs
+
+    def close(self) -> None:
+        self._reader.close()
+
+
+class RecoveredMcapSource:
+    """An MCAP file cut off mid-write: everything up to its last complete chunk."""
+
+    kind = "MCAP file (recovered)"
+    ros1 = False
+
+    def __init__(self, path: Path) -> None:
+        from pipeodo.io.mcap_scan import McapScan
+
+        self.path = path
+        self.scan = McapScan(path)
+        s = self.scan
+        self._store = _typestore_with([(c.msgtype, c.schema_encoding, c.schema_data) for c in s.channels.values()])
+        self._by_topic: dict[str, list[int]] = {}
+        for cid, c in s.channels.items():
+            self._by_topic.setdefault(c.topic, []).append(cid)
+        self.topics = {}
+        for topic, cids in self._by_topic.items():
+            stats = [s.stats[c] for c in cids if c in s.stats]
+            count = sum(x.count for x in stats)
+            self.topics[topic] = TopicInfo(
+                s.channels[cids[0]].msgtype,
+                count,
+                min(x.first_ns for x in stats) if count else None,
+                max(x.last_ns for x in stats) if count else None,
+            )
+
+    def raw(self, topics, start_ns=None, stop_ns=None):
+        cids = [c for t in topics for c in self._by_topic.get(t, [])]
+        if not cids:
+            return
+        ch = self.scan.channels
+        for cid, t, data in self.scan.messages(cids, start_ns, stop_ns):
+            c = ch[cid]
+            yield c.topic, c.msgtype, t, data
+
+    def deserialize(self, data, msgtype):
+        return self._store.deserialize_cdr(data, msgtype)
+
+    def fielddefs(self):
+        return self._store.fielddefs
+
+    def close(self) -> None:
+        pass
