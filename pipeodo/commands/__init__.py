@@ -16,6 +16,9 @@ def _register() -> None:
     # one import and one tuple per verb, e.g.:
     #   from pipeodo.commands import info
     #   COMMANDS.append(("info", info.command))
+    from pipeodo.commands import simulate
+
+    COMMANDS.append(("simulate", simulate.command))
     from pipeodo.commands import eval_cmd
 
     COMMANDS.append(("eval", eval_cmd.command))
