@@ -22,6 +22,9 @@ def _register() -> None:
     from pipeodo.commands import eval_cmd
 
     COMMANDS.append(("eval", eval_cmd.command))
+    from pipeodo.commands import info
+
+    COMMANDS.append(("info", info.command))
 
 
 _register()
