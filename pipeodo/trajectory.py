@@ -13,8 +13,10 @@ quaternions are unit (Hamilton, ``quat_wxyz``) and nothing in it is NaN or infin
 
 from __future__ import annotations
 
+import io
 import logging
 import os
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -251,9 +253,31 @@ def _read_numeric_lines(path: Path, n_fields: int, what: str) -> tuple[np.ndarra
         raise TrajectoryError(f"{path}: not a text file, expected a {what} trajectory") from None
     except OSError as exc:
         raise TrajectoryError(f"{path}: cannot read ({exc.strerror})") from None
+    lines_all = text.splitlines()
+    data_lines = [i for i, raw in enumerate(lines_all, start=1) if (x := raw.strip()) and not x.startswith("#")]
+    lines = np.array(data_lines, dtype=np.int64)
+    try:  # fast path (C parser); any irregularity falls through to the line-by-line parser
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            arr = np.loadtxt(io.StringIO(text), comments="#", ndmin=2, dtype=np.float64)
+        if arr.size == 0:
+            arr = arr.reshape(0, n_fields)
+        if arr.shape != (lines.size, n_fields):
+            raise ValueError("shape")
+    except ValueError:
+        arr, lines = _parse_lines_slowly(path, lines_all, n_fields, what)
+    bad = ~np.isfinite(arr).all(axis=1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise TrajectoryError(f"{path}: line {int(lines[i])}: NaN or infinite value, expected finite numbers")
+    return arr, lines
+
+
+def _parse_lines_slowly(path: Path, lines_all: list[str], n_fields: int, what: str) -> tuple[np.ndarray, np.ndarray]:
+    """Line-by-line parser that names the first bad line; also accepts commas as separators."""
     rows: list[list[float]] = []
     line_numbers: list[int] = []
-    for lineno, raw in enumerate(text.splitlines(), start=1):
+    for lineno, raw in enumerate(lines_all, start=1):
         line = raw.strip()
         if not line or line.startswith("#"):
             continue
@@ -268,13 +292,7 @@ def _read_numeric_lines(path: Path, n_fields: int, what: str) -> tuple[np.ndarra
             raise TrajectoryError(f"{path}: line {lineno}: not a number in {line[:80]!r} ({what})") from None
         rows.append(vals)
         line_numbers.append(lineno)
-    arr = np.array(rows, dtype=np.float64).reshape(-1, n_fields)
-    lines = np.array(line_numbers, dtype=np.int64)
-    bad = ~np.isfinite(arr).all(axis=1)
-    if bad.any():
-        i = int(np.argmax(bad))
-        raise TrajectoryError(f"{path}: line {int(lines[i])}: NaN or infinite value, expected finite numbers")
-    return arr, lines
+    return np.array(rows, dtype=np.float64).reshape(-1, n_fields), np.array(line_numbers, dtype=np.int64)
 
 
 def _check_times(path: Path, t_s: np.ndarray, lines: np.ndarray) -> None:
