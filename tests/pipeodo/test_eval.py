@@ -230,3 +230,38 @@ def test_degenerate_umeyama_is_a_trajectory_error():
     x = np.column_stack([np.arange(10.0), np.zeros(10), np.zeros(10)])
     with pytest.raises(TrajectoryError, match="degenerate"):
         ev.align_umeyama(x, x + 1.0)
+
+
+def test_sim3_ate_equals_evo_with_scale_correction():
+    gt = ground_truth(30.0)
+    est = estimate(gt, rate=50.0)
+    est = Trajectory(est.t_s, 0.8 * est.p_WB, est.quat_wxyz, name="est")
+    ref_e, est_e = sync.associate_trajectories(to_evo(gt), to_evo(est), max_diff=0.01)
+    est_e.align(ref_e, correct_scale=True)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref_e, est_e))
+    gt_m, est_m = ev.associate(gt, est)
+    a = ev.ate(gt_m, est_m, "sim3")
+    assert a["rmse"] == pytest.approx(ape.get_statistic(metrics.StatisticsType.rmse), rel=1e-6)
+    assert a["max"] == pytest.approx(ape.get_statistic(metrics.StatisticsType.max), rel=1e-6)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-np.pi, np.pi), st.integers(0, 10_000))
+def test_yaw_alignment_is_exact_and_least_squares(yaw, seed):
+    rng = np.random.default_rng(seed)
+    y = rng.normal(size=(20, 3)) * [10, 3, 1]
+    Rz = lie.so3_exp([0.0, 0.0, yaw])
+    t = rng.normal(size=3) * 5
+    x = (y - t) @ Rz  # y = Rz x + t
+    a = ev.align_yaw_translation(x, y)
+    assert np.allclose(a.apply_points(x), y, atol=1e-9)
+    # with noise, no nearby yaw or translation does better than the closed form
+    yn = y + rng.normal(0, 0.3, y.shape)
+    a = ev.align_yaw_translation(x, yn)
+    cost = np.sum((a.apply_points(x) - yn) ** 2)
+    for d in (1e-3, -1e-3):
+        R = lie.so3_exp([0, 0, d]) @ a.R
+        t2 = yn.mean(axis=0) - R @ x.mean(axis=0)
+        assert np.sum((x @ R.T + t2 - yn) ** 2) > cost
+        assert np.sum((a.apply_points(x) + [d, 0, d] - yn) ** 2) > cost
