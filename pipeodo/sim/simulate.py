@@ -222,8 +222,6 @@ def simulate(
         lid = LidarRenderer(world, robot)
     gps_events: list[tuple[float, np.ndarray, str]] = []
     if "gps" in sensors_set:
-        from pipeodo.sim.gps_model import GpsModel
-
         gps, gps_events = _gps_setup(sc, world, truth, robot, rngs["gps"])
 
     from pipeodo import types as pt
@@ -272,7 +270,7 @@ def simulate(
                         if a <= te < b:
                             tf_ns = t0_ns + int(round(te * 1e9))
                             msgs.append((tf_ns, 5, gps.fix(tf_ns, p_enu, label)))
-                            msgs.append((tf_ns, 9, (TOPIC_GPS_TRUTH, json.dumps({"label": label, "p_W": list(map(float, p_enu))}))))
+                            msgs.append((tf_ns, 9, (TOPIC_GPS_TRUTH, json.dumps({"label": label, "p_W": [float(x) for x in p_enu]}))))
                 msgs.sort(key=lambda m: (m[0], m[1]))
                 for t_msg, _, m in msgs:
                     if isinstance(m, tuple):
@@ -338,32 +336,37 @@ def _lidar_chunk(lid, robot, truth, t_s, a, b, t0_ns, rng):
 
 
 def _gps_setup(sc, world, truth, robot, rng):
-    """GPS model at the entry's geodetic origin, and the (time, ENU position, label) of each fix."""
+    """GPS model at the entry's geodetic origin, and the (time, ENU position, label) of each fix.
+
+    W is the local ENU frame at the entry centreline point (scenario ``[environment.georef]``), so a
+    marker's ENU position is the true centreline point at its chainage. The entry fix is taken at
+    the start of the log, the marker fix when the crawler's chainage first reaches the marker's
+    (none if the run ends before).
+    """
     from pipeodo.sim.gps_model import GpsModel
 
-    geo = world.georef
+    geo = sc.environment.georef
     gps = GpsModel(robot.gps, rng, geo.latitude_deg, geo.longitude_deg, geo.altitude_m)
-    R_ENU_W = _R_enu_w(geo)
-    events = []
     t_s = np.asarray(truth.t_s)
     p0, _ = world.centreline(np.array([0.0]))
-    events.append((float(t_s[0]), R_ENU_W @ np.asarray(p0).reshape(3), "entry"))
-    s_marker = getattr(geo, "marker_chainage_m", None)
-    if s_marker is not None:
-        s = np.asarray(truth.s_m)
-        hit = np.flatnonzero(s >= s_marker)
-        if hit.size:
-            pm, _ = world.centreline(np.array([float(s_marker)]))
-            events.append((float(t_s[hit[0]]), R_ENU_W @ np.asarray(pm).reshape(3), "marker"))
-        else:
-            log.info("gps: the run ends before the marker at chainage %.1f m", s_marker)
+    events = [(float(t_s[0]), np.asarray(p0, dtype=np.float64).reshape(3), "entry")]
+    s_marker = geo.marker_chainage_m
+    if s_marker is None:
+        s_marker = _mission_last_chainage(sc, world)
+    s = np.asarray(truth.s_m)
+    hit = np.flatnonzero(s >= s_marker) if sc.mission.direction == "forward" else np.flatnonzero(s <= s_marker)
+    if hit.size:
+        pm, _ = world.centreline(np.array([float(s_marker)]))
+        events.append((float(t_s[hit[0]]), np.asarray(pm, dtype=np.float64).reshape(3), "marker"))
+    else:
+        log.info("gps: the run ends before the marker at chainage %.2f m", s_marker)
     return gps, events
 
 
-def _R_enu_w(geo) -> np.ndarray:
-    """Rotation W -> ENU; W's z is up, its x points along the first straight's azimuth."""
-    az = float(getattr(geo, "azimuth_rad", 0.0))
-    # azimuth from north, clockwise: direction (E, N) = (sin az, cos az); W x -> that direction
-    ex = np.array([np.sin(az), np.cos(az), 0.0])
-    ey = np.array([-np.cos(az), np.sin(az), 0.0])  # z up, y = z x x (left of x)
-    return np.stack([ex, ey, [0.0, 0.0, 1.0]], axis=1)
+def _mission_last_chainage(sc, world) -> float:
+    """The chainage where the mission ends (scenario.Mission: distance_m None = 1 m before the end)."""
+    m = sc.mission
+    length = float(world.length_m)
+    if m.direction == "forward":
+        return min(length, m.start_chainage_m + m.distance_m) if m.distance_m is not None else max(0.0, length - 1.0)
+    return max(0.0, m.start_chainage_m - m.distance_m) if m.distance_m is not None else min(length, 1.0)
