@@ -36,7 +36,7 @@ QUAT_TOL = 1e-6
 GROUND_TRUTH_TOPIC = "/ground_truth/pose"
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Trajectory:
     """A stamped sequence of poses T_WB.
 
@@ -45,7 +45,8 @@ class Trajectory:
     quat_wxyz: (N, 4) float64 unit quaternions of R_WB (w, x, y, z).
     name: where the trajectory came from (file name), used in error messages.
 
-    The arrays are copied to float64 and made read-only on construction.
+    The arrays are copied to float64 and made read-only on construction. Equality is identity
+    (compare arrays with numpy).
     """
 
     t_s: np.ndarray
