@@ -220,21 +220,51 @@ def _renormalise(quat: np.ndarray, src: str, lines: np.ndarray | None = None) ->
 
 
 def ground_truth_from_log(log, name: str | None = None) -> Trajectory:
-    """The ``/ground_truth/pose`` trajectory of a run log (a path, or a log opened by ``pipeodo.io``)."""
+    """The ``/ground_truth/pose`` trajectory of a run log (a path, or a log opened by ``pipeodo.io``).
+
+    Poses are packed into arrays chunk by chunk, so a long log at IMU rate does not hold one
+    Python object per pose.
+    """
+    from pipeodo.types import Pose
+
     if isinstance(log, (str, os.PathLike)):
         from pipeodo.io import open_log  # lazy: heavy (rosbags)
 
-        src = str(log)
-        log = open_log(log)
-    else:
-        src = str(getattr(log, "path", "log"))
-    from pipeodo.types import Pose
-
-    poses = [m for m in log.messages(types={Pose}) if isinstance(m, Pose)]
-    if len(poses) < 1:
-        raise TrajectoryError(f"{src}: no ground truth, expected {GROUND_TRUTH_TOPIC} poses (simulated logs only)")
-    poses.sort(key=lambda m: m.t_ns)
-    return from_poses(poses, name=name or f"{src}:{GROUND_TRUTH_TOPIC}")
+        with open_log(log) as opened:
+            return ground_truth_from_log(opened, name=name or f"{log}:{GROUND_TRUTH_TOPIC}")
+    src = name or f"{getattr(log, 'path', 'log')}:{GROUND_TRUTH_TOPIC}"
+    chunk = 8192
+    t_chunks: list[np.ndarray] = []
+    x_chunks: list[np.ndarray] = []  # rows [qw qx qy qz px py pz]
+    t_buf = np.empty(chunk, dtype=np.int64)
+    x_buf = np.empty((chunk, 7))
+    k = 0
+    for m in log.messages(types={Pose}):
+        if not isinstance(m, Pose):
+            continue
+        t_buf[k] = m.t_ns
+        x_buf[k, :4] = m.quat_wxyz
+        x_buf[k, 4:] = m.p_WB
+        k += 1
+        if k == chunk:
+            t_chunks.append(t_buf.copy())
+            x_chunks.append(x_buf.copy())
+            k = 0
+    t_chunks.append(t_buf[:k].copy())
+    x_chunks.append(x_buf[:k].copy())
+    t_ns = np.concatenate(t_chunks)
+    x = np.concatenate(x_chunks)
+    if t_ns.size == 0:
+        raise TrajectoryError(f"{src}: no ground truth poses (simulated logs only carry {GROUND_TRUTH_TOPIC})")
+    order = np.argsort(t_ns, kind="stable")
+    t_ns, x = t_ns[order], x[order]
+    dup = np.diff(t_ns) <= 0
+    if dup.any():
+        logger.warning("%s: %d ground truth poses repeat a stamp; keeping the first of each", src, int(dup.sum()))
+        keep = np.concatenate([[True], ~dup])
+        t_ns, x = t_ns[keep], x[keep]
+    quat = _renormalise(x[:, :4], src)
+    return Trajectory(t_ns.astype(np.float64) * 1e-9, x[:, 4:], quat, name=src)
 
 
 #: name used in docs/architecture.md

@@ -185,8 +185,20 @@ def test_ground_truth_from_log_object():
     tr = ground_truth_from_log(log)
     assert log.asked == {Pose}
     assert len(tr) == 5 and np.isclose(path_length_m(tr), 0.4)
-    with pytest.raises(TrajectoryError, match=r"fake_run: no ground truth, expected /ground_truth/pose poses"):
+    with pytest.raises(TrajectoryError, match=r"^fake_run:/ground_truth/pose: no ground truth poses \(simulated logs only carry /ground_truth/pose\)$"):
         ground_truth_from_log(_FakeLog([]))
+
+
+def test_ground_truth_from_log_packs_many_poses_in_chunks_and_sorts(caplog):
+    n = 20_000  # more than one chunk
+    order = np.random.default_rng(0).permutation(n)
+    poses = [Pose(t_ns=1_000_000 * int(k), quat_wxyz=np.array([1.0, 0, 0, 0]), p_WB=np.array([float(k), 0, 0])) for k in order]
+    poses.append(Pose(t_ns=1_000_000 * 5, quat_wxyz=np.array([1.0, 0, 0, 0]), p_WB=np.array([-1.0, 0, 0])))
+    tr = ground_truth_from_log(_FakeLog(poses))
+    assert len(tr) == n
+    assert np.array_equal(tr.p_WB[:, 0], np.arange(n, dtype=float))  # sorted, first of the repeated stamp kept
+    assert np.allclose(tr.t_s, np.arange(n) * 1e-3)
+    assert "1 ground truth poses repeat a stamp" in caplog.text
 
 
 def test_ground_truth_from_a_written_log(tmp_path):
