@@ -64,8 +64,11 @@ def torus_cloud(rng, n, bend_radius, tube_radius, angle, noise):
     """Elbow: torus section about the z axis, centre of the bend at (-bend_radius, 0, 0) in a
     frame whose pipe axis starts at the origin heading +y... returned in a frame where the
     pipe axis at the start is +z (looking into the elbow) and the start is at the origin."""
-    th = rng.uniform(0, angle, n)  # angle along the bend
-    ph = rng.uniform(0, 2 * np.pi, n)
+    th = rng.uniform(0, angle, 4 * n)  # angle along the bend
+    ph = rng.uniform(0, 2 * np.pi, 4 * n)
+    # area-uniform on the surface: accept with probability rho / (bend + tube)
+    keep = rng.random(4 * n) < (bend_radius + tube_radius * np.cos(ph)) / (bend_radius + tube_radius)
+    th, ph = th[keep][:n], ph[keep][:n]
     rho = bend_radius + tube_radius * np.cos(ph)
     # bend in the x-z plane, centre at (bend_radius, 0, 0): centreline starts at origin along +z
     x = bend_radius - rho * np.cos(th)

@@ -1,0 +1,318 @@
+"""LiDAR cylinder fit: crop, voxel grid, normals, RANSAC cylinder (numba), least-squares refinement.
+
+Pipeline (:func:`fit_cylinder`), all in the frame of the input cloud (L for the LiDAR):
+
+1. crop to ``crop_min_m <= |p| <= crop_max_m`` (``lidar.crop_*``: the near field is the
+   crawler itself, the far field is too sparse and too noisy);
+2. voxel downsample: centroid per occupied voxel (integer voxel keys, ``np.unique`` +
+   ``bincount``, vectorised);
+3. normals by PCA of the k nearest neighbours (``scipy.spatial.cKDTree``, batched ``eigh``);
+4. LO-RANSAC in numba (``cache=True``): a pair of points with normals fixes the axis
+   (``n_i x n_j``) and, in the plane orthogonal to it, the centre (intersection of the two
+   normal lines) and the radius; the score counts points within ``threshold_m`` of the
+   surface whose normal is radial within ``normal_tol_deg``. Every new best hypothesis is
+   locally optimised (axis = direction most orthogonal to the inlier normals, the smallest
+   eigenvector of sum n n^T; centre and radius by a Kasa circle across it), because an axis
+   from two noisy normals is degrees off and would only cover a short stretch of the pipe;
+5. least squares (``scipy.optimize.least_squares``, Huber) on the inliers of the *cropped,
+   not downsampled* cloud over 5 parameters: two for the axis direction (tangent plane of
+   the sphere at the RANSAC axis), two for the axis point (plane orthogonal to the axis),
+   the radius; covariance ``s^2 (J^T J)^-1`` in those coordinates.
+
+Cylindrical regularity ``R`` = (cropped points within ``threshold_m`` of the refined
+cylinder) / (all cropped points). It is computed on the cropped raw cloud, not on voxels,
+because voxelisation keeps one point per sparse outlier but merges many wall points, which
+would bias the fraction. VILL-SLAM uses the cylinder pseudo-measurement where R is high and
+falls back to ICP where it is low (elbows, junctions, collapses). Measured on synthetic
+90-degree torus clouds (4 mm noise, 12 mm gate): R ~ 0.35 for a 3D bend, ~ 0.29 for 5D, but
+~ 0.53 for a tight 1.5D elbow seen alone (a cylinder still covers half of a short bend), so a
+selection threshold near 0.6-0.7 separates straights (R > 0.9 without outliers) from bends.
+
+Conventions: ``axis`` is a unit vector pointing away from the sensor (``axis . centroid > 0``);
+``point`` is the point of the axis closest to the frame origin (the sensor), so ``-point`` is
+the sensor's lateral offset from the pipe axis.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
+
+from pipeodo.errors import PipeodoError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class CylinderFit:
+    axis: np.ndarray  # (3,) unit direction
+    point: np.ndarray  # (3,) point of the axis closest to the origin
+    radius: float
+    regularity: float  # inliers / all cropped points
+    cov: np.ndarray  # (5, 5) over (axis tangent e1, e2 [rad], point e1, e2 [m], radius [m])
+    tangent_basis: np.ndarray  # (2, 3) e1, e2 orthogonal to the axis, used by cov
+    rms: float
+    n_points: int  # cropped points
+    n_inliers: int
+
+    @property
+    def axis_sigma_rad(self) -> float:
+        """RMS angular uncertainty of the axis (sqrt of the trace of its 2x2 block)."""
+        return float(np.sqrt(max(np.trace(self.cov[:2, :2]), 0.0)))
+
+
+def _as_points(points) -> np.ndarray:
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise PipeodoError(f"cylinder fit: expected an (N, 3) point cloud, got shape {p.shape}")
+    return p[np.isfinite(p).all(axis=1)]
+
+
+def crop_range(points, r_min_m: float = 0.4, r_max_m: float = 6.0) -> np.ndarray:
+    p = _as_points(points)
+    r = np.linalg.norm(p, axis=1)
+    return p[(r >= r_min_m) & (r <= r_max_m)]
+
+
+def voxel_downsample(points, voxel_m: float) -> np.ndarray:
+    """Centroid of the points in each occupied cubic voxel of edge ``voxel_m``."""
+    p = _as_points(points)
+    if len(p) == 0:
+        return p
+    key = np.floor(p / voxel_m).astype(np.int64)
+    key -= key.min(axis=0)
+    span = key.max(axis=0) + 1
+    flat = (key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2]
+    _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    out = np.empty((len(counts), 3))
+    for k in range(3):
+        out[:, k] = np.bincount(inv, weights=p[:, k]) / counts
+    return out
+
+
+def estimate_normals(points, k: int = 12) -> np.ndarray:
+    """(N, 3) unit normals: eigenvector of the smallest eigenvalue of each k-NN covariance."""
+    p = _as_points(points)
+    k = min(k, len(p))
+    _, idx = cKDTree(p).query(p, k=k)
+    nb = p[idx]  # (N, k, 3)
+    q = nb - nb.mean(axis=1, keepdims=True)
+    C = np.einsum("nki,nkj->nij", q, q)
+    _, V = np.linalg.eigh(C)
+    return V[:, :, 0]
+
+
+@njit(cache=True)
+def _basis(a):
+    s = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = s - (s @ a) * a
+    u = u / np.sqrt(u @ u)
+    return u, np.cross(a, u)
+
+
+@njit(cache=True)
+def _score(P, N, a, cu, cw, r, thr, cos_tol, mask):
+    """Count (and mark in mask) points within thr of the surface with a radial normal."""
+    u, w = _basis(a)
+    cnt = 0
+    for k in range(P.shape[0]):
+        px, py, pz = P[k, 0], P[k, 1], P[k, 2]
+        qx = px * u[0] + py * u[1] + pz * u[2] - cu
+        qy = px * w[0] + py * w[1] + pz * w[2] - cw
+        rho = np.sqrt(qx * qx + qy * qy)
+        ok = False
+        if abs(rho - r) < thr and rho > 1e-9:
+            rx = (qx * u[0] + qy * w[0]) / rho
+            ry = (qx * u[1] + qy * w[1]) / rho
+            rz = (qx * u[2] + qy * w[2]) / rho
+            if abs(N[k, 0] * rx + N[k, 1] * ry + N[k, 2] * rz) > cos_tol:
+                ok = True
+                cnt += 1
+        mask[k] = ok
+    return cnt
+
+
+@njit(cache=True)
+def _local_opt(P, N, a, mask):
+    """LO step: axis = least-squares normal-orthogonal direction, then a Kasa circle across it."""
+    m = 0
+    S = np.zeros((3, 3))
+    for k in range(P.shape[0]):
+        if mask[k]:
+            S += np.outer(N[k], N[k])
+            m += 1
+    if m < 6:
+        return a, 0.0, 0.0, -1.0
+    _, V = np.linalg.eigh(S)
+    a2 = V[:, 0].copy()
+    u, w = _basis(a2)
+    A = np.empty((m, 3))
+    b = np.empty(m)
+    j = 0
+    for k in range(P.shape[0]):
+        if mask[k]:
+            x = P[k] @ u
+            y = P[k] @ w
+            A[j, 0] = x
+            A[j, 1] = y
+            A[j, 2] = 1.0
+            b[j] = -(x * x + y * y)
+            j += 1
+    sol = np.linalg.lstsq(A, b)[0]
+    cu, cw = -0.5 * sol[0], -0.5 * sol[1]
+    r2 = cu * cu + cw * cw - sol[2]
+    if r2 <= 0:
+        return a, 0.0, 0.0, -1.0
+    return a2, cu, cw, np.sqrt(r2)
+
+
+@njit(cache=True)
+def _ransac_cylinder(P, N, iters, thr, cos_tol, r_lo, r_hi, seed):
+    """Pair-of-normals RANSAC with local optimisation of every new best hypothesis."""
+    np.random.seed(seed)
+    n = P.shape[0]
+    best = -1
+    best_a = np.array([0.0, 0.0, 1.0])
+    best_cu = 0.0
+    best_cw = 0.0
+    best_r = 0.0
+    mask = np.zeros(n, dtype=np.bool_)
+    for _ in range(iters):
+        i = np.random.randint(n)
+        j = np.random.randint(n)
+        if i == j:
+            continue
+        a = np.cross(N[i], N[j])
+        na = np.sqrt(a @ a)
+        if na < 0.5:  # normals less than 30 deg apart: the axis would be too noisy
+            continue
+        a = a / na
+        u, w = _basis(a)
+        pix, piy = P[i] @ u, P[i] @ w
+        pjx, pjy = P[j] @ u, P[j] @ w
+        nix, niy = N[i] @ u, N[i] @ w
+        njx, njy = N[j] @ u, N[j] @ w
+        det = -nix * njy + niy * njx
+        if abs(det) < 1e-9:
+            continue
+        dx, dy = pjx - pix, pjy - piy
+        t = (-dx * njy + dy * njx) / det
+        cu, cw = pix + t * nix, piy + t * niy
+        r = 0.5 * (np.hypot(pix - cu, piy - cw) + np.hypot(pjx - cu, pjy - cw))
+        if r < r_lo or r > r_hi:
+            continue
+        cnt = _score(P, N, a, cu, cw, r, thr, cos_tol, mask)
+        if cnt <= best:
+            continue
+        best, best_a, best_cu, best_cw, best_r = cnt, a, cu, cw, r
+        for _lo in range(4):  # inner refinement on a looser gate, kept while it gains inliers
+            _score(P, N, best_a, best_cu, best_cw, best_r, 2.0 * thr, cos_tol, mask)
+            a2, cu2, cw2, r2 = _local_opt(P, N, best_a, mask)
+            if r2 < r_lo or r2 > r_hi:
+                break
+            c2 = _score(P, N, a2, cu2, cw2, r2, thr, cos_tol, mask)
+            if c2 <= best:
+                break
+            best, best_a, best_cu, best_cw, best_r = c2, a2, cu2, cw2, r2
+    u, w = _basis(best_a)
+    return best, best_a, best_cu * u + best_cw * w, best_r
+
+
+def _tangent(a: np.ndarray) -> np.ndarray:
+    s = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = s - (s @ a) * a
+    u /= np.linalg.norm(u)
+    return np.stack([u, np.cross(a, u)])
+
+
+def cylinder_residuals(P: np.ndarray, axis: np.ndarray, point: np.ndarray, radius: float) -> np.ndarray:
+    """Signed distances of points to the cylinder surface (positive outside)."""
+    q = P - point
+    return np.linalg.norm(q - (q @ axis)[:, None] * axis, axis=1) - radius
+
+
+def fit_cylinder(
+    points,
+    crop_min_m: float = 0.4,
+    crop_max_m: float = 6.0,
+    voxel_m: float = 0.02,
+    threshold_m: float = 0.012,
+    normal_tol_deg: float = 25.0,
+    iterations: int = 300,
+    radius_bounds_m: tuple[float, float] = (0.03, 1.5),
+    k_normals: int = 12,
+    seed: int = 0,
+    min_points: int = 50,
+) -> CylinderFit | None:
+    """Fit one cylinder to a cloud (N, 3); None if the cloud is too small or no cylinder is found."""
+    P = crop_range(points, crop_min_m, crop_max_m)
+    if len(P) < min_points:
+        log.debug("cylinder fit: %d points after crop < %d", len(P), min_points)
+        return None
+    V = voxel_downsample(P, voxel_m)
+    if len(V) < 10:
+        return None
+    Nrm = estimate_normals(V, k_normals)
+    cnt, a, c, r = _ransac_cylinder(
+        V, Nrm, iterations, threshold_m, np.cos(np.radians(normal_tol_deg)), radius_bounds_m[0], radius_bounds_m[1], seed
+    )
+    if cnt < 10:
+        log.debug("cylinder fit: RANSAC found no cylinder (best %d voxels)", cnt)
+        return None
+    inl = np.abs(cylinder_residuals(P, a, c, r)) < threshold_m
+    if inl.sum() < min_points:
+        return None
+    E = _tangent(a)
+
+    def unpack(x):
+        ax = a + x[0] * E[0] + x[1] * E[1]
+        ax = ax / np.linalg.norm(ax)
+        return ax, c + x[2] * E[0] + x[3] * E[1], x[4]
+
+    def fun(x, Q):
+        ax, pt, rr = unpack(x)
+        return cylinder_residuals(Q, ax, pt, rr)
+
+    x0 = np.array([0.0, 0.0, 0.0, 0.0, r])
+    res = least_squares(fun, x0, args=(P[inl],), loss="huber", f_scale=threshold_m / 3, x_scale="jac")
+    ax, pt, rr = unpack(res.x)
+    resid = cylinder_residuals(P, ax, pt, rr)
+    inl = np.abs(resid) < threshold_m
+    # second pass with a gate from the residual spread itself (3 robust sigma, never wider
+    # than threshold_m): sparse outliers near the wall then hardly pull the fit
+    mad = 1.4826 * float(np.median(np.abs(resid[inl])))
+    ref = np.abs(resid) < min(threshold_m, max(3.0 * mad, 1e-4))
+    if ref.sum() >= min_points:
+        inl = ref
+    res = least_squares(fun, res.x, args=(P[inl],), loss="huber", f_scale=threshold_m / 3, x_scale="jac")
+    ax, pt, rr = unpack(res.x)
+    resid = cylinder_residuals(P, ax, pt, rr)
+    ri = resid[np.abs(resid) < min(threshold_m, max(3.0 * mad, 1e-4))]
+    inl = np.abs(resid) < threshold_m
+    dof = max(len(ri) - 5, 1)
+    s2 = float(ri @ ri) / dof
+    J = res.jac
+    try:
+        cov_x = s2 * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        cov_x = np.full((5, 5), np.inf)
+    # express in the tangent basis of the refined axis (to first order the same as at a)
+    if ax @ P.mean(axis=0) < 0:
+        ax = -ax
+    pt = pt - (pt @ ax) * ax
+    return CylinderFit(
+        axis=ax,
+        point=pt,
+        radius=float(rr),
+        regularity=float(inl.mean()),
+        cov=cov_x,
+        tangent_basis=E,
+        rms=float(np.sqrt(np.mean(ri**2))) if len(ri) else float("nan"),
+        n_points=int(len(P)),
+        n_inliers=int(inl.sum()),
+    )
