@@ -167,6 +167,10 @@ def _open_source(path: Path):
         raise LogError(f"{path}: not a run log: the directory has neither metadata.yaml nor an .mcap file")
     with path.open("rb") as f:
         head = f.read(16)
+    if not head:
+        raise LogError(f"{path}: empty file, not a run log")
+    if len(head) < len(_MCAP_MAGIC) and _MCAP_MAGIC.startswith(head):
+        raise LogError(f"{path}: MCAP file cut off within its first {len(_MCAP_MAGIC)} bytes; it holds no data")
     if head.startswith(_MCAP_MAGIC):
         src, rec = _open_mcap(path)
         return src, rec, None
