@@ -37,6 +37,10 @@ MAX_DIFF_S = 0.01
 MIN_MATCHED = 3
 
 
+class DegenerateAlignmentError(TrajectoryError):
+    """The positions do not determine an SE(3) alignment (all on one line or at one point)."""
+
+
 # ---------------------------------------------------------------------------------- association
 def matching_time_indices(
     stamps_1: np.ndarray, stamps_2: np.ndarray, max_diff: float = MAX_DIFF_S, offset_2: float = 0.0
@@ -148,7 +152,7 @@ def align_umeyama(x: np.ndarray, y: np.ndarray, with_scale: bool = False) -> Ali
     cov = (yc.T @ xc) / n
     U, d, Vt = np.linalg.svd(cov)
     if np.count_nonzero(d > np.finfo(d.dtype).eps) < 2:
-        raise TrajectoryError(
+        raise DegenerateAlignmentError(
             f"SE(3) alignment is degenerate on {n} poses: the positions lie on a line or a point "
             "(need motion in at least two directions)"
         )
@@ -204,7 +208,7 @@ def align(
     """
     if len(est) != len(ref):
         raise TrajectoryError(f"align: {len(est)} estimate poses vs {len(ref)} reference poses; associate first")
-    n = len(ref) if first_m is None else first_metres_count(ref, first_m)
+    n = len(ref) if first_m is None or first_m <= 0 else first_metres_count(ref, first_m)
     if n < MIN_MATCHED:
         raise TrajectoryError(
             f"{ref.name}: only {n} poses within the first {first_m} m, need at least {MIN_MATCHED} to align"
@@ -311,8 +315,9 @@ def rpe(ref: Trajectory, est: Trajectory, delta_m: float = 1.0) -> dict[str, flo
 
 
 def drift_pct(ref: Trajectory, est: Trajectory, align_first_m: float = 10.0) -> float:
-    """VILL-SLAM drift: yaw+translation alignment on the first ``align_first_m`` metres of ``ref``,
-    then 100 * max position error / path length of ``ref`` (matched trajectories)."""
+    """VILL-SLAM drift: yaw+translation alignment on the first ``align_first_m`` metres of ``ref``
+    (0 or None: the whole path), then 100 * max position error / path length of ``ref``
+    (matched trajectories)."""
     _check_matched(ref, est)
     length = path_length_m(ref)
     if length <= 0.0:
@@ -338,6 +343,11 @@ def evaluate(
     ``rpe_rmse_m``, ``rpe_mean_m``, ``rpe_max_m``, ``rpe_pairs`` (None when the path is shorter
     than ``rpe_delta_m``), ``matched_poses``, ``est_poses``, ``gt_poses``, ``duration_s``,
     ``offset_s``, ``align_first_m``.
+
+    ``align_first_m`` <= 0 aligns the drift on the whole path. When the positions do not span
+    two directions (a perfectly straight, noise-free run) the SE(3) alignment of evo is
+    undetermined: the ``ate_*`` values are then None, ``ate_note`` says why, and a warning is
+    logged; drift_pct (4-DoF alignment) is still defined.
     """
     gt_m, est_m = associate(gt, est, max_diff=max_diff_s, offset_s=offset_s)
     if len(gt_m) < MIN_MATCHED:
@@ -346,12 +356,22 @@ def evaluate(
             f"(offset {offset_s} s), need at least {MIN_MATCHED}"
         )
     length = path_length_m(gt_m)
+    if align_first_m is None:
+        align_first_m = 0.0
+    if length <= 0.0:
+        raise TrajectoryError(f"{gt.name}: the matched ground truth does not move (path length 0 m)")
     if length < align_first_m:
         raise TrajectoryError(
             f"{gt.name}: matched ground-truth path is {length:.3f} m, shorter than the "
             f"{align_first_m:g} m alignment length for drift_pct (lower --align-first-m)"
         )
-    a = ate(gt_m, est_m, "se3")
+    try:
+        a: dict = ate(gt_m, est_m, "se3")
+        ate_note = None
+    except DegenerateAlignmentError as exc:
+        logger.warning("ATE not computed: %s", exc)
+        a = dict.fromkeys(("rmse", "max", "mean", "median", "std"))
+        ate_note = str(exc)
     drift_a = align(est_m, gt_m, align_first_m, "yaw")
     drift_err = np.linalg.norm(drift_a.apply_points(est_m.p_WB) - gt_m.p_WB, axis=1)
     out: dict = {
@@ -360,6 +380,7 @@ def evaluate(
         "ate_mean_m": a["mean"],
         "ate_median_m": a["median"],
         "ate_std_m": a["std"],
+        "ate_note": ate_note,
         "drift_pct": float(100.0 * np.max(drift_err) / length),
         "drift_max_error_m": float(np.max(drift_err)),
         "path_length_m": float(length),

@@ -97,4 +97,7 @@ def command(
         return
     from rich.console import Console
 
-    Console().print(_table(result, est, gt))
+    console = Console()
+    console.print(_table(result, est, gt))
+    if result.get("ate_note"):
+        console.print(f"ATE not computed: {result['ate_note']}")

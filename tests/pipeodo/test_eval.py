@@ -265,3 +265,23 @@ def test_yaw_alignment_is_exact_and_least_squares(yaw, seed):
         t2 = yn.mean(axis=0) - R @ x.mean(axis=0)
         assert np.sum((x @ R.T + t2 - yn) ** 2) > cost
         assert np.sum((a.apply_points(x) + [d, 0, d] - yn) ** 2) > cost
+
+
+def test_straight_noise_free_run_has_no_ate_but_a_drift():
+    n = 2001
+    x = np.linspace(0.0, 20.0, n)
+    p = np.column_stack([x, np.zeros(n), np.zeros(n)])
+    q = np.tile([1.0, 0, 0, 0], (n, 1))
+    gt = Trajectory(np.arange(n) * 0.01, p, q, name="gt")
+    est = Trajectory(gt.t_s, p + [0.0, 0.0, 0.0] + np.outer(np.maximum(x - 10, 0), [0, 0, 0.01]), q, name="est")
+    out = ev.evaluate(est, gt)
+    # ATE: all positions lie in one plane through a line -> evo's Umeyama refuses; so do we
+    with pytest.raises(ev.DegenerateAlignmentError, match="degenerate"):
+        ev.ate(gt, Trajectory(gt.t_s, p, q))
+    assert out["drift_pct"] == pytest.approx(100 * 0.01 * 10 / 20, abs=1e-9)
+    assert json.loads(json.dumps(out)) == out
+    whole = ev.evaluate(est, gt, align_first_m=0.0)
+    assert whole["align_first_m"] == 0.0 and whole["drift_pct"] > 0
+    perfect = ev.evaluate(Trajectory(gt.t_s, p, q, name="est"), gt)
+    assert perfect["ate_rmse_m"] is None and "degenerate" in perfect["ate_note"]
+    assert perfect["drift_pct"] == 0.0

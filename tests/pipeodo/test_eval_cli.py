@@ -38,7 +38,12 @@ def test_json_is_one_object_equal_to_evaluate(tmp_path, capsys):
     assert code == 0
     result = json.loads(out)  # the whole of stdout is one JSON object
     expected = evaluate(read_tum(fe), read_tum(fg), align_first_m=5.0, offset_s=-0.5)
-    assert result == pytest.approx(expected, rel=1e-12)
+    assert result.keys() == expected.keys()
+    for key, value in expected.items():
+        if isinstance(value, float):
+            assert result[key] == pytest.approx(value, rel=1e-12), key
+        else:
+            assert result[key] == value, key
     for key in ("ate_rmse_m", "ate_max_m", "drift_pct", "path_length_m"):
         assert isinstance(result[key], float)
     assert result["matched_poses"] == 1000 and result["align_first_m"] == 5.0
