@@ -1,0 +1,68 @@
+"""`pipeodo info LOG`: the table a user sees, gaps and time jumps flagged."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from pipeodo import types as pt
+from pipeodo.io import LogWriter
+
+
+def run_info(path, *args) -> str:
+    from typer.testing import CliRunner
+
+    from pipeodo.cli import app
+
+    res = CliRunner().invoke(app, ["info", str(path), *args])
+    assert res.exit_code == 0, res.output
+    return res.output
+
+
+def _row(out: str, topic: str) -> list[str]:
+    line = next(l for l in out.splitlines() if f" {topic} " in l)
+    return [c.strip() for c in re.split(r"[│┃]", line)[1:-1]]
+
+
+def test_info_lists_topics_counts_rates(small_log):
+    path, written = small_log
+    out = run_info(path)
+    row = _row(out, "/imu/data")
+    assert row[:4] == ["/imu/data", "sensor_msgs/msg/Imu", "imu", "400"]
+    assert row[4] == "200.00" and row[5] == "1.995" and row[6] == "0.005" and row[7] == "0" and row[8] == "0"
+    assert _row(out, "/lidar/points")[3:5] == ["20", "10.00"]
+    assert _row(out, "/can/rx")[1] == "can_msgs/msg/Frame"
+    assert "robot: reference-crawler-12in" in out
+    assert re.search(r"duration: 1\.995 s, \d+ messages, 11 topics", out)
+
+
+def test_info_flags_gaps_and_backward_stamps(tmp_path, robot):
+    path = tmp_path / "run"
+    t = [1_000_000_000 + i * 5_000_000 for i in range(100)]
+    t = t[:40] + t[60:]  # a 0.105 s hole = 21 periods
+    with LogWriter(path, robot) as w:
+        for k in t:
+            w.write(pt.ImuSample(k, np.zeros(3), np.zeros(3)))
+        # CAN frames whose header stamps go backwards twice
+        for k in (0, 10, 20, 15, 30, 25, 40):
+            w.write(pt.CanFrame(2_000_000_000 + k * 1_000_000, 0x185, b"\x00"))
+    out = run_info(path)
+    imu = _row(out, "/imu/data")
+    assert imu[6] == "0.105" and imu[7] == "1"
+    assert _row(out, "/can/rx")[8] == "2 (max 0.005 s)"
+
+
+def test_info_error_message(tmp_path):
+    from pipeodo.cli import main
+
+    assert main(["info", str(tmp_path / "missing")]) == 2
+
+
+def test_help_registers_info():
+    from typer.testing import CliRunner
+
+    from pipeodo.cli import app
+
+    res = CliRunner().invoke(app, ["--help"])
+    assert "info" in res.output
