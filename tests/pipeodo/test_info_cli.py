@@ -38,19 +38,30 @@ def test_info_lists_topics_counts_rates(small_log):
 
 
 def test_info_flags_gaps_and_backward_stamps(tmp_path, robot):
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from pipeodo.io import convert
+    from pipeodo.io.ros_types import typestore
+
     path = tmp_path / "run"
     t = [1_000_000_000 + i * 5_000_000 for i in range(100)]
     t = t[:40] + t[60:]  # a 0.105 s hole = 21 periods
     with LogWriter(path, robot) as w:
         for k in t:
             w.write(pt.ImuSample(k, np.zeros(3), np.zeros(3)))
-        # CAN frames whose header stamps go backwards twice
-        for k in (0, 10, 20, 15, 30, 25, 40):
-            w.write(pt.CanFrame(2_000_000_000 + k * 1_000_000, 0x185, b"\x00"))
     out = run_info(path)
     imu = _row(out, "/imu/data")
-    assert imu[6] == "0.105" and imu[7] == "1"
-    assert _row(out, "/can/rx")[8] == "2 (max 0.005 s)"
+    assert imu[6] == "0.105" and imu[7] == "1" and imu[8] == "0"
+
+    # a recorder that logs on arrival: log time increases, header stamps go backwards twice
+    store = typestore()
+    path2 = tmp_path / "arrival"
+    with Writer(path2, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        c = w.add_connection("/can/rx", "can_msgs/msg/Frame", typestore=store)
+        for i, k in enumerate((0, 10, 20, 15, 30, 25, 40)):
+            msg = convert.can_to_ros(pt.CanFrame(2_000_000_000 + k * 1_000_000, 0x185, b"\x00"))
+            w.write(c, 2_000_000_000 + i * 10_000_000, store.serialize_cdr(msg, "can_msgs/msg/Frame"))
+    assert _row(run_info(path2), "/can/rx")[8] == "2 (max 0.005 s)"
 
 
 def test_info_error_message(tmp_path):
