@@ -43,12 +43,13 @@ def timing(log_ns: np.ndarray, header_ns: np.ndarray | None = None, gap_factor: 
     max_back = float(-dh[back].min() * 1e-9) if n_back else 0.0
     if n < 2:
         return TopicTiming(n, first, last, None, None, None, 0, n_back, max_back)
-    d = np.diff(np.sort(log_ns)) * 1e-9
+    d_ns = np.diff(np.sort(log_ns))  # integer ns: no rounding at the gap threshold
     span = (last - first) * 1e-9
     rate = (n - 1) / span if span > 0 else None
-    med = float(np.median(d))
-    n_gaps = int((d > gap_factor * med).sum()) if med > 0 else 0
-    return TopicTiming(n, first, last, rate, med, float(d.max()), n_gaps, n_back, max_back)
+    med_ns = float(np.median(d_ns))
+    n_gaps = int((d_ns > gap_factor * med_ns).sum()) if med_ns > 0 else 0
+    med, dmax = med_ns * 1e-9, float(d_ns.max()) * 1e-9
+    return TopicTiming(n, first, last, rate, med, dmax, n_gaps, n_back, max_back)
 
 
 def log_timing(log, topics=None) -> dict[str, TopicTiming]:
