@@ -39,28 +39,20 @@ for _name, _func in COMMANDS:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Entry point: typer handles usage errors (exit 2, with its own message); a
+    PipeodoError is a user error printed as one line (exit 2), never a traceback."""
     from pipeodo.errors import PipeodoError
 
     try:
-        app(args=argv, standalone_mode=False)
+        app(args=argv, prog_name="pipeodo")
     except PipeodoError as exc:
         typer.secho(f"error: {exc}", err=True, fg=typer.colors.RED)
         return 2
-    except typer.Abort:
-        typer.secho("aborted", err=True)
-        return 130
     except KeyboardInterrupt:
         typer.secho("interrupted", err=True)
         return 130
-    except Exception as exc:  # click usage errors come through here in non-standalone mode
-        import click
-
-        if isinstance(exc, click.exceptions.Exit):
-            return exc.exit_code
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            return exc.exit_code
-        raise
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     return 0
 
 
