@@ -13,9 +13,10 @@ description (/pipeodo/robot), the extrinsics (/tf_static) and the intrinsics
 (/camera/camera_info) are written first, stamped with the time of the first message
 (or ``t0_ns`` if given).
 
-Throughput on the development machine (tools/bench_log_io.py, see BENCHMARKS.md): IMU
-about 20-30 k msg/s written, 640x480 JPEG about 2-4 k msg/s; the rates the crawler logs
-(200 Hz IMU, 60 images/s) use a few percent of one core.
+Throughput (tools/bench_log_io.py, x86_64 VM shared by 8 users, 2026-12-13): IMU write
+28 k msg/s (140x the 200 Hz real rate), read 42 k msg/s; 640x480 JPEG (80 kB) write 2.5 k
+msg/s (40x the 60 frames/s real rate), read 5.3 k msg/s. A Raspberry Pi 4 is roughly
+3-5x slower per core, which still leaves the recorder a wide margin.
 """
 
 from __future__ import annotations
