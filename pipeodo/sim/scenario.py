@@ -251,8 +251,8 @@ class Crawler(_Strict):
     roll_wander_period_s: Pos = 40.0
     roll_wobble_deg: NonNeg = 0.6
     roll_wobble_hz: Pos = 1.3
-    vibration_m: NonNeg = 3e-4  # vertical, amplitude
-    vibration_rad: NonNeg = 2e-3  # pitch/yaw, amplitude
+    vibration_m: NonNeg = 1e-4  # vertical, RMS
+    vibration_rad: NonNeg = 2e-3  # pitch/yaw, RMS
     vibration_hz: Annotated[float, Field(gt=0)] = 14.0
     speed_ripple: Annotated[float, Field(ge=0, lt=0.5)] = 0.04  # relative speed fluctuation
     speed_ripple_period_s: Pos = 3.0
