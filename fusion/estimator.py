@@ -1,0 +1,608 @@
+"""The library API of the ES-UKF: ``Estimator(robot)``, ``feed``, ``pose_at``, ``relative_motion``,
+``reanchor``, ``health`` / ``stats``.
+
+Processing model. IMU samples are only buffered on arrival (preallocated arrays); other
+measurements wait in :class:`fusion.queue.MeasurementQueue` until the IMU covers their time,
+then one compiled call integrates the buffered samples up to the measurement
+(:func:`fusion.propagation.propagate`) and the measurement's model goes through the shared
+unscented update (:func:`fusion.update.unscented_update`). With no other measurement the
+buffer is integrated every ``chunk`` samples. Every sample time reached writes a trajectory row
+(t, p_WB, quat_wxyz); every fused encoder/twist time writes an odometry row with covariance.
+Late measurements (within ``robot.filter.max_lag_s``) rewind to a snapshot and replay; see
+:mod:`fusion.queue`.
+
+Times: int64 ns at the API; inside, float64 seconds since the first measurement (``t0_ns``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from fusion import propagation
+from fusion.health import Health
+from fusion.init import InitialisationError, pose_init, static_init
+from fusion.models import encoder as enc_model
+from fusion.models import nonholonomic, wheel_odometry, zupt
+from fusion.models.encoder import EncoderModel
+from fusion.models.nonholonomic import NonholonomicModel
+from fusion.models.wheel_odometry import WheelOdometryModel
+from fusion.models.zupt import ZuptModel
+from fusion.queue import MeasurementQueue
+from fusion.sigma_points import make_spd, merwe_weights
+from fusion.state import NP, NR, NV, Layout
+from fusion.update import gate_threshold, unscented_update
+from pipeodo.errors import PipeodoError
+from pipeodo.lie import R_to_quat_wxyz, hat, quat_wxyz_to_R
+from pipeodo.types import EncoderReading, ImuSample, PoseWithCovariance, TwistMeasurement
+
+log = logging.getLogger(__name__)
+
+_KIND_RANK = {"encoder": 0, "twist": 1}
+ODO_COLS = 1 + 3 + 4 + 36 + 3 + 9  # t, p, q, cov6, v, vcov
+
+
+class EstimatorError(PipeodoError):
+    """The estimator was asked for something it cannot give (no state yet, time out of range)."""
+
+
+class Estimator:
+    """Error-state UKF over IMU, CAN encoders, wheel odometry, ZUPT and the crawler constraints.
+
+    robot: :class:`pipeodo.config.RobotDescription`. sensors: subset of {"imu", "encoder",
+    "wheel_odometry", "zupt", "nonholonomic"} (None: all). init_pose: start from an external
+    pose instead of the static interval. record: keep the trajectory and odometry rows.
+    """
+
+    def __init__(self, robot, *, sensors=None, init_pose: PoseWithCovariance | None = None, init_velocity_W=None, record: bool = True, chunk: int = 64):
+        self.robot = robot
+        fc = robot.filter
+        self.sensors = set(sensors) if sensors is not None else {"imu", "encoder", "wheel_odometry", "zupt", "nonholonomic"}
+        self.layout = Layout(n_encoders=len(robot.encoders), n_clones=0)
+        self.n_enc = self.layout.n_encoders
+        self.weights = merwe_weights(self.layout.dim)
+        self.gate_p = fc.chi2_gate_probability
+        self.max_lag_ns = int(round(fc.max_lag_s * 1e9))
+        self.per_sample = fc.covariance_propagation == "per_sample"
+        imu = robot.imu
+        self.imu_dt = 1.0 / imu.rate_hz
+        self.gap_s = max(5.0 * self.imu_dt, 0.05)
+        self.q = propagation.noise_densities(imu)
+        # crawler motion across an IMU gap: 0.5 rad/s/sqrt(s) turn, 0.5 m/s^2/sqrt(s) accel
+        self.gap_q = np.array([0.5 ** 2, 0.5 ** 2])
+        self.gyro_range = imu.gyro_range_rad_s
+        self.accel_range = imu.accel_range_m_s2
+        self.encoders = {e.name: EncoderModel(e, i) for i, e in enumerate(robot.encoders)}
+        self.nhc = NonholonomicModel(fc.nonholonomic_sigma_m_s)
+        self.zupt = ZuptModel(fc.zupt_velocity_sigma_m_s, imu.rate_hz, imu.gyro_noise_density_rad_s_sqrt_hz, imu.accel_noise_density_m_s2_sqrt_hz)
+        self.wheel = WheelOdometryModel()
+        self.scale_sigmas = [e.scale_prior_sigma for e in robot.encoders]
+        self.chunk = int(chunk)
+        self.record = record
+        self.health = Health()
+        self.queue = MeasurementQueue(self.max_lag_ns)
+        self._init_pose = init_pose
+        self._init_velocity = init_velocity_W
+        self.t0_ns: int | None = None
+        self.initialised = False
+        self.x: np.ndarray | None = None
+        self.P: np.ndarray | None = None
+        self.t_s = 0.0
+        self.k = 0
+        # IMU buffer
+        cap = 1 << 14
+        self.imu_t = np.empty(cap)
+        self.imu_g = np.empty((cap, 3))
+        self.imu_a = np.empty((cap, 3))
+        self.n_imu = 0
+        self._last_imu_ns: int | None = None
+        self._stall = 0
+        self._stall_t0 = 0.0
+        # outputs
+        self.rec_t = np.empty(1 << 15)
+        self.rec_x = np.empty((1 << 15, 7))
+        self.n_rec = 0
+        self.odo = np.empty((1 << 13, ODO_COLS))
+        self.n_odo = 0
+        self._latest_ns: int | None = None
+
+    # ------------------------------------------------------------------ time helpers
+    def _ts(self, t_ns: int) -> float:
+        return (int(t_ns) - self.t0_ns) * 1e-9
+
+    def _ns(self, t_s: float) -> int:
+        return self.t0_ns + int(round(t_s * 1e9))
+
+    # ------------------------------------------------------------------ feeding
+    def feed(self, m) -> None:
+        """Hand one measurement to the filter (any order within the lag)."""
+        if isinstance(m, ImuSample):
+            if "imu" in self.sensors:
+                self._feed_imu(m.t_ns, m.gyro_B, m.accel_B)
+            return
+        if isinstance(m, EncoderReading):
+            if "encoder" not in self.sensors and "zupt" not in self.sensors:
+                return
+            src = f"encoder:{m.source}"
+            key = (int(m.t_ns), _KIND_RANK["encoder"], m.source)
+        elif isinstance(m, TwistMeasurement):
+            if "wheel_odometry" not in self.sensors:
+                return
+            src = "wheel_odometry"
+            key = (int(m.t_ns), _KIND_RANK["twist"], "")
+        elif isinstance(m, PoseWithCovariance):
+            self.reanchor(m)
+            return
+        else:
+            self.health.receive(type(m).__name__)
+            return
+        self.health.receive(src)
+        if self.t0_ns is None:
+            self.t0_ns = int(m.t_ns)
+        t_ns = int(m.t_ns)
+        self._latest_ns = t_ns if self._latest_ns is None else max(self._latest_ns, t_ns)
+        if self.initialised and t_ns < self._ns(self.t_s):
+            if t_ns < self._ns(self.t_s) - self.max_lag_ns or self.queue.is_known(key):
+                self.health.reject_input(src, "too_late" if not self.queue.is_known(key) else "duplicate", self._ts(t_ns))
+                return
+            if not self.queue.push(key, m):
+                self.health.reject_input(src, "duplicate", self._ts(t_ns))
+                return
+            if not self._rewind(t_ns):
+                self.health.reject_input(src, "too_late", self._ts(t_ns))
+            self._advance()
+            return
+        if not self.queue.push(key, m):
+            self.health.reject_input(src, "duplicate", self._ts(t_ns))
+            return
+        self._advance()
+
+    def feed_imu_arrays(self, t_ns: np.ndarray, gyro_B: np.ndarray, accel_B: np.ndarray) -> None:
+        """Bulk IMU input (same checks as :meth:`feed`, one sample at a time)."""
+        for i in range(len(t_ns)):
+            self._feed_imu(int(t_ns[i]), gyro_B[i], accel_B[i])
+
+    def _feed_imu(self, t_ns: int, g, a) -> None:
+        h = self.health
+        h.receive("imu")
+        t_ns = int(t_ns)
+        if self.t0_ns is None:
+            self.t0_ns = t_ns
+        g0, g1, g2 = float(g[0]), float(g[1]), float(g[2])
+        a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+        if not (math.isfinite(g0 + g1 + g2 + a0 + a1 + a2)):
+            h.reject_input("imu", "nonfinite", self._ts(t_ns))
+            return
+        last = self._last_imu_ns
+        if last is not None and t_ns <= last:
+            if t_ns == last:
+                self._stall += 1
+                if self._stall == 1:
+                    self._stall_t0 = self._ts(t_ns)
+                h.reject_input("imu", "duplicate_stamp", self._ts(t_ns))
+                if self._stall >= 3:
+                    h.interval("imu", "stalled_clock", self._stall_t0, self._ts(t_ns) + self._stall * self.imu_dt)
+                return
+            self._insert_late_imu(t_ns, g0, g1, g2, a0, a1, a2)
+            return
+        self._stall = 0
+        if last is not None:
+            dt = (t_ns - last) * 1e-9
+            if dt > self.gap_s:
+                h.interval("imu", "gap", self._ts(last), self._ts(t_ns))
+                h.reject_input("imu", "gap", self._ts(t_ns))  # reported; the gap is bridged, not integrated
+        n = self.n_imu
+        if n == self.imu_t.shape[0]:
+            self._grow_imu()
+            n = self.n_imu
+        self.imu_t[n] = (t_ns - self.t0_ns) * 1e-9
+        ig = self.imu_g[n]
+        ig[0] = g0; ig[1] = g1; ig[2] = g2
+        ia = self.imu_a[n]
+        ia[0] = a0; ia[1] = a1; ia[2] = a2
+        self.n_imu = n + 1
+        self._last_imu_ns = t_ns
+        if not self.initialised:
+            self._try_init()
+            return
+        if self.queue._heap and self.queue._heap[0][0][0] <= t_ns:
+            self._advance()
+        elif self.n_imu - self.k > self.chunk:
+            self._propagate_to(self.imu_t[self.n_imu - 1])
+            self._save()
+
+    def _insert_late_imu(self, t_ns, g0, g1, g2, a0, a1, a2) -> None:
+        h = self.health
+        t = self._ts(t_ns)
+        if not self.initialised or t_ns < self._ns(self.t_s) - self.max_lag_ns:
+            h.reject_input("imu", "too_late", t)
+            return
+        n = self.n_imu
+        i = int(np.searchsorted(self.imu_t[:n], t))
+        if i < n and abs(self.imu_t[i] - t) < 1e-10:
+            h.reject_input("imu", "duplicate_stamp", t)
+            return
+        if n == self.imu_t.shape[0]:
+            self._grow_imu()
+            n = self.n_imu
+            i = int(np.searchsorted(self.imu_t[:n], t))
+        self.imu_t[i + 1:n + 1] = self.imu_t[i:n].copy()
+        self.imu_g[i + 1:n + 1] = self.imu_g[i:n].copy()
+        self.imu_a[i + 1:n + 1] = self.imu_a[i:n].copy()
+        self.imu_t[i] = t
+        self.imu_g[i] = (g0, g1, g2)
+        self.imu_a[i] = (a0, a1, a2)
+        self.n_imu = n + 1
+        if t < self.t_s:
+            if not self._rewind(t_ns):
+                h.reject_input("imu", "too_late", t)
+        self._advance()
+
+    def _grow_imu(self) -> None:
+        """Compact (drop samples no snapshot can need) or double the IMU buffer."""
+        n = self.n_imu
+        oldest = self.queue.oldest_snapshot_ns()
+        keep_t = min(self.t_s, self._ts(oldest) if oldest is not None else self.t_s) - 1.0
+        drop = int(np.searchsorted(self.imu_t[:n], keep_t)) - 2
+        if drop > n // 2:
+            self.imu_t[: n - drop] = self.imu_t[drop:n].copy()
+            self.imu_g[: n - drop] = self.imu_g[drop:n].copy()
+            self.imu_a[: n - drop] = self.imu_a[drop:n].copy()
+            self.n_imu = n - drop
+            self.k = max(0, self.k - drop)
+            return
+        cap = 2 * self.imu_t.shape[0]
+        for name in ("imu_t", "imu_g", "imu_a"):
+            old = getattr(self, name)
+            new = np.empty((cap,) + old.shape[1:])
+            new[:n] = old[:n]
+            setattr(self, name, new)
+
+    # ------------------------------------------------------------------ initialisation
+    def _try_init(self) -> None:
+        n = self.n_imu
+        if self._init_pose is not None:
+            p = self._init_pose
+            self.x, self.P = pose_init(p.quat_wxyz, p.p_WB, p.covariance, self.layout, self.scale_sigmas, v_W=self._init_velocity, v_sigma=0.01)
+            t_init = max(self._ts(p.t_ns), self.imu_t[0])
+            if self.imu_t[n - 1] < t_init:
+                return
+            self.t_s = t_init
+            self._finish_init()
+            return
+        span = self.imu_t[n - 1] - self.imu_t[0]
+        if span + 1e-9 < self.robot.filter.static_init_s:
+            return
+        try:
+            x, P = static_init(self.imu_g[:n], self.imu_a[:n], self.layout, self.scale_sigmas, self.robot.imu.gyro_noise_density_rad_s_sqrt_hz, self.robot.imu.rate_hz)
+        except InitialisationError as exc:
+            # slide the window: drop the oldest half and wait
+            self.health.reject_input("imu", "init_not_static", self.imu_t[n - 1])
+            log.debug("static init deferred: %s", exc)
+            h = n // 2
+            self.imu_t[: n - h] = self.imu_t[h:n].copy()
+            self.imu_g[: n - h] = self.imu_g[h:n].copy()
+            self.imu_a[: n - h] = self.imu_a[h:n].copy()
+            self.n_imu = n - h
+            return
+        self.x, self.P = x, P
+        self.t_s = self.imu_t[n - 1]
+        self._finish_init()
+
+    def _finish_init(self) -> None:
+        self.initialised = True
+        self.k = max(0, int(np.searchsorted(self.imu_t[: self.n_imu], self.t_s, side="right")) - 1)
+        self._record_row(self.t_s)
+        # measurements before the start only set the encoder references
+        while self.queue._heap and self._ts(self.queue.peek_time()) <= self.t_s:
+            key, m = self.queue.pop()
+            if isinstance(m, EncoderReading) and m.source in self.encoders:
+                self.encoders[m.source].measurement(self._ts(m.t_ns), int(m.ticks), int(m.bits))
+        self._save()
+        self._advance()
+
+    def _record_row(self, t: float) -> None:
+        if not self.record:
+            return
+        if self.n_rec == self.rec_t.shape[0]:
+            self._grow_rec(1)
+        self.rec_t[self.n_rec] = t
+        self.rec_x[self.n_rec, 0:3] = self.x[NP:NP + 3]
+        self.rec_x[self.n_rec, 3:7] = R_to_quat_wxyz(self.x[NR:NR + 9].reshape(3, 3))
+        self.n_rec += 1
+
+    def _grow_rec(self, need: int) -> None:
+        cap = self.rec_t.shape[0]
+        while cap < self.n_rec + need:
+            cap *= 2
+        t = np.empty(cap)
+        x = np.empty((cap, 7))
+        t[: self.n_rec] = self.rec_t[: self.n_rec]
+        x[: self.n_rec] = self.rec_x[: self.n_rec]
+        self.rec_t, self.rec_x = t, x
+
+    # ------------------------------------------------------------------ processing
+    def _propagate_to(self, t1: float) -> None:
+        if t1 <= self.t_s:
+            return
+        if self.record:
+            need = int((t1 - self.t_s) / self.imu_dt * 1.5) + 8
+            if self.n_rec + need > self.rec_t.shape[0]:
+                self._grow_rec(need)
+            rt, rx = self.rec_t, self.rec_x
+        else:
+            rt, rx = _EMPTY_T, _EMPTY_X
+        self.k, n_rec = propagation.propagate(
+            self.x, self.P, self.t_s, t1, self.imu_t, self.imu_g, self.imu_a, self.k, self.n_imu,
+            self.q, self.gap_s, self.gap_q, self.per_sample, rt, rx, self.n_rec if self.record else 0,
+        )
+        if self.record:
+            self.n_rec = n_rec
+        self.t_s = t1
+
+    def _advance(self, flush: bool = False) -> None:
+        if not self.initialised:
+            return
+        q = self.queue
+        last_imu = self._last_imu_ns if self._last_imu_ns is not None else self.t0_ns
+        # measurements wait for IMU coverage; across a long IMU silence they are released
+        limit = last_imu
+        if self._latest_ns is not None and self._latest_ns - last_imu > int(self.gap_s * 1e9):
+            limit = self._latest_ns - int(self.gap_s * 1e9)
+        if flush:
+            limit = None
+        applied = False
+        while q._heap and (limit is None or q._heap[0][0][0] <= limit):
+            key, m = q.pop()
+            t = self._ts(key[0])
+            if t < self.t_s:
+                t = self.t_s  # a measurement at the init instant
+            self._propagate_to(t)
+            self._apply(t, m)
+            self._save()
+            applied = True
+        if applied:
+            q.prune(self._ns(self.t_s))
+
+    def flush(self) -> None:
+        """Apply everything still waiting (end of a log) and integrate the remaining IMU samples."""
+        self._advance(flush=True)
+        if self.initialised and self.n_imu and self.imu_t[self.n_imu - 1] > self.t_s:
+            self._propagate_to(self.imu_t[self.n_imu - 1])
+            self._save()
+
+    def _update(self, name, dim, fn, z, R, params, force=False):
+        res = unscented_update(self.x, self.P, self.weights, self.n_enc, 0, fn, z, R, gate_threshold(dim, self.gate_p), params, force)
+        self.health.nis_record(name, dim, res.nis, res.accepted)
+        if res.spd_repaired:
+            self.health.spd_repairs += 1
+        return res
+
+    def _apply(self, t: float, m) -> None:
+        if isinstance(m, EncoderReading):
+            model = self.encoders.get(m.source)
+            if model is None:
+                self.health.reject(f"encoder:{m.source}", "unknown_source")
+                return
+            out, reason = model.measurement(t, int(m.ticks), int(m.bits))
+            if out is None:
+                if reason in ("jump", "gap", "duplicate"):
+                    self.health.reject(model.name, reason)
+                    self.health.interval(model.name, reason, t, t)
+                return
+            z, R, params, force = out
+            if "encoder" in self.sensors:
+                z_hat = model.predicted_speed(self.x)
+                res = self._update(model.name, 1, enc_model.residual, z, R, params, force)
+                if model.after_update(t, res.accepted, float(z[0]), z_hat):
+                    log.debug("slip burst on %s at t=%.3f s", model.name, t)
+                if model.in_slip(t):
+                    self.health.interval(model.name, "slip", t, model.slip_until)
+            if "nonholonomic" in self.sensors and m.source == self.robot.encoders[0].name:
+                zz, RR, pp = self.nhc.measurement()
+                self._update("nonholonomic", 2, nonholonomic.residual, zz, RR, pp)
+            if "zupt" in self.sensors:
+                still = model.still_for(t)
+                if still >= self.zupt.window_s:
+                    i1 = self.k + 1
+                    i0 = max(0, int(np.searchsorted(self.imu_t[:i1], t - self.zupt.window_s)))
+                    if self.zupt.is_stationary(still, self.imu_g[i0:i1], self.imu_a[i0:i1]):
+                        zz, RR, pp = self.zupt.measurement()
+                        self._update("zupt", 3, zupt.residual, zz, RR, pp)
+            self._odometry_row(t)
+        elif isinstance(m, TwistMeasurement):
+            out = self.wheel.measurement(m)
+            if out is None:
+                self.health.reject("wheel_odometry", "nonfinite")
+                return
+            z, R, params = out
+            self._update("wheel_odometry", 3, wheel_odometry.residual, z, R, params)
+            self._odometry_row(t)
+
+    def _odometry_row(self, t: float) -> None:
+        if not self.record:
+            return
+        if self.n_odo == self.odo.shape[0]:
+            new = np.empty((2 * self.odo.shape[0], ODO_COLS))
+            new[: self.n_odo] = self.odo[: self.n_odo]
+            self.odo = new
+        r = self.odo[self.n_odo]
+        x, P = self.x, self.P
+        r[0] = t
+        r[1:4] = x[NP:NP + 3]
+        r[4:8] = R_to_quat_wxyz(x[NR:NR + 9].reshape(3, 3))
+        r[8:44] = P[0:6, 0:6].ravel()
+        r[44:47] = x[NV:NV + 3]
+        r[47:56] = P[6:9, 6:9].ravel()
+        self.n_odo += 1
+
+    # ------------------------------------------------------------------ snapshots
+    def _snapshot(self):
+        return (
+            self.t_s, self.x.copy(), self.P.copy(), self.k, self.n_rec, self.n_odo,
+            tuple(e.snapshot() for e in self.encoders.values()), self.health.snapshot(),
+        )
+
+    def _save(self) -> None:
+        self.queue.save(self._ns(self.t_s), self._snapshot())
+
+    def _rewind(self, t_ns: int) -> bool:
+        snap = self.queue.rewind(t_ns)
+        if snap is None:
+            return False
+        t_s, x, P, k, n_rec, n_odo, encs, hs = snap
+        self.t_s, self.x, self.P, self.k = t_s, x.copy(), P.copy(), k
+        self.n_rec, self.n_odo = min(n_rec, self.n_rec), min(n_odo, self.n_odo)
+        for e, s in zip(self.encoders.values(), encs):
+            e.restore(s)
+        self.health.restore(hs)
+        self.health.rejected["queue:rewinds"] = self.health.rejected.get("queue:rewinds", 0)
+        self.health.input_rejected  # (rewinds are counted in stats)
+        self.rewinds = getattr(self, "rewinds", 0) + 1
+        return True
+
+    # ------------------------------------------------------------------ outputs
+    def _require(self) -> None:
+        if not self.initialised:
+            raise EstimatorError("estimator has no state yet (static initialisation needs robot.filter.static_init_s of IMU samples)")
+
+    def trajectory_arrays(self):
+        """(t_ns (N,), p_WB (N, 3), quat_wxyz (N, 4)) of every IMU sample time since the start."""
+        self._require()
+        n = self.n_rec
+        t_ns = self.t0_ns + np.round(self.rec_t[:n] * 1e9).astype(np.int64)
+        return t_ns, self.rec_x[:n, 0:3].copy(), self.rec_x[:n, 3:7].copy()
+
+    def odometry_arrays(self) -> dict:
+        """Odometry rows at fused measurement times: t_ns, p_WB, quat_wxyz, cov6, v_W, v_cov."""
+        n = self.n_odo
+        o = self.odo[:n]
+        return {
+            "t_ns": (self.t0_ns or 0) + np.round(o[:, 0] * 1e9).astype(np.int64),
+            "p_WB": o[:, 1:4].copy(),
+            "quat_wxyz": o[:, 4:8].copy(),
+            "cov6": o[:, 8:44].reshape(n, 6, 6).copy(),
+            "v_W": o[:, 44:47].copy(),
+            "v_cov": o[:, 47:56].reshape(n, 3, 3).copy(),
+        }
+
+    def _predicted(self, t: float):
+        """(x, P) at t >= filter time, by propagating copies (the filter itself is not touched)."""
+        x, P = self.x.copy(), self.P.copy()
+        if t > self.t_s:
+            propagation.propagate(x, P, self.t_s, t, self.imu_t, self.imu_g, self.imu_a, self.k, self.n_imu, self.q, self.gap_s, self.gap_q, self.per_sample, _EMPTY_T, _EMPTY_X, 0)
+        return x, P
+
+    def _pose_cov_at(self, t: float):
+        """(R, p, cov6) at time t (s): predicted if t is ahead of the filter, else from the records."""
+        if t >= self.t_s - 1e-12:
+            x, P = self._predicted(t)
+            return x[NR:NR + 9].reshape(3, 3).copy(), x[NP:NP + 3].copy(), P[0:6, 0:6].copy()
+        if not self.record or self.n_rec == 0:
+            raise EstimatorError(f"pose at t={t:.6f} s is in the past and the estimator does not record (record=False)")
+        rt = self.rec_t[: self.n_rec]
+        if t < rt[0] - 1e-9:
+            raise EstimatorError(f"pose at t={t:.6f} s precedes the start of the estimate ({rt[0]:.6f} s)")
+        i = int(np.clip(np.searchsorted(rt, t), 1, self.n_rec - 1)) if self.n_rec > 1 else 0
+        if self.n_rec > 1:
+            t0, t1 = rt[i - 1], rt[i]
+            u = 0.0 if t1 <= t0 else float(np.clip((t - t0) / (t1 - t0), 0.0, 1.0))
+            R0 = quat_wxyz_to_R(self.rec_x[i - 1, 3:7])
+            R1 = quat_wxyz_to_R(self.rec_x[i, 3:7])
+            from pipeodo.lie import so3_exp, so3_log
+
+            R = R0 @ so3_exp(u * so3_log(R0.T @ R1))
+            p = (1 - u) * self.rec_x[i - 1, 0:3] + u * self.rec_x[i, 0:3]
+        else:
+            R = quat_wxyz_to_R(self.rec_x[0, 3:7])
+            p = self.rec_x[0, 0:3].copy()
+        if self.n_odo:
+            j = int(np.clip(np.searchsorted(self.odo[: self.n_odo, 0], t, side="right") - 1, 0, self.n_odo - 1))
+            cov = self.odo[j, 8:44].reshape(6, 6).copy()
+        else:
+            cov = self.P[0:6, 0:6].copy()
+        return R, p, cov
+
+    def pose_at(self, t_ns: int) -> PoseWithCovariance:
+        """T_WB at t_ns with its 6x6 covariance over [dtheta, dp] (right perturbation)."""
+        self._require()
+        R, p, cov = self._pose_cov_at(self._ts(t_ns))
+        return PoseWithCovariance(t_ns=int(t_ns), quat_wxyz=R_to_quat_wxyz(R), p_WB=p, covariance=cov)
+
+    def relative_motion(self, t0_ns: int, t1_ns: int):
+        """(T_B0B1 (4, 4), cov6 over [dtheta, dp] of the relative pose, dp in B0).
+
+        The covariance is the growth of uncertainty between t0 and t1: with
+        ``xi_1 = B xi_0 + C xi_rel`` (first order, xi_rel independent of xi_0),
+        ``Sigma_rel = C^-1 (Sigma_1 - B Sigma_0 B^T) C^-T``, projected to the nearest SPD matrix.
+        """
+        self._require()
+        R0, p0, S0 = self._pose_cov_at(self._ts(t0_ns))
+        R1, p1, S1 = self._pose_cov_at(self._ts(t1_ns))
+        dR = R0.T @ R1
+        dp = R0.T @ (p1 - p0)
+        T = np.eye(4)
+        T[:3, :3] = dR
+        T[:3, 3] = dp
+        B = np.zeros((6, 6))
+        B[:3, :3] = dR.T
+        B[3:, :3] = -R0 @ hat(dp)
+        B[3:, 3:] = np.eye(3)
+        Ci = np.zeros((6, 6))
+        Ci[:3, :3] = np.eye(3)
+        Ci[3:, 3:] = R0.T
+        S = Ci @ (S1 - B @ S0 @ B.T) @ Ci.T
+        return T, make_spd(S, floor=1e-12)
+
+    def reanchor(self, pose: PoseWithCovariance) -> None:
+        """Replace the pose by an external one (e.g. from SLAM) and its covariance.
+
+        Velocity, biases and encoder scales are kept (velocity rotated with the attitude change, as
+        it is known in the body frame); cross-covariances of the pose with them are dropped, and
+        nothing before the re-anchor can be replayed any more.
+        """
+        self._require()
+        t = self._ts(pose.t_ns)
+        if t > self.t_s:
+            self._propagate_to(min(t, self.imu_t[self.n_imu - 1]) if self.n_imu else t)
+        R_new = quat_wxyz_to_R(np.asarray(pose.quat_wxyz, dtype=float))
+        R_old = self.x[NR:NR + 9].reshape(3, 3).copy()
+        v_B = R_old.T @ self.x[NV:NV + 3]
+        self.x[NR:NR + 9] = R_new.ravel()
+        self.x[NP:NP + 3] = np.asarray(pose.p_WB, dtype=float)
+        self.x[NV:NV + 3] = R_new @ v_B
+        C = np.asarray(pose.covariance, dtype=float)
+        self.P[0:6, :] = 0.0
+        self.P[:, 0:6] = 0.0
+        self.P[0:6, 0:6] = 0.5 * (C + C.T)
+        self.queue.clear()
+        self._record_row(self.t_s)
+        self._save()
+
+    # ------------------------------------------------------------------ health
+    @property
+    def health_report(self) -> dict:
+        return self.health.summary()
+
+    def stats(self) -> dict:
+        s = self.health.summary()
+        s["rewinds"] = getattr(self, "rewinds", 0)
+        s["initialised"] = self.initialised
+        if self.initialised:
+            s["state"] = {
+                "b_g": self.x[15:18].tolist(),
+                "b_a": self.x[18:21].tolist(),
+                "encoder_scale": self.x[21:21 + self.n_enc].tolist(),
+                "sigma_encoder_scale": np.sqrt(np.diag(self.P)[15:15 + self.n_enc]).tolist(),
+            }
+        return s
+
+    def state_time_ns(self) -> int:
+        self._require()
+        return self._ns(self.t_s)
+
+
+_EMPTY_T = np.empty(0)
+_EMPTY_X = np.empty((0, 7))

@@ -1,0 +1,98 @@
+"""Filter initialisation: from a static interval, or from an external pose.
+
+Static interval (the crawler stands still for ``robot.filter.static_init_s`` at the start):
+the mean specific force f gives roll and pitch (R_WB^T e_z g = f - b_a), yaw is set to 0 (the
+world frame W is defined by the initial heading), the mean gyro reading is the gyro bias.
+The accelerometer bias cannot be told apart from tilt at rest; it keeps its prior and the
+tilt error it induces is put into P as a correlation: with R = R_hat Exp(dtheta),
+``dtheta = [f]x b_a / |f|^2``, so ``P_theta = J P_ba J^T``, ``P_theta,ba = J P_ba``,
+``J = [f]x / |f|^2``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fusion.state import NBA, NBG, NP, NR, NV, Layout, new_nominal
+from pipeodo.errors import PipeodoError
+from pipeodo.lie import hat, quat_wxyz_to_R
+
+# priors the robot description does not carry (turn-on biases of a BMI088-class IMU)
+ACCEL_BIAS_PRIOR_M_S2 = 0.08
+GYRO_BIAS_PRIOR_RAD_S = 5e-3
+YAW_PRIOR_RAD = 1e-3  # the world frame is defined by the initial heading
+VELOCITY_PRIOR_M_S = 0.05  # for an external-pose start while moving: overridden by the caller
+
+
+class InitialisationError(PipeodoError):
+    """The static interval is unusable (too short, moving, or non-finite)."""
+
+
+def rotation_from_gravity(f_B: np.ndarray) -> np.ndarray:
+    """R_WB with zero yaw such that R_WB^T (0, 0, |f|) = f (roll and pitch from the specific force)."""
+    f = np.asarray(f_B, dtype=np.float64)
+    g = f / np.linalg.norm(f)  # body-frame 'up'
+    roll = np.arctan2(g[1], g[2])
+    pitch = np.arctan2(-g[0], np.hypot(g[1], g[2]))
+    cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
+    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    return Ry @ Rx
+
+
+def initial_covariance(layout: Layout, encoder_scale_sigmas, theta_sigma=(1e-3, 1e-3, YAW_PRIOR_RAD), pos_sigma=1e-4, vel_sigma=1e-3, bg_sigma=GYRO_BIAS_PRIOR_RAD_S, ba_sigma=ACCEL_BIAS_PRIOR_M_S2) -> np.ndarray:
+    n = layout.dim
+    P = np.zeros((n, n))
+    P[layout.theta, layout.theta] = np.diag(np.asarray(theta_sigma, dtype=float) ** 2)
+    P[layout.p, layout.p] = np.eye(3) * pos_sigma ** 2
+    P[layout.v, layout.v] = np.eye(3) * vel_sigma ** 2
+    P[layout.b_g, layout.b_g] = np.eye(3) * np.square(bg_sigma)
+    P[layout.b_a, layout.b_a] = np.eye(3) * np.square(ba_sigma)
+    P[layout.scale, layout.scale] = np.diag(np.asarray(encoder_scale_sigmas, dtype=float) ** 2)
+    for c in range(layout.n_clones):
+        P[layout.clone(c), layout.clone(c)] = np.eye(6) * 1e-12
+    return P
+
+
+def static_init(gyro_B: np.ndarray, accel_B: np.ndarray, layout: Layout, encoder_scale_sigmas, gyro_density: float, rate_hz: float):
+    """(x, P) from IMU samples of a static interval ((N, 3) gyro, (N, 3) accel)."""
+    gyro_B = np.asarray(gyro_B, dtype=np.float64)
+    accel_B = np.asarray(accel_B, dtype=np.float64)
+    if gyro_B.shape[0] < 10:
+        raise InitialisationError(f"static initialisation needs at least 10 IMU samples (got {gyro_B.shape[0]})")
+    if not (np.all(np.isfinite(gyro_B)) and np.all(np.isfinite(accel_B))):
+        raise InitialisationError("static initialisation: non-finite IMU samples in the interval")
+    f = accel_B.mean(axis=0)
+    fn = np.linalg.norm(f)
+    if not (7.0 < fn < 12.5):
+        raise InitialisationError(f"static initialisation: mean specific force {fn:.2f} m/s^2 is not gravity (moving or saturated?)")
+    x = new_nominal(layout)
+    R = rotation_from_gravity(f)
+    x[NR:NR + 9] = R.ravel()
+    x[NBG:NBG + 3] = gyro_B.mean(axis=0)
+    N = gyro_B.shape[0]
+    sigma_bg = np.sqrt((gyro_density * np.sqrt(rate_hz)) ** 2 / N + 2e-5 ** 2)
+    P = initial_covariance(layout, encoder_scale_sigmas, bg_sigma=sigma_bg)
+    J = hat(f) / fn ** 2
+    Pba = P[layout.b_a, layout.b_a]
+    P[layout.theta, layout.theta] = J @ Pba @ J.T + np.diag([1e-6, 1e-6, YAW_PRIOR_RAD ** 2])
+    P[layout.theta, layout.b_a] = J @ Pba
+    P[layout.b_a, layout.theta] = (J @ Pba).T
+    return x, P
+
+
+def pose_init(quat_wxyz, p_WB, cov6, layout: Layout, encoder_scale_sigmas, v_W=None, v_sigma: float = VELOCITY_PRIOR_M_S, b_g=None, b_a=None):
+    """(x, P) from an external pose T_WB with a 6x6 covariance over [dtheta, dp]."""
+    x = new_nominal(layout)
+    x[NR:NR + 9] = quat_wxyz_to_R(np.asarray(quat_wxyz, dtype=float)).ravel()
+    x[NP:NP + 3] = np.asarray(p_WB, dtype=float)
+    if v_W is not None:
+        x[NV:NV + 3] = np.asarray(v_W, dtype=float)
+    if b_g is not None:
+        x[NBG:NBG + 3] = b_g
+    if b_a is not None:
+        x[NBA:NBA + 3] = b_a
+    P = initial_covariance(layout, encoder_scale_sigmas, vel_sigma=v_sigma)
+    C = np.asarray(cov6, dtype=float)
+    P[0:6, 0:6] = 0.5 * (C + C.T)
+    return x, P

@@ -1,0 +1,51 @@
+"""Zero-velocity update while the crawler stands still.
+
+Detection needs both witnesses: the encoder has not counted for ``window_s`` and the IMU is
+quiet over the same window (per-axis standard deviation of gyro and accelerometer within
+``k`` times their white-noise sigma at the sample rate). An IMU alone cannot tell a smooth
+constant-speed crawl from standing still; an encoder alone cannot tell a stalled wheel that
+slides. Then ``h(x) = v_W = 0`` with sigma ``robot.filter.zupt_velocity_sigma_m_s``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def residual(x, X, z, params):
+    N = X.shape[0]
+    Y = np.empty((N, 3))
+    for i in range(N):
+        for a in range(3):
+            Y[i, a] = z[a] - (x[12 + a] + X[i, 6 + a])
+    return Y
+
+
+def imu_is_static(gyro_B: np.ndarray, accel_B: np.ndarray, sigma_g: float, sigma_a: float, k: float = 3.0) -> bool:
+    """True if every axis of gyro and accelerometer stays within k sigma of white noise."""
+    if gyro_B.shape[0] < 5:
+        return False
+    return bool(np.all(gyro_B.std(axis=0) < k * sigma_g) and np.all(accel_B.std(axis=0) < k * sigma_a))
+
+
+class ZuptModel:
+    name = "zupt"
+    dim = 3
+
+    def __init__(self, sigma_m_s: float, imu_rate_hz: float, gyro_density: float, accel_density: float, window_s: float = 0.25):
+        self.z = np.zeros(3)
+        self.R = np.eye(3) * sigma_m_s ** 2
+        self.params = np.zeros(1)
+        self.window_s = window_s
+        self.sigma_g = gyro_density * np.sqrt(imu_rate_hz)
+        self.sigma_a = accel_density * np.sqrt(imu_rate_hz)
+
+    def is_stationary(self, encoder_still_s: float, gyro_B: np.ndarray, accel_B: np.ndarray) -> bool:
+        if encoder_still_s < self.window_s:
+            return False
+        return imu_is_static(gyro_B, accel_B, self.sigma_g, self.sigma_a)
+
+    def measurement(self):
+        return self.z, self.R, self.params

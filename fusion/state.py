@@ -1,0 +1,175 @@
+"""Nominal state, error-state layout and plus/minus on the manifold.
+
+Nominal state (one flat float64 array ``x``, preallocated, numba-friendly):
+
+    x[0:9]    R_WB, row-major            x[9:12]  p_WB        x[12:15] v_W
+    x[15:18]  b_g (gyro bias, rad/s)     x[18:21] b_a (accelerometer bias, m/s^2)
+    x[21:21+E]  encoder scale s_e = true metres per tick / nominal metres per tick
+    then C clone slots of a past pose, 12 each: R (9, row-major), p (3)
+
+Error state (tangent space, dimension ``n = 15 + E + 6 C``), right perturbation as in
+:mod:`pipeodo.lie`:
+
+    R = R_hat @ Exp(dtheta), p = p_hat + dp, v = v_hat + dv, b = b_hat + db, s = s_hat + ds,
+    clones: R_c = R_c_hat @ Exp(dtheta_c), p_c = p_c_hat + dp_c
+
+``plus(x, dx)`` applies an error vector, ``minus(x1, x2)`` returns ``dx`` with
+``plus(x2, dx) == x1``. Both have batched numba versions over sigma points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from fusion._so3 import exp3, log3, orthonormalise
+
+GRAVITY_W = np.array([0.0, 0.0, -9.80665])
+
+# nominal offsets
+NR, NP, NV, NBG, NBA, NS = 0, 9, 12, 15, 18, 21
+# error-state offsets
+ETH, EP, EV, EBG, EBA, ES = 0, 3, 6, 9, 12, 15
+
+
+@dataclass(frozen=True, slots=True)
+class Layout:
+    """Sizes and named slices of the nominal and error state."""
+
+    n_encoders: int = 1
+    n_clones: int = 0
+
+    @property
+    def nominal_dim(self) -> int:
+        return NS + self.n_encoders + 12 * self.n_clones
+
+    @property
+    def dim(self) -> int:
+        return ES + self.n_encoders + 6 * self.n_clones
+
+    # error-state slices
+    theta = slice(ETH, ETH + 3)
+    p = slice(EP, EP + 3)
+    v = slice(EV, EV + 3)
+    b_g = slice(EBG, EBG + 3)
+    b_a = slice(EBA, EBA + 3)
+
+    @property
+    def scale(self) -> slice:
+        return slice(ES, ES + self.n_encoders)
+
+    def clone(self, i: int) -> slice:
+        """Error-state slice [dtheta_c, dp_c] of clone slot i."""
+        a = ES + self.n_encoders + 6 * i
+        return slice(a, a + 6)
+
+    def nominal_clone(self, i: int) -> slice:
+        a = NS + self.n_encoders + 12 * i
+        return slice(a, a + 12)
+
+    def names(self) -> list[str]:
+        out = [f"{b}_{a}" for b in ("theta", "p", "v", "bg", "ba") for a in "xyz"]
+        out += [f"scale_{i}" for i in range(self.n_encoders)]
+        for c in range(self.n_clones):
+            out += [f"clone{c}_{b}_{a}" for b in ("theta", "p") for a in "xyz"]
+        return out
+
+
+def new_nominal(layout: Layout) -> np.ndarray:
+    """Identity attitude, zero position, velocity and biases, unit encoder scales."""
+    x = np.zeros(layout.nominal_dim)
+    x[NR:NR + 9] = np.eye(3).ravel()
+    x[NS:NS + layout.n_encoders] = 1.0
+    for c in range(layout.n_clones):
+        s = layout.nominal_clone(c)
+        x[s.start:s.start + 9] = np.eye(3).ravel()
+    return x
+
+
+def R_of(x: np.ndarray) -> np.ndarray:
+    return x[NR:NR + 9].reshape(3, 3)
+
+
+@njit(cache=True)
+def plus_inplace(x, dx, n_enc, n_clones):
+    """x <- x (+) dx, for one nominal state."""
+    E = np.empty((3, 3))
+    R = x[0:9].reshape(3, 3)
+    exp3(dx[0], dx[1], dx[2], E)
+    Rn = R @ E
+    orthonormalise(Rn)
+    x[0:9] = Rn.ravel()
+    for j in range(3, 15 + n_enc):
+        x[j + 6] += dx[j]  # p, v, bg, ba, scales are contiguous in both layouts (offset 6)
+    for c in range(n_clones):
+        xa = 21 + n_enc + 12 * c
+        ea = 15 + n_enc + 6 * c
+        Rc = x[xa:xa + 9].reshape(3, 3)
+        exp3(dx[ea], dx[ea + 1], dx[ea + 2], E)
+        Rcn = Rc @ E
+        orthonormalise(Rcn)
+        x[xa:xa + 9] = Rcn.ravel()
+        for j in range(3):
+            x[xa + 9 + j] += dx[ea + 3 + j]
+
+
+@njit(cache=True)
+def minus(x1, x2, n_enc, n_clones):
+    """dx with x2 (+) dx == x1."""
+    n = 15 + n_enc + 6 * n_clones
+    dx = np.empty(n)
+    R1 = x1[0:9].reshape(3, 3)
+    R2 = x2[0:9].reshape(3, 3)
+    th = np.empty(3)
+    log3(R2.T @ R1, th)
+    dx[0:3] = th
+    for j in range(3, 15 + n_enc):
+        dx[j] = x1[j + 6] - x2[j + 6]
+    for c in range(n_clones):
+        xa = 21 + n_enc + 12 * c
+        ea = 15 + n_enc + 6 * c
+        log3(x2[xa:xa + 9].reshape(3, 3).T @ x1[xa:xa + 9].reshape(3, 3), th)
+        dx[ea:ea + 3] = th
+        for j in range(3):
+            dx[ea + 3 + j] = x1[xa + 9 + j] - x2[xa + 9 + j]
+    return dx
+
+
+def plus(x: np.ndarray, dx: np.ndarray, layout: Layout) -> np.ndarray:
+    """Return x (+) dx (copy)."""
+    y = np.array(x, dtype=np.float64, copy=True)
+    plus_inplace(y, np.ascontiguousarray(dx, dtype=np.float64), layout.n_encoders, layout.n_clones)
+    return y
+
+
+def state_minus(x1: np.ndarray, x2: np.ndarray, layout: Layout) -> np.ndarray:
+    """Return x1 (-) x2."""
+    return minus(np.ascontiguousarray(x1), np.ascontiguousarray(x2), layout.n_encoders, layout.n_clones)
+
+
+@njit(cache=True)
+def reset_covariance(P, dtheta):
+    """Covariance reset after injecting an error mean: G = blockdiag(I - hat(dtheta)/2, I).
+
+    The error is re-centred on the new nominal; for the rotation block the first-order
+    Jacobian of that re-centring is ``I - 0.5 hat(dtheta)`` (Sola 2017, sec. 7.2).
+    """
+    n = P.shape[0]
+    G = np.eye(3)
+    G[0, 1] += 0.5 * dtheta[2]
+    G[0, 2] -= 0.5 * dtheta[1]
+    G[1, 0] -= 0.5 * dtheta[2]
+    G[1, 2] += 0.5 * dtheta[0]
+    G[2, 0] += 0.5 * dtheta[1]
+    G[2, 1] -= 0.5 * dtheta[0]
+    top = G @ P[0:3, :]
+    P[0:3, :] = top
+    left = P[:, 0:3] @ G.T
+    P[:, 0:3] = left
+    for i in range(n):
+        for j in range(i + 1, n):
+            a = 0.5 * (P[i, j] + P[j, i])
+            P[i, j] = a
+            P[j, i] = a
