@@ -337,8 +337,9 @@ class TriggeredCapture:
                 t_ns, kind, exposure_ns = self._pending.get(timeout=0.05)
             except queue.Empty:
                 continue
-            self.clock.sleep_until(t_ns + exposure_ns + self.readout_ns, self._released)
-            return True, self.render(t_ns + exposure_ns // 2, kind)
+            img = self.render(t_ns + exposure_ns // 2, kind)  # the exposure ...
+            self.clock.sleep_until(t_ns + exposure_ns + self.readout_ns, self._released)  # ... and the readout
+            return True, img
         return False, None
 
     def release(self) -> None:

@@ -1,6 +1,7 @@
 """Model of an NMEA 0183 GPS receiver writing GGA + RMC once per epoch to the master end of a pty.
 
-``position(t_host_ns) -> (lat_deg, lon_deg, h_ellipsoid_m)`` gives the antenna position;
+``position(t_host_ns) -> (lat_deg, lon_deg, h_ellipsoid_m) | None`` gives the antenna position
+(None: no sky view, e.g. inside the pipe);
 the model writes MSL altitude with a fixed geoid separation, so that parsers must add it
 back. ``fix_quality`` 0 writes empty position fields (no fix); ``corrupt_probability``
 damages the checksum of a sentence; ``garbage_probability`` inserts a line of noise.
@@ -57,8 +58,9 @@ class NmeaGpsModel:
         utc = _dt.datetime.fromtimestamp(t_ns / 1e9, tz=_dt.timezone.utc)
         hms = utc.strftime("%H%M%S") + f".{utc.microsecond // 10000:02d}"
         date = utc.strftime("%d%m%y")
-        if self.fix_quality > 0:
-            lat, lon, h = self.position(t_ns)
+        pos = self.position(t_ns) if self.fix_quality > 0 else None
+        if pos is not None:
+            lat, lon, h = pos
             la, ns = format_angle(lat, 2)
             lo, ew = format_angle(lon, 3)
             msl = h - self.geoid_separation_m

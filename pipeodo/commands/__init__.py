@@ -25,6 +25,12 @@ def _register() -> None:
     from pipeodo.commands import info
 
     COMMANDS.append(("info", info.command))
+    from pipeodo.commands import live
+
+    COMMANDS.append(("live", live.command))
+    from pipeodo.commands import record
+
+    COMMANDS.append(("record", record.command))
 
 
 _register()
