@@ -17,8 +17,9 @@ after a sample with the smallest latency. The estimator here:
   ``nominal * (1 +- max_rate_error)``. The slope follows oscillator drift because the
   window slides.
 * ``t_0``: the lower envelope ``min_i (r_i - K_i T)`` over the window (jitter only adds
-  latency, so the minimum is the robust statistic, not the mean). ``latency_s`` (the known
-  bus time of the count read) is subtracted.
+  latency, so the minimum is the robust statistic, not the mean), less ``T / (n + 1)``, the
+  expected minimum phase of ``n`` reads (so the first readouts are centred, not up to one
+  period late). ``latency_s`` (the known bus time of the count read) is subtracted.
 * lost samples: when a FIFO overflowed the driver passes ``n_lost`` (known from a skip frame)
   or ``None`` (unknown: reset FIFO). Unknown gaps are estimated from the host time
   (the sensor keeps sampling while its FIFO is full, so the gap is an integer number of
@@ -161,7 +162,8 @@ class FifoTimestamper:
             elif self._segment_reads > self.correction_reads:
                 self._estimated_gap_segment = None
         resid = t - (K - Kc) * T
-        b = float(np.min(resid))
+        # E[min of n uniform phases] = T / (n + 1): unbiased for the phase, exact in the limit
+        b = float(np.min(resid)) - T / (resid.size + 1)
         self.stats.residual_median_s = float(np.median(resid) - b)
         self._anchor_K = int(Kc)
         self._anchor_t = b

@@ -82,5 +82,6 @@ def test_known_lost_samples_shift_times():
     a = ts.update(t0, 5, 0)
     b = ts.update(t0 + 200_000_000, 5, 15)
     assert np.allclose(np.diff(a), 1e7)
-    assert (b[0] - a[-1]) == pytest.approx(16 * 1e7, abs=1)
+    assert (b[0] - a[-1]) == pytest.approx(16 * 1e7, abs=0.25e7)
+    assert np.allclose(np.diff(b), 1e7)
     assert ts.stats.lost_reported == 15
