@@ -102,6 +102,7 @@ class McapScan:
         self.chunks: list[ChunkRef] = []
         self.stats: dict[int, ChannelStats] = {}
         self.complete = False
+        self.damaged: list[int] = []  # file offsets of complete chunk records whose content is damaged
         self.file_size = self.path.stat().st_size
         self.good_end = 0  # file offset after the last complete record
         self._scan()
@@ -175,22 +176,11 @@ class McapScan:
                     break  # record cut off
                 if op == OP_CHUNK:
                     loose = None
-                    try:
-                        body = f.read(length)
-                        t0, t1, usize, _crc = _CHUNK_HDR.unpack_from(body, 0)
-                        comp, p = _string(body, 28)
-                        (csize,) = _U64.unpack_from(body, p)
-                        p += 8
-                        if p + csize > length:
-                            break
-                        ref = ChunkRef(pos + 9 + p, csize, comp, usize, 2**63 - 1, -1)
-                        raw = _decompress(body[p : p + csize], comp, usize)
-                        if len(raw) != usize:
-                            break
-                        self._records(raw, 0, 0, True, ref)
-                    except (_Truncated, struct.error, LogError, Exception):  # noqa: BLE001 - any damage ends the good part
-                        break
-                    if ref.channels:
+                    body = f.read(length)
+                    ref = self._chunk(body, pos, length)
+                    if ref is None:
+                        self.damaged.append(pos)  # framing intact: skip this chunk, go on
+                    elif ref.channels:
                         self.chunks.append(ref)
                 elif op in (OP_FOOTER, OP_DATA_END):
                     self.good_end = pos + 9 + length
@@ -219,6 +209,37 @@ class McapScan:
             if self.complete:
                 # the summary after DataEnd may repeat schemas/channels; all were seen already
                 pass
+
+    def _chunk(self, body: bytes, pos: int, length: int) -> ChunkRef | None:
+        """Index one complete chunk record; None if its content is damaged."""
+        from binascii import crc32
+
+        try:
+            _t0, _t1, usize, crc = _CHUNK_HDR.unpack_from(body, 0)
+            comp, p = _string(body, 28)
+            (csize,) = _U64.unpack_from(body, p)
+        except (_Truncated, struct.error):
+            return None
+        p += 8
+        if p + csize > length:
+            return None
+        if comp not in ("", "lz4", "zstd"):
+            raise LogError(f"{self.path}: unsupported MCAP chunk compression {comp!r} at byte {pos}; expected '', 'lz4' or 'zstd'")
+        ref = ChunkRef(pos + 9 + p, csize, comp, usize, 2**63 - 1, -1)
+        try:
+            raw = _decompress(body[p : p + csize], comp, usize)
+        except Exception:  # noqa: BLE001 - zstd/lz4 raise their own error types
+            return None
+        if len(raw) != usize or (crc and crc32(raw) != crc):
+            return None
+        stats = {k: (v.count, v.first_ns, v.last_ns) for k, v in self.stats.items()}
+        try:
+            self._records(raw, 0, 0, True, ref)
+        except (_Truncated, struct.error):
+            # undo the partial statistics of this chunk
+            self.stats = {k: ChannelStats(*v) for k, v in stats.items()}
+            return None
+        return ref
 
     # ---------------------------------------------------------------- pass 2
     def _chunk_messages(self, idx: int, ref: ChunkRef, wanted: set[int], start: int, stop: int):

@@ -141,7 +141,8 @@ def _open_mcap(path: Path):
         raise
     except Exception as exc:  # noqa: BLE001 - damaged summary: recover from the records
         log.debug("%s: indexed read failed (%s); recovering", path, exc)
-    return RecoveredMcapSource(path), True
+    src = RecoveredMcapSource(path)
+    return src, not (src.scan.complete and not src.scan.damaged)
 
 
 def _open_source(path: Path):
@@ -154,11 +155,13 @@ def _open_source(path: Path):
         if meta is not None:
             try:
                 return AnyReaderSource(path), False, meta
-            except LogError as exc:
+            except LogError:
                 if meta.get("storage_identifier") != "mcap" or len(mcaps) != 1:
                     raise
-                log.debug("%s", exc)
-                return RecoveredMcapSource(mcaps[0]), True, meta
+                src = RecoveredMcapSource(mcaps[0])
+                if src.scan.complete and not src.scan.damaged:
+                    raise  # the MCAP file is intact: the error is elsewhere (metadata, types)
+                return src, True, meta
         if len(mcaps) == 1:
             src, rec = _open_mcap(mcaps[0])
             return src, rec, None
@@ -226,6 +229,15 @@ class RunLog:
 
     def _report_loss(self, meta: dict | None) -> None:
         n = self.message_count
+        scan = getattr(self._src, "scan", None)
+        if scan is not None and scan.complete:  # footer present: damaged chunks, not a cut
+            self.lost = (
+                f"{self.path}: {len(scan.damaged)} damaged MCAP chunk(s) skipped (first at byte {scan.damaged[0]}); "
+                f"read {n} messages from the intact chunks"
+            )
+            log.warning("%s", self.lost)
+            return
+        damaged = f"; {len(scan.damaged)} damaged chunk(s) skipped as well" if scan is not None and scan.damaged else ""
         tail = f"up to t={self.end_ns * 1e-9:.3f} s" if self.end_ns is not None else "(no message survived)"
         if meta is not None and "message_count" in meta:
             expected = int(meta["message_count"])
@@ -233,14 +245,14 @@ class RunLog:
             lost_s = (end - self.end_ns) * 1e-9 if self.end_ns is not None else int(meta["duration"]["nanoseconds"]) * 1e-9
             self.lost = (
                 f"{self.path}: log is cut off (MCAP file without footer); read {n} of {expected} messages {tail}: "
-                f"lost {expected - n} messages ({lost_s:.3f} s) after the last complete chunk"
+                f"lost {expected - n} messages ({lost_s:.3f} s) after the last complete chunk{damaged}"
             )
         else:
-            lost_bytes = getattr(getattr(self._src, "scan", None), "lost_bytes", 0)
+            lost_bytes = scan.lost_bytes if scan is not None else 0
             self.lost = (
                 f"{self.path}: log is cut off mid-write (MCAP file without footer, e.g. a power cut); read {n} messages "
                 f"{tail}, up to the last complete chunk; lost the incomplete tail of {lost_bytes} bytes "
-                f"(at most one flush interval of data)"
+                f"(at most one flush interval of data){damaged}"
             )
         log.warning("%s", self.lost)
 

@@ -241,7 +241,6 @@ class McapFileSource:
 class RecoveredMcapSource:
     """An MCAP file cut off mid-write: everything up to its last complete chunk."""
 
-    kind = "MCAP file (recovered)"
     ros1 = False
 
     def __init__(self, path: Path) -> None:
@@ -250,9 +249,13 @@ class RecoveredMcapSource:
         self.path = path
         self.scan = McapScan(path)
         s = self.scan
+        self.kind = "MCAP file" if s.complete and not s.damaged else "MCAP file (recovered)"
         self._store = _typestore_with([(c.msgtype, c.schema_encoding, c.schema_data) for c in s.channels.values()])
         self._by_topic: dict[str, list[int]] = {}
         for cid, c in s.channels.items():
+            if c.message_encoding != "cdr":
+                log.warning("%s: topic %s has message encoding %r, expected 'cdr' (ROS 2); skipped", path, c.topic, c.message_encoding)
+                continue
             self._by_topic.setdefault(c.topic, []).append(cid)
         self.topics = {}
         for topic, cids in self._by_topic.items():

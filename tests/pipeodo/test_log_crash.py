@@ -25,9 +25,10 @@ def test_copy_mid_write_loses_at_most_one_flush_interval(tmp_path, robot, flush_
             if i % 20 == 0:
                 w.write(pt.PointCloud(t, np.zeros((10, 3), dtype=np.float32)))
             if i in (350, 700, 1001):  # "power cut" after 1.75 s, 3.5 s, 5.005 s
-                dst = tmp_path / f"copy{i}.mcap"
-                shutil.copyfile(path / "run.mcap", dst)  # no metadata.yaml, no footer
-                copies[t] = dst
+                dst = tmp_path / f"copy{i}"
+                shutil.copytree(path, dst)  # the bag directory as a power cut leaves it: no metadata.yaml, no footer
+                assert not (dst / "metadata.yaml").exists()
+                copies[t] = dst if i != 700 else dst / "run.mcap"  # the directory, or the bare file
     for t_cut, copy in copies.items():
         with open_log(copy) as log:
             assert log.recovered

@@ -177,3 +177,52 @@ def test_truncated_bare_mcap_reports_bytes(tmp_path, robot, caplog, cut_at):
             assert n == sum(1 for _ in open_log(src).raw())
     assert "log is cut off mid-write (MCAP file without footer, e.g. a power cut); read" in caplog.text
     assert "bytes (at most one flush interval of data)" in caplog.text
+
+
+def test_damaged_chunk_is_skipped_and_reported(tmp_path, robot, caplog):
+    from pipeodo.io.mcap_scan import McapScan
+
+    src = tmp_path / "run"
+    stamps = _write_long(src, robot, seconds=2.0)
+    data = bytearray((src / "run.mcap").read_bytes())
+    chunk = McapScan(src / "run.mcap").chunks[2]
+    data[chunk.offset + 1 : chunk.offset + 9] = b"\xff" * 8  # first inner record's length: framing broken
+    p = tmp_path / "damaged.mcap"
+    p.write_bytes(bytes(data[:-40]))  # and the footer cut off
+    with caplog.at_level(logging.WARNING), open_log(p) as log:
+        imu = [m.t_ns for m in log.messages(types=[pt.ImuSample])]
+    assert "1 damaged chunk(s) skipped as well" in caplog.text
+    assert imu[-1] == stamps[-1]  # chunks after the damaged one are read
+    assert set(imu) < set(stamps) and len(imu) < len(stamps)
+    assert imu == sorted(imu)
+    # footer intact: the indexed reader stops at the damage with a message naming the file
+    q = tmp_path / "damaged_full.mcap"
+    q.write_bytes(bytes(data))
+    from pipeodo.io.sources import RecoveredMcapSource
+
+    rec = RecoveredMcapSource(q)
+    assert rec.scan.complete and len(rec.scan.damaged) == 1
+    with open_log(q) as log, pytest.raises(LogError, match=r"damaged.full.mcap: damaged log, reading stopped: "):
+        for _ in log.messages():
+            pass
+
+
+def test_undecodable_message_is_skipped_and_counted(tmp_path, robot, caplog):
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from pipeodo.io import convert
+    from pipeodo.io.ros_types import typestore
+
+    store = typestore()
+    path = tmp_path / "bad"
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        c = w.add_connection("/imu/data", "sensor_msgs/msg/Imu", typestore=store)
+        good = store.serialize_cdr(convert.imu_to_ros(pt.ImuSample(1000, np.zeros(3), np.zeros(3))), "sensor_msgs/msg/Imu")
+        w.write(c, 1000, good)
+        w.write(c, 2000, good[:30])  # cut short
+        w.write(c, 3000, good)
+    with caplog.at_level(logging.WARNING), open_log(path, robot) as log:
+        imu = list(log.messages())
+        assert log.health.undecodable == {"/imu/data": 1}
+    assert [m.t_ns for m in imu] == [1000, 1000]  # header stamps of the two good ones
+    assert "/imu/data: message at log time 0.000002 s does not decode as sensor_msgs/msg/Imu" in caplog.text
