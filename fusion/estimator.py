@@ -22,6 +22,7 @@ import math
 import numpy as np
 
 from fusion import propagation
+from fusion._so3 import mat_to_quat_wxyz
 from fusion.health import Health
 from fusion.init import InitialisationError, pose_init, static_init
 from fusion.models import encoder as enc_model
@@ -310,7 +311,7 @@ class Estimator:
             self._grow_rec(1)
         self.rec_t[self.n_rec] = t
         self.rec_x[self.n_rec, 0:3] = self.x[NP:NP + 3]
-        self.rec_x[self.n_rec, 3:7] = R_to_quat_wxyz(self.x[NR:NR + 9].reshape(3, 3))
+        mat_to_quat_wxyz(self.x[NR:NR + 9].reshape(3, 3), self.rec_x[self.n_rec, 3:7])
         self.n_rec += 1
 
     def _grow_rec(self, need: int) -> None:
@@ -432,7 +433,7 @@ class Estimator:
         x, P = self.x, self.P
         r[0] = t
         r[1:4] = x[NP:NP + 3]
-        r[4:8] = R_to_quat_wxyz(x[NR:NR + 9].reshape(3, 3))
+        mat_to_quat_wxyz(x[NR:NR + 9].reshape(3, 3), r[4:8])
         r[8:44] = P[0:6, 0:6].ravel()
         r[44:47] = x[NV:NV + 3]
         r[47:56] = P[6:9, 6:9].ravel()
