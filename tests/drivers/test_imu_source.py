@@ -1,0 +1,57 @@
+"""The IMU polling loop over a device model."""
+
+import math
+
+import numpy as np
+import pytest
+
+from drivers.devicemodels import stimulus
+from drivers.devicemodels.mpu6050 import Mpu6050Model
+from drivers.imu_source import ImuSource, driver_from_config, make_imu_driver
+from drivers.i2c.mpu6050 import Mpu6050
+from imu_rig import rig
+from pipeodo.config import ImuConfig
+from pipeodo.errors import ConfigError, DeviceError
+from pipeodo.types import ImuSample
+
+
+def test_loop_yields_time_ordered_samples_at_rate():
+    clock, sim, bus = rig()
+    model = sim.attach(Mpu6050Model(stimulus.sinusoid(), clock))
+    drv = Mpu6050(bus, rate_hz=200, now_ns=clock.now_ns, sleep=clock.sleep)
+    with ImuSource(drv) as src:
+        out = list(src.samples(duration_s=3.0))
+    assert all(isinstance(s, ImuSample) for s in out)
+    t = np.array([s.t_ns for s in out])
+    assert np.all(np.diff(t) > 0)
+    assert len(out) == pytest.approx(600, abs=10)
+    assert src.health.samples == len(out) and src.health.overflows == 0 and src.health.errors == 0
+    g = np.array([s.gyro_B for s in out])
+    np.testing.assert_allclose(g, model.truth.gyro[: len(out)], atol=drv.gyro_lsb)
+    assert src.health.rate_hz == pytest.approx(200.0, rel=1e-3)
+
+
+def test_transient_nack_storm_reopens_and_continues():
+    clock, sim, bus = rig()
+    sim.attach(Mpu6050Model(stimulus.constant(), clock))
+    drv = Mpu6050(bus, rate_hz=200, now_ns=clock.now_ns, sleep=clock.sleep)
+    src = ImuSource(drv, poll_interval_s=0.01).open()
+    clock.sleep(0.05)
+    assert len(src.poll()) > 0
+    sim.nack_next(5, address=0x68)  # exactly one readout's retries
+    assert src.poll() == []
+    assert src.health.errors == 1 and src.health.reopens == 1
+    clock.sleep(0.05)
+    assert len(src.poll()) > 0
+    sim.nack_next(10_000, address=0x68)
+    src.poll(), src.poll()
+    with pytest.raises(DeviceError, match="NACK storm"):
+        src.poll()
+
+
+def test_factory_from_robot_description():
+    clock, sim, bus = rig()
+    drv = driver_from_config(ImuConfig(model="mpu6050", rate_hz=100, gyro_range_rad_s=math.radians(400)), bus, now_ns=clock.now_ns)
+    assert isinstance(drv, Mpu6050) and drv.requested_rate_hz == 100 and drv.address == 0x68
+    with pytest.raises(ConfigError, match=r"imu.model = 'adxl345': no driver"):
+        make_imu_driver("adxl345", bus)
