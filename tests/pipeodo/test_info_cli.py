@@ -77,3 +77,14 @@ def test_help_registers_info():
 
     res = CliRunner().invoke(app, ["--help"])
     assert "info" in res.output
+
+
+def test_info_on_a_cut_off_log(small_log, tmp_path):
+    path, _ = small_log
+    data = (path / "run.mcap").read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    out = run_info(cut)
+    assert "MCAP file (recovered)" in out
+    assert re.search(r"recovered: .*cut\.mcap: log is cut off mid-write", out.replace("\n", " "))
+    assert "robot: reference-crawler-12in" in out  # the embedded robot survives in the first chunk
