@@ -1,0 +1,118 @@
+"""Shi-Tomasi corners and pyramidal Lucas-Kanade tracking (OpenCV) on consecutive visual frames.
+
+:class:`KltTracker` keeps the previous grey frame and its corners; ``step(gray)`` tracks them
+into the new frame with a forward-backward check (a track is kept when tracking it back lands
+within ``fb_max_px`` of where it started), tops the set up with new corners away from the
+surviving ones when it falls below ``min_tracks``, and returns the matched pairs.
+Grey images are (H, W) uint8; :func:`to_gray` converts BGR frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeodo.errors import PipeodoError
+
+
+@dataclass(frozen=True, slots=True)
+class KltParams:
+    max_corners: int = 300
+    quality_level: float = 0.01
+    min_distance_px: float = 8.0
+    block_size: int = 7
+    win_px: int = 21
+    pyramid_levels: int = 3
+    max_iterations: int = 30
+    epsilon: float = 0.01
+    fb_max_px: float = 1.0
+    min_tracks: int = 150
+
+
+@dataclass(frozen=True, slots=True)
+class FlowPair:
+    uv0: np.ndarray  # (N, 2) float64 positions in the previous frame
+    uv1: np.ndarray  # (N, 2) float64 positions in the current frame
+
+
+def to_gray(img: np.ndarray) -> np.ndarray:
+    import cv2
+
+    img = np.asarray(img)
+    if img.ndim == 2:
+        return img if img.dtype == np.uint8 else np.clip(img, 0, 255).astype(np.uint8)
+    if img.ndim == 3 and img.shape[2] == 3:
+        return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    raise PipeodoError(f"KLT: expected an (H, W) grey or (H, W, 3) BGR visual frame, got shape {img.shape}")
+
+
+def detect_corners(gray: np.ndarray, params: KltParams = KltParams(), mask: np.ndarray | None = None, n: int | None = None) -> np.ndarray:
+    """Shi-Tomasi corners (N, 2) float32 (``n`` at most, default ``params.max_corners``)."""
+    import cv2
+
+    pts = cv2.goodFeaturesToTrack(
+        to_gray(gray),
+        maxCorners=int(n or params.max_corners),
+        qualityLevel=params.quality_level,
+        minDistance=params.min_distance_px,
+        mask=mask,
+        blockSize=params.block_size,
+    )
+    return np.zeros((0, 2), np.float32) if pts is None else pts.reshape(-1, 2).astype(np.float32)
+
+
+def track(gray0: np.ndarray, gray1: np.ndarray, pts0: np.ndarray, params: KltParams = KltParams()) -> tuple[np.ndarray, np.ndarray]:
+    """Track (N, 2) points from gray0 into gray1 -> ((N, 2) positions, (N,) bool ok after the FB check)."""
+    import cv2
+
+    pts0 = np.asarray(pts0, np.float32).reshape(-1, 1, 2)
+    if len(pts0) == 0:
+        return np.zeros((0, 2), np.float32), np.zeros(0, bool)
+    lk = dict(
+        winSize=(params.win_px, params.win_px),
+        maxLevel=params.pyramid_levels - 1,
+        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, params.max_iterations, params.epsilon),
+    )
+    p1, st1, _ = cv2.calcOpticalFlowPyrLK(gray0, gray1, pts0, None, **lk)
+    p0b, st2, _ = cv2.calcOpticalFlowPyrLK(gray1, gray0, p1, None, **lk)
+    fb = np.linalg.norm((p0b - pts0).reshape(-1, 2), axis=1)
+    h, w = gray1.shape[:2]
+    p1 = p1.reshape(-1, 2)
+    inside = (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
+    ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < params.fb_max_px) & inside
+    return p1, ok
+
+
+class KltTracker:
+    """Stateful frame-to-frame tracker (see module docstring); ``mask`` limits detection."""
+
+    def __init__(self, params: KltParams = KltParams(), mask: np.ndarray | None = None):
+        self.params = params
+        self.mask = mask
+        self._gray: np.ndarray | None = None
+        self._pts = np.zeros((0, 2), np.float32)
+        self.n_tracked = 0
+
+    def reset(self) -> None:
+        self._gray, self._pts, self.n_tracked = None, np.zeros((0, 2), np.float32), 0
+
+    def step(self, img: np.ndarray) -> FlowPair | None:
+        """Feed the next visual frame; the pairs tracked from the previous frame (None on the first)."""
+        import cv2
+
+        gray = to_gray(img)
+        pair = None
+        if self._gray is not None and len(self._pts):
+            p1, ok = track(self._gray, gray, self._pts, self.params)
+            pair = FlowPair(self._pts[ok].astype(np.float64), p1[ok].astype(np.float64))
+            self._pts = p1[ok]
+        self.n_tracked = 0 if pair is None else len(pair.uv0)
+        if len(self._pts) < self.params.min_tracks:
+            mask = np.full(gray.shape, 255, np.uint8) if self.mask is None else self.mask.copy()
+            for u, v in self._pts:
+                cv2.circle(mask, (int(round(u)), int(round(v))), int(self.params.min_distance_px), 0, -1)
+            new = detect_corners(gray, self.params, mask, self.params.max_corners - len(self._pts))
+            self._pts = np.vstack([self._pts, new]) if len(new) else self._pts
+        self._gray = gray
+        return pair

@@ -1,0 +1,132 @@
+"""Visual velocity: exact synthetic correspondences, and KLT on ray-cast textured-pipe frames."""
+
+import cv2
+import numpy as np
+import pytest
+from mapping_synth import default_camera
+
+from mapping.klt import KltParams, KltTracker, to_gray
+from mapping.visual_velocity import WallCylinder, estimate_body_velocity, estimate_translation
+from pipeodo.config import RobotDescription
+from pipeodo.errors import PipeodoError
+from pipeodo.lie import se3_from_Rp, se3_inverse, so3_exp
+
+R_PIPE = 0.1524
+TEX_RES = 1e-3  # texture pixel on the wall, m
+AXIS_W = np.array([1.0, 0.0, 0.0])  # world: pipe axis along x_W through the origin
+
+
+def _texture(rng, length_m=3.0):
+    h, w = int(length_m / TEX_RES), int(round(2 * np.pi * R_PIPE / TEX_RES))
+    fine = cv2.GaussianBlur(rng.normal(0, 1, (h, w)).astype(np.float32), (0, 0), 1.5)
+    coarse = cv2.GaussianBlur(rng.normal(0, 1, (h, w)).astype(np.float32), (0, 0), 6.0)
+    t = fine / fine.std() + 0.7 * coarse / coarse.std()
+    return np.clip(128 + 45 * t, 0, 255).astype(np.float32)
+
+
+def render_visual(cam, tex, T_WC):
+    """Ray-cast an LED-lit frame of the textured straight pipe, 2x2 supersampled."""
+    v, u = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float64)
+    R, o = T_WC[:3, :3], T_WC[:3, 3]
+    acc = np.zeros((cam.height, cam.width), np.float64)
+    for du, dv in ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25)):
+        rays = cam.unproject(np.stack([u + du, v + dv], axis=-1)) @ R.T
+        rp = rays - (rays @ AXIS_W)[..., None] * AXIS_W
+        op = o - (o @ AXIS_W) * AXIS_W
+        A = (rp * rp).sum(-1)
+        B = 2 * (rp @ op)
+        C = op @ op - R_PIPE**2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (-B + np.sqrt(np.maximum(B * B - 4 * A * C, 0))) / (2 * A)
+        t = np.where(A > 1e-9, t, np.inf)
+        hit = o + np.where(np.isfinite(t), t, 0)[..., None] * rays
+        s = hit[..., 0]
+        arc = R_PIPE * (np.arctan2(hit[..., 2], hit[..., 1]) + np.pi)
+        val = cv2.remap(tex, (arc / TEX_RES).astype(np.float32), (s / TEX_RES).astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        led = np.clip((0.25 / np.where(np.isfinite(t), t, 1e9)) ** 2, 0, 1.0)
+        acc += np.where(np.isfinite(t) & (s < tex.shape[0] * TEX_RES), val * led, 0.0)
+    return np.clip(acc / 4, 0, 255).astype(np.uint8)
+
+
+def _motion():
+    robot = RobotDescription()
+    T_BC = robot.camera.T_BC.matrix()
+    T_WB0 = se3_from_Rp(so3_exp([0.02, -0.015, 0.01]), [0.0, 0.012, -0.008])
+    dt = 1 / 30
+    T_B0B1 = se3_from_Rp(so3_exp([0.004, -0.003, 0.006]), [0.010, 0.0008, -0.0005])  # 0.3 m/s
+    return T_BC, T_WB0, T_B0B1, dt
+
+
+def _wall_B(T_WB0):
+    T_BW = se3_inverse(T_WB0)
+    return WallCylinder.make(T_BW[:3, 3], T_BW[:3, :3] @ AXIS_W, R_PIPE)
+
+
+def test_exact_correspondences_with_outliers():
+    cam = default_camera(k=(0.02, -0.01, 0.003, -0.0005))
+    rng = np.random.default_rng(2)
+    wall = WallCylinder.make([0.01, -0.02, 0.0], [0.02, 0.0, 1.0], R_PIPE)
+    R = so3_exp([0.01, -0.02, 0.005])
+    t = np.array([0.002, -0.001, 0.012])
+    uv0 = rng.uniform([20, 20], [620, 460], (300, 2))
+    r0 = cam.unproject(uv0)
+    X = wall.range_along(r0)[:, None] * r0
+    X1 = (X - t) @ R  # R^T (X - t)
+    uv1, ok = cam.project(X1)
+    uv0, uv1 = uv0[ok], uv1[ok]
+    bad = rng.random(len(uv1)) < 0.2
+    uv1[bad] += rng.choice([-1, 1], (bad.sum(), 2)) * rng.uniform(5, 15, (bad.sum(), 2))
+    est = estimate_translation(uv0, uv1, cam, wall, R, max_depth_m=10.0, rng=rng)
+    assert np.allclose(est.t_C0, t, atol=1e-7)
+    assert est.inliers[bad].mean() < 0.1 and est.inliers[~bad].mean() > 0.9
+
+
+def test_velocity_from_rendered_frames_within_3pct():
+    cam = default_camera()
+    rng = np.random.default_rng(11)
+    tex = _texture(rng)
+    T_BC, T_WB0, T_B0B1, dt = _motion()
+    img0 = render_visual(cam, tex, T_WB0 @ T_BC)
+    img1 = render_visual(cam, tex, T_WB0 @ T_B0B1 @ T_BC)
+    trk = KltTracker(KltParams(max_corners=400))
+    assert trk.step(img0) is None
+    pair = trk.step(img1)
+    assert len(pair.uv0) > 100
+    vv = estimate_body_velocity(pair.uv0, pair.uv1, dt, cam, _wall_B(T_WB0), T_BC, T_B0B1[:3, :3])
+    v_true = T_B0B1[:3, 3] / dt
+    err = np.linalg.norm(vv.v_B - v_true)
+    assert err < 0.03 * np.linalg.norm(v_true)
+    # the covariance is of the right size: the error is within ~4 sigma along every axis
+    z = np.linalg.solve(np.linalg.cholesky(vv.cov), vv.v_B - v_true)
+    assert np.linalg.norm(z) < 4 * np.sqrt(3)
+    assert vv.translation.n_used > 50
+
+
+def test_wrong_rotation_is_not_silently_absorbed():
+    """Without gyro compensation the fit residual grows: the rotation must be handed in."""
+    cam = default_camera()
+    rng = np.random.default_rng(11)
+    tex = _texture(rng)
+    T_BC, T_WB0, T_B0B1, dt = _motion()
+    img0 = render_visual(cam, tex, T_WB0 @ T_BC)
+    img1 = render_visual(cam, tex, T_WB0 @ T_B0B1 @ T_BC)
+    trk = KltTracker()
+    trk.step(img0)
+    pair = trk.step(img1)
+    good = estimate_body_velocity(pair.uv0, pair.uv1, dt, cam, _wall_B(T_WB0), T_BC, T_B0B1[:3, :3])
+    bad = estimate_body_velocity(pair.uv0, pair.uv1, dt, cam, _wall_B(T_WB0), T_BC, np.eye(3), ransac_threshold_px=20)
+    assert bad.translation.rms_rad > 3 * good.translation.rms_rad
+
+
+def test_errors():
+    cam = default_camera()
+    wall = WallCylinder.make([0, 0, 0], [0, 0, 1], R_PIPE)
+    with pytest.raises(PipeodoError, match="must have the same shape"):
+        estimate_translation(np.zeros((5, 2)), np.zeros((4, 2)), cam, wall, np.eye(3))
+    with pytest.raises(PipeodoError, match="positive radius"):
+        WallCylinder.make([0, 0, 0], [0, 0, 0], R_PIPE)
+    with pytest.raises(PipeodoError, match="time between frames must be positive"):
+        estimate_body_velocity(np.zeros((5, 2)), np.zeros((5, 2)), 0.0, cam, wall, np.eye(4), np.eye(3))
+    with pytest.raises(PipeodoError, match="expected an"):
+        to_gray(np.zeros((4, 4, 2)))
+    assert estimate_translation(np.zeros((3, 2)), np.zeros((3, 2)), cam, wall, np.eye(3)) is None
