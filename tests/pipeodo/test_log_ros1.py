@@ -31,6 +31,13 @@ def ros1_bag(tmp_path):
         ci = w.add_connection("/imu/data", "sensor_msgs/msg/Imu", typestore=ts)
         cp = w.add_connection("/lidar/points", "sensor_msgs/msg/PointCloud2", typestore=ts)
         cr = w.add_connection("/pipeodo/robot", "std_msgs/msg/String", typestore=ts)
+        cc = w.add_connection("/camera/camera_info", "sensor_msgs/msg/CameraInfo", typestore=ts)
+        cj = w.add_connection("/camera/visual/compressed", "sensor_msgs/msg/CompressedImage", typestore=ts)
+        CI, CJ, ROI = ts.types["sensor_msgs/msg/CameraInfo"], ts.types["sensor_msgs/msg/CompressedImage"], ts.types["sensor_msgs/msg/RegionOfInterest"]
+        K = np.array([190.0, 0, 320, 0, 191.0, 240, 0, 0, 1])
+        info = CI(hdr(T0, "camera"), 480, 640, "equidistant", np.array([0.1, 0.0, 0.0, 0.0]), K, np.eye(3).ravel(), np.zeros(12), 0, 0, ROI(0, 0, 0, 0, False))
+        w.write(cc, T0, ts.serialize_ros1(info, "sensor_msgs/msg/CameraInfo"))
+        w.write(cj, T0 + 1, ts.serialize_ros1(CJ(hdr(T0 + 1, "camera"), "bgr8; jpeg compressed bgr8", np.frombuffer(b"\xff\xd8jpeg", np.uint8)), "sensor_msgs/msg/CompressedImage"))
         w.write(cr, T0, ts.serialize_ros1(String(data=robot_to_toml(RobotDescription(name="ros1-crawler"))), "std_msgs/msg/String"))
         for i in range(100):
             t = T0 + i * 10_000_000
@@ -55,6 +62,12 @@ def test_ros1_bag_reads(ros1_bag):
         msgs = list(log.messages(types=[pt.ImuSample, pt.PointCloud]))
         stamps = log.stamps(["/imu/data"])["/imu/data"]
     imu = [m for m in msgs if isinstance(m, pt.ImuSample)]
+    with open_log(ros1_bag) as log:
+        (info,) = log.messages(types=[pt.CameraIntrinsics])
+        (img,) = log.messages(types=[pt.ImageFrame])
+    assert (info.fx, info.fy, info.cx, info.cy, info.width, info.height) == (190.0, 191.0, 320.0, 240.0, 640, 480)
+    assert info.distortion == (0.1, 0.0, 0.0, 0.0) and info.model == "equidistant"
+    assert img == pt.ImageFrame(T0 + 1, "visual", b"\xff\xd8jpeg", "jpeg")
     clouds = [m for m in msgs if isinstance(m, pt.PointCloud)]
     assert [m.t_ns for m in imu] == [T0 + i * 10_000_000 for i in range(100)]
     assert imu[42].gyro_B[0] == pytest.approx(0.42)
