@@ -1,0 +1,187 @@
+"""Replay wiring: run log -> CAN decoding (drivers.can.decode) -> ES-UKF (fusion) -> outputs.
+
+``run_log(log_path, out_dir, robot=None, sensors=None, progress=True) -> summary dict`` writes
+
+* ``OUT/trajectory.tum``: T_WB at every IMU sample time (TUM, seconds);
+* ``OUT/odometry``: a rosbag2/MCAP log with nav_msgs/Odometry (pose and velocity covariance)
+  on the robot's odometry topic at every fused encoder/twist time;
+* ``OUT/summary.json``: path_length_m, duration_s, realtime_factor (log seconds per wall
+  second of processing), per-sensor counts, fused and rejected measurements with reasons,
+  NIS per model (mean, band fraction), health intervals, CAN decoder stats, final state.
+
+This module and pipeodo/cli.py are the only places where drivers and fusion meet.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipeodo.errors import ConfigError, LogError
+
+log = logging.getLogger(__name__)
+
+SENSORS = ("imu", "can", "wheel_odometry")
+CONSTRAINTS = ("zupt", "nonholonomic")
+
+
+def parse_sensors(text: str | None) -> set[str]:
+    """'imu,can' -> fusion sensor names. The crawler constraints (ZUPT, non-holonomic) stay on
+    unless named with a minus (``imu,can,-zupt``)."""
+    if text is None:
+        chosen = set(SENSORS)
+        minus: set[str] = set()
+    else:
+        items = [s.strip() for s in text.split(",") if s.strip()]
+        minus = {s[1:] for s in items if s.startswith("-")}
+        chosen = {s for s in items if not s.startswith("-")}
+        bad = sorted((chosen | minus) - set(SENSORS) - set(CONSTRAINTS) - {"encoder"})
+        if bad:
+            raise ConfigError(f"--sensors: unknown sensor(s) {', '.join(map(repr, bad))}; valid: {','.join(SENSORS + CONSTRAINTS)} (prefix '-' to drop a constraint)")
+        if "imu" not in chosen:
+            raise ConfigError("--sensors: the filter propagates with the IMU; 'imu' must be in the list")
+    out = {"imu"} if "imu" in chosen else set()
+    if "can" in chosen or "encoder" in chosen:
+        out.add("encoder")
+    if "wheel_odometry" in chosen:
+        out.add("wheel_odometry")
+    out |= set(CONSTRAINTS) - minus
+    return out
+
+
+def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, *, write_bag: bool = True, odometry_rate_hz: float = 50.0) -> dict:
+    from drivers.can.decode import EncoderDecoder
+    from fusion.estimator import Estimator
+    from pipeodo.io import open_log
+    from pipeodo.trajectory import Trajectory, path_length_m, write_tum
+    from pipeodo.types import CanFrame, ImuSample, TwistMeasurement
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    fusion_sensors = parse_sensors(sensors) if (sensors is None or isinstance(sensors, str)) else set(sensors)
+    runlog = open_log(log_path, robot)
+    try:
+        robot = runlog.robot
+        decoders = [EncoderDecoder(e) for e in robot.encoders]
+        by_id: dict[tuple[int, bool], list] = {}
+        for d in decoders:
+            if hasattr(d, "arbitration_id"):
+                by_id.setdefault((d.arbitration_id, d.is_extended), []).append(d)
+        est = Estimator(robot, sensors=fusion_sensors)
+        types = [ImuSample]
+        if "encoder" in fusion_sensors or "zupt" in fusion_sensors:
+            types.append(CanFrame)
+        if "wheel_odometry" in fusion_sensors and robot.topics.wheel_odometry in runlog.topics:
+            types.append(TwistMeasurement)
+        if robot.topics.imu not in runlog.topics:
+            raise LogError(f"{log_path}: no IMU topic {robot.topics.imu} (topics: {', '.join(sorted(runlog.topics))}); set topics.imu with -c or --set")
+        duration = runlog.duration_s
+        start_ns = runlog.start_ns
+        bar = _progress(progress, duration)
+        wall0 = time.perf_counter()
+        feed = est.feed
+        next_tick = 0.0
+        n_can = 0
+        for m in runlog.messages(types=types):
+            if type(m) is CanFrame:
+                n_can += 1
+                ds = by_id.get((m.arbitration_id, bool(m.is_extended)))
+                if ds is None:
+                    continue
+                for d in ds:
+                    r = d.decode(m)
+                    if r is not None:
+                        feed(r)
+                continue
+            feed(m)
+            if bar is not None:
+                ts = (m.t_ns - start_ns) * 1e-9
+                if ts >= next_tick:
+                    bar[0].update(bar[1], completed=ts)
+                    next_tick = ts + 1.0
+        est.flush()
+        wall = time.perf_counter() - wall0
+        if bar is not None:
+            bar[0].update(bar[1], completed=duration)
+            bar[0].stop()
+        if not est.initialised:
+            raise LogError(f"{log_path}: the estimator never initialised (needs {robot.filter.static_init_s} s of IMU at rest at the start)")
+        t_ns, p, q = est.trajectory_arrays()
+        keep = np.concatenate([[True], np.diff(t_ns) > 0])
+        traj = Trajectory(t_s=t_ns[keep] * 1e-9, p_WB=p[keep], quat_wxyz=q[keep], name="estimate")
+        write_tum(out / "trajectory.tum", traj)
+        odo = est.odometry_arrays()
+        bag_path = None
+        if write_bag and odo["t_ns"].size:
+            bag_path = _write_odometry_bag(out / "odometry", robot, odo, odometry_rate_hz)
+        stats = est.stats()
+        summary = {
+            "log": str(log_path),
+            "robot": robot.name,
+            "sensors": sorted(fusion_sensors),
+            "duration_s": float(duration),
+            "wall_s": wall,
+            "realtime_factor": float(duration / wall) if wall > 0 else None,
+            "path_length_m": float(path_length_m(traj)),
+            "poses": int(traj.t_s.size),
+            "counts": {**stats["received"], "can_frames": n_can},
+            "fused": stats["fused"],
+            "rejected": stats["rejected"],
+            "rejected_total": stats["rejected_total"],
+            "nis": stats["nis"],
+            "intervals": stats["intervals"],
+            "events": stats["events"],
+            "rewinds": stats["rewinds"],
+            "covariance_repairs": stats["covariance_repairs"],
+            "can_decoders": {d.cfg.name: d.stats.as_dict() for d in decoders},
+            "state": stats.get("state"),
+            "outputs": {"trajectory": str(out / "trajectory.tum"), "odometry_bag": str(bag_path) if bag_path else None},
+        }
+        (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
+        return summary
+    finally:
+        runlog.close()
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _write_odometry_bag(path: Path, robot, odo: dict, rate_hz: float) -> Path:
+    import shutil
+
+    from pipeodo.io import LogWriter
+    from pipeodo.types import Odometry
+
+    if path.exists():
+        shutil.rmtree(path)
+    t = odo["t_ns"]
+    min_dt = int(1e9 / rate_hz * 0.9)
+    with LogWriter(path, robot) as w:
+        last = None
+        for i in range(t.size):
+            if last is not None and t[i] - last < min_dt:
+                continue
+            last = int(t[i])
+            w.write(Odometry(t_ns=int(t[i]), quat_wxyz=odo["quat_wxyz"][i], p_WB=odo["p_WB"][i], covariance=odo["cov6"][i], v_W=odo["v_W"][i], v_covariance=odo["v_cov"][i]))
+    return path
+
+
+def _progress(enabled: bool, total: float):
+    if not enabled:
+        return None
+    try:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+    except ImportError:  # pragma: no cover
+        return None
+    p = Progress(TextColumn("estimating"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f} s"), TimeRemainingColumn(), transient=True)
+    p.start()
+    return p, p.add_task("run", total=max(total, 1e-9))
