@@ -31,6 +31,12 @@ def _register() -> None:
     from pipeodo.commands import record
 
     COMMANDS.append(("record", record.command))
+    from pipeodo.commands import run
+
+    COMMANDS.append(("run", run.command))
+    from pipeodo.commands import demo
+
+    COMMANDS.append(("demo", demo.command))
 
 
 _register()

@@ -1,0 +1,41 @@
+"""``pipeodo run LOG [-c ROBOT.toml] -o OUT [--sensors imu,can] [--set key=value]``: replay a log through the ES-UKF."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+
+def command(
+    log: Path = typer.Argument(..., help="Run log (rosbag2/MCAP directory, or any ROS 1/2 bag with -c)."),
+    out: Path = typer.Option(..., "-o", "--out", help="Output directory: trajectory.tum, summary.json, odometry/ (bag)."),
+    config: Optional[Path] = typer.Option(None, "-c", "--config", help="Robot description TOML (default: the one embedded in the log)."),
+    sensors: Optional[str] = typer.Option(None, "--sensors", help="Sensors to fuse: imu,can,wheel_odometry (default all); '-zupt' or '-nonholonomic' drops a constraint."),
+    overrides: Optional[List[str]] = typer.Option(None, "--set", help="Override a robot setting, e.g. --set filter.max_lag_s=0.5 (repeatable)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Estimate the trajectory of LOG; write OUT/trajectory.tum, OUT/summary.json and an odometry bag."""
+    from pipeodo.config import apply_overrides, load_robot
+    from pipeodo.pipeline import run_log
+
+    robot = None
+    if config is not None or overrides:
+        if config is not None:
+            robot = load_robot(config)
+        else:
+            from pipeodo.io import open_log
+
+            with open_log(log) as lg:
+                robot = lg.robot
+        if overrides:
+            robot = apply_overrides(robot, list(overrides))
+    s = run_log(log, out, robot=robot, sensors=sensors, progress=not quiet)
+    nis = ", ".join(f"{k} {v['mean']:.2f} (m={v['dim']}, {100 * v['band_fraction']:.0f}% in band)" for k, v in s["nis"].items() if v["mean"] is not None)
+    typer.echo(
+        f"{s['duration_s']:.1f} s of log in {s['wall_s']:.1f} s ({s['realtime_factor']:.0f}x real time), "
+        f"path {s['path_length_m']:.2f} m, {s['rejected_total']} measurements rejected"
+    )
+    typer.echo(f"NIS mean per model: {nis}")
+    typer.echo(f"wrote {out / 'trajectory.tum'}, {out / 'summary.json'}" + (f", {s['outputs']['odometry_bag']}" if s["outputs"]["odometry_bag"] else ""))
