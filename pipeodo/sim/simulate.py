@@ -21,8 +21,10 @@ Time: the log starts at ``t0_ns`` (default 2026-01-01T00:00:00Z, so stamps have 
 ROS stamps); the estimator sees ``(t_ns - t0_ns) * 1e-9`` seconds inside.
 
 Frames: the camera delivers a *pair* at ``robot.camera.rate_hz``: a visual (LED) frame at
-``k / rate`` and a profile (laser) frame half a period later. Poses between IMU samples are
-interpolated (cubic Hermite with the true velocity for position, geodesic for rotation).
+``k / rate`` and a profile (laser) frame half a period later. Their poses come from the motion's
+splines (``CrawlerTruth.pose_at``), the same that give the IMU-rate truth. The pipe world is built
+from the scenario alone (its texture seed is the scenario's), so it can be rebuilt from the log's
+``/sim/scenario``; ``seed`` changes the crawler's disturbances and the sensor noise.
 
 Random streams: one ``numpy.random.SeedSequence(seed)`` spawns an independent generator per source
 (motion, imu, can, camera, lidar, gps), so the same seed gives the same log, and leaving a sensor
@@ -41,7 +43,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from pipeodo.errors import ConfigError
-from pipeodo.lie import R_to_quat_wxyz, so3_exp, so3_log
+from pipeodo.lie import R_to_quat_wxyz
 
 log = logging.getLogger(__name__)
 
@@ -84,36 +86,6 @@ def parse_sensors(sensors: str | Iterable[str]) -> tuple[str, ...]:
     if unknown:
         raise ConfigError(f"--sensors: unknown sensor(s) {', '.join(repr(u) for u in unknown)}; valid: {','.join(ALL_SENSORS)}")
     return tuple(s for s in ALL_SENSORS if s in items)  # canonical order, no duplicates
-
-
-# --------------------------------------------------------------------------------------
-# pose interpolation on the truth grid
-# --------------------------------------------------------------------------------------
-def interpolate_pose(t_grid: np.ndarray, R_WB: np.ndarray, p_WB: np.ndarray, v_W: np.ndarray, t_query: np.ndarray):
-    """Poses at ``t_query`` from samples on the uniform-or-not grid ``t_grid`` (all float64 s).
-
-    Position: cubic Hermite with the true velocity (exact for cubic motion); rotation:
-    ``R_i @ Exp(alpha * Log(R_i^T R_{i+1}))``. Returns (R (M, 3, 3), p (M, 3)).
-    """
-    t_query = np.asarray(t_query, dtype=np.float64)
-    i = np.clip(np.searchsorted(t_grid, t_query, side="right") - 1, 0, t_grid.size - 2)
-    h = t_grid[i + 1] - t_grid[i]
-    u = np.clip((t_query - t_grid[i]) / h, 0.0, 1.0)
-    u2, u3 = u * u, u * u * u
-    h00, h10, h01, h11 = 2 * u3 - 3 * u2 + 1, u3 - 2 * u2 + u, -2 * u3 + 3 * u2, u3 - u2
-    p = (h00[:, None] * p_WB[i] + (h10 * h)[:, None] * v_W[i] + h01[:, None] * p_WB[i + 1]
-         + (h11 * h)[:, None] * v_W[i + 1])
-    R0 = R_WB[i]
-    dphi = so3_log(np.swapaxes(R0, 1, 2) @ R_WB[i + 1])
-    R = R0 @ so3_exp(u[:, None] * dphi)
-    return R, p
-
-
-def _T(R: np.ndarray, p: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = p
-    return T
 
 
 def _times_in(rate_hz: float, t_begin: float, t_end: float, phase: float = 0.0) -> np.ndarray:
@@ -182,7 +154,7 @@ def simulate(
     robot = sc.robot
     rngs = dict(zip(_STREAMS, (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(len(_STREAMS)))))
 
-    world = PipeWorld.from_environment(sc.environment)
+    world = PipeWorld.from_scenario(sc)  # the world depends on the scenario only (rebuildable from the log)
     rate = float(robot.imu.rate_hz)
     truth = simulate_motion(sc, world, rate, rngs["motion"], duration_s)
     t_s = np.asarray(truth.t_s, dtype=np.float64)
@@ -308,9 +280,9 @@ def _camera_chunk(cam, robot, truth, t_s, a, b, t0_ns, jpeg_params):
     kinds = [k for k, ok in zip(kinds, keep) if ok]
     if tq.size == 0:
         return out
-    R, p = interpolate_pose(t_s, truth.R_WB, truth.p_WB, truth.v_W, tq)
+    T = truth.pose_at(tq)
     for j in range(tq.size):
-        img = cam.render(float(tq[j]), _T(R[j], p[j]), kinds[j])
+        img = cam.render(float(tq[j]), T[j], kinds[j])
         ok, buf = cv2.imencode(".jpg", img, jpeg_params)
         if not ok:
             raise PipeodoError(f"camera: JPEG encoding failed for the {kinds[j]} frame at t={tq[j]:.3f} s")
@@ -326,10 +298,10 @@ def _lidar_chunk(lid, robot, truth, t_s, a, b, t0_ns, rng):
     tq = tq[tq <= t_s[-1]]
     if tq.size == 0:
         return []
-    R, p = interpolate_pose(t_s, truth.R_WB, truth.p_WB, truth.v_W, tq)
+    T = truth.pose_at(tq)
     out = []
     for j in range(tq.size):
-        pts = np.ascontiguousarray(lid.render(_T(R[j], p[j]), rng), dtype=np.float32)
+        pts = np.ascontiguousarray(lid.render(T[j], rng), dtype=np.float32)
         t_ns = t0_ns + int(round(tq[j] * 1e9))
         out.append((t_ns, 4, PointCloud(t_ns=t_ns, points_L=pts)))
     return out
