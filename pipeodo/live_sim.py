@@ -319,9 +319,8 @@ class SimRig:
         clock=None,
         duration_s: float = 60.0,
         seed: int = 0,
-        image_scale: float = 1.0,
         camera: bool = True,
-        realistic_camera: bool = True,
+        realistic_camera: bool = False,
     ) -> None:
         from drivers.serial.clock_sync import HostClock
 
@@ -345,10 +344,13 @@ class SimRig:
         self.geo = (georef.latitude_deg, georef.longitude_deg, georef.altitude_m) if georef else GEO_DEFAULT
         self._models: list = []
         self._specs = []
-        self._opts = (camera, image_scale, realistic_camera)
+        self._opts = (camera, realistic_camera)
 
     # -- pieces ----------------------------------------------------------------------------
-    def _renderer(self, image_scale: float, realistic: bool):
+    def _renderer(self, realistic: bool):
+        """The ray-cast renderer of the scenario world (realistic, ~50-100 ms a frame here, so
+        most frames are then dropped as a slow camera's would be), or :class:`SimpleRenderer`
+        (a few ms a frame: real time at 60 frames/s)."""
         if realistic and self.world is not None:
             try:
                 from pipeodo.sim.camera_render import CameraRenderer
@@ -364,7 +366,7 @@ class SimRig:
                 return render
             except ImportError:
                 pass
-        return SimpleRenderer(self.robot, self.truth, self.t0_ns, image_scale).render
+        return SimpleRenderer(self.robot, self.truth, self.t0_ns).render
 
     def _gps_position(self, t_ns: int):
         """Antenna position: a fix while the crawler is still at the entry (first metre), then no sky."""
@@ -376,7 +378,7 @@ class SimRig:
         lat, lon, h = enu_to_geodetic(self.truth.p_WB[k], *self.geo)
         return float(lat), float(lon), float(h)
 
-    def _build(self, camera: bool, image_scale: float, realistic_camera: bool) -> None:
+    def _build(self, camera: bool, realistic_camera: bool) -> None:
         import os
 
         from drivers.camera.opencv_source import CameraSource, TriggerBuffer, TriggeredCapture
@@ -404,14 +406,14 @@ class SimRig:
                                                        horizontal_sigma_m=r.gps.horizontal_sigma_m,
                                                        vertical_sigma_m=r.gps.vertical_sigma_m, label="entry")))
         if camera:
-            capture = TriggeredCapture(self._renderer(image_scale, realistic_camera), clk, readout_s=0.006)
+            capture = TriggeredCapture(self._renderer(realistic_camera), clk, readout_s=0.006)
             trig_model = TriggerControllerModel(r.camera.rate_hz, 2000, clock=clk, on_shutter=capture.on_shutter,
                                                 seed=self.seed + 3)
             self._models.append(trig_model)
             buf = TriggerBuffer()
             trig = TriggerSource(trig_model.port, clock=clk.now_ns, pair_rate_hz=r.camera.rate_hz, exposure_us=2000)
             self._specs.append(SourceSpec("trigger", TriggerFeed(trig, buf)))
-            cam = CameraSource(capture, buf, clock=clk.now_ns, window_s=0.008 * max(1.0, clk.speed),
+            cam = CameraSource(capture, buf, clock=clk.now_ns, window_s=0.45 / (2 * r.camera.rate_hz),
                                latency_s=0.008, jpeg_quality=r.camera.jpeg_quality)
             self._specs.append(SourceSpec("camera", cam, droppable=True, cap=8, rate_hz=2 * r.camera.rate_hz))
 

@@ -241,7 +241,10 @@ class CameraSource:
                     if self.read_failures > 3 and not hasattr(self.capture, "on_shutter"):
                         break  # end of file / camera gone
                     continue
-                t_rx = self._clock()
+                # a capture that knows when its frame was read out (a driver buffer stamp, the
+                # simulator) gives that time; else the host stamps it now
+                stamp = getattr(self.capture, "frame_time_ns", None)
+                t_rx = (stamp() if callable(stamp) else None) or self._clock()
                 self.captured += 1
                 try:
                     self._raw.put_nowait((t_rx, img))
@@ -309,18 +312,23 @@ class CameraSource:
 class TriggeredCapture:
     """A capture whose shutter is the trigger line: ``on_shutter(t_ns, kind, exposure_ns)``
     exposes one frame, rendered by ``render(t_mid_ns, kind) -> BGR``; ``read`` returns it
-    once its readout would be done (exposure end + ``readout_s``) on ``clock``.
+    once its readout would be done (exposure end + ``readout_s``) on ``clock``. A frame not
+    read within ``max_age_s`` of its trigger is overwritten (counted in ``missed``).
 
     This is how the simulator drives the camera from the trigger-controller model.
     """
 
-    def __init__(self, render: Callable[[int, str], np.ndarray], clock, readout_s: float = 0.008) -> None:
+    def __init__(
+        self, render: Callable[[int, str], np.ndarray], clock, readout_s: float = 0.008, max_age_s: float = 0.1
+    ) -> None:
         self.render = render
         self.clock = clock
         self.readout_ns = int(readout_s * 1e9)
+        self.max_age_ns = int(max_age_s * 1e9)
         self._pending: queue.Queue = queue.Queue(maxsize=8)
         self._released = threading.Event()
         self.missed = 0  # triggers while the sensor was still busy (camera's own buffer full)
+        self._last_readout_ns: int | None = None
 
     def isOpened(self) -> bool:  # noqa: N802
         return not self._released.is_set()
@@ -337,10 +345,19 @@ class TriggeredCapture:
                 t_ns, kind, exposure_ns = self._pending.get(timeout=0.05)
             except queue.Empty:
                 continue
+            if self.clock.now_ns() - t_ns > self.max_age_ns:
+                self.missed += 1  # not dequeued in time: the camera overwrote it (as V4L2 does)
+                continue
             img = self.render(t_ns + exposure_ns // 2, kind)  # the exposure ...
-            self.clock.sleep_until(t_ns + exposure_ns + self.readout_ns, self._released)  # ... and the readout
+            t_done = t_ns + exposure_ns + self.readout_ns
+            self.clock.sleep_until(t_done, self._released)  # ... and the readout
+            self._last_readout_ns = t_done
             return True, img
         return False, None
+
+    def frame_time_ns(self) -> int | None:
+        """End of readout of the frame last returned by ``read`` (the driver's buffer stamp)."""
+        return self._last_readout_ns
 
     def release(self) -> None:
         self._released.set()

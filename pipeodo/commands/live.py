@@ -59,6 +59,14 @@ def session(
         robot = load_robot(config) if config is not None else scenario.robot
     else:
         robot = load_robot(config)
+    if image_scale != 1.0:
+        if not simulate:
+            raise ConfigError("--image-scale applies to --simulate only")
+        c = robot.camera
+        w, h = max(32, round(c.width * image_scale)), max(32, round(c.height * image_scale))
+        sx, sy = w / c.width, h / c.height
+        overrides = [f"camera.width={w}", f"camera.height={h}", f"camera.fx={c.fx * sx}", f"camera.fy={c.fy * sy}",
+                     f"camera.cx={(c.cx + 0.5) * sx - 0.5}", f"camera.cy={(c.cy + 0.5) * sy - 0.5}", *overrides]
     if overrides:
         robot = apply_overrides(robot, overrides)
     if outdir is None:
@@ -76,7 +84,7 @@ def session(
             from pipeodo.live_sim import SimRig
 
             clock = HostClock(speed)
-            rig = SimRig(robot, scenario, clock=clock, duration_s=duration or 60.0, seed=seed, image_scale=image_scale)
+            rig = SimRig(robot, scenario, clock=clock, duration_s=duration or 60.0, seed=seed)
             sources = rig.sources()
             texts = rig.texts()
             now = clock.now_ns

@@ -1,0 +1,49 @@
+"""The kill test: SIGKILL a recording mid-run; the log read back loses at most one second."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipeodo import types as pt
+from pipeodo.io import open_log
+
+
+def test_sigkill_loses_at_most_one_second(tmp_path):
+    out = tmp_path / "rec"
+    cmd = [sys.executable, "-m", "pipeodo.cli", "record", "--simulate", "straight-12in", "-o", str(out),
+           "--duration", "60", "--udp", "none", "--image-scale", "0.25"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        mcap = out / "log" / "log.mcap"
+        t_end = time.monotonic() + 60
+        while not (mcap.exists() and mcap.stat().st_size > 50_000) and time.monotonic() < t_end:
+            assert proc.poll() is None, proc.stderr.read().decode()
+            time.sleep(0.1)
+        time.sleep(4.0)  # record a few seconds of everything
+        assert proc.poll() is None, proc.stderr.read().decode()
+        os.kill(proc.pid, signal.SIGKILL)
+        t_kill_ns = time.time_ns()
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
+    assert proc.returncode == -signal.SIGKILL
+    assert not (out / "summary.json").exists()  # it really died mid-run
+
+    log = open_log(out / "log")
+    assert log.robot is not None  # the log is self-contained even when cut off
+    t_imu = np.array([m.t_ns for m in log.messages(types=[pt.ImuSample])], dtype=np.int64)
+    assert t_imu.size > 200 * 3
+    lost_s = (t_kill_ns - t_imu[-1]) / 1e9
+    assert 0.0 <= lost_s <= 1.0, f"lost {lost_s:.3f} s of IMU data before the kill"
+    # what was recorded is complete: no IMU gap (every sample kept, never dropped)
+    assert np.diff(t_imu).max() <= 1.5 * 1e9 / 200
+    topics = set(log.topics)
+    for topic in ("/imu/data", "/can/rx", "/ground_truth/pose", "/camera/visual/compressed", "/camera/profile/compressed"):
+        assert topic in topics, f"{topic} missing in {sorted(topics)}"
