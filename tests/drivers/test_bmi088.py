@@ -133,9 +133,10 @@ def test_accel_frame_parser_handles_skip_sensortime_and_garbage():
 def test_accel_loss_accounted(stall_s):
     clock, sim, bus, acc, gyr, drv, _ = make()
     drv.open()
+    flushed_in_open = len(acc.truth.t_ns)  # open() clears the FIFO after configuring
     poll(drv, clock, 6.0, stall=(2.0, stall_s))
     ts = drv.accel_timestamper.stats
-    true_lost = len(acc.truth.t_ns) - ts.samples - len(acc.fifo) // 7
+    true_lost = len(acc.truth.t_ns) - flushed_in_open - ts.samples - len(acc.fifo) // 7
     assert true_lost > 0
     assert ts.lost_reported + ts.lost_estimated == true_lost
     assert (ts.lost_reported > 0) == (stall_s == 1.0)
