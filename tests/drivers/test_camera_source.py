@@ -53,7 +53,7 @@ def test_triggered_frames_are_paired_and_classified():
 def test_frames_without_trigger_are_unpaired_and_counted(tmp_path):
     for i in range(5):
         cv2.imwrite(str(tmp_path / f"{i:03d}.png"), _render(0, "visual"))
-    src = CameraSource(DirectoryCapture(tmp_path), TriggerBuffer(), trigger_wait_s=0.0)
+    src = CameraSource(DirectoryCapture(tmp_path), TriggerBuffer(), trigger_wait_s=0.0, raw_queue_size=16)
     assert list(src.frames()) == []
     assert src.unpaired == 5 and src.captured == 5
 
