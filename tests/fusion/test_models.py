@@ -1,0 +1,104 @@
+"""Each model's residual is zero at the true state, and its noise model is consistent."""
+
+import numpy as np
+
+from fusion.models import encoder, nonholonomic, wheel_odometry, zupt
+from fusion.models.encoder import EncoderModel
+from fusion.sigma_points import merwe_weights, sigma_points
+from fusion.state import Layout, new_nominal
+from pipeodo.config import RobotDescription
+from pipeodo.lie import so3_exp
+from pipeodo.types import TwistMeasurement
+
+
+def _state(v_B, scale=1.01):
+    lay = Layout(1)
+    x = new_nominal(lay)
+    R = so3_exp(np.array([0.1, -0.2, 0.7]))
+    x[0:9] = R.ravel()
+    x[12:15] = R @ v_B
+    x[21] = scale
+    return lay, x
+
+
+def _X(lay, sigma=1e-3):
+    return sigma_points(np.eye(lay.dim) * sigma ** 2, merwe_weights(lay.dim))
+
+
+def test_residuals_zero_at_true_state():
+    v_B = np.array([0.25, 0.0, 0.0])
+    lay, x = _state(v_B)
+    X0 = np.zeros((2 * lay.dim + 1, lay.dim))
+    Y = encoder.residual(x, X0, np.array([0.25 / 1.01]), np.array([0.0]))
+    np.testing.assert_allclose(Y, 0.0, atol=1e-15)
+    np.testing.assert_allclose(nonholonomic.residual(x, X0, np.zeros(2), np.zeros(1)), 0.0, atol=1e-15)
+    np.testing.assert_allclose(wheel_odometry.residual(x, X0, v_B, np.zeros(1)), 0.0, atol=1e-15)
+    lay, xs = _state(np.zeros(3))
+    np.testing.assert_allclose(zupt.residual(xs, X0, np.zeros(3), np.zeros(1)), 0.0, atol=1e-15)
+
+
+def test_residual_spread_follows_the_error():
+    """A velocity error dv moves the NHC residual by -R^T dv (lateral components)."""
+    lay, x = _state(np.array([0.3, 0, 0]))
+    X = np.zeros((3, lay.dim))
+    X[1, 7] = 0.01  # dv_W along y
+    R = x[0:9].reshape(3, 3)
+    Y = nonholonomic.residual(x, X, np.zeros(2), np.zeros(1))
+    np.testing.assert_allclose(Y[1], -(R.T @ np.array([0, 0.01, 0]))[1:], atol=1e-12)
+
+
+def test_encoder_noise_model_consistent():
+    """Readings simulated with the configured per-reading noise give NIS with mean 1 at the truth."""
+    robot = RobotDescription()
+    cfg = robot.encoders[0]
+    rng = np.random.default_rng(0)
+    m = EncoderModel(cfg, 0)
+    v = 0.3
+    t = np.arange(2000) * 0.02
+    dist = v * t + rng.normal(0, cfg.distance_noise_m, t.size)
+    ticks = np.round(dist / cfg.metres_per_tick).astype(np.int64) + cfg.sim.initial_ticks
+    lay, x = _state(np.array([v, 0, 0]), scale=1.0)
+    X0 = np.zeros((2 * lay.dim + 1, lay.dim))
+    nis = []
+    for ti, k in zip(t, ticks % (1 << 32)):
+        out, reason = m.measurement(float(ti), int(k), 32)
+        if out is None:
+            assert reason == "first"
+            continue
+        z, R, params, force = out
+        r = encoder.residual(x, X0, z, params)[0, 0]
+        nis.append(r * r / R[0, 0])
+    # consecutive increments share a reading (correlated), but each has the stated variance
+    assert 0.8 < np.mean(nis) < 1.1
+
+
+def test_encoder_unwrap_jump_and_duplicate():
+    cfg = RobotDescription().encoders[0]
+    m = EncoderModel(cfg, 0)
+    top = (1 << 32) - 10
+    assert m.measurement(0.0, top, 32) == (None, "first")
+    out, _ = m.measurement(0.02, 20, 32)  # wrapped: +30 ticks
+    assert out is not None and np.isclose(out[0][0], 30 * cfg.metres_per_tick / 0.02)
+    assert m.measurement(0.02, 25, 32) == (None, "duplicate")
+    assert m.measurement(0.04, 20 + 1_000_000, 32) == (None, "jump")
+    out, _ = m.measurement(0.06, 20 + 1_000_010, 32)  # re-based after the jump
+    assert out is not None and np.isclose(out[0][0], 10 * cfg.metres_per_tick / 0.02)
+
+
+def test_wheel_odometry_zero_covariance_is_floored():
+    m = wheel_odometry.WheelOdometryModel()
+    z, R, _ = m.measurement(TwistMeasurement(0, np.array([0.2, 0, 0]), np.zeros(3), np.zeros((6, 6))))
+    assert np.all(np.linalg.eigvalsh(R) > 0)
+    assert m.measurement(TwistMeasurement(0, np.array([np.nan, 0, 0]), np.zeros(3), np.eye(6))) is None
+
+
+def test_zupt_detector_needs_both_witnesses():
+    robot = RobotDescription()
+    zm = zupt.ZuptModel(0.005, 200.0, robot.imu.gyro_noise_density_rad_s_sqrt_hz, robot.imu.accel_noise_density_m_s2_sqrt_hz)
+    rng = np.random.default_rng(0)
+    g = rng.normal(0, zm.sigma_g, (50, 3))
+    a = rng.normal(0, zm.sigma_a, (50, 3)) + [0, 0, 9.81]
+    assert zm.is_stationary(1.0, g, a)
+    assert not zm.is_stationary(0.1, g, a)  # encoder moved recently
+    a2 = a + np.sin(np.arange(50) / 3.0)[:, None] * 0.5
+    assert not zm.is_stationary(1.0, g, a2)  # IMU shows motion
