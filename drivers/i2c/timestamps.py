@@ -12,12 +12,14 @@ so ``r_i - K_i T`` is bounded *below* by ``t_0 + e_min``, reached by reads that 
 after a sample with the smallest latency. The estimator here:
 
 * ``T``: least squares slope of ``r`` over ``K`` across a sliding window of reads (one
-  intercept per gap segment, robust to latency spikes by one MAD-based rejection pass);
-  the nominal ``1/ODR`` until the window spans ``min_span_s``, and clamped to
+  intercept per gap segment, robust to latency spikes by one MAD-based rejection pass),
+  fused with the nominal ``1/ODR`` as a prior of relative sigma ``rate_prior_sigma``
+  (MEMS oscillators are within about 1 %), weighted by the fit's own variance; clamped to
   ``nominal * (1 +- max_rate_error)``. The slope follows oscillator drift because the
   window slides.
-* ``t_0``: the lower envelope ``min_i (r_i - K_i T)`` over the window (jitter only adds
-  latency, so the minimum is the robust statistic, not the mean), less ``T / (n + 1)``, the
+* ``t_0``: the lower envelope ``min_i (r_i - K_i T)`` over the reads of the last
+  ``envelope_s`` (jitter only adds latency, so the minimum is the robust statistic, not the
+  mean; a short envelope bounds what a period error can tilt), less ``T / (n + 1)``, the
   expected minimum phase of ``n`` reads (so the first readouts are centred, not up to one
   period late). ``latency_s`` (the known bus time of the count read) is subtracted.
 * lost samples: when a FIFO overflowed the driver passes ``n_lost`` (known from a skip frame)
@@ -70,7 +72,8 @@ class FifoTimestamper:
         odr_hz: float,
         *,
         window: int = 400,
-        min_span_s: float = 2.0,
+        envelope_s: float = 1.0,
+        rate_prior_sigma: float = 0.01,
         max_rate_error: float = 0.05,
         latency_s: float = 0.0,
         correction_reads: int = 25,
@@ -79,7 +82,8 @@ class FifoTimestamper:
             raise ValueError(f"odr_hz must be positive, got {odr_hz}")
         self.nominal_period_s = 1.0 / float(odr_hz)
         self.window = int(window)
-        self.min_span_s = float(min_span_s)
+        self.envelope_s = float(envelope_s)
+        self.rate_prior_sigma = float(rate_prior_sigma)
         self.max_rate_error = float(max_rate_error)
         self.latency_s = float(latency_s)
         self.correction_reads = int(correction_reads)
@@ -95,6 +99,7 @@ class FifoTimestamper:
         self._segment = 0
         self._estimated_gap_segment: int | None = None  # segment opened by an estimated gap
         self._segment_reads = 0
+        self._modulo: int | None = None
         self._K_next = 0
         self.period_s = self.nominal_period_s
         self._anchor_K = 0
@@ -108,29 +113,32 @@ class FifoTimestamper:
 
     # -- estimation ---------------------------------------------------------------------
     def _fit_period(self, K: np.ndarray, t: np.ndarray, seg: np.ndarray) -> float:
+        """Least-squares period (one intercept per segment) fused with the nominal prior."""
         Kc = np.empty_like(t)
         tc = np.empty_like(t)
-        span = 0.0
         for s in np.unique(seg):
             m = seg == s
             Kc[m] = K[m] - K[m].mean()
             tc[m] = t[m] - t[m].mean()
-            span += (K[m].max() - K[m].min()) * self.nominal_period_s
-        if span < self.min_span_s:
-            return self.nominal_period_s
+        T0 = self.nominal_period_s
         den = float(Kc @ Kc)
-        if den <= 0:
-            return self.period_s
+        if t.size < 4 or den <= 0:
+            return T0
         T = float(Kc @ tc) / den
         res = tc - T * Kc
         med = np.median(res)
-        mad = np.median(np.abs(res - med)) + 1e-9
-        keep = res < med + 4.0 * 1.4826 * mad
-        if keep.sum() >= 3 and not keep.all():
+        mad = 1.4826 * np.median(np.abs(res - med)) + 1e-9
+        keep = res < med + 4.0 * mad
+        if keep.sum() >= 4 and not keep.all():
             den = float(Kc[keep] @ Kc[keep])
             if den > 0:
                 T = float(Kc[keep] @ tc[keep]) / den
-        lo, hi = self.nominal_period_s * (1 - self.max_rate_error), self.nominal_period_s * (1 + self.max_rate_error)
+                res = tc[keep] - T * Kc[keep]
+        dof = max(1, int(keep.sum()) - len(np.unique(seg)) - 1)
+        var_ls = max(float(res @ res) / dof, mad * mad) / max(den, 1e-30)
+        var_prior = (self.rate_prior_sigma * T0) ** 2
+        T = (T0 / var_prior + T / var_ls) / (1.0 / var_prior + 1.0 / var_ls)
+        lo, hi = T0 * (1 - self.max_rate_error), T0 * (1 + self.max_rate_error)
         return float(min(max(T, lo), hi))
 
     def _refresh(self) -> None:
@@ -147,7 +155,8 @@ class FifoTimestamper:
             if old.any() and self._segment_reads <= self.correction_reads:
                 b_old = np.min(t[old] - (K[old] - Kc) * T)
                 r_new = np.min(t[new] - (K[new] - Kc) * T) - b_old
-                shift = int(round(r_new / T))
+                m = self._modulo or 1
+                shift = m * int(round(r_new / (T * m)))
                 if shift != 0:
                     # residual too big -> indices too small (gap underestimated), and vice versa
                     idx = [i for i, s in enumerate(self._seg) if s == self._estimated_gap_segment]
@@ -162,9 +171,15 @@ class FifoTimestamper:
             elif self._segment_reads > self.correction_reads:
                 self._estimated_gap_segment = None
         resid = t - (K - Kc) * T
+        # envelope over the recent reads only: a period error then tilts it by at most
+        # (error x envelope_s) instead of (error x window)
+        recent = t >= t[-1] - self.envelope_s
+        if recent.sum() < 8:
+            recent[-8:] = True
+        r = resid[recent]
         # E[min of n uniform phases] = T / (n + 1): unbiased for the phase, exact in the limit
-        b = float(np.min(resid)) - T / (resid.size + 1)
-        self.stats.residual_median_s = float(np.median(resid) - b)
+        b = float(np.min(r)) - T / (r.size + 1)
+        self.stats.residual_median_s = float(np.median(r) - b)
         self._anchor_K = int(Kc)
         self._anchor_t = b
         self._have_anchor = True
@@ -174,11 +189,17 @@ class FifoTimestamper:
         return self._anchor_t + (np.asarray(k, dtype=np.float64) - self._anchor_K) * self.period_s - self.latency_s
 
     # -- public -------------------------------------------------------------------------
-    def update(self, t_read_ns: int, n_new: int, n_lost: int | None = 0) -> np.ndarray:
+    def update(
+        self, t_read_ns: int, n_new: int, n_lost: int | None = 0, lost_modulo: tuple[int, int] | None = None
+    ) -> np.ndarray:
         """Times (int64 ns, oldest first) of ``n_new`` samples read when the count was read at ``t_read_ns``.
 
         ``n_lost``: samples lost since the previous read (before these ``n_new``), 0 if none,
         ``None`` if the FIFO overflowed and the device does not say how many.
+        ``lost_modulo = (r, m)``: with ``n_lost=None``, the device still tells the loss modulo
+        ``m`` (e.g. the LSM6DSOX's 2-bit slot counter: ``(r, 4)``); the estimate from the host
+        time is then snapped to the nearest count ``= r (mod m)``, exact while the host-time
+        estimate is within ``m / 2`` samples.
         """
         t_read_ns = int(t_read_ns)
         n_new = int(n_new)
@@ -190,10 +211,16 @@ class FifoTimestamper:
         if n_lost is None:
             if self._have_anchor and self._K_next > 0:
                 T = self.period_s
-                k_latest = self._anchor_K + math.floor((t + self.latency_s - self._anchor_t) / T)
-                n_lost = max(0, k_latest - (self._K_next + n_new - 1))
+                x = self._anchor_K + (t + self.latency_s - self._anchor_t) / T - (self._K_next + n_new - 1)
+                if lost_modulo is not None:
+                    r, m = int(lost_modulo[0]) % lost_modulo[1], int(lost_modulo[1])
+                    # x - 0.5: the read happens on average half a period after the newest sample
+                    n_lost = r + m * max(0, int(round((x - 0.5 - r) / m)))
+                else:
+                    n_lost = max(0, math.floor(x))
             else:
-                n_lost = 0
+                n_lost = 0 if lost_modulo is None else int(lost_modulo[0]) % int(lost_modulo[1])
+            self._modulo = None if lost_modulo is None else int(lost_modulo[1])
             self.stats.lost_estimated += n_lost
             self._segment += 1
             self._segment_reads = 1
