@@ -42,6 +42,7 @@ from pipeodo.types import EncoderReading, ImuSample, PoseWithCovariance, TwistMe
 log = logging.getLogger(__name__)
 
 _KIND_RANK = {"encoder": 0, "twist": 1}
+_TICK = -1  # queue rank of propagation ticks
 ODO_COLS = 1 + 3 + 4 + 36 + 3 + 9  # t, p, q, cov6, v, vcov
 
 
@@ -80,7 +81,10 @@ class Estimator:
         self.zupt = ZuptModel(fc.zupt_velocity_sigma_m_s, imu.rate_hz, imu.gyro_noise_density_rad_s_sqrt_hz, imu.accel_noise_density_m_s2_sqrt_hz)
         self.wheel = WheelOdometryModel()
         self.scale_sigmas = [e.scale_prior_sigma for e in robot.encoders]
-        self.chunk = int(chunk)
+        # propagation ticks on a fixed absolute time grid (deterministic under reordering)
+        self.tick_ns = int(round(chunk / imu.rate_hz * 1e9))
+        self._next_tick_ns = 0
+        self.init_ns = -1
         self.record = record
         self.health = Health()
         self.queue = MeasurementQueue(self.max_lag_ns)
@@ -145,6 +149,14 @@ class Estimator:
         t_ns = int(m.t_ns)
         self._latest_ns = t_ns if self._latest_ns is None else max(self._latest_ns, t_ns)
         if self.initialised and t_ns < self._ns(self.t_s):
+            if t_ns <= self.init_ns and t_ns >= self._ns(self.t_s) - self.max_lag_ns:
+                # a reference reading from before the start: replay from the start
+                if not self.queue.push(key, m):
+                    self.health.reject_input(src, "duplicate", self._ts(t_ns))
+                    return
+                self._rewind(self.init_ns + 1)
+                self._advance()
+                return
             if t_ns < self._ns(self.t_s) - self.max_lag_ns or self.queue.is_known(key):
                 self.health.reject_input(src, "too_late" if not self.queue.is_known(key) else "duplicate", self._ts(t_ns))
                 return
@@ -208,16 +220,20 @@ class Estimator:
         if not self.initialised:
             self._try_init()
             return
+        if self.imu_t[n] < self.t_s:
+            # measurements were released across an IMU silence and the IMU is back: replay
+            if not self._rewind(t_ns):
+                h.reject_input("imu", "too_late", self.imu_t[n])
+        while t_ns >= self._next_tick_ns:
+            self.queue.push((self._next_tick_ns, _TICK, ""), None)
+            self._next_tick_ns += self.tick_ns
         if self.queue._heap and self.queue._heap[0][0][0] <= t_ns:
             self._advance()
-        elif self.n_imu - self.k > self.chunk:
-            self._propagate_to(self.imu_t[self.n_imu - 1])
-            self._save()
 
     def _insert_late_imu(self, t_ns, g0, g1, g2, a0, a1, a2) -> None:
         h = self.health
         t = self._ts(t_ns)
-        if not self.initialised or t_ns < self._ns(self.t_s) - self.max_lag_ns:
+        if self.initialised and t_ns < self._ns(self.t_s) - self.max_lag_ns:
             h.reject_input("imu", "too_late", t)
             return
         n = self.n_imu
@@ -236,6 +252,9 @@ class Estimator:
         self.imu_g[i] = (g0, g1, g2)
         self.imu_a[i] = (a0, a1, a2)
         self.n_imu = n + 1
+        if not self.initialised:
+            self._try_init()
+            return
         if t < self.t_s:
             if not self._rewind(t_ns):
                 h.reject_input("imu", "too_late", t)
@@ -273,11 +292,14 @@ class Estimator:
             self.t_s = t_init
             self._finish_init()
             return
-        span = self.imu_t[n - 1] - self.imu_t[0]
-        if span + 1e-9 < self.robot.filter.static_init_s:
+        # the window [first sample, first + static_init_s] is used once the lag has passed beyond
+        # it, so that late samples are in (initialisation independent of arrival order)
+        t_end = self.imu_t[0] + self.robot.filter.static_init_s
+        if self.imu_t[n - 1] < t_end + self.max_lag_ns * 1e-9 - 1e-9:
             return
+        n_win = int(np.searchsorted(self.imu_t[:n], t_end + 1e-9))
         try:
-            x, P = static_init(self.imu_g[:n], self.imu_a[:n], self.layout, self.scale_sigmas, self.robot.imu.gyro_noise_density_rad_s_sqrt_hz, self.robot.imu.rate_hz)
+            x, P = static_init(self.imu_g[:n_win], self.imu_a[:n_win], self.layout, self.scale_sigmas, self.robot.imu.gyro_noise_density_rad_s_sqrt_hz, self.robot.imu.rate_hz)
         except InitialisationError as exc:
             # slide the window: drop the oldest half and wait
             self.health.reject_input("imu", "init_not_static", self.imu_t[n - 1])
@@ -289,18 +311,17 @@ class Estimator:
             self.n_imu = n - h
             return
         self.x, self.P = x, P
-        self.t_s = self.imu_t[n - 1]
+        self.t_s = self.imu_t[n_win - 1]
         self._finish_init()
 
     def _finish_init(self) -> None:
         self.initialised = True
+        t_start = self._ns(self.t_s)
+        self._next_tick_ns = (t_start // self.tick_ns + 1) * self.tick_ns
         self.k = max(0, int(np.searchsorted(self.imu_t[: self.n_imu], self.t_s, side="right")) - 1)
         self._record_row(self.t_s)
         # measurements before the start only set the encoder references
-        while self.queue._heap and self._ts(self.queue.peek_time()) <= self.t_s:
-            key, m = self.queue.pop()
-            if isinstance(m, EncoderReading) and m.source in self.encoders:
-                self.encoders[m.source].measurement(self._ts(m.t_ns), int(m.ticks), int(m.bits))
+        self.init_ns = self._ns(self.t_s)
         self._save()
         self._advance()
 
@@ -358,8 +379,17 @@ class Estimator:
         while q._heap and (limit is None or q._heap[0][0][0] <= limit):
             key, m = q.pop()
             t = self._ts(key[0])
-            if t < self.t_s:
-                t = self.t_s  # a measurement at the init instant
+            if key[0] <= self.init_ns:
+                # before the start: encoder readings only set the reference of the next increment
+                if isinstance(m, EncoderReading) and m.source in self.encoders:
+                    self.encoders[m.source].set_reference(t, int(m.ticks))
+                self._save()
+                applied = True
+                continue
+            if key[1] == _TICK:
+                self._propagate_to(t)
+                self._save()
+                continue
             self._propagate_to(t)
             self._apply(t, m)
             self._save()

@@ -105,6 +105,12 @@ class EncoderModel:
             return 0.0
         return t - self.last_motion_t
 
+    def set_reference(self, t: float, ticks: int) -> None:
+        """Use a reading only as the reference of the next increment (readings before the start)."""
+        if self.last_ticks is None or t > self.last_t:
+            self.last_ticks, self.last_t = int(ticks), t
+            self.last_motion_t = t
+
     def measurement(self, t: float, ticks: int, bits: int):
         """(z, R, params, force) for an update, or (None, reason) when no increment is fused."""
         if self.last_ticks is None:
