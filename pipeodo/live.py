@@ -658,7 +658,7 @@ def make_estimator(robot: RobotDescription):
 
 def run_session(
     robot: RobotDescription,
-    sources: list[SourceSpec],
+    sources: list[SourceSpec] | Callable[[], list[SourceSpec]],
     outdir: str | Path,
     *,
     clock: Callable[[], int] = time.time_ns,
@@ -686,6 +686,8 @@ def run_session(
     for topic, text in texts:
         recorder.write_text(topic, t0, text)
     recorder.flush()
+    if callable(sources):  # built (and the device models started) only now that the log is open
+        sources = sources()
     runner = LiveRunner(
         robot,
         sources,

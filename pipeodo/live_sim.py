@@ -177,6 +177,97 @@ class SimImuSource(_Paced):
             k = b
 
 
+class ModelClock:
+    """The device models' clock on the shared real-time HostClock: time passes by itself
+    (a bus transaction's ``advance_ns`` is a no-op, the wire time is real), ``sleep`` waits."""
+
+    def __init__(self, host, t0_ns: int) -> None:
+        self.host = host
+        self.t0_ns = int(t0_ns)
+
+    def now_ns(self) -> int:
+        return self.host.now_ns()
+
+    __call__ = now_ns
+
+    def advance_ns(self, dt_ns: int) -> None:
+        pass
+
+    def sleep(self, dt_s: float) -> None:
+        self.host.sleep(dt_s)
+
+    def seconds(self, t_ns):
+        return (np.asarray(t_ns, dtype=np.int64) - self.t0_ns) * 1e-9
+
+
+class I2cImuSim:
+    """The real I2C IMU driver (drivers.i2c via drivers.imu_source) reading the register-level
+    model of ``robot.imu.model`` on a simulated SMBus. The model's stimulus is what the sensor
+    model (noise, bias, scale, misalignment) measures of the true motion, so the samples carry
+    realistic errors and the driver's FIFO timing, scaling and clock alignment are exercised."""
+
+    name = "imu"
+
+    def __init__(self, clock, t0_ns, truth: TruthTable, robot: RobotDescription, seed: int = 0) -> None:
+        from drivers.devicemodels import stimulus
+        from drivers.devicemodels.base import SimI2CBus
+        from drivers.i2c.bus import I2CBus
+        from drivers.imu_source import ImuSource, driver_from_config
+
+        from pipeodo.sim.imu_model import ImuModel
+
+        meas = ImuModel(robot.imu, np.random.default_rng(seed), quantisation_bits=None).measure(
+            t0_ns + np.round(truth.t_s * 1e9).astype(np.int64), truth.R_WB, truth.a_W, truth.w_B
+        )
+        stim = stimulus.from_arrays(truth.t_s, meas.gyro_B, meas.accel_B)
+        mclock = ModelClock(clock, t0_ns)
+        self.bus_model = SimI2CBus(mclock, bus_hz=400_000.0)
+        model = robot.imu.model.lower().replace("-", "").replace("_", "")
+        if model == "bmi088":
+            from drivers.devicemodels.bmi088 import Bmi088AccelModel, Bmi088GyroModel
+
+            self.bus_model.attach(Bmi088AccelModel(stim, mclock, record=False))
+            self.bus_model.attach(Bmi088GyroModel(stim, mclock, record=False))
+        elif model.startswith("mpu"):
+            from drivers.devicemodels.mpu6050 import VARIANTS, Mpu6050Model
+
+            variant = model if model in VARIANTS else "mpu6050"
+            self.bus_model.attach(Mpu6050Model(stim, mclock, variant=variant, record=False))
+        elif model == "lsm6dsox":
+            from drivers.devicemodels.lsm6dsox import Lsm6dsoxModel
+
+            self.bus_model.attach(Lsm6dsoxModel(stim, mclock, record=False))
+        else:
+            raise ImportError(f"no register model for imu.model {robot.imu.model!r}")
+        bus = I2CBus(self.bus_model, name="sim-i2c", sleep=mclock.sleep)
+        self.driver = driver_from_config(robot.imu, bus, now_ns=mclock.now_ns, sleep=mclock.sleep)
+        self.src = ImuSource(self.driver, sleep=mclock.sleep, monotonic=lambda: mclock.now_ns() * 1e-9)
+        self._stop = threading.Event()
+
+    def frames(self, stop=None):
+        stop = stop or self._stop
+        self.src.open()
+        # the driver configures the device now; the true motion starts at t0
+        try:
+            for s in self.src.samples(stop=stop):
+                if self._stop.is_set():
+                    return
+                yield s
+        finally:
+            self.src.close()
+
+    def __iter__(self):
+        return self.frames(self._stop)
+
+    def close(self) -> None:
+        self._stop.set()
+
+    def health(self) -> dict:
+        d = self.src.health.as_dict()
+        d["count"] = d.get("samples", 0)
+        return d
+
+
 class SimTruthSource(_Paced):
     """Ground-truth poses T_WB at the IMU rate (``/ground_truth/pose``)."""
 
@@ -321,6 +412,7 @@ class SimRig:
         seed: int = 0,
         camera: bool = True,
         realistic_camera: bool = False,
+        imu_path: str = "i2c",
     ) -> None:
         from drivers.serial.clock_sync import HostClock
 
@@ -329,6 +421,7 @@ class SimRig:
         self.clock = clock or HostClock()
         self.t0_ns = self.clock.now_ns() + 100_000_000
         self.seed = seed
+        self.imu_path = imu_path
         self._started = False
         margin = 5.0
         world = None
@@ -418,6 +511,11 @@ class SimRig:
             self._specs.append(SourceSpec("camera", cam, droppable=True, cap=8, rate_hz=2 * r.camera.rate_hz))
 
     def _imu_source(self):
+        if self.imu_path == "i2c":
+            try:
+                return I2cImuSim(self.clock, self.t0_ns, self.truth, self.robot, seed=self.seed)
+            except ImportError as exc:
+                log.warning("I2C IMU driver/model not available (%s): IMU from the sensor model", exc)
         return SimImuSource(self.clock, self.t0_ns, self.truth, self.robot, seed=self.seed)
 
     # -- lifecycle -------------------------------------------------------------------------

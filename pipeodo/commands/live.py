@@ -85,7 +85,7 @@ def session(
 
             clock = HostClock(speed)
             rig = SimRig(robot, scenario, clock=clock, duration_s=duration or 60.0, seed=seed)
-            sources = rig.sources()
+            sources = rig.sources  # called by run_session once the log is open
             texts = rig.texts()
             now = clock.now_ns
         else:
@@ -100,8 +100,9 @@ def session(
             now = time.time_ns
             sources = build_hardware_sources(robot, ports, now)
             texts = []
-        typer.echo(f"pipeodo {'live' if estimate else 'record'}: {len(sources)} sources "
-                   f"({', '.join(s.name for s in sources)}) -> {outdir}" + (f", status on udp://{address[0]}:{address[1]}" if address else ""))
+        what = "simulated devices" if simulate else ", ".join(s.name for s in sources)
+        typer.echo(f"pipeodo {'live' if estimate else 'record'}: {what} -> {outdir}"
+                   + (f", status on udp://{address[0]}:{address[1]}" if address else ""))
         summary = run_session(robot, sources, outdir, clock=now, estimate=estimate, duration_s=duration,
                               status_address=address, texts=texts, stop=stop)
     finally:
