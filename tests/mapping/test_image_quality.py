@@ -34,8 +34,8 @@ def test_fog_lowers_contrast_and_sharpness_monotonically():
 def test_hysteresis_and_intervals():
     mon = ImageQualityMonitor(QualityThresholds(n_enter=3, n_exit=4))
     good = QualityMetrics(0.2, 100.0, 200)
-    bad = QualityMetrics(0.02, 100.0, 200)
-    mid = QualityMetrics(0.07, 100.0, 200)  # between low and high
+    bad = QualityMetrics(0.01, 100.0, 200)
+    mid = QualityMetrics(0.025, 100.0, 200)  # between low and high
     seq = [good] * 3 + [bad] + [good] + [bad] * 3 + [mid] * 5 + [good] * 3 + [bad] + [good] * 4 + [good]
     states = [mon.update(i * 1000, m) for i, m in enumerate(seq)]
     # a single bad frame does not switch; three in a row do (from the first bad frame at t=5000)
@@ -45,11 +45,11 @@ def test_hysteresis_and_intervals():
     assert states[21] is True
     assert len(mon.intervals) == 1
     iv = mon.intervals[0]
-    assert iv.start_ns == 5000 and iv.end_ns == 21000 and iv.cause.startswith("contrast 0.020 <")
+    assert iv.start_ns == 5000 and iv.end_ns == 21000 and iv.cause == "contrast 0.010 < 0.02"
 
 
 def test_feature_count_alone_can_fog():
     mon = ImageQualityMonitor(QualityThresholds(n_enter=2))
     for i in range(2):
         mon.update(i, QualityMetrics(0.2, 100.0, 3))
-    assert mon.fogged and mon.intervals[0].cause == "tracked features 3 < 25"
+    assert mon.fogged and mon.intervals[0].cause == "tracked features 3 < 30"
