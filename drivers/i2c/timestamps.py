@@ -203,6 +203,8 @@ class FifoTimestamper:
         """
         t_read_ns = int(t_read_ns)
         n_new = int(n_new)
+        if n_new < 0 or (n_lost is not None and n_lost < 0):
+            raise ValueError(f"sample counts must not be negative (n_new={n_new}, n_lost={n_lost})")
         if self._t_ref_ns is None:
             self._t_ref_ns = t_read_ns
         t = (t_read_ns - self._t_ref_ns) * 1e-9

@@ -55,3 +55,29 @@ def test_factory_from_robot_description():
     assert isinstance(drv, Mpu6050) and drv.requested_rate_hz == 100 and drv.address == 0x68
     with pytest.raises(ConfigError, match=r"imu.model = 'adxl345': no driver"):
         make_imu_driver("adxl345", bus)
+
+
+@pytest.mark.parametrize("model", ["bmi088", "lsm6dsox", "mpu9250"])
+def test_every_part_through_the_factory_and_loop(model):
+    from drivers.devicemodels.bmi088 import Bmi088AccelModel, Bmi088GyroModel
+    from drivers.devicemodels.lsm6dsox import Lsm6dsoxModel
+
+    clock, sim, bus = rig()
+    stim = stimulus.constant(gyro_B=(0.1, -0.2, 0.3), accel_B=(0.5, 0.0, 9.80665))
+    if model == "bmi088":
+        sim.attach(Bmi088AccelModel(stim, clock))
+        sim.attach(Bmi088GyroModel(stim, clock))
+    elif model == "lsm6dsox":
+        sim.attach(Lsm6dsoxModel(stim, clock))
+    else:
+        sim.attach(Mpu6050Model(stim, clock, variant="mpu9250"))
+    cfg = ImuConfig(model=model, rate_hz=200)
+    drv = driver_from_config(cfg, bus, now_ns=clock.now_ns, sleep=clock.sleep)
+    with ImuSource(drv) as src:
+        out = list(src.samples(duration_s=2.0))
+    assert len(out) == pytest.approx(2.0 * drv.odr_hz, abs=15)
+    g = np.array([s.gyro_B for s in out])
+    a = np.array([s.accel_B for s in out])
+    np.testing.assert_allclose(g, np.tile([0.1, -0.2, 0.3], (len(out), 1)), atol=drv.gyro_lsb)
+    np.testing.assert_allclose(a, np.tile([0.5, 0.0, 9.80665], (len(out), 1)), atol=drv.accel_lsb)
+    assert src.health.overflows == 0 and src.health.lost_samples == 0

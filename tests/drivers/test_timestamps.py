@@ -85,3 +85,29 @@ def test_known_lost_samples_shift_times():
     assert (b[0] - a[-1]) == pytest.approx(16 * 1e7, abs=0.25e7)
     assert np.allclose(np.diff(b), 1e7)
     assert ts.stats.lost_reported == 15
+
+
+def test_gap_estimate_corrected_after_a_latency_spike():
+    """The host stamp of the first read after an unknown gap is 3 periods late (preempted between
+    the count read and the clock read): the gap estimate overshoots, the following reads fix it."""
+    T = 0.005
+    ts = FifoTimestamper(1 / T)
+    rng = np.random.default_rng(5)
+    k_next, t = 0, 50.0
+    out_k, out_t = [], []
+    for i in range(400):
+        t += 0.02 + rng.uniform(0, 0.0005) + (0.3 if i == 200 else 0.0)  # the host stalls before read 200
+        k_latest = int(np.floor((t - 50.0) / T)) - 1
+        n = k_latest - k_next + 1
+        lost = 37 if i == 200 else 0
+        t_read = t + (3 * T if i == 200 else 0.0)
+        res = ts.update(int(round(t_read * 1e9)), n - lost, None if lost else 0)
+        out_k.append(np.arange(k_next + lost, k_latest + 1))
+        out_t.append(res)
+        k_next = k_latest + 1
+    k = np.concatenate(out_k[210:])
+    tt = np.concatenate(out_t[210:]) * 1e-9
+    err = tt - (50.0 + (k + 1) * T)
+    assert np.abs(err).max() < 0.5 * T
+    assert ts.stats.gap_corrections >= 1
+    assert ts.stats.lost_estimated == 37
