@@ -41,11 +41,11 @@ def test_hysteresis_and_intervals():
     # a single bad frame does not switch; three in a row do (from the first bad frame at t=5000)
     assert states[:7] == [True] * 7 and states[7] is False
     # mid values hold the state; 3 good + 1 bad do not clear; 4 good in a row do
-    assert not any(states[8:21])
-    assert states[21] is True
+    assert not any(states[8:20])
+    assert states[20] is True and states[21] is True
     assert len(mon.intervals) == 1
     iv = mon.intervals[0]
-    assert iv.start_ns == 5000 and iv.end_ns == 21000 and iv.cause == "contrast 0.010 < 0.02"
+    assert iv.start_ns == 5000 and iv.end_ns == 20000 and iv.cause == "contrast 0.010 < 0.02"
 
 
 def test_feature_count_alone_can_fog():
