@@ -171,6 +171,24 @@ class ImuSource:
             h.rate_hz = float(ts.rate_hz)
         return out
 
+    def frames(self, stop: Any | None = None) -> Iterator[ImuSample]:
+        """The live runner's source protocol: :meth:`samples` until ``stop`` is set."""
+        return self.samples(stop=stop)
+
+    def health_dict(self) -> dict[str, Any]:
+        """Loop, driver, bus and timestamper counters in one flat dict (for status displays)."""
+        d = self.health.as_dict()
+        stats = getattr(self.driver, "stats", None)
+        if stats is not None:
+            d.update({f"driver_{k}": v for k, v in stats.as_dict().items()})
+        bus = getattr(self.driver, "bus", None)
+        if bus is not None and hasattr(bus, "stats"):
+            d.update({f"i2c_{k}": v for k, v in bus.stats.as_dict().items()})
+        ts = getattr(self.driver, "timestamper", None)
+        if ts is not None:
+            d["timestamp_residual_median_s"] = ts.stats.residual_median_s
+        return d
+
     def samples(self, stop: Any | None = None, duration_s: float | None = None) -> Iterator[ImuSample]:
         """Yield samples until ``stop.is_set()`` or for ``duration_s`` (clock of the driver)."""
         self.open()
@@ -188,3 +206,63 @@ class ImuSource:
                 deadline = now  # skip ahead rather than burst
             deadline += interval
             yield from self.poll()
+
+
+class LiveImuSource:
+    """An :class:`ImuSource` as the live runner wants a source: ``frames(stop)``, ``close()``, ``health()``."""
+
+    name = "imu"
+
+    def __init__(self, source: ImuSource) -> None:
+        self.source = source
+        self._stop: Any = None
+
+    def frames(self, stop: Any | None = None) -> Iterator[ImuSample]:
+        import threading
+
+        self._stop = stop or threading.Event()
+        try:
+            yield from self.source.samples(stop=self._stop)
+        finally:
+            self.source.close()
+
+    def __iter__(self) -> Iterator[ImuSample]:
+        return self.frames()
+
+    def close(self) -> None:
+        if self._stop is not None:
+            self._stop.set()
+
+    def health(self) -> dict[str, Any]:
+        d = self.source.health_dict()
+        d["count"] = d.get("samples", 0)
+        return d
+
+
+def open_imu_source(
+    robot: Any,
+    bus: int | str | Any = 1,
+    address: int | tuple[int, int] | None = None,
+    clock: Callable[[], int] = time.time_ns,
+    poll_interval_s: float | None = None,
+) -> LiveImuSource:
+    """Open the robot's IMU (``robot.imu.model``) on I2C adapter ``bus`` for ``pipeodo live``.
+
+    ``bus`` is the adapter number (``/dev/i2c-<bus>``, opened with smbus2) or an SMBus-like
+    object (a device model bus); ``address`` None takes the part's default (BMI088: a
+    ``(accel, gyro)`` pair); ``clock`` is the host clock in ns every source stamps with.
+    The device is identified and configured here, so a missing or wrong IMU is a
+    DeviceError before the run starts.
+    """
+    from drivers.i2c.bus import I2CBus, open_i2c_bus
+
+    if isinstance(bus, (int, str)):
+        i2c = open_i2c_bus(bus)
+    elif isinstance(bus, I2CBus):
+        i2c = bus
+    else:
+        i2c = I2CBus(bus, name=str(getattr(bus, "name", "i2c")))
+    drv = driver_from_config(robot.imu, i2c, address=address, now_ns=clock)
+    src = ImuSource(drv, poll_interval_s=poll_interval_s)
+    src.open()
+    return LiveImuSource(src)

@@ -81,3 +81,43 @@ def test_every_part_through_the_factory_and_loop(model):
     np.testing.assert_allclose(g, np.tile([0.1, -0.2, 0.3], (len(out), 1)), atol=drv.gyro_lsb)
     np.testing.assert_allclose(a, np.tile([0.5, 0.0, 9.80665], (len(out), 1)), atol=drv.accel_lsb)
     assert src.health.overflows == 0 and src.health.lost_samples == 0
+
+
+def test_open_imu_source_for_the_live_runner():
+    import threading
+
+    from drivers.imu_source import open_imu_source
+    from pipeodo.config import RobotDescription
+
+    clock, sim, bus = rig()
+    model = sim.attach(Mpu6050Model(stimulus.constant(), clock))
+    robot = RobotDescription(imu=ImuConfig(model="mpu6050", rate_hz=200))
+    src = open_imu_source(robot, bus=bus, clock=clock.now_ns)
+    assert model.regs[0x19] == 4  # configured at open: 200 Hz
+    src.source.sleep = clock.sleep
+    src.source.monotonic = lambda: clock.now_ns() * 1e-9
+    stop = threading.Event()
+    got = []
+    for s in src.frames(stop):
+        got.append(s)
+        if len(got) == 100:
+            stop.set()
+    assert len(got) >= 100 and all(isinstance(s, ImuSample) for s in got)
+    h = src.health()
+    assert h["count"] >= 100 and h["i2c_nacks"] == 0 and h["driver_overflows"] == 0
+    assert not drv_is_awake(model)
+
+
+def drv_is_awake(model):
+    return not model.regs[0x6B] & 0x40
+
+
+def test_open_imu_source_wrong_device_fails_before_run():
+    from drivers.imu_source import open_imu_source
+    from pipeodo.config import RobotDescription
+
+    clock, sim, bus = rig()
+    sim.attach(Mpu6050Model(stimulus.constant(), clock))
+    robot = RobotDescription(imu=ImuConfig(model="lsm6dsox"))
+    with pytest.raises(DeviceError, match=r"device 0x6A: NACK storm"):
+        open_imu_source(robot, bus=bus, clock=clock.now_ns)
