@@ -146,3 +146,28 @@ def test_dbc_errors_name_file_message_signal(tmp_path):
 def test_cia406_offset_beyond_payload_is_config_error():
     with pytest.raises(ConfigError, match="encoder 'wheel': byte_offset 6 \\+ 4 bytes"):
         EncoderDecoder(EncoderConfig(byte_offset=6, bits=32))
+
+
+@pytest.mark.parametrize("protocol", ["cia406", "odrive"])
+def test_decodes_the_simulators_independent_encoder(protocol):
+    """pipeodo.sim encodes from the specifications on its own: decoded distance = its truth."""
+    from pipeodo.sim.encoder_model import EncoderModel
+
+    cfg = EncoderConfig(protocol=protocol, node_id=5, rate_hz=50.0)
+    model = EncoderModel(cfg, np.random.default_rng(4), t0_ns=10**18)
+    t_s = np.linspace(0.0, 60.0, 6001)
+    distance = 1.0 * t_s  # 60 m: about 1.3 million ticks, across the 2^32 wrap from the initial value
+    frames, truth = model.frames(t_s, distance)
+    dec = EncoderDecoder(cfg)
+    unw = TickUnwrapper()
+    got = [(r.t_ns, unw.push(r)) for r in (dec.decode(f) for f in frames) if r is not None]
+    t_got = np.array([g[0] for g in got])
+    ticks = np.array([g[1] for g in got])
+    kept = ~truth.dropped
+    np.testing.assert_array_equal(t_got, truth.t_ns[kept])
+    true_ticks = truth.ticks_unwrapped[kept]
+    np.testing.assert_array_equal(ticks - ticks[0], true_ticks - true_ticks[0])
+    assert true_ticks.max() > 2**32 > true_ticks.min() or protocol == "odrive"
+    assert dec.stats.ignored == sum(f.is_error for f in frames)
+    # every dropped frame is counted as missing, except runs the 1.5-period rule cannot see
+    assert dec.stats.missing == pytest.approx(int(truth.dropped[1:].sum()), abs=1)
