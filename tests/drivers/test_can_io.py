@@ -158,3 +158,10 @@ def test_candump_garbage_line_names_file_and_line(tmp_path):
     p.write_text("(1.0) can0 123#00\n(2.0) can0 12G#00\n")
     with pytest.raises(LogError, match=r"bad.log:2: not a candump -L line"):
         list(read_can_log(p))
+
+
+def test_bus_that_cannot_open_is_a_device_error():
+    from pipeodo.errors import DeviceError
+
+    with pytest.raises(DeviceError, match=r"CAN bus socketcan:pipeodo-nonexistent0: cannot be opened"):
+        CanSource(interface="socketcan", channel="pipeodo-nonexistent0")
