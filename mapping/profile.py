@@ -8,7 +8,9 @@ For every ring (:class:`mapping.profile_types.RingObservation`) and its pose ``T
 2. the points are binned into ``n_bins`` angular sectors (median radius per sector), which gives
    the (rings x sectors) radius grid behind the unrolled-pipe OOR map;
 3. a robust (Huber, then Tukey biweight IRLS) Fourier series ``r(theta) = r0 + sum_k a_k cos k theta
-   + b_k sin k theta`` up to ``harmonics`` is fitted to each ring's sectors, batched over all rings.
+   + b_k sin k theta`` up to ``harmonics`` (default 2: an ellipse's 4th harmonic is ~e^2 r, 6 um at
+   2 % ovality, while harmonics 3-4 would absorb part of a wide dent) is fitted to each ring's
+   sectors, batched over all rings.
    ``2 r0`` is the ring's mean diameter; the first harmonic refines the centre (a shift ``d`` of
    the centre adds ``d . u(theta)`` to the radii); the even harmonics give the diameter function
    ``D(theta) = r(theta) + r(theta + pi)`` and so ``Dmax`` and ``Dmin`` (ovality), free of the
@@ -243,7 +245,7 @@ class ProfileBuilder:
     Memory: one sector grid row (n_bins floats) and a few scalars per ring.
     """
 
-    def __init__(self, nominal_diameter_m: float, n_bins: int = 72, harmonics: int = 4):
+    def __init__(self, nominal_diameter_m: float, n_bins: int = 72, harmonics: int = 2):
         if not nominal_diameter_m > 0:
             raise ProfileError(f"nominal diameter: expected a positive diameter in metres, got {nominal_diameter_m}")
         if n_bins < 12:
@@ -320,7 +322,12 @@ def chainage_at(traj: Trajectory, t_s, start_chainage_m: float = 0.0, min_step_m
     if min_step_m > 0 and len(traj) > 2:
         keep = _thin(traj.p_WB, min_step_m)
         s_keep = distance_travelled(traj.subset(keep))
-        s = np.interp(traj.t_s, traj.t_s[keep], s_keep)
+        # each pose: chainage of the last kept point plus its distance from it (not interpolated in
+        # time, which would spread a stop's distance over its duration), made non-decreasing
+        j = np.clip(np.searchsorted(keep, np.arange(len(traj)), side="right") - 1, 0, keep.size - 1)
+        seg = np.append(np.diff(s_keep), 0.0)
+        d = np.minimum(np.linalg.norm(traj.p_WB - traj.p_WB[keep[j]], axis=1), seg[j])
+        s = np.maximum.accumulate(s_keep[j] + d)
     else:
         s = distance_travelled(traj)
     return start_chainage_m + np.interp(t_q, traj.t_s, s)
@@ -372,12 +379,13 @@ def compute_profile(
     nominal_diameter_m: float,
     start_chainage_m: float = 0.0,
     n_bins: int = 72,
-    harmonics: int = 4,
-    min_step_m: float = 0.0,
+    harmonics: int = 2,
+    min_step_m: float = 0.1,
 ) -> Profile:
     """The profile of ``rings`` registered with ``traj`` (interpolated at each ring time).
 
-    Rings outside the trajectory's time span are dropped with a warning."""
+    Rings outside the trajectory's time span are dropped with a warning. Chainage is measured on
+    positions thinned to ``min_step_m`` (see :func:`chainage_at`)."""
     if len(rings) == 0:
         raise ProfileError("profile: no laser rings were given (expected at least one RingObservation)")
     t_s = np.array([r.t_ns for r in rings], dtype=np.int64) * 1e-9
