@@ -190,9 +190,6 @@ class Bmi088AccelModel(RegisterDevice):
             return self._len_latch & 0xFF
         if reg == FIFO_LENGTH_1:
             return (getattr(self, "_len_latch", self._fifo_bytes()) >> 8) & 0x3F
-        if reg == ACC_ERR_REG:
-            v = self.regs[reg]
-            return v
         return self.regs[reg]
 
     def write_reg(self, reg: int, value: int) -> None:

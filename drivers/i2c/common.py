@@ -18,7 +18,6 @@ are aligned to (default ``time.time_ns``, the clock of the other pipeodo sources
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -107,7 +106,3 @@ def verify_register(bus, address: int, register: int, expected: int, name: str, 
             f"I2C bus {bus.name}, device 0x{address:02X}: register {name} (0x{register:02X}) reads 0x{got:02X} "
             f"after writing 0x{expected:02X}"
         )
-
-
-def deg(x: float) -> float:
-    return math.radians(x)
