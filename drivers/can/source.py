@@ -155,9 +155,12 @@ class CanSource:
         """One frame, or None when nothing arrived within ``timeout_s``."""
         if self.bus is None:
             raise DeviceError(f"CAN bus {self.name}: read after close")
+        bus = self.bus
         try:
-            msg = self.bus.recv(timeout_s)
+            msg = bus.recv(timeout_s)
         except Exception as exc:
+            if self.bus is None:
+                raise DeviceError(f"CAN bus {self.name}: closed while receiving") from None
             raise DeviceError(f"CAN bus {self.name}: receive failed: {exc}") from None
         self._poll_state()
         if msg is None:
@@ -167,7 +170,12 @@ class CanSource:
     def frames(self, stop: Any | None = None, timeout_s: float = 0.1) -> Iterator[CanFrame]:
         """Yield frames until ``stop.is_set()`` (a threading.Event) or the bus is closed."""
         while self.bus is not None and not (stop is not None and stop.is_set()):
-            frame = self.recv(timeout_s)
+            try:
+                frame = self.recv(timeout_s)
+            except DeviceError:
+                if self.bus is None:  # closed from another thread while waiting
+                    return
+                raise
             if frame is not None:
                 yield frame
 

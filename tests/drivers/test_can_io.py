@@ -165,3 +165,23 @@ def test_bus_that_cannot_open_is_a_device_error():
 
     with pytest.raises(DeviceError, match=r"CAN bus socketcan:pipeodo-nonexistent0: cannot be opened"):
         CanSource(interface="socketcan", channel="pipeodo-nonexistent0")
+
+
+def test_close_from_another_thread_ends_the_iterator(vbus):
+    tx, src = vbus
+    got = []
+
+    def reader():
+        for f in src.frames(timeout_s=0.01):
+            got.append(f)
+
+    th = threading.Thread(target=reader)
+    th.start()
+    tx.send(can.Message(arbitration_id=0x2, data=b"\x02"))
+    for _ in range(100):
+        if got:
+            break
+        threading.Event().wait(0.01)
+    src.close()
+    th.join(2.0)
+    assert not th.is_alive() and len(got) == 1
