@@ -26,9 +26,10 @@ from fusion._so3 import mat_to_quat_wxyz
 from fusion.health import Health
 from fusion.init import InitialisationError, pose_init, static_init
 from fusion.models import encoder as enc_model
-from fusion.models import nonholonomic, wheel_odometry, zupt
+from fusion.models import nonholonomic, straight_pipe, wheel_odometry, zupt
 from fusion.models.encoder import EncoderModel
 from fusion.models.nonholonomic import NonholonomicModel
+from fusion.models.straight_pipe import StraightPipeModel
 from fusion.models.wheel_odometry import WheelOdometryModel
 from fusion.models.zupt import ZuptModel
 from fusion.queue import MeasurementQueue
@@ -43,6 +44,7 @@ log = logging.getLogger(__name__)
 
 _KIND_RANK = {"encoder": 0, "twist": 1}
 _TICK = -1  # queue rank of propagation ticks
+ALL_SENSORS = ("imu", "encoder", "wheel_odometry", "zupt", "nonholonomic", "straight_pipe")
 ODO_COLS = 1 + 3 + 4 + 36 + 3 + 9  # t, p, q, cov6, v, vcov
 
 
@@ -53,16 +55,20 @@ class EstimatorError(PipeodoError):
 class Estimator:
     """Error-state UKF over IMU, CAN encoders, wheel odometry, ZUPT and the crawler constraints.
 
-    robot: :class:`pipeodo.config.RobotDescription`. sensors: subset of {"imu", "encoder",
-    "wheel_odometry", "zupt", "nonholonomic"} (None: all). init_pose: start from an external
+    robot: :class:`pipeodo.config.RobotDescription`. sensors: subset of :data:`ALL_SENSORS`
+    (None: all); "straight_pipe" assumes a network of straight pipes joined by elbows. init_pose: start from an external
     pose instead of the static interval. record: keep the trajectory and odometry rows.
     """
 
     def __init__(self, robot, *, sensors=None, init_pose: PoseWithCovariance | None = None, init_velocity_W=None, record: bool = True, chunk: int = 64):
         self.robot = robot
         fc = robot.filter
-        self.sensors = set(sensors) if sensors is not None else {"imu", "encoder", "wheel_odometry", "zupt", "nonholonomic"}
-        self.layout = Layout(n_encoders=len(robot.encoders), n_clones=0)
+        self.sensors = set(sensors) if sensors is not None else set(ALL_SENSORS)
+        unknown = self.sensors - set(ALL_SENSORS)
+        if unknown:
+            raise EstimatorError(f"unknown sensor(s) {sorted(unknown)}; expected a subset of {list(ALL_SENSORS)}")
+        self.layout = Layout(n_encoders=len(robot.encoders), n_clones=1 if "straight_pipe" in self.sensors else 0)
+        self.n_clones = self.layout.n_clones
         self.n_enc = self.layout.n_encoders
         self.weights = merwe_weights(self.layout.dim)
         self.gate_p = fc.chi2_gate_probability
@@ -80,11 +86,13 @@ class Estimator:
         self.nhc = NonholonomicModel(fc.nonholonomic_sigma_m_s)
         self.zupt = ZuptModel(fc.zupt_velocity_sigma_m_s, imu.rate_hz, imu.gyro_noise_density_rad_s_sqrt_hz, imu.accel_noise_density_m_s2_sqrt_hz)
         self.wheel = WheelOdometryModel()
+        self.straight = StraightPipeModel(self.layout) if self.n_clones else None
         self.scale_sigmas = [e.scale_prior_sigma for e in robot.encoders]
         # propagation ticks on a fixed absolute time grid (deterministic under reordering)
         self.tick_ns = int(round(chunk / imu.rate_hz * 1e9))
         self._next_tick_ns = 0
         self.init_ns = -1
+        self._zaru_t = -np.inf
         self.record = record
         self.health = Health()
         self.queue = MeasurementQueue(self.max_lag_ns)
@@ -405,7 +413,7 @@ class Estimator:
             self._save()
 
     def _update(self, name, dim, fn, z, R, params, force=False):
-        res = unscented_update(self.x, self.P, self.weights, self.n_enc, 0, fn, z, R, gate_threshold(dim, self.gate_p), params, force)
+        res = unscented_update(self.x, self.P, self.weights, self.n_enc, self.n_clones, fn, z, R, gate_threshold(dim, self.gate_p), params, force)
         self.health.nis_record(name, dim, res.nis, res.accepted)
         if res.spd_repaired:
             self.health.spd_repairs += 1
@@ -442,6 +450,15 @@ class Estimator:
                     if self.zupt.is_stationary(still, self.imu_g[i0:i1], self.imu_a[i0:i1]):
                         zz, RR, pp = self.zupt.measurement()
                         self._update("zupt", 3, zupt.residual, zz, RR, pp)
+                        # zero-rate update on samples not used by the previous one
+                        if t - self._zaru_t >= self.zupt.window_s:
+                            j0 = max(i0, int(np.searchsorted(self.imu_t[:i1], self._zaru_t, side="right")))
+                            if i1 - j0 >= 10:
+                                zz, RR, pp = self.zupt.rate_measurement(self.imu_g[j0:i1])
+                                self._update("zaru", 3, zupt.residual_rate, zz, RR, pp)
+                                self._zaru_t = self.imu_t[i1 - 1]
+            if self.straight is not None and m.source == self.robot.encoders[0].name:
+                self._straight_pipe(t)
             self._odometry_row(t)
         elif isinstance(m, TwistMeasurement):
             out = self.wheel.measurement(m)
@@ -451,6 +468,22 @@ class Estimator:
             z, R, params = out
             self._update("wheel_odometry", 3, wheel_odometry.residual, z, R, params)
             self._odometry_row(t)
+
+    def _straight_pipe(self, t: float) -> None:
+        sp = self.straight
+        i1 = self.k + 1
+        it = self.imu_t[:i1]
+        i_long = int(np.searchsorted(it, t - sp.window_s))
+        i_short = int(np.searchsorted(it, t - sp.short_window_s))
+        bg = self.x[15:18]
+        r_long = sp.turn_rate(self.imu_g[i_long:i1], bg)
+        r_short = sp.turn_rate(self.imu_g[i_short:i1], bg)
+        was = sp.active
+        if sp.step(t, self.x, self.P, r_long, r_short):
+            zz, RR, pp = sp.measurement()
+            self._update("straight_pipe", 4, straight_pipe.residual, zz, RR, pp)
+        if was and not sp.active:
+            self.health.interval("straight_pipe", "straight", sp.t_begin, t)
 
     def _odometry_row(self, t: float) -> None:
         if not self.record:
@@ -473,7 +506,8 @@ class Estimator:
     def _snapshot(self):
         return (
             self.t_s, self.x.copy(), self.P.copy(), self.k, self.n_rec, self.n_odo,
-            tuple(e.snapshot() for e in self.encoders.values()), self.health.snapshot(),
+            tuple(e.snapshot() for e in self.encoders.values()), self.health.snapshot(), self._zaru_t,
+            self.straight.snapshot() if self.straight is not None else None,
         )
 
     def _save(self) -> None:
@@ -483,7 +517,9 @@ class Estimator:
         snap = self.queue.rewind(t_ns)
         if snap is None:
             return False
-        t_s, x, P, k, n_rec, n_odo, encs, hs = snap
+        t_s, x, P, k, n_rec, n_odo, encs, hs, self._zaru_t, sps = snap
+        if self.straight is not None:
+            self.straight.restore(sps)
         self.t_s, self.x, self.P, self.k = t_s, x.copy(), P.copy(), k
         self.n_rec, self.n_odo = min(n_rec, self.n_rec), min(n_odo, self.n_odo)
         for e, s in zip(self.encoders.values(), encs):

@@ -26,7 +26,7 @@ from pipeodo.errors import ConfigError, LogError
 log = logging.getLogger(__name__)
 
 SENSORS = ("imu", "can", "wheel_odometry")
-CONSTRAINTS = ("zupt", "nonholonomic")
+CONSTRAINTS = ("zupt", "nonholonomic", "straight_pipe")
 
 
 def parse_sensors(text: str | None) -> set[str]:

@@ -5,6 +5,11 @@ quiet over the same window (per-axis standard deviation of gyro and acceleromete
 ``k`` times their white-noise sigma at the sample rate). An IMU alone cannot tell a smooth
 constant-speed crawl from standing still; an encoder alone cannot tell a stalled wheel that
 slides. Then ``h(x) = v_W = 0`` with sigma ``robot.filter.zupt_velocity_sigma_m_s``.
+
+While still, the gyro reads its bias (a parked crawler is exactly still): the zero-rate update
+(ZARU) ``h(x) = b_g`` with ``z`` the mean gyro over samples not used before (non-overlapping
+windows, so no sample is counted twice) and ``R = sigma_g^2 / N`` per axis (plus a floor for
+residual vibration). It makes the heading-relevant gyro bias observable at every stop.
 """
 
 from __future__ import annotations
@@ -20,6 +25,17 @@ def residual(x, X, z, params):
     for i in range(N):
         for a in range(3):
             Y[i, a] = z[a] - (x[12 + a] + X[i, 6 + a])
+    return Y
+
+
+@njit(cache=True)
+def residual_rate(x, X, z, params):
+    """ZARU: Y[i] = z - (b_g + db_g,i)."""
+    N = X.shape[0]
+    Y = np.empty((N, 3))
+    for i in range(N):
+        for a in range(3):
+            Y[i, a] = z[a] - (x[15 + a] + X[i, 9 + a])
     return Y
 
 
@@ -49,3 +65,10 @@ class ZuptModel:
 
     def measurement(self):
         return self.z, self.R, self.params
+
+    def rate_measurement(self, gyro_B: np.ndarray, floor_rad_s: float = 2e-5):
+        """(z, R, params) of the zero-rate update from N fresh gyro samples."""
+        n = gyro_B.shape[0]
+        z = gyro_B.mean(axis=0)
+        R = np.eye(3) * (self.sigma_g ** 2 / n + floor_rad_s ** 2)
+        return z, R, self.params
