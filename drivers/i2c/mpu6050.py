@@ -8,7 +8,8 @@ Configuration written by :meth:`Mpu6050.open` (register map RM-MPU-6000A / RM-MP
    1 kHz gyro output rate) with FIFO_MODE = 0 (stream; overflow is detected and handled);
    SMPLRT_DIV = 1000 / rate - 1 (rate 1000/(1+div) Hz, 4..1000 Hz).
 4. GYRO_CONFIG FS_SEL / ACCEL_CONFIG AFS_SEL: the smallest full scale covering the
-   requested range; each register is read back.
+   requested range; on the MPU-9250/9255 ACCEL_CONFIG2 = the same DLPF code (its accel
+   DLPF table has about the same bandwidths); each register is read back.
 5. FIFO_EN = 0x78 (accel + gyro XYZ: 12-byte frames), USER_CTRL = FIFO_EN | FIFO_RESET.
 
 Readout (:meth:`Mpu6050.read`): INT_STATUS (overflow bit, clears on read), FIFO_COUNTH/L
@@ -38,6 +39,7 @@ SMPLRT_DIV = 0x19
 CONFIG = 0x1A
 GYRO_CONFIG = 0x1B
 ACCEL_CONFIG = 0x1C
+ACCEL_CONFIG2 = 0x1D  # MPU-9250/9255 only: A_DLPFCFG[2:0], ACCEL_FCHOICE_B bit 3
 FIFO_EN = 0x23
 INT_STATUS = 0x3A
 USER_CTRL = 0x6A
@@ -119,7 +121,7 @@ class Mpu6050:
             (GYRO_CONFIG, gcode << 3, "GYRO_CONFIG"),
             (ACCEL_CONFIG, acode << 3, "ACCEL_CONFIG"),
             (FIFO_EN, 0x78, "FIFO_EN"),
-        ):
+        ) + (((ACCEL_CONFIG2, dlpf, "ACCEL_CONFIG2"),) if who != 0x68 else ()):
             b.write_byte(a, reg, val)
             verify_register(b, a, reg, val, name)
         # bus time of the status + count read, the latency between a sample and our stamp

@@ -33,6 +33,7 @@ def test_configuration_written(variant):
     assert model.regs[M.CONFIG] & 7 == 2  # 98 Hz DLPF below the 125 Hz Nyquist rate
     assert model.regs[M.FIFO_EN] == 0x78 and model.regs[M.USER_CTRL] & 0x40
     assert not model.regs[M.PWR_MGMT_1] & 0x40  # awake
+    assert model.regs[0x1D] == (0 if variant == "mpu6050" else 2)  # ACCEL_CONFIG2: 9250 accel DLPF
     assert drv.gyro_range_rad_s == pytest.approx(math.radians(1000)) and drv.accel_range_m_s2 == pytest.approx(8 * G)
 
 
