@@ -637,12 +637,78 @@ class LiveRunner:
 
 
 # ---------------------------------------------------------------------------------- estimator
-def make_estimator(robot: RobotDescription):
-    """The online estimator adapter, or None when the estimator is not available.
+class OnlineEstimator:
+    """The estimator of ``pipeodo run`` fed live: the same CAN decoders and the same
+    :class:`fusion.estimator.Estimator` with the same sensors as :func:`pipeodo.pipeline.run_log`,
+    so a recording replays to the same trajectory.
 
-    Looks for ``pipeodo.pipeline.OnlinePipeline(robot)`` (feed(msg) -> iterable of Odometry),
-    the same front-ends and filter that ``pipeodo run`` uses on a log, so that a recording
-    replays to the same trajectory.
+    ``feed(msg)`` returns the new :class:`pipeodo.types.Odometry` rows (the filter writes one
+    at every fused encoder/constraint time); rows revised by a rewind of the filter are not
+    re-emitted (the stream stays time-ordered).
+    """
+
+    def __init__(self, robot: RobotDescription, sensors: str | None = None) -> None:
+        from drivers.can.decode import EncoderDecoder
+        from fusion.estimator import Estimator
+
+        from pipeodo.pipeline import parse_sensors
+
+        self.est = Estimator(robot, sensors=parse_sensors(sensors))
+        self.decoders = [EncoderDecoder(e) for e in robot.encoders]
+        self._by_id: dict[tuple[int, bool], list] = {}
+        for d in self.decoders:
+            if hasattr(d, "arbitration_id"):
+                self._by_id.setdefault((d.arbitration_id, d.is_extended), []).append(d)
+        self._k = 0
+        self._last_ns = -(2**62)
+
+    def feed(self, msg) -> list[pt.Odometry]:
+        est = self.est
+        if type(msg) is pt.ImuSample:
+            est.feed(msg)
+        elif type(msg) is pt.CanFrame:
+            for d in self._by_id.get((msg.arbitration_id, bool(msg.is_extended)), ()):
+                r = d.decode(msg)
+                if r is not None:
+                    est.feed(r)
+        else:
+            return []
+        return self._new_rows()
+
+    def finish(self) -> list[pt.Odometry]:
+        self.est.flush()
+        return self._new_rows()
+
+    def _new_rows(self) -> list[pt.Odometry]:
+        est = self.est
+        n = int(getattr(est, "n_odo", 0))
+        if n < self._k:  # the filter rewound: continue from where it is now
+            self._k = n
+        if n == self._k:
+            return []
+        rows = est.odo[self._k : n]
+        self._k = n
+        out = []
+        t0 = est.t0_ns or 0
+        for r in rows:
+            t_ns = t0 + int(round(r[0] * 1e9))
+            if t_ns <= self._last_ns:
+                continue
+            self._last_ns = t_ns
+            out.append(pt.Odometry(t_ns, r[4:8].copy(), r[1:4].copy(), r[8:44].reshape(6, 6).copy(),
+                                   r[44:47].copy(), r[47:56].reshape(3, 3).copy()))
+        return out
+
+    def trajectory_arrays(self):
+        return self.est.trajectory_arrays()
+
+
+def make_estimator(robot: RobotDescription):
+    """The online estimator, or None when the estimator is not available (record only).
+
+    ``pipeodo.pipeline.OnlinePipeline(robot)`` is used when the pipeline provides one (the
+    full front-end chain); otherwise :class:`OnlineEstimator` (IMU + CAN encoders, as
+    ``pipeodo run``).
     """
     try:
         from pipeodo import pipeline
@@ -650,10 +716,13 @@ def make_estimator(robot: RobotDescription):
         log.warning("estimator not available (%s): recording only", exc)
         return None
     factory = getattr(pipeline, "OnlinePipeline", None)
-    if factory is None:
-        log.warning("pipeodo.pipeline has no OnlinePipeline: recording only")
+    if factory is not None:
+        return factory(robot)
+    try:
+        return OnlineEstimator(robot)
+    except ImportError as exc:
+        log.warning("estimator not available (%s): recording only", exc)
         return None
-    return factory(robot)
 
 
 def run_session(
@@ -707,6 +776,13 @@ def run_session(
     summary.recorded = recorder.counts
     summary.drivers = {s.name: runner.status()["sensors"][s.name].get("driver") for s in sources}
     summary.drivers["estimator_errors"] = runner.estimator_errors
+    inner = getattr(estimator, "est", None)
+    if inner is not None and hasattr(inner, "stats"):
+        try:
+            st = inner.stats()
+            summary.drivers["estimator"] = {k: st.get(k) for k in ("received", "fused", "rejected", "rewinds")}
+        except Exception as exc:  # stats are diagnostics only
+            log.debug("estimator stats: %s", exc)
     summary.drivers["source_errors"] = getattr(runner, "source_errors", {})
     (out / "summary.json").write_text(
         json.dumps(summary.as_dict(), indent=2, default=_json_default, allow_nan=False) + "\n", encoding="utf-8"

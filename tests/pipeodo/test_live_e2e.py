@@ -1,0 +1,48 @@
+"""End to end: device models feed `pipeodo live` for 20 s; the recorded log replays through
+`pipeodo run` (pipeodo.pipeline.run_log) to the same trajectory."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from pipeodo import types as pt
+from pipeodo.io import open_log
+from pipeodo.trajectory import read_tum
+
+
+@pytest.mark.slow
+def test_live_recording_replays_to_the_same_trajectory(tmp_path):
+    out = tmp_path / "live"
+    cmd = [sys.executable, "-m", "pipeodo.cli", "live", "--simulate", "straight-12in", "-o", str(out),
+           "--duration", "20", "--udp", "none", "--image-scale", "0.5"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["dropped"]["imu"] == 0 and summary["late"]["imu"] == 0
+    assert summary["received"]["imu"] > 0.9 * 200 * 18  # the I2C driver delivered the whole stream
+    live = read_tum(out / "trajectory.tum")
+    assert live.t_s.size > 500
+
+    log = open_log(out / "log")
+    for topic in ("/imu/data", "/can/rx", "/camera/visual/compressed", "/camera/profile/compressed",
+                  "/gps/fix", "/ground_truth/pose", "/odometry/fallback", "/pipeodo/robot"):
+        assert topic in log.topics, topic
+    # the live poses are in the recording too (nav_msgs/Odometry)
+    assert log.topics["/odometry/fallback"].count == live.t_s.size
+
+    from pipeodo.pipeline import run_log
+
+    run_log(out / "log", tmp_path / "replay", progress=False)
+    replay = [m for m in open_log(tmp_path / "replay" / "odometry").messages(types=[pt.Odometry])]
+    t_r = np.array([m.t_ns for m in replay]) * 1e-9
+    p_r = np.array([m.p_WB for m in replay])
+    idx = np.clip(np.searchsorted(t_r, live.t_s), 0, t_r.size - 1)
+    same_t = np.abs(t_r[idx] - live.t_s) < 1e-6
+    assert same_t.sum() >= 0.9 * min(t_r.size, live.t_s.size)
+    # identical up to the TUM file's printing precision (1 um)
+    assert np.abs(p_r[idx[same_t]] - live.p_WB[same_t]).max() < 5e-6
+    # and the crawler really moved: it is not a trivially equal pair of empty paths
+    assert np.linalg.norm(live.p_WB[-1] - live.p_WB[0]) > 2.0
