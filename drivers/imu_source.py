@@ -12,7 +12,8 @@ Interface::
 A driver does not know the filter; this loop does not know the queue. The loop runs on a
 fixed schedule (``poll_interval_s``; deadlines advance by the interval, a late poll does
 not shift the following ones, and a loop that falls more than one interval behind skips
-ahead instead of bursting). Pick the interval so that the FIFO never fills: the default is
+ahead instead of bursting), dithered by +-``dither`` of the interval so that readouts
+sample every phase of the sensor's clock (see :mod:`drivers.i2c.timestamps`). Pick the interval so that the FIFO never fills: the default is
 a quarter of the time the smallest FIFO of the supported parts (BMI088 gyro, 100 frames)
 takes to fill at the configured rate, at most 20 ms.
 
@@ -98,11 +99,17 @@ class ImuSource:
         *,
         poll_interval_s: float | None = None,
         max_consecutive_errors: int = 3,
+        dither: float = 0.25,
         sleep: Callable[[float], None] | None = None,
         monotonic: Callable[[], float] | None = None,
+        seed: int | None = None,
     ) -> None:
+        import random
+
         self.driver = driver
         self._interval = poll_interval_s
+        self.dither = float(dither)
+        self._rng = random.Random(seed)
         self.max_consecutive_errors = int(max_consecutive_errors)
         self.sleep = sleep or getattr(driver, "sleep", time.sleep)
         now_ns = getattr(driver, "now_ns", time.time_ns)
@@ -204,7 +211,10 @@ class ImuSource:
             elif now - deadline > interval:
                 self.health.late_polls += 1
                 deadline = now  # skip ahead rather than burst
-            deadline += interval
+            # dithered schedule: reads fall at every phase of the sample clock, so the
+            # timestamper's lower envelope converges (a poll period locked to a multiple
+            # of the sample period would leave a constant phase bias of up to one period)
+            deadline += interval * (1.0 + self.dither * (2.0 * self._rng.random() - 1.0))
             yield from self.poll()
 
 

@@ -111,3 +111,25 @@ def test_gap_estimate_corrected_after_a_latency_spike():
     assert np.abs(err).max() < 0.5 * T
     assert ts.stats.gap_corrections >= 1
     assert ts.stats.lost_estimated == 37
+
+
+@pytest.mark.parametrize("dither", [0.0, 0.25])
+def test_phase_bias_needs_phase_diversity(dither):
+    """Reads locked to 4 sample periods see one phase (0.7 T after a sample): a constant bias
+    the envelope cannot see. Dithered reads (as ImuSource schedules them) see every phase."""
+    T = 0.005
+    ts = FifoTimestamper(1 / T)
+    rng = np.random.default_rng(9)
+    t0 = 7.0  # sample k is produced at t0 + (k + 1) T
+    t, k_next, errs = t0 + 0.7 * T, 0, []
+    for i in range(600):
+        t += 4 * T * (1 + dither * rng.uniform(-1, 1))
+        k_latest = int(np.floor((t - t0) / T)) - 1
+        out = ts.update(int(round(t * 1e9)), k_latest - k_next + 1)
+        errs.append(out * 1e-9 - (t0 + (np.arange(k_next, k_latest + 1) + 1) * T))
+        k_next = k_latest + 1
+    e = np.concatenate(errs[300:])
+    if dither:
+        assert np.abs(e).max() < 0.15 * T
+    else:
+        assert np.abs(e.mean() - 0.7 * T) < 0.05 * T  # locked: late by the unseen phase
