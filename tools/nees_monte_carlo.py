@@ -35,10 +35,15 @@ def mc_robot(propagation: str = "per_sample") -> RobotDescription:
     return apply_overrides(r, [f"encoders.0.distance_noise_m={q * 1.5:.3e}", "filter.nonholonomic_sigma_m_s=0.005", f"filter.covariance_propagation=\"{propagation}\""])
 
 
-def nees_run(robot, seed: int, duration_s: float):
+IMU_ENCODER = ("imu", "encoder", "zupt", "nonholonomic")
+ALL = IMU_ENCODER + ("straight_pipe",)
+
+
+def nees_run(robot, seed: int, duration_s: float, path: str = "scurve", sensors=IMU_ENCODER):
     rng = np.random.default_rng(1000 + seed)
-    run = make_run(robot, duration_s, seed=seed, accel_bias_B=rng.normal(0, ACCEL_BIAS_PRIOR_M_S2, 3), encoder_scale_error=rng.normal(0, robot.encoders[0].scale_prior_sigma))
-    est = Estimator(robot)
+    shape = {} if path == "scurve" else {"A": 0.0, "B": 0.0}
+    run = make_run(robot, duration_s, seed=seed, accel_bias_B=rng.normal(0, ACCEL_BIAS_PRIOR_M_S2, 3), encoder_scale_error=rng.normal(0, robot.encoders[0].scale_prior_sigma), **shape)
+    est = Estimator(robot, sensors=sensors)
     for m in run.measurements():
         est.feed(m)
     est.flush()
@@ -64,14 +69,16 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--duration", type=float, default=40.0)
-    ap.add_argument("--propagation", choices=["per_sample", "at_update"], default="per_sample")
+    ap.add_argument("--propagation", choices=["per_sample", "at_update"], default="at_update")
+    ap.add_argument("--path", choices=["scurve", "straight"], default="scurve",
+                    help="scurve: curved path, IMU + encoder (+ZUPT, NHC); straight: straight pipe, all constraints incl. straight_pipe")
     a = ap.parse_args(argv)
     robot = mc_robot(a.propagation)
     t0 = time.perf_counter()
     P, V = [], []
     n_min = None
     for s in range(a.runs):
-        to, npose, nv, _ = nees_run(robot, s, a.duration)
+        to, npose, nv, _ = nees_run(robot, s, a.duration, a.path, IMU_ENCODER if a.path == "scurve" else ALL)
         P.append(npose)
         V.append(nv)
         n_min = npose.size if n_min is None else min(n_min, npose.size)
@@ -87,7 +94,7 @@ def main(argv=None) -> int:
     wall = time.perf_counter() - t0
     date = datetime.date.today().isoformat()
     machine = f"{platform.machine()} {platform.processor() or platform.system()}"
-    print(f"# NEES Monte Carlo: {M} runs x {a.duration:.0f} s, IMU 200 Hz + encoder 50 Hz, covariance {a.propagation}, {wall:.1f} s wall")
+    print(f"# NEES Monte Carlo: {M} runs x {a.duration:.0f} s, IMU 200 Hz + encoder 50 Hz, covariance {a.propagation}, path {a.path}, {wall:.1f} s wall")
     print("| machine | date | state | dof | mean NEES (time-avg of run-mean) | 95% band of run-mean | fraction of times in band |")
     print("|---|---|---|---|---|---|---|")
     for name, d, m, lo, hi, frac in out:

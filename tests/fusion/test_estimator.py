@@ -175,7 +175,7 @@ def test_nees_small_monte_carlo(robot):
     for s in range(M):
         rng = np.random.default_rng(100 + s)
         run = make_run(robot, dur, seed=200 + s, accel_bias_B=rng.normal(0, ACCEL_BIAS_PRIOR_M_S2, 3), encoder_scale_error=rng.normal(0, 0.02))
-        est = _run_est(robot, run.measurements())
+        est = _run_est(robot, run.measurements(), sensors=("imu", "encoder", "zupt", "nonholonomic"))
         o = est.odometry_arrays()
         j = np.searchsorted(run.t_ns, o["t_ns"])
         tt = (run.t_ns - run.t_ns[0]) * 1e-9
