@@ -133,3 +133,26 @@ def test_phase_bias_needs_phase_diversity(dither):
         assert np.abs(e).max() < 0.15 * T
     else:
         assert np.abs(e.mean() - 0.7 * T) < 0.05 * T  # locked: late by the unseen phase
+
+
+def test_tracks_a_drifting_oscillator():
+    """The sensor clock wanders by +-800 ppm over a minute (temperature): the window follows it."""
+    T0 = 0.005
+    n = 60 * 200
+    k = np.arange(n)
+    ppm = 800e-6 * np.sin(2 * np.pi * k * T0 / 60.0)
+    t_samples = 3.0 + np.cumsum(T0 * (1 + ppm))  # true production times
+    ts = FifoTimestamper(1 / T0)
+    rng = np.random.default_rng(11)
+    t, k_next, errs = 3.0, 0, []
+    while True:
+        t += 0.02 * (1 + 0.25 * rng.uniform(-1, 1)) + rng.exponential(0.0005)
+        k_latest = int(np.searchsorted(t_samples, t, side="right")) - 1
+        if k_latest >= n - 1:
+            break
+        out = ts.update(int(round(t * 1e9)), k_latest - k_next + 1)
+        errs.append((out - np.round(t_samples[k_next : k_latest + 1] * 1e9)) * 1e-9)
+        k_next = k_latest + 1
+    e = np.concatenate(errs[200:])
+    assert np.abs(e).max() < 0.3 * T0
+    assert np.sqrt(np.mean(e**2)) < 0.1 * T0
