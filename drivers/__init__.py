@@ -8,5 +8,8 @@ Sub-packages (each imports only ``pipeodo`` core modules; hardware libraries suc
 * :mod:`drivers.devicemodels` -- register-level models of those IMUs (the seam for tests).
 * :mod:`drivers.can` -- CAN encoder decoding (CiA 406, ODrive, DBC), live python-can
   reader, candump/ASC/BLF log readers.
-* :mod:`drivers.imu_source` -- the polling loop that owns an IMU driver and yields samples.
+* :mod:`drivers.imu_source` -- the polling loop that owns an IMU driver and yields samples;
+  ``open_imu_source(robot, bus, address, clock)`` is what ``pipeodo live`` opens.
+* :mod:`drivers.serial`, :mod:`drivers.camera` -- trigger controller / GPS over pyserial,
+  cameras through OpenCV and LiDAR (see their own docstrings).
 """
