@@ -1,0 +1,79 @@
+"""Run the tools/bench_*.py scripts on one core and write BENCHMARKS.md from what they print.
+
+Each benchmark script prints a markdown table (machine | date | ... | figure). This script
+runs them one after another pinned to one core (``taskset -c 0`` where available, one
+thread for numba/BLAS), and writes each table under a heading named after the script, with
+the machine description on top. Figures are ratios and real-time factors: the machines here
+are shared and noisy, so absolute times would mislead.
+
+    python tools/benchmarks.py                    # all scripts, rewrite BENCHMARKS.md
+    python tools/benchmarks.py bench_filter ...   # only these; other sections are kept
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import os
+import platform
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "BENCHMARKS.md"
+HEADER = """# Benchmarks
+
+Produced by `python tools/benchmarks.py` (each section by the script it names, run pinned to
+one core with one numba/BLAS thread). Figures are real-time factors (log seconds processed per
+wall second) and ratios, because the machines are shared and noisy. Accuracy figures (drift,
+ATE) come from the same scripts on the simulator's ground truth.
+
+Machine: {machine}
+"""
+
+
+def _machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}, Python {platform.python_version()}"
+
+
+def _sections(text: str) -> dict[str, str]:
+    parts = re.split(r"^## ", text, flags=re.M)
+    return {p.split("\n", 1)[0].strip(): "## " + p.rstrip() + "\n" for p in parts[1:]}
+
+
+def run(name: str) -> str:
+    script = ROOT / "tools" / f"{name}.py"
+    env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    cmd = [sys.executable, str(script)]
+    if shutil.which("taskset"):
+        cmd = ["taskset", "-c", "0", *cmd]
+    print(f"running {name} ...", file=sys.stderr)
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
+    body = proc.stdout.strip() or "(no output)"
+    if proc.returncode != 0:
+        body += f"\n\n(exit status {proc.returncode}: {proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else ''})"
+    return f"## {name}\n\n`python tools/{name}.py`, {dt.date.today().isoformat()}\n\n{body}\n"
+
+
+def main(argv: list[str]) -> int:
+    names = argv or sorted(p.stem for p in (ROOT / "tools").glob("bench_*.py"))
+    sections = _sections(OUT.read_text()) if OUT.exists() and argv else {}
+    for name in names:
+        sections[name] = run(name)
+    OUT.write_text(HEADER.format(machine=_machine()) + "\n" + "\n".join(sections[k] for k in sorted(sections)))
+    print(f"wrote {OUT}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
