@@ -35,7 +35,7 @@ from fusion.models.zupt import ZuptModel
 from fusion.queue import MeasurementQueue
 from fusion.sigma_points import make_spd, merwe_weights
 from fusion.state import NP, NR, NV, Layout
-from fusion.update import gate_threshold, unscented_update
+from fusion.update import gate_threshold, stacked_update, unscented_update
 from pipeodo.errors import PipeodoError
 from pipeodo.lie import R_to_quat_wxyz, hat, quat_wxyz_to_R
 from pipeodo.types import EncoderReading, ImuSample, PoseWithCovariance, TwistMeasurement
@@ -191,8 +191,8 @@ class Estimator:
         t_ns = int(t_ns)
         if self.t0_ns is None:
             self.t0_ns = t_ns
-        g0, g1, g2 = float(g[0]), float(g[1]), float(g[2])
-        a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+        g0, g1, g2 = g.tolist() if type(g) is np.ndarray else (float(g[0]), float(g[1]), float(g[2]))
+        a0, a1, a2 = a.tolist() if type(a) is np.ndarray else (float(a[0]), float(a[1]), float(a[2]))
         if not (math.isfinite(g0 + g1 + g2 + a0 + a1 + a2)):
             h.reject_input("imu", "nonfinite", self._ts(t_ns))
             return
@@ -219,10 +219,8 @@ class Estimator:
             self._grow_imu()
             n = self.n_imu
         self.imu_t[n] = (t_ns - self.t0_ns) * 1e-9
-        ig = self.imu_g[n]
-        ig[0] = g0; ig[1] = g1; ig[2] = g2
-        ia = self.imu_a[n]
-        ia[0] = a0; ia[1] = a1; ia[2] = a2
+        self.imu_g[n] = (g0, g1, g2)
+        self.imu_a[n] = (a0, a1, a2)
         self.n_imu = n + 1
         self._last_imu_ns = t_ns
         if not self.initialised:
@@ -395,13 +393,13 @@ class Estimator:
                 applied = True
                 continue
             if key[1] == _TICK:
+                # snapshots on the tick grid only: a rewind replays the history after the last one
                 self._propagate_to(t)
                 self._save()
+                applied = True
                 continue
             self._propagate_to(t)
             self._apply(t, m)
-            self._save()
-            applied = True
         if applied:
             q.prune(self._ns(self.t_s))
 
@@ -432,14 +430,28 @@ class Estimator:
                     self.health.interval(model.name, reason, t, t)
                 return
             z, R, params, force = out
+            use_nhc = "nonholonomic" in self.sensors and m.source == self.robot.encoders[0].name
+            done_nhc = False
             if "encoder" in self.sensors:
                 z_hat = model.predicted_speed(self.x)
-                res = self._update(model.name, 1, enc_model.residual, z, R, params, force)
-                if model.after_update(t, res.accepted, float(z[0]), z_hat):
+                nis = None
+                if use_nhc and not force:
+                    # encoder and NHC in one joint update (marginal NIS gated per model)
+                    zz, RR, pp = self.nhc.measurement()
+                    nis = stacked_update(self.x, self.P, self.weights, self.n_enc, self.n_clones,
+                                         [(enc_model.residual, z, R, params), (nonholonomic.residual, zz, RR, pp)], self.gate_p)
+                if nis is not None:
+                    self.health.nis_record(model.name, 1, nis[0], True)
+                    self.health.nis_record("nonholonomic", 2, nis[1], True)
+                    done_nhc = True
+                    accepted = True
+                else:
+                    accepted = self._update(model.name, 1, enc_model.residual, z, R, params, force).accepted
+                if model.after_update(t, accepted, float(z[0]), z_hat):
                     log.debug("slip burst on %s at t=%.3f s", model.name, t)
                 if model.in_slip(t):
                     self.health.interval(model.name, "slip", t, model.slip_until)
-            if "nonholonomic" in self.sensors and m.source == self.robot.encoders[0].name:
+            if use_nhc and not done_nhc:
                 zz, RR, pp = self.nhc.measurement()
                 self._update("nonholonomic", 2, nonholonomic.residual, zz, RR, pp)
             if "zupt" in self.sensors:
@@ -471,6 +483,9 @@ class Estimator:
 
     def _straight_pipe(self, t: float) -> None:
         sp = self.straight
+        if t - sp.last_check_t < sp.period_s:
+            return
+        sp.last_check_t = t
         i1 = self.k + 1
         it = self.imu_t[:i1]
         i_long = int(np.searchsorted(it, t - sp.window_s))

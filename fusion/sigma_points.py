@@ -87,7 +87,8 @@ def sigma_points(P: np.ndarray, weights: MerweWeights) -> np.ndarray:
     """(2n+1, n) tangent-space sigma points of N(0, P); repairs a non-SPD P on the way."""
     n = P.shape[0]
     X = np.empty((2 * n + 1, n))
-    if not sigma_offsets(P, weights.spread, X):
-        if not sigma_offsets(make_spd(P), weights.spread, X):
+    spread = weights.n + weights.lam
+    if not sigma_offsets(P, spread, X):
+        if not sigma_offsets(make_spd(P), spread, X):
             raise np.linalg.LinAlgError("covariance is not positive definite even after repair")
     return X

@@ -130,3 +130,93 @@ def unscented_update(
         P[:, :] = make_spd(P)
         repaired = True
     return UpdateResult(float(nis), bool(ok), int(Y.shape[1]), repaired)
+
+
+@njit(cache=True)
+def ukf_correct_blocks(x, P, X, Y, Wm, Wc, Rm, blocks, gates, n_enc, n_clones, dx_out, nis_out):
+    """Joint correction of stacked measurements (columns of Y split at ``blocks``).
+
+    The marginal NIS of each block ``y_b^T S_bb^-1 y_b`` is written to ``nis_out`` and gated
+    against ``gates[b]``; only if every block passes is the joint update applied (the caller
+    falls back to per-model updates otherwise). Returns (accepted, spd_ok).
+    """
+    N, m = Y.shape
+    n = X.shape[1]
+    y = np.zeros(m)
+    for i in range(N):
+        for a in range(m):
+            y[a] += Wm[i] * Y[i, a]
+    S = Rm.copy()
+    Pxz = np.zeros((n, m))
+    for i in range(N):
+        for a in range(m):
+            w = Wc[i] * (Y[i, a] - y[a])
+            for b in range(m):
+                S[a, b] += w * (Y[i, b] - y[b])
+            for j in range(n):
+                Pxz[j, a] -= w * X[i, j]
+    for a in range(m):
+        for b in range(a + 1, m):
+            s = 0.5 * (S[a, b] + S[b, a])
+            S[a, b] = s
+            S[b, a] = s
+    ok = True
+    for k in range(blocks.shape[0] - 1):
+        a0, a1 = blocks[k], blocks[k + 1]
+        Sb = S[a0:a1, a0:a1].copy()
+        yb = y[a0:a1].copy()
+        v = yb @ np.linalg.solve(Sb, yb)
+        nis_out[k] = v
+        if not (v <= gates[k]):
+            ok = False
+    if not ok:
+        return False, True
+    Si = np.linalg.inv(S)
+    K = Pxz @ Si
+    dx = K @ y
+    KSK = K @ S @ K.T
+    spd_ok = True
+    for i in range(n):
+        for j in range(n):
+            P[i, j] -= KSK[i, j]
+    for i in range(n):
+        if not (P[i, i] > 0.0):
+            spd_ok = False
+        for j in range(i + 1, n):
+            s = 0.5 * (P[i, j] + P[j, i])
+            P[i, j] = s
+            P[j, i] = s
+    dx_out[:] = dx
+    plus_inplace(x, dx, n_enc, n_clones)
+    reset_covariance(P, dx)
+    return True, spd_ok
+
+
+def stacked_update(x, P, weights, n_enc, n_clones, parts, gate_probability):
+    """Try one joint update of several models' measurements.
+
+    parts: [(residual_fn, z, R, params), ...]. Returns the list of per-model NIS if the joint
+    update was applied, or None (nothing changed) if any model's marginal NIS failed its gate.
+    """
+    X = sigma_points(P, weights)
+    Ys = [fn(x, X, z, prm) for fn, z, R, prm in parts]
+    dims = [Yk.shape[1] for Yk in Ys]
+    m = sum(dims)
+    Y = np.concatenate(Ys, axis=1)
+    Rm = np.zeros((m, m))
+    blocks = np.zeros(len(parts) + 1, dtype=np.int64)
+    gates = np.empty(len(parts))
+    a = 0
+    for k, ((fn, z, R, prm), d) in enumerate(zip(parts, dims)):
+        Rm[a:a + d, a:a + d] = R
+        a += d
+        blocks[k + 1] = a
+        gates[k] = gate_threshold(d, gate_probability)
+    dx = np.empty(P.shape[0])
+    nis = np.empty(len(parts))
+    ok, spd_ok = ukf_correct_blocks(x, P, X, Y, weights.Wm, weights.Wc, Rm, blocks, gates, n_enc, n_clones, dx, nis)
+    if not ok:
+        return None
+    if not spd_ok:
+        P[:, :] = make_spd(P)
+    return [float(v) for v in nis]

@@ -83,6 +83,7 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, 
         start_ns = runlog.start_ns
         bar = _progress(progress, duration)
         wall0 = time.perf_counter()
+        cpu0 = time.process_time()
         feed = est.feed
         next_tick = 0.0
         n_can = 0
@@ -105,6 +106,7 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, 
                     next_tick = ts + 1.0
         est.flush()
         wall = time.perf_counter() - wall0
+        cpu = time.process_time() - cpu0
         if bar is not None:
             bar[0].update(bar[1], completed=duration)
             bar[0].stop()
@@ -126,6 +128,8 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, 
             "duration_s": float(duration),
             "wall_s": wall,
             "realtime_factor": float(duration / wall) if wall > 0 else None,
+            "cpu_s": cpu,
+            "cpu_realtime_factor": float(duration / cpu) if cpu > 0 else None,
             "path_length_m": float(path_length_m(traj)),
             "poses": int(traj.t_s.size),
             "counts": {**stats["received"], "can_frames": n_can},

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import os
 import platform
 import time
 
@@ -50,11 +51,14 @@ def main(argv=None) -> int:
         warm.feed(m)
     est = Estimator(robot)
     t0 = time.perf_counter()
+    c0 = time.process_time()
     for m in ms:
         est.feed(m)
     est.flush()
     wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     rtf = a.duration / wall
+    rtf_cpu = a.duration / cpu
     # one 3-d update
     n = est.layout.dim
     w = merwe_weights(n)
@@ -89,7 +93,8 @@ def main(argv=None) -> int:
     date = datetime.date.today().isoformat()
     print("| machine | date | benchmark | figure |")
     print("|---|---|---|---|")
-    print(f"| {machine} | {date} | filter core, IMU 200 Hz + encoder 50 Hz (+NHC, ZUPT), {a.duration:.0f} s synthetic | {rtf:.0f}x real time |")
+    load = os.getloadavg()[0]
+    print(f"| {machine} | {date} | filter core, IMU 200 Hz + encoder 50 Hz (+NHC, ZUPT, straight pipe), {a.duration:.0f} s synthetic | {rtf_cpu:.0f}x real time per CPU second ({rtf:.0f}x wall, load {load:.1f}) |")
     print(f"| {machine} | {date} | one 3-d unscented update, n={n} (ours, numba) vs vectorised numpy UKF step | {ours * 1e6:.1f} us vs {numpy_t * 1e6:.1f} us (ratio {ours / numpy_t:.2f}) |")
     print(f"| {machine} | {date} | one 3-d unscented update, n={n} (ours) vs filterpy UKF.update | {ours * 1e6:.1f} us vs {fp * 1e6:.1f} us (ratio {ours / fp:.3f}) |")
     return 0

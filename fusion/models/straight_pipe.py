@@ -72,14 +72,15 @@ class StraightPipeModel:
         self.active = False
         self.quiet_since = np.inf
         self.last_update_t = -np.inf
+        self.last_check_t = -np.inf
         self.t_begin = 0.0
         self.segments = 0
 
     def snapshot(self):
-        return (self.active, self.quiet_since, self.last_update_t, self.t_begin, self.segments)
+        return (self.active, self.quiet_since, self.last_update_t, self.last_check_t, self.t_begin, self.segments)
 
     def restore(self, s) -> None:
-        self.active, self.quiet_since, self.last_update_t, self.t_begin, self.segments = s
+        self.active, self.quiet_since, self.last_update_t, self.last_check_t, self.t_begin, self.segments = s
 
     @staticmethod
     def turn_rate(gyro_B: np.ndarray, b_g: np.ndarray) -> float:
@@ -119,7 +120,7 @@ class StraightPipeModel:
                 self.release(P)
                 self.quiet_since = np.inf
                 return False
-            if rate_short > self.enter or t - self.last_update_t < self.period_s:
+            if rate_short > self.enter:
                 return False
             self.last_update_t = t
             return True

@@ -74,7 +74,6 @@ def test_shuffled_encoder_readings_within_lag_give_same_trajectory(robot):
     _shuffle_check(robot, imu_too=False)
 
 
-@pytest.mark.xfail(reason="known issue: late IMU samples replay to a trajectory that differs by up to ~0.7 mm", strict=False)
 def test_shuffled_imu_and_encoder_within_lag_give_same_trajectory(robot):
     _shuffle_check(robot, imu_too=True)
 
