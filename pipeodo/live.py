@@ -5,7 +5,7 @@ driver sleeps between FIFO bursts, so threads suffice on a Raspberry Pi 4/5; a s
 that burns Python CPU can be wrapped in a process without changing this file, it only has to
 be an iterable of measurements)::
 
-    source threads --put--> TimeOrderedQueue --dispatcher--> Recorder (everything)
+    source threads --put--> TimeOrderedQueue --dispatcher--> recorder Inbox --> recorder thread (everything)
                                                         \\--> estimator Inbox --> estimator thread
                                                                                 -> Odometry -> TUM, recorder, status
     status thread: UDP/JSON datagrams at ~5 Hz (position, chainage, attitude, per-sensor health)
@@ -420,6 +420,9 @@ class LiveRunner:
         }
         self.queue = TimeOrderedQueue(int(lag * 1e9), clock, qcaps)
         self.inbox = Inbox(caps)
+        # the recorder has its own inbox and thread: an fsync on a slow SD card must not hold
+        # up the estimator (IMU never dropped; a camera backlog beyond 4x cap is dropped, counted)
+        self.rec_inbox = Inbox({k: (None if v is None else 4 * v) for k, v in caps.items()})
         self.health = {s.name: SensorHealth(s.rate_hz) for s in sources}
         self.tum = TumWriter(tum_path) if tum_path is not None else None
         self.status_pub = StatusPublisher(status_address) if status_address else None
@@ -468,7 +471,7 @@ class LiveRunner:
             for name, msg in batch:
                 self.health[name].observe(msg, now)
                 if rec is not None:
-                    rec.write(msg)
+                    self.rec_inbox.put(name, msg)
                 if isinstance(msg, pt.CanFrame):
                     d = self.chainage.update(msg)
                     if d is not None:
@@ -476,6 +479,17 @@ class LiveRunner:
                 if est:
                     self.inbox.put(name, msg)
         self.inbox.close()
+
+    def _record_loop(self) -> None:
+        rec = self.recorder
+        while True:
+            batch = self.rec_inbox.get_all(0.05)
+            if not batch:
+                if self.rec_inbox.closed:
+                    break
+                continue
+            for _, msg in batch:
+                rec.write(msg)
 
     def _estimator_loop(self) -> None:
         est = self.estimator
@@ -513,14 +527,19 @@ class LiveRunner:
         if self.tum is not None:
             self.tum.write(odo.t_ns, odo.p_WB, odo.quat_wxyz)
         if self.recorder is not None:
-            self.recorder.write(odo)
+            self.rec_inbox.put("odometry", odo)
+
+    def _dropped(self, name: str) -> int:
+        """Messages of ``name`` lost anywhere: ordered queue, estimator inbox, recorder inbox."""
+        return self.queue.dropped.get(name, 0) + self.inbox.dropped.get(name, 0) + self.rec_inbox.dropped.get(name, 0)
 
     def status(self) -> dict:
         now = self.clock()
         sensors = {}
         for s in self.sources:
             d = self.health[s.name].as_dict(now)
-            d["dropped"] = self.queue.dropped.get(s.name, 0) + self.inbox.dropped.get(s.name, 0)
+            d["dropped"] = self._dropped(s.name)
+            d["dropped_recorder"] = self.rec_inbox.dropped.get(s.name, 0)
             d["late"] = self.queue.late.get(s.name, 0)
             h = getattr(s.source, "health", None)
             if callable(h):
@@ -583,9 +602,13 @@ class LiveRunner:
             start = getattr(s.source, "start", None)
             if callable(start):
                 start()
+        # joined in this order at the end: dispatcher, estimator, then (its inbox closed) recorder
         workers = [threading.Thread(target=self._dispatch_loop, name="live-dispatch", daemon=True)]
         if self.estimator is not None:
             workers.append(threading.Thread(target=self._estimator_loop, name="live-estimator", daemon=True))
+        rec_thread = threading.Thread(target=self._record_loop, name="live-record", daemon=True)
+        if self.recorder is not None:
+            workers.append(rec_thread)
         status_t = threading.Thread(target=self._status_loop, name="live-status", daemon=True)
         src_threads = [
             threading.Thread(target=self._source_loop, args=(s,), name=f"src-{s.name}", daemon=True) for s in self.sources
@@ -613,6 +636,8 @@ class LiveRunner:
                 t.join(timeout=3.0)
             self.queue.close()
             for t in workers:
+                if t is rec_thread:
+                    self.rec_inbox.close()
                 t.join(timeout=30.0)
             status_t.join(timeout=2.0)
             final = self.status()
@@ -625,7 +650,7 @@ class LiveRunner:
             duration_s=(self.clock() - t0) / 1e9,
             received=dict(self.queue.received),
             recorded=self.recorder.counts if self.recorder is not None and hasattr(self.recorder, "counts") else {},
-            dropped={k: self.queue.dropped.get(k, 0) + self.inbox.dropped.get(k, 0) for k in self.queue.caps},
+            dropped={k: self._dropped(k) for k in self.queue.caps},
             late=dict(self.queue.late),
             sensors=final["sensors"],
             drivers={},
@@ -857,14 +882,43 @@ def build_hardware_sources(robot: RobotDescription, ports: HardwarePorts, clock:
 
 
 def _open_imu(robot: RobotDescription, ports: HardwarePorts, clock):
-    """The I2C IMU source of drivers.imu_source (smbus2 on /dev/i2c-N)."""
-    from pipeodo.errors import DeviceError
+    """The I2C IMU (``robot.imu.model``) on ``/dev/i2c-<bus>`` through smbus2, polled by
+    :class:`drivers.imu_source.ImuSource`; identity check and configuration happen here, so a
+    wrong or absent device fails before the session starts."""
+    from drivers.i2c.bus import open_i2c_bus
+    from drivers.imu_source import ImuSource, make_imu_driver
 
-    try:
-        from drivers import imu_source
-    except ImportError as exc:
-        raise DeviceError(f"IMU on /dev/i2c-{ports.i2c_bus}: the I2C IMU driver is not available ({exc})") from None
-    opener = getattr(imu_source, "open_imu_source", None)
-    if opener is None:
-        raise DeviceError("drivers.imu_source has no open_imu_source(robot, bus, address, clock)")
-    return opener(robot, bus=ports.i2c_bus, address=ports.imu_address, clock=clock)
+    bus = open_i2c_bus(ports.i2c_bus)
+    imu = robot.imu
+    driver = make_imu_driver(imu.model, bus, address=ports.imu_address, rate_hz=imu.rate_hz,
+                             gyro_range_rad_s=imu.gyro_range_rad_s, accel_range_m_s2=imu.accel_range_m_s2, now_ns=clock)
+    src = ImuSource(driver)
+    src.open()
+    return ImuSourceAdapter(src)
+
+
+class ImuSourceAdapter:
+    """:class:`drivers.imu_source.ImuSource` as a runner source (frames(stop), close, health)."""
+
+    name = "imu"
+
+    def __init__(self, src) -> None:
+        self.src = src
+        self._stop = threading.Event()
+
+    def frames(self, stop: threading.Event | None = None):
+        try:
+            yield from self.src.samples(stop=stop or self._stop)
+        finally:
+            self.src.close()
+
+    def __iter__(self):
+        return self.frames(self._stop)
+
+    def close(self) -> None:
+        self._stop.set()
+
+    def health(self) -> dict:
+        d = self.src.health.as_dict()
+        d["count"] = d.get("samples", 0)
+        return d

@@ -96,3 +96,14 @@ def test_gps_no_fix_reports_nothing():
             fixes += src.poll()
         src.close()
     assert fixes == [] and src.no_fix >= 2
+
+
+def test_sequence_wrap_over_pty_is_not_a_gap():
+    clock = HostClock(speed=4.0)
+    with TriggerControllerModel(60.0, clock=clock, start_seq=65525) as model:
+        src = TriggerSource(model.port, clock=clock.now_ns)
+        ev = _collect(src, 30)
+        src.close()
+    seqs = [e.seq for e in ev]
+    assert 65535 in seqs and 0 in seqs
+    assert src.stats.seq_gaps == 0 and src.stats.frames_lost == 0

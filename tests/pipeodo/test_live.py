@@ -134,7 +134,7 @@ def test_under_load_camera_dropped_and_counted_imu_all_kept():
     rec_img = sum(isinstance(m, pt.ImageFrame) for m in rec.msgs)
     # every frame is accounted for: recorded unless dropped in the ordered queue, estimated
     # unless dropped again in the estimator's inbox
-    assert rec_img == cam.produced - runner.queue.dropped["camera"]
+    assert rec_img == cam.produced - runner.queue.dropped["camera"] - runner.rec_inbox.dropped["camera"]
     assert est.images == rec_img - runner.inbox.dropped["camera"]
     assert runner.inbox.dropped["camera"] > 0
     assert summary.sensors["camera"]["dropped"] == summary.dropped["camera"]
@@ -199,3 +199,19 @@ def test_rpy_and_address_parsing():
     assert parse_address("127.0.0.1:9870") == ("127.0.0.1", 9870)
     with pytest.raises(ConfigError, match=r"--udp 'localhost': expected HOST:PORT, e.g. 127.0.0.1:9870"):
         parse_address("localhost")
+
+
+def test_live_without_devices_names_the_missing_port(tmp_path, capsys):
+    from pipeodo.cli import main
+
+    rc = main(["live", "-o", str(tmp_path / "o"), "--i2c-bus", "none", "--can", "none", "--camera", "none",
+               "--gps-port", str(tmp_path / "ttyGPS"), "--udp", "none"])
+    assert rc == 2
+    assert f"serial port {tmp_path / 'ttyGPS'}: cannot open" in capsys.readouterr().err
+
+
+def test_speed_needs_simulate(tmp_path, capsys):
+    from pipeodo.cli import main
+
+    assert main(["record", "--speed", "3", "-o", str(tmp_path / "o")]) == 2
+    assert "--speed applies to --simulate only" in capsys.readouterr().err

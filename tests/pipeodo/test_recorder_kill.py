@@ -47,3 +47,29 @@ def test_sigkill_loses_at_most_one_second(tmp_path):
     topics = set(log.topics)
     for topic in ("/imu/data", "/can/rx", "/ground_truth/pose", "/camera/visual/compressed", "/camera/profile/compressed"):
         assert topic in topics, f"{topic} missing in {sorted(topics)}"
+
+
+def test_sigterm_stops_cleanly(tmp_path):
+    """systemd stops the service with SIGTERM: the queues drain and the log is closed."""
+    out = tmp_path / "rec"
+    cmd = [sys.executable, "-m", "pipeodo.cli", "record", "--simulate", "straight-12in", "-o", str(out),
+           "--duration", "60", "--udp", "none", "--image-scale", "0.25"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        mcap = out / "log" / "log.mcap"
+        t_end = time.monotonic() + 60
+        while not (mcap.exists() and mcap.stat().st_size > 50_000) and time.monotonic() < t_end:
+            time.sleep(0.1)
+        time.sleep(1.0)
+        os.kill(proc.pid, signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
+    assert proc.returncode == 0, stderr.decode()
+    assert b"recorded" in stdout
+    assert (out / "summary.json").exists()
+    assert (out / "log" / "metadata.yaml").exists()  # closed properly, not cut off
+    log = open_log(out / "log")
+    assert log.topics["/imu/data"].count > 100
