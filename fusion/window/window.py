@@ -1,0 +1,313 @@
+"""Keyframe window: collects keyframes (filter state + covariance) and the measurements
+between them, builds the factors and refines by sparse least squares (fusion.window.solver).
+
+Keyframes are offered by the filter (``offer_keyframe(t_ns, x, P)``, nominal state in the
+:mod:`fusion.state` layout and its error covariance); one is taken every ``keyframe_every_s``
+seconds or ``keyframe_every_m`` metres of travel, at most ``max_keyframes`` are kept (the oldest
+is dropped). The first keyframe's stored filter marginal (mean and the [core, scales] block of P,
+as it was when the keyframe was taken) is the window's prior; see docs/window.md for why the
+refined last keyframe then *replaces* the filter's state (:func:`apply_to_filter`).
+
+Measurements (int64 ns stamps):
+
+* IMU samples (``add_imu``): preintegrated between consecutive keyframes (cached per pair, at the
+  bias of the earlier keyframe as first taken; later bias changes enter through the Jacobians).
+* encoder cumulative nominal distance (``add_encoder``: unwrapped ticks x nominal metres per tick
+  x direction): the increment between two keyframes is interpolated linearly between readings;
+  sigma = sqrt(2) x ``distance_noise_m`` (the correlation of consecutive increments through their
+  shared reading is neglected).
+* body velocity (visual velocity, wheel odometry), cylinder axis: attached to the nearest keyframe
+  within ``assoc_tol_s``, else not used (counted in ``unassociated``).
+* relative pose (ICP increment T_B0B1 in the body frame): both stamps must fall within
+  ``assoc_tol_s`` of keyframes (the pipeline takes keyframes at scan times, or chains increments
+  between the scans nearest to keyframes).
+* non-holonomic constraint at every keyframe (``nonholonomic=True``), sigma from
+  ``robot.filter.nonholonomic_sigma_m_s``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from fusion.propagation import noise_densities
+from fusion.state import Layout, plus, state_minus
+from fusion.window.factors import (
+    KF_DIM,
+    BiasWalkFactor,
+    BodyVelocityFactor,
+    CylinderAxisFactor,
+    EncoderFactor,
+    Factor,
+    ImuFactor,
+    NonholonomicFactor,
+    PriorFactor,
+    RelativePoseFactor,
+    WindowState,
+)
+from fusion.window.preintegration import preintegrate
+from fusion.window.solver import marginal_covariance_last, solve
+from pipeodo.errors import PipeodoError
+
+log = logging.getLogger(__name__)
+
+
+class WindowError(PipeodoError):
+    """A keyframe or measurement given to the window is malformed."""
+
+
+@dataclass(frozen=True, slots=True)
+class Refinement:
+    """Result of one refinement: the last keyframe's refined state and its marginal covariance.
+
+    x: nominal state of the last keyframe in the fusion.state layout without clones
+    ``[R (9), p, v, b_g, b_a, scales]``; P: (15 + E, 15 + E) covariance over
+    ``[dtheta, dp, dv, db_g, db_a, ds]``.
+    """
+
+    t_ns: int
+    x: np.ndarray
+    P: np.ndarray
+    cost_before: float
+    cost_after: float
+    iterations: int
+    converged: bool
+    n_keyframes: int
+    n_factors: int
+
+
+@dataclass
+class _Keyframe:
+    t_ns: int
+    x: np.ndarray  # core nominal (21 + E) from the filter when taken (the prior if first)
+    P: np.ndarray  # (15 + E, 15 + E) filter marginal when taken
+    x_lin: np.ndarray  # linearisation point: x, then the last refinement's estimate
+
+
+class KeyframeWindow:
+    def __init__(
+        self,
+        robot,
+        *,
+        keyframe_every_s: float = 0.5,
+        keyframe_every_m: float | None = None,
+        max_keyframes: int = 10,
+        max_iterations: int = 10,
+        assoc_tol_s: float = 0.02,
+        nonholonomic: bool = True,
+    ):
+        if max_keyframes < 2:
+            raise WindowError(f"max_keyframes: expected >= 2, got {max_keyframes}")
+        self.E = len(robot.encoders)
+        self.core_nominal = 21 + self.E
+        self.core_dim = KF_DIM + self.E
+        q = noise_densities(robot.imu)
+        self.sigma_g, self.sigma_a, self.sigma_bg, self.sigma_ba = np.sqrt(q)
+        self.enc_sigma = [np.sqrt(2.0) * e.distance_noise_m for e in robot.encoders]
+        self.enc_index = {e.name: i for i, e in enumerate(robot.encoders)}
+        self.nhc_sigma = robot.filter.nonholonomic_sigma_m_s if nonholonomic else None
+        self.every_s = float(keyframe_every_s)
+        self.every_m = keyframe_every_m
+        self.max_keyframes = int(max_keyframes)
+        self.max_iterations = int(max_iterations)
+        self.tol_ns = int(round(assoc_tol_s * 1e9))
+        self.keyframes: list[_Keyframe] = []
+        self._imu_t = np.empty(0, dtype=np.int64)
+        self._imu_g = np.empty((0, 3))
+        self._imu_a = np.empty((0, 3))
+        self._enc: list[list[tuple[int, float]]] = [[] for _ in range(self.E)]
+        self._vel: list[tuple[int, np.ndarray, np.ndarray]] = []
+        self._rel: list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]] = []
+        self._cyl: list[tuple] = []
+        self._pre: dict[tuple[int, int], object] = {}
+        self.unassociated = 0
+
+    # ------------------------------------------------------------------ input
+    def add_imu(self, t_ns, gyro_B, accel_B) -> None:
+        t = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
+        g = np.asarray(gyro_B, dtype=float).reshape(-1, 3)
+        a = np.asarray(accel_B, dtype=float).reshape(-1, 3)
+        if not (t.shape[0] == g.shape[0] == a.shape[0]):
+            raise WindowError(f"IMU samples: expected equal counts of stamps, gyro and accel rows, got {t.shape[0]}, {g.shape[0]}, {a.shape[0]}")
+        self._imu_t = np.concatenate([self._imu_t, t])
+        self._imu_g = np.concatenate([self._imu_g, g])
+        self._imu_a = np.concatenate([self._imu_a, a])
+
+    def add_encoder(self, t_ns: int, encoder, distance_nominal_m: float) -> None:
+        e = self.enc_index.get(encoder, encoder) if isinstance(encoder, str) else int(encoder)
+        if not isinstance(e, int) or not 0 <= e < self.E:
+            raise WindowError(f"encoder {encoder!r}: expected one of {list(self.enc_index)} or an index < {self.E}")
+        self._enc[e].append((int(t_ns), float(distance_nominal_m)))
+
+    def add_body_velocity(self, t_ns: int, v_B, cov) -> None:
+        self._vel.append((int(t_ns), np.asarray(v_B, dtype=float).reshape(3), np.asarray(cov, dtype=float).reshape(3, 3)))
+
+    def add_relative_pose(self, t0_ns: int, t1_ns: int, R_B0B1, p_B0B1, cov) -> None:
+        if not t1_ns > t0_ns:
+            raise WindowError(f"relative pose: expected t1 > t0, got t0={t0_ns} ns, t1={t1_ns} ns")
+        self._rel.append((int(t0_ns), int(t1_ns), np.asarray(R_B0B1, dtype=float), np.asarray(p_B0B1, dtype=float), np.asarray(cov, dtype=float)))
+
+    def add_cylinder(self, t_ns: int, axis_B, offset_B, cov, axis_W, point_W) -> None:
+        self._cyl.append((int(t_ns), axis_B, offset_B, cov, axis_W, point_W))
+
+    def keyframe_due(self, t_ns: int, p_WB=None) -> bool:
+        if not self.keyframes:
+            return True
+        last = self.keyframes[-1]
+        if t_ns - last.t_ns >= int(round(self.every_s * 1e9)):
+            return True
+        if self.every_m is not None and p_WB is not None:
+            return float(np.linalg.norm(np.asarray(p_WB) - last.x[9:12])) >= self.every_m
+        return False
+
+    def offer_keyframe(self, t_ns: int, x, P, force: bool = False) -> bool:
+        """Take (t_ns, x, P) as a keyframe if one is due (or force); returns whether it was taken."""
+        x = np.asarray(x, dtype=float)
+        P = np.asarray(P, dtype=float)
+        if x.shape[0] < self.core_nominal or P.shape[0] < self.core_dim or P.shape[0] != P.shape[1]:
+            raise WindowError(
+                f"keyframe at {t_ns} ns: expected a nominal state of >= {self.core_nominal} values and a square covariance of >= {self.core_dim}, got {x.shape} and {P.shape}"
+            )
+        if self.keyframes and t_ns <= self.keyframes[-1].t_ns:
+            return False
+        if not (force or self.keyframe_due(t_ns, x[9:12])):
+            return False
+        c = self.core_dim
+        xc = x[: self.core_nominal].copy()
+        self.keyframes.append(_Keyframe(int(t_ns), xc, 0.5 * (P[:c, :c] + P[:c, :c].T), xc.copy()))
+        while len(self.keyframes) > self.max_keyframes:
+            self.keyframes.pop(0)
+        self._prune()
+        return True
+
+    def _prune(self) -> None:
+        t0 = self.keyframes[0].t_ns
+        keep = self._imu_t >= t0 - 200_000_000
+        if not np.all(keep):
+            first = int(np.argmax(keep)) if np.any(keep) else len(keep)
+            first = max(first - 1, 0)
+            self._imu_t, self._imu_g, self._imu_a = self._imu_t[first:], self._imu_g[first:], self._imu_a[first:]
+        lo = t0 - self.tol_ns
+        for e in range(self.E):
+            r = self._enc[e]
+            i = 0
+            while i + 1 < len(r) and r[i + 1][0] <= lo:
+                i += 1
+            del r[:i]
+        self._vel = [m for m in self._vel if m[0] >= lo]
+        self._rel = [m for m in self._rel if m[0] >= lo]
+        self._cyl = [m for m in self._cyl if m[0] >= lo]
+        ts = {k.t_ns for k in self.keyframes}
+        self._pre = {k: v for k, v in self._pre.items() if k[0] in ts and k[1] in ts}
+
+    # ------------------------------------------------------------------ factors
+    def _nearest(self, t_ns: int) -> int | None:
+        ts = np.array([k.t_ns for k in self.keyframes], dtype=np.int64)
+        i = int(np.argmin(np.abs(ts - t_ns)))
+        return i if abs(int(ts[i]) - t_ns) <= self.tol_ns else None
+
+    def _enc_at(self, e: int, t_ns: int) -> float | None:
+        r = self._enc[e]
+        if not r or t_ns < r[0][0] - self.tol_ns or t_ns > r[-1][0] + self.tol_ns:
+            return None
+        t = np.array([a for a, _ in r], dtype=np.int64)
+        d = np.array([b for _, b in r])
+        return float(np.interp(t_ns, t, d))
+
+    def initial_state(self) -> WindowState:
+        xs = np.stack([k.x_lin for k in self.keyframes])
+        return WindowState(xs[:, 0:9].reshape(-1, 3, 3).copy(), xs[:, 9:12].copy(), xs[:, 12:15].copy(), xs[:, 15:18].copy(), xs[:, 18:21].copy(), xs[-1, 21:21 + self.E].copy())
+
+    def factors(self) -> list[Factor]:
+        kfs = self.keyframes
+        K = len(kfs)
+        out: list[Factor] = [PriorFactor(0, kfs[0].x, kfs[0].P, self.E)]
+        ts = self._imu_t.astype(np.float64) * 1e-9
+        for i in range(K - 1):
+            a, b = kfs[i], kfs[i + 1]
+            key = (a.t_ns, b.t_ns)
+            pre = self._pre.get(key)
+            if pre is None:
+                if self._imu_t.shape[0] == 0 or self._imu_t[0] > a.t_ns + self.tol_ns or self._imu_t[-1] < b.t_ns - self.tol_ns:
+                    raise WindowError(f"IMU samples: expected samples covering keyframes {a.t_ns}..{b.t_ns} ns")
+                pre = preintegrate(ts, self._imu_g, self._imu_a, a.t_ns * 1e-9, b.t_ns * 1e-9, a.x[15:18], a.x[18:21], self.sigma_g, self.sigma_a)
+                self._pre[key] = pre
+            out.append(ImuFactor(i, i + 1, pre))
+            out.append(BiasWalkFactor(i, i + 1, pre.dt, self.sigma_bg, self.sigma_ba))
+            for e in range(self.E):
+                da, db = self._enc_at(e, a.t_ns), self._enc_at(e, b.t_ns)
+                if da is not None and db is not None:
+                    out.append(EncoderFactor(i, i + 1, db - da, self.enc_sigma[e], e, self.E))
+        if self.nhc_sigma is not None:
+            out += [NonholonomicFactor(k, self.nhc_sigma) for k in range(K)]
+        for t, v, C in self._vel:
+            k = self._nearest(t)
+            if k is None:
+                self.unassociated += 1
+                continue
+            out.append(BodyVelocityFactor(k, v, C))
+        for t0, t1, R, p, C in self._rel:
+            i, j = self._nearest(t0), self._nearest(t1)
+            if i is None or j is None or j <= i:
+                self.unassociated += 1
+                continue
+            out.append(RelativePoseFactor(i, j, R, p, C))
+        for t, aB, oB, C, aW, cW in self._cyl:
+            k = self._nearest(t)
+            if k is None:
+                self.unassociated += 1
+                continue
+            out.append(CylinderAxisFactor(k, aB, oB, C, aW, cW))
+        return out
+
+    # ------------------------------------------------------------------ refine
+    def refine(self) -> Refinement | None:
+        """Refine the window; None while fewer than 2 keyframes are held."""
+        if len(self.keyframes) < 2:
+            return None
+        fs = self.factors()
+        st0 = self.initial_state()
+        res = solve(fs, st0, max_iterations=self.max_iterations)
+        P = marginal_covariance_last(res.H, self.core_dim)
+        st = res.state
+        K = st.n_keyframes
+        # refined states become the linearisation points of the next refinement (priors stay)
+        for k in range(K):
+            self.keyframes[k].x_lin = st.keyframe_vector(k)
+        x_last = st.keyframe_vector(K - 1)
+        return Refinement(self.keyframes[-1].t_ns, x_last, P, res.cost_initial, res.cost_final, res.iterations, res.converged, K, len(fs))
+
+
+def apply_to_filter(x, P, refinement: Refinement, layout: Layout):
+    """(x_new, P_new) of the filter at refinement.t_ns: the core state and its covariance replaced.
+
+    The core ``[R, p, v, b_g, b_a, scales]`` takes the refined mean and the window's marginal
+    covariance. The clones (not in the window) keep their conditional distribution given the
+    core: with ``G = P_cx P_xx^-1`` and ``dx = x_new (-) x_old``, ``c += G dx``,
+    ``P_cx = G Sigma``, ``P_cc = P_cc - G P_xc + G Sigma G^T`` (exact for a jointly Gaussian state
+    whose core marginal changed through information that does not involve the clones).
+    """
+    x = np.asarray(x, dtype=float)
+    P = np.asarray(P, dtype=float)
+    n = layout.dim
+    c = KF_DIM + layout.n_encoders
+    nn = 21 + layout.n_encoders
+    x_ref = x.copy()
+    x_ref[:nn] = refinement.x[:nn]
+    d = state_minus(x_ref, x, layout)  # clone part 0
+    S = refinement.P
+    Pn = P.copy()
+    if n > c:
+        Pxx = P[:c, :c]
+        Pcx = P[c:, :c]
+        G = np.linalg.solve(Pxx, Pcx.T).T
+        d[c:] = G @ d[:c]
+        Pn[c:, :c] = G @ S
+        Pn[:c, c:] = Pn[c:, :c].T
+        Pn[c:, c:] = P[c:, c:] - G @ Pcx.T + G @ S @ G.T
+    Pn[:c, :c] = S
+    x_new = plus(x, d, layout)
+    x_new[:nn] = refinement.x[:nn]  # exact, not through the re-centring
+    return x_new, 0.5 * (Pn + Pn.T)
