@@ -14,7 +14,8 @@ A test wires them like the robot wires the hardware::
 * :class:`SimI2CBus` dispatches by address and injects NACKs: ``OSError(121,
   'Remote I/O error')`` as the Linux i2c-dev driver raises it (``nack_next``, random
   ``nack_probability``, or an absent address). A NACK happens in the address phase: the
-  device sees nothing.
+  device sees nothing; ``lose_next_read`` fails a read after its data phase instead (the
+  device's FIFO has popped, the bytes are lost), the case a driver must resynchronise from.
 * :class:`RegisterDevice` holds the 256-byte register file and implements burst reads with
   auto-increment (``next_reg``: FIFO data registers override it).
 * :class:`ByteFifo` is a FIFO of fixed byte capacity with the overflow behaviours the
@@ -104,6 +105,7 @@ class SimI2CBus:
         self.nack_probability = float(nack_probability)
         self.rng = np.random.default_rng(seed)
         self._nack_next: dict[int | None, int] = {}
+        self._lose_next: dict[tuple[int | None, int | None], int] = {}
         self.transactions = 0
         self.nacks_injected = 0
 
@@ -114,6 +116,13 @@ class SimI2CBus:
     def nack_next(self, count: int, address: int | None = None) -> None:
         """The next ``count`` transactions (to ``address``, or any) are NACKed."""
         self._nack_next[address] = self._nack_next.get(address, 0) + int(count)
+
+    def lose_next_read(self, count: int = 1, address: int | None = None, register: int | None = None) -> None:
+        """The next ``count`` block reads (of ``register`` at ``address``, or any) fail *after*
+        the data phase (a timeout or arbitration loss): the device has delivered, FIFOs have
+        popped, the host gets OSError(121)."""
+        key = (address, register)
+        self._lose_next[key] = self._lose_next.get(key, 0) + int(count)
 
     def _begin(self, addr: int, nbytes: int) -> RegisterDevice:
         self.transactions += 1
@@ -145,7 +154,12 @@ class SimI2CBus:
     def read_i2c_block_data(self, i2c_addr: int, register: int, length: int, force: bool | None = None) -> list[int]:
         if not 0 < length <= 32:
             raise ValueError(f"Desired block length over 32 bytes: {length}")  # smbus2's own check
-        return self._begin(i2c_addr, length).read(register, length)
+        out = self._begin(i2c_addr, length).read(register, length)
+        for key in ((i2c_addr, register), (i2c_addr, None), (None, register), (None, None)):
+            if self._lose_next.get(key, 0) > 0:
+                self._lose_next[key] -= 1
+                self._nack()
+        return out
 
     def write_i2c_block_data(self, i2c_addr: int, register: int, data: list[int], force: bool | None = None) -> None:
         if len(data) > 32:

@@ -18,7 +18,10 @@ and one accel word is a sample. The newest slot, if incomplete, waits for the ne
 readout; an incomplete slot inside the readout is a word the FIFO overwrote: dropped and
 counted. On overrun (FIFO_OVR_IA / FIFO_OVR_LATCHED) the lost count is estimated from the
 host time by the timestamper and snapped to the count that TAG_CNT (slots modulo 4) allows,
-which makes it exact while the host-time estimate is within two samples.
+which makes it exact while the host-time estimate is within two samples. A FIFO read that
+had to be retried may have lost bytes after its data phase: its tags are then checked
+(known sensor, TAG_CNT stepping by 0 or +1) and a shifted readout is dropped and the FIFO
+cleared.
 """
 
 from __future__ import annotations
@@ -121,6 +124,17 @@ class Lsm6dsox:
                 log.warning("LSM6DSOX: could not power down: %s", exc)
         self.is_open = False
 
+    @staticmethod
+    def _words_plausible(words: bytes) -> bool:
+        """Tags of a readout look like a FIFO stream: known sensors, TAG_CNT stepping by 0 or +1."""
+        w = np.frombuffer(words, dtype=np.uint8).reshape(-1, WORD)
+        sensor = w[:, 0] >> 3
+        cnt = ((w[:, 0] >> 1) & 3).astype(np.int64)
+        if np.any((sensor < 0x01) | (sensor > 0x19)):
+            return False
+        step = (cnt[1:] - cnt[:-1]) % 4
+        return bool(np.all(step <= 1))
+
     def _pair(self, words: bytes) -> tuple[np.ndarray, np.ndarray, int, bytes]:
         """Tagged words -> (gyro raw (N,3), accel raw (N,3), dropped incomplete slots, pending tail).
 
@@ -160,16 +174,33 @@ class Lsm6dsox:
         self.stats.reads += 1
         n_words = ((s2 & 0x03) << 8) | s1
         overrun = bool(s2 & 0x48)
+        nacks0 = b.stats.nacks
         data = b.read_fifo(a, FIFO_DATA_OUT_TAG, n_words * WORD, chunk=4 * WORD) if n_words else b""
+        if data and b.stats.nacks != nacks0 and not self._words_plausible(self._pending + data):
+            # a retried read lost bytes after its data phase: the words are shifted
+            self.stats.fifo_resyncs += 1
+            b.write_byte(a, FIFO_CTRL4, 0x00)  # bypass: clears the FIFO
+            b.write_byte(a, FIFO_CTRL4, 0x06)
+            self._pending = b""
+            self._gap_unknown = True
+            self._last_cnt = None
+            log.warning("LSM6DSOX at 0x%02X: FIFO words lost in a failed read, FIFO cleared", a)
+            return ImuBatch.empty()
         g_raw, a_raw, dropped, pending = self._pair(self._pending + data)
         self._pending = pending
         self.stats.extra["dropped_words"] += dropped
         n = g_raw.shape[0]
-        lost = None if (overrun or dropped or self._gap_unknown) else 0
+        retried = b.stats.nacks != nacks0  # a retried data read may have lost whole words
+        lost = None if (overrun or dropped or retried or self._gap_unknown) else 0
         modulo = None
-        if lost is None and n and self._last_cnt is not None:
-            # TAG_CNT counts slots modulo 4: the loss is known modulo 4
-            modulo = ((int(self._slot_cnt[0]) - self._last_cnt - 1) % 4, 4)
+        if n and self._last_cnt is not None:
+            # TAG_CNT counts slots modulo 4: the loss is known modulo 4, and a step other
+            # than +1 from the previous readout is a loss even without an overrun flag
+            step = (int(self._slot_cnt[0]) - self._last_cnt - 1) % 4
+            if step:
+                lost = None
+            if lost is None:
+                modulo = (step, 4)
         if n:
             self._last_cnt = int(self._slot_cnt[-1])
         self._gap_unknown = lost is None and n == 0
@@ -178,7 +209,7 @@ class Lsm6dsox:
             log.warning("LSM6DSOX at 0x%02X: FIFO overrun", a)
         ts = self.timestamper.stats
         before = ts.lost_estimated + ts.lost_reported
-        t_ns = self.timestamper.update(t_read, n, lost, lost_modulo=modulo)
+        t_ns = self.timestamper.update(t_read, n, lost, lost_modulo=modulo, observe=not retried)
         n_lost = ts.lost_estimated + ts.lost_reported - before
         self.stats.lost_samples += n_lost
         if n == 0:

@@ -17,6 +17,9 @@ in one burst, host time taken right after the count; then ``count // 12`` frames
 FIFO_R_W in 32-byte pieces. After an overflow the FIFO ring has overwritten its oldest
 *bytes* and the frame boundary is lost: the driver then resets the FIFO, drops its
 contents and lets the timestamper estimate the gap at the next readout from the host time.
+A FIFO read that had to be retried may have lost bytes after its data phase (the FIFO
+popped, the host got an error): the driver then re-reads FIFO_COUNT, and if the count is
+no longer on a frame boundary the readout is dropped and the FIFO reset the same way.
 """
 
 from __future__ import annotations
@@ -140,6 +143,15 @@ class Mpu6050:
         self.bus.write_byte(self.address, USER_CTRL, 0x04)  # FIFO_RESET with the FIFO disabled
         self.bus.write_byte(self.address, USER_CTRL, 0x40)  # FIFO_EN
 
+    def _bytes_lost(self, leftover: int, read_s: float) -> bool:
+        """After a retried FIFO read: is the FIFO count off its frame boundary, or did the read
+        run the FIFO empty although frames kept coming (an empty FIFO repeats its last byte, so
+        the tail of what was read is filler)? Either way bytes were lost."""
+        hi, lo = self.bus.read_block(self.address, FIFO_COUNTH, 2)
+        count = ((hi & 0x1F) << 8) | lo
+        expected_new = read_s * self.odr_hz
+        return (count - leftover) % FRAME != 0 or (count <= leftover and expected_new >= 2.0)
+
     def close(self) -> None:
         if self.is_open:
             try:
@@ -168,7 +180,16 @@ class Mpu6050:
             return ImuBatch.empty(overflow=True)
         n = count // FRAME
         lost = None if self._gap_unknown else 0
+        nacks0 = b.stats.nacks
         raw = b.read_fifo(a, FIFO_R_W, n * FRAME) if n else b""
+        read_s = (self.now_ns() - t_read) * 1e-9
+        if n and b.stats.nacks != nacks0 and self._bytes_lost(count - n * FRAME, read_s):
+            # a retried FIFO read lost bytes on the way: the frames are shifted
+            self.stats.fifo_resyncs += 1
+            self._reset_fifo()
+            self._gap_unknown = True
+            log.warning("%s at 0x%02X: FIFO bytes lost in a failed read, FIFO reset", self.part, a)
+            return ImuBatch.empty()
         ts = self.timestamper.stats
         before = ts.lost_estimated + ts.lost_reported
         t_ns = self.timestamper.update(t_read, n, lost)

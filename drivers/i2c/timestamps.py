@@ -190,7 +190,12 @@ class FifoTimestamper:
 
     # -- public -------------------------------------------------------------------------
     def update(
-        self, t_read_ns: int, n_new: int, n_lost: int | None = 0, lost_modulo: tuple[int, int] | None = None
+        self,
+        t_read_ns: int,
+        n_new: int,
+        n_lost: int | None = 0,
+        lost_modulo: tuple[int, int] | None = None,
+        observe: bool = True,
     ) -> np.ndarray:
         """Times (int64 ns, oldest first) of ``n_new`` samples read when the count was read at ``t_read_ns``.
 
@@ -200,6 +205,9 @@ class FifoTimestamper:
         ``m`` (e.g. the LSM6DSOX's 2-bit slot counter: ``(r, 4)``); the estimate from the host
         time is then snapped to the nearest count ``= r (mod m)``, exact while the host-time
         estimate is within ``m / 2`` samples.
+        ``observe=False``: the readout may hold samples produced after ``t_read_ns`` (a retried
+        read that fetched newer data than the count said), so it is not used to fit the clock;
+        its samples are stamped with the current estimate.
         """
         t_read_ns = int(t_read_ns)
         n_new = int(n_new)
@@ -214,12 +222,14 @@ class FifoTimestamper:
             if self._have_anchor and self._K_next > 0:
                 T = self.period_s
                 x = self._anchor_K + (t + self.latency_s - self._anchor_t) / T - (self._K_next + n_new - 1)
+                # a read lands typically residual_median_s after the envelope (phase + latency):
+                # centre on that rather than flooring, so latency jitter errs both ways evenly
+                x -= self.stats.residual_median_s / T
                 if lost_modulo is not None:
                     r, m = int(lost_modulo[0]) % lost_modulo[1], int(lost_modulo[1])
-                    # x - 0.5: the read happens on average half a period after the newest sample
-                    n_lost = r + m * max(0, int(round((x - 0.5 - r) / m)))
+                    n_lost = r + m * max(0, int(round((x - r) / m)))
                 else:
-                    n_lost = max(0, math.floor(x))
+                    n_lost = max(0, int(round(x)))
             else:
                 n_lost = 0 if lost_modulo is None else int(lost_modulo[0]) % int(lost_modulo[1])
             self._modulo = None if lost_modulo is None else int(lost_modulo[1])
@@ -231,7 +241,7 @@ class FifoTimestamper:
             self.stats.lost_reported += int(n_lost)
         first = self._K_next + int(n_lost)
         K_last = first + n_new - 1
-        if K_last >= 0:
+        if K_last >= 0 and (observe or not self._have_anchor):
             self._K.append(K_last)
             self._t.append(t)
             self._seg.append(self._segment)
@@ -244,7 +254,8 @@ class FifoTimestamper:
             return np.empty(0, dtype=np.int64)
         t_s = self._time_of(np.arange(first, K_last + 1))
         out = self._t_ref_ns + np.round(t_s * 1e9).astype(np.int64)
-        out = np.minimum(out, t_read_ns)
+        if observe:
+            out = np.minimum(out, t_read_ns)
         if self._last_emitted_ns is not None:
             floor = self._last_emitted_ns + 1 + np.arange(n_new, dtype=np.int64)
             bad = out < floor

@@ -124,3 +124,26 @@ def test_nack_storm_mid_run_raises():
     sim.nack_next(50, address=0x68)
     with pytest.raises(DeviceError, match="NACK storm"):
         drv.read()
+
+
+def test_bytes_lost_in_a_failed_fifo_read_resync():
+    clock, sim, bus, model, drv = make()
+    drv.open()
+    poll(drv, clock, 3.0)  # past the first seconds, where the period fit is still young
+    clock.sleep(0.2)  # 40 frames waiting: a multi-chunk read
+    sim.lose_next_read(1, address=0x68, register=M.FIFO_R_W)  # the first 32-byte chunk is popped and lost
+    b = drv.read()
+    assert len(b) == 0 and drv.stats.fifo_resyncs == 1
+    batches = poll(drv, clock, 2.0)
+    truth = model.truth
+    # the first readout after the reset: the gap is estimated from the host time (+-1 sample
+    # under 2 ms latency jitter), so its samples are the true ones within one period
+    first = next(x for x in batches if len(x))
+    k = np.array([np.argmin(np.abs(truth.gyro - gg).sum(axis=1)) for gg in first.gyro_B])
+    np.testing.assert_allclose(first.gyro_B, truth.gyro[k], atol=drv.gyro_lsb / 2 + 1e-12)
+    assert np.abs(first.t_ns - truth.t_ns[k]).max() < 1.0e9 / drv.odr_hz
+    # from the next readout on, the gap estimate is settled: every sample exact
+    t, g, a = concat(batches[batches.index(first) + 2 :])
+    idx = match_truth(t, truth.t_ns)
+    np.testing.assert_allclose(g, truth.gyro[idx], atol=drv.gyro_lsb / 2 + 1e-12)
+    np.testing.assert_allclose(a, truth.accel[idx], atol=drv.accel_lsb / 2 + 1e-12)
