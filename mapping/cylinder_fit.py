@@ -27,6 +27,11 @@ falls back to ICP where it is low (elbows, junctions, collapses). Measured on sy
 90-degree torus clouds (4 mm noise, 12 mm gate): R ~ 0.35 for a 3D bend, ~ 0.29 for 5D, but
 ~ 0.53 for a tight 1.5D elbow seen alone (a cylinder still covers half of a short bend), so a
 selection threshold near 0.6-0.7 separates straights (R > 0.9 without outliers) from bends.
+On the simulator's 1.5D elbows (``elbows-12in``, 96x72 LiDAR) R falls from 1.0 to ~0.65 as the
+bend enters the view, then, *inside* the bend, the near wall is closer than the 0.4 m crop
+and R is ~1.0 again on the straight after the bend: that fit is of another pipe, recognised
+by the sensor lying outside it (:attr:`CylinderFit.origin_inside` False) and by the crop
+keeping fewer than half of the usual points. Gate the pseudo-measurement on all three.
 
 Conventions: ``axis`` is a unit vector pointing away from the sensor (``axis . centroid > 0``);
 ``point`` is the point of the axis closest to the frame origin (the sensor), so ``-point`` is
@@ -55,10 +60,36 @@ class CylinderFit:
     radius: float
     regularity: float  # inliers / all cropped points
     cov: np.ndarray  # (5, 5) over (axis tangent e1, e2 [rad], point e1, e2 [m], radius [m])
-    tangent_basis: np.ndarray  # (2, 3) e1, e2 orthogonal to the axis, used by cov
+    tangent_basis: np.ndarray  # (2, 3) e1, e2 orthogonal to the (RANSAC) axis: cov coordinates
     rms: float
     n_points: int  # cropped points
     n_inliers: int
+    n_input: int = 0  # points before the crop
+
+    @property
+    def origin_offset_m(self) -> float:
+        """Distance of the sensor (frame origin) from the fitted axis."""
+        return float(np.linalg.norm(self.point))
+
+    @property
+    def origin_inside(self) -> bool:
+        """The sensor lies inside the fitted cylinder (half a radius from the axis at most).
+
+        False when the cloud's best cylinder is another pipe: in a tight elbow the near bend
+        wall is closer than the crop and what remains is the straight *after* the bend.
+        """
+        return self.origin_offset_m < 0.5 * self.radius
+
+    def transformed(self, T_BL: np.ndarray) -> "CylinderFit":
+        """The same fit in another frame (``T_BL`` maps this frame into it, e.g. L -> B)."""
+        T = np.asarray(T_BL, dtype=np.float64)
+        R, t = T[:3, :3], T[:3, 3]
+        ax = R @ self.axis
+        pt = R @ self.point + t
+        pt = pt - (pt @ ax) * ax
+        # the tangent basis rotates with the frame, so the covariance keeps its numbers
+        return CylinderFit(ax, pt, self.radius, self.regularity, self.cov.copy(), self.tangent_basis @ R.T,
+                           self.rms, self.n_points, self.n_inliers, self.n_input)
 
     @property
     def axis_sigma_rad(self) -> float:
@@ -250,6 +281,7 @@ def fit_cylinder(
     min_points: int = 50,
 ) -> CylinderFit | None:
     """Fit one cylinder to a cloud (N, 3); None if the cloud is too small or no cylinder is found."""
+    n_input = len(_as_points(points))
     P = crop_range(points, crop_min_m, crop_max_m)
     if len(P) < min_points:
         log.debug("cylinder fit: %d points after crop < %d", len(P), min_points)
@@ -315,4 +347,5 @@ def fit_cylinder(
         rms=float(np.sqrt(np.mean(ri**2))) if len(ri) else float("nan"),
         n_points=int(len(P)),
         n_inliers=int(inl.sum()),
+        n_input=n_input,
     )

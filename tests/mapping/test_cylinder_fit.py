@@ -60,6 +60,24 @@ def test_cylinder_with_30pct_outliers(seed):
     assert fit.axis @ np.array([0, 0, 1.0]) > 0
     assert 0.6 < fit.regularity < 0.8
     assert fit.axis_sigma_rad < np.radians(0.5)
+    assert fit.origin_inside and fit.n_input == len(P)
+
+
+def test_transformed_to_body_frame():
+    from pipeodo.config import RobotDescription
+
+    rng = np.random.default_rng(5)
+    P, c, d = _straight(rng)
+    T_BL = RobotDescription().lidar.T_BL.matrix()
+    fit_L = fit_cylinder(P)
+    fit_B = fit_L.transformed(T_BL)
+    P_B = P @ T_BL[:3, :3].T + T_BL[:3, 3]
+    fit_B2 = fit_cylinder(P_B, crop_min_m=0.0, crop_max_m=100.0)
+    assert abs(abs(fit_B.axis @ fit_B2.axis) - 1) < 1e-6
+    assert np.allclose(fit_B.axis, T_BL[:3, :3] @ fit_L.axis)
+    assert np.isclose(fit_B.axis @ [1.0, 0, 0], fit_L.axis @ [0, 0, 1.0])  # L looks along x_B
+    q = fit_B.point - fit_B2.point
+    assert np.linalg.norm(q - (q @ fit_B.axis) * fit_B.axis) < 1e-3
 
 
 @pytest.mark.parametrize("bend_over_d", [3.0, 5.0])
@@ -77,3 +95,14 @@ def test_regularity_drops_in_an_elbow(bend_over_d):
 
 def test_too_small_cloud_gives_none():
     assert fit_cylinder(np.random.default_rng(0).normal(size=(20, 3))) is None
+
+
+def test_pipe_beyond_a_tight_bend_is_flagged_as_another_pipe():
+    # inside a tight elbow the crop removes the near bend wall; what is left is the straight
+    # after the bend, whose axis passes beside the sensor
+    rng = np.random.default_rng(6)
+    d = np.array([-0.9, 0.0, 0.42])
+    d /= np.linalg.norm(d)
+    P = cylinder_cloud(rng, 3000, np.array([-0.25, 0.0, 0.5]), d, R_PIPE, (0.0, 3.0), 0.004)
+    fit = fit_cylinder(P)
+    assert fit.regularity > 0.9 and not fit.origin_inside
