@@ -31,7 +31,7 @@ DEF_W = 8
 _TWO_PI = 2.0 * math.pi
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def seg_index(seg, s):
     k = 0
     n = seg.shape[0]
@@ -40,7 +40,7 @@ def seg_index(seg, s):
     return k
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def frame_at(seg, k, s, out):
     """Centre c_W -> out[0:3], R_WP row-major -> out[3:12] at chainage s in segment k."""
     u = s - seg[k, 0]
@@ -83,7 +83,7 @@ def frame_at(seg, k, s, out):
         out[5 + 3 * i] = a0 * m02 + a1 * m12 + a2 * m22
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def nearest(seg, qx, qy, qz):
     """Chainage of the centreline point nearest to q, and its segment (ends extend straight)."""
     n = seg.shape[0]
@@ -142,7 +142,7 @@ def nearest(seg, qx, qy, qz):
     return best_s, best_k
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _smoother(x):
     if x <= 0.0:
         return 0.0
@@ -151,7 +151,7 @@ def _smoother(x):
     return x * x * x * (x * (6.0 * x - 15.0) + 10.0)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _rc(x):
     """Raised cosine: 1 at 0, 0 for |x| >= 1, C1."""
     if x <= -1.0 or x >= 1.0:
@@ -159,17 +159,17 @@ def _rc(x):
     return 0.5 * (1.0 + math.cos(math.pi * x))
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _wrap(a):
     return (a + math.pi) % _TWO_PI - math.pi
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _window(s, lo, hi, ramp):
     return _smoother((s - lo) / ramp + 0.5) * (1.0 - _smoother((s - hi) / ramp + 0.5))
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def nominal_radius(seg, k, s):
     d0 = seg[k, 4]
     d1 = seg[k, 5]
@@ -180,7 +180,7 @@ def nominal_radius(seg, k, s):
     return 0.5 * (d0 + (d1 - d0) * u)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def radius_nom_ov(seg, k, s, phi, ov):
     r = nominal_radius(seg, k, s)
     if ov[0] != 0.0:
@@ -189,7 +189,7 @@ def radius_nom_ov(seg, k, s, phi, ov):
     return r
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def radius_at(seg, k, s, phi, ov, dfx):
     """True wall radius at chainage s, pipe angle phi (segment k contains s)."""
     r = radius_nom_ov(seg, k, s, phi, ov)
@@ -238,7 +238,7 @@ def radius_at(seg, k, s, phi, ov, dfx):
     return r
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def water_depth(s, wat, wramp):
     d = 0.0
     for j in range(wat.shape[0]):
@@ -247,7 +247,7 @@ def water_depth(s, wat, wramp):
     return d
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _eval(seg, ov, dfx, wat, wramp, qx, qy, qz, fr):
     """At point q: (s, k, rho, phi, f_wall, f_water); frame in fr (f_water 1e9 if dry)."""
     s, k = nearest(seg, qx, qy, qz)
@@ -276,7 +276,7 @@ def _eval(seg, ov, dfx, wat, wramp, qx, qy, qz, fr):
     return s, k, rho, phi, rw - rho, fw
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _g(seg, ov, dfx, wat, wramp, ox, oy, oz, dx, dy, dz, t, use_water, fr):
     s, k, rho, phi, f1, f2 = _eval(seg, ov, dfx, wat, wramp, ox + t * dx, oy + t * dy, oz + t * dz, fr)
     if use_water and f2 < f1:
@@ -286,7 +286,7 @@ def _g(seg, ov, dfx, wat, wramp, ox, oy, oz, dx, dy, dz, t, use_water, fr):
 
 @njit(cache=True)
 def cast_rays(O, D, seg, ov, dfx, wat, wramp, zone_s, zone_cap, zone_drin, length, t_max,
-              out_t, out_s, out_phi, out_surf, out_cos):
+              out_t, out_s, out_phi, out_surf, out_cos, out_iter):
     """Cast rays O + t D (D unit, shape (N, 3)); first wall (1) or water (2) hit, 0 miss.
 
     March: from each point, jump to where the ray meets the local cylinder of the wall
@@ -296,6 +296,8 @@ def cast_rays(O, D, seg, ov, dfx, wat, wramp, zone_s, zone_cap, zone_drin, lengt
     function changes sign, an Illinois regula falsi refines the hit to < 1e-7 m in t.
     """
     fr = np.empty(12)
+    fr_o = np.empty(12)
+    s_o, k_o, rho_o, phi_o, f1_o, f2_o = 0.0, 0, 0.0, 0.0, 0.0, 0.0
     nz = zone_s.shape[0]
     for i in range(O.shape[0]):
         ox, oy, oz = O[i, 0], O[i, 1], O[i, 2]
@@ -305,7 +307,15 @@ def cast_rays(O, D, seg, ov, dfx, wat, wramp, zone_s, zone_cap, zone_drin, lengt
         out_s[i] = np.nan
         out_phi[i] = np.nan
         out_cos[i] = 0.0
-        s, k, rho, phi, f1, f2 = _eval(seg, ov, dfx, wat, wramp, ox, oy, oz, fr)
+        if i > 0 and ox == O[i - 1, 0] and oy == O[i - 1, 1] and oz == O[i - 1, 2]:
+            s, k, rho, phi, f1, f2 = s_o, k_o, rho_o, phi_o, f1_o, f2_o
+            for j in range(12):
+                fr[j] = fr_o[j]
+        else:
+            s, k, rho, phi, f1, f2 = _eval(seg, ov, dfx, wat, wramp, ox, oy, oz, fr)
+            s_o, k_o, rho_o, phi_o, f1_o, f2_o = s, k, rho, phi, f1, f2
+            for j in range(12):
+                fr_o[j] = fr[j]
         use_water = f2 > 0.0
         g = min(f1, f2) if use_water else f1
         if g <= 0.0 or s < 0.0 or s > length:
@@ -314,7 +324,9 @@ def cast_rays(O, D, seg, ov, dfx, wat, wramp, zone_s, zone_cap, zone_drin, lengt
         t_prev = 0.0
         g_prev = g
         found = False
+        n_march = 0
         for it in range(500):
+            n_march += 1
             # local cylinder jump
             tx, ty, tz = fr[3], fr[6], fr[9]
             wx = ox + t * dx - fr[0]
@@ -355,7 +367,8 @@ def cast_rays(O, D, seg, ov, dfx, wat, wramp, zone_s, zone_cap, zone_drin, lengt
                 else:
                     disc = b * b - 4.0 * a * cc
                     tau = (-b + math.sqrt(max(disc, 0.0))) / (2.0 * a)
-                tau = tau + 2e-5
+                # land just short of the cylinder, so the next (tiny) step brackets the wall tightly
+                tau = tau - 2e-5 if tau > 1e-4 else tau + 2e-5
             if seg[k, 2] != 0.0:
                 tau = min(tau, 0.15 * r_here)
             if dt_ax > 1e-9:
@@ -386,16 +399,20 @@ def cast_rays(O, D, seg, ov, dfx, wat, wramp, zone_s, zone_cap, zone_drin, lengt
         tb = t
         gb = g
         side = 0
+        n_ref = 0
         for it in range(60):
+            n_ref += 1
             if tb - ta < 1e-7:
                 break
             tm = tb - gb * (tb - ta) / (gb - ga)
             if not (tm > ta and tm < tb):
                 tm = 0.5 * (ta + tb)
             gm = _g(seg, ov, dfx, wat, wramp, ox, oy, oz, dx, dy, dz, tm, use_water, fr)
-            if gm == 0.0:
+            if abs(gm) < 1e-10:
                 ta = tm
                 tb = tm
+                ga = gm
+                gb = gm
                 break
             if gm > 0.0:
                 ta = tm
@@ -415,34 +432,44 @@ def cast_rays(O, D, seg, ov, dfx, wat, wramp, zone_s, zone_cap, zone_drin, lengt
         hz = oz + th * dz
         s, k, rho, phi, f1, f2 = _eval(seg, ov, dfx, wat, wramp, hx, hy, hz, fr)
         surf = 2 if (use_water and f2 < f1) else 1
-        # surface normal from the gradient of the selected function (central differences)
-        h = 2e-5
-        gr0 = 0.0
-        gr1 = 0.0
-        gr2 = 0.0
-        for c in range(3):
-            ex = h if c == 0 else 0.0
-            ey = h if c == 1 else 0.0
-            ez = h if c == 2 else 0.0
-            _, _, _, _, a1, a2 = _eval(seg, ov, dfx, wat, wramp, hx + ex, hy + ey, hz + ez, fr)
-            _, _, _, _, b1, b2 = _eval(seg, ov, dfx, wat, wramp, hx - ex, hy - ey, hz - ez, fr)
-            gv = (a2 - b2) if surf == 2 else (a1 - b1)
-            if c == 0:
-                gr0 = gv
-            elif c == 1:
-                gr1 = gv
-            else:
-                gr2 = gv
+        # inward surface normal. wall: grad(r(s, phi) - rho) = dr/ds t + dr/dphi e_phi / rho - e_rho
+        # (r's derivatives by central differences; chainage gradient taken as the tangent);
+        # water: the upward direction in the cross-section.
+        cph = math.cos(phi)
+        sph = math.sin(phi)
+        erx = cph * fr[4] + sph * fr[5]
+        ery = cph * fr[7] + sph * fr[8]
+        erz = cph * fr[10] + sph * fr[11]
+        if surf == 2:
+            gy = -fr[10]
+            gz = -fr[11]
+            gn = math.sqrt(gy * gy + gz * gz)
+            gr0 = -(gy * fr[4] + gz * fr[5]) / gn
+            gr1 = -(gy * fr[7] + gz * fr[8]) / gn
+            gr2 = -(gy * fr[10] + gz * fr[11]) / gn
+        else:
+            hs = 1e-4
+            hp = 1e-3
+            drs = (radius_at(seg, k, s + hs, phi, ov, dfx) - radius_at(seg, k, s - hs, phi, ov, dfx)) / (2 * hs)
+            drp = (radius_at(seg, k, s, phi + hp, ov, dfx) - radius_at(seg, k, s, phi - hp, ov, dfx)) / (2 * hp)
+            epx = -sph * fr[4] + cph * fr[5]
+            epy = -sph * fr[7] + cph * fr[8]
+            epz = -sph * fr[10] + cph * fr[11]
+            q = drp / max(rho, 1e-9)
+            gr0 = drs * fr[3] + q * epx - erx
+            gr1 = drs * fr[6] + q * epy - ery
+            gr2 = drs * fr[9] + q * epz - erz
         gn = math.sqrt(gr0 * gr0 + gr1 * gr1 + gr2 * gr2)
         cosi = 0.0
         if gn > 0.0:
-            # g decreases outward: the inward normal is +grad g
+            # the inward normal is +grad: the reversed ray meets it at cos = -d . n
             cosi = -(dx * gr0 + dy * gr1 + dz * gr2) / gn
         out_t[i] = th
         out_s[i] = s
         out_phi[i] = phi
         out_surf[i] = surf
         out_cos[i] = max(cosi, 0.0)
+        out_iter[i] = n_march * 1000 + n_ref
 
 
 @njit(cache=True)

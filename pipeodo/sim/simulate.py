@@ -234,7 +234,7 @@ def simulate(
                         frames, _ = model.frames(t_s[i0:j1], dist[i0:j1], a, b)
                         msgs += [(f.t_ns, 2, f) for f in frames]
                 if cam is not None:
-                    msgs += _camera_chunk(cam, robot, truth, t_s, a, b, t0_ns, jpeg_params)
+                    msgs += _camera_chunk(cam, robot, truth, t_s, a, b, t0_ns, jpeg_params, rngs["camera"])
                 if lid is not None:
                     msgs += _lidar_chunk(lid, robot, truth, t_s, a, b, t0_ns, rngs["lidar"])
                 if gps is not None:
@@ -263,7 +263,7 @@ def simulate(
     return result
 
 
-def _camera_chunk(cam, robot, truth, t_s, a, b, t0_ns, jpeg_params):
+def _camera_chunk(cam, robot, truth, t_s, a, b, t0_ns, jpeg_params, rng):
     import cv2
 
     from pipeodo.errors import PipeodoError
@@ -282,7 +282,7 @@ def _camera_chunk(cam, robot, truth, t_s, a, b, t0_ns, jpeg_params):
         return out
     T = truth.pose_at(tq)
     for j in range(tq.size):
-        img = cam.render(float(tq[j]), T[j], kinds[j])
+        img = cam.render(float(tq[j]), T[j], kinds[j], rng)
         ok, buf = cv2.imencode(".jpg", img, jpeg_params)
         if not ok:
             raise PipeodoError(f"camera: JPEG encoding failed for the {kinds[j]} frame at t={tq[j]:.3f} s")

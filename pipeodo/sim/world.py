@@ -280,8 +280,9 @@ class PipeWorld:
         phi = np.empty(n)
         surf = np.empty(n, dtype=np.int8)
         cos = np.empty(n)
+        self._last_iter = it = np.zeros(n, dtype=np.int32)
         rc.cast_rays(O, D, self.seg, self.ov, self.dfx, self.wat, self.wramp, self.zone_s, self.zone_cap,
-                     self.zone_drin, self.length_m, float(t_max), t, s, phi, surf, cos)
+                     self.zone_drin, self.length_m, float(t_max), t, s, phi, surf, cos, it)
         return RayHits(t, s, phi, surf, cos)
 
     # ------------------------------------------------------------------ appearance
@@ -291,6 +292,7 @@ class PipeWorld:
             from pipeodo.sim.texture import WallTexture
 
             self._texture = WallTexture(self.env, self.seed)
+            self._texture.bind_defects(self.dfx)
         return self._texture
 
     def albedo(self, s, phi) -> np.ndarray:

@@ -1,0 +1,298 @@
+"""Camera frames by ray casting the true pipe: LED-lit visual frames and laser-ring profile frames.
+
+Visual frame (LED on): the wall geometry is ray cast on a grid ``lowres`` times coarser than
+the image (pixel-centre aligned) and upsampled bilinearly (chainage, pipe angle as cos/sin,
+and irradiance are smooth across the wall); the albedo is looked up per full-resolution pixel.
+Irradiance = led_power * cos(incidence) * beam(theta) / (range / 0.15 m)^falloff + ambient(s),
+times vignetting 1 - v (theta / theta_max)^2, plus Gaussian read noise (robot.camera.sim).
+Fog: contrast loss c mixes the image with its mean veil, then a Gaussian blur.
+
+Profile frame (LED off, laser on): the laser plane ``n_C . p_C = offset`` is intersected with
+the true wall by casting rays *inside the plane* from its foot point (so the ring is exactly
+where plane and wall meet), the hits are projected with the fisheye model and the stripe is
+splatted as a Gaussian across the projected curve (FWHM = robot.laser.stripe_width_px), with
+multiplicative speckle along it. The dark wall shows only ambient daylight near the ends.
+Both are (H, W, 3) uint8 BGR.
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+
+import cv2
+import numpy as np
+from numba import njit
+
+from pipeodo.camera import FisheyeCamera
+from pipeodo.config import RobotDescription
+from pipeodo.errors import ConfigError
+from pipeodo.sim.texture import tex_sample
+
+R_REF_M = 0.15
+
+
+@njit(cache=True, inline="always")
+def _wrap(d):
+    if d > math.pi:
+        return d - 2.0 * math.pi
+    if d < -math.pi:
+        return d + 2.0 * math.pi
+    return d
+
+
+@njit(cache=True)
+def _compose_visual(E, S, PH, surf, H, W, F, tile, spacing, off_s, off_phi, joint_w, dfx,
+                    vign, noise, noise_off, read_noise, water_bgr, out):
+    """Full-resolution visual frame from the coarse grids (E irradiance, S chainage, PH pipe angle)."""
+    hc = E.shape[0]
+    wc = E.shape[1]
+    nn = noise.shape[0]
+    k = noise_off
+    for v in range(H):
+        fy = (v + 0.5) / F - 0.5
+        y0 = int(math.floor(fy))
+        wy = fy - y0
+        if y0 < 0:
+            y0 = 0
+            wy = 0.0
+        if y0 >= hc - 1:
+            y0 = hc - 2
+            wy = 1.0
+        y1 = y0 + 1
+        for u in range(W):
+            fx = (u + 0.5) / F - 0.5
+            x0 = int(math.floor(fx))
+            wx = fx - x0
+            if x0 < 0:
+                x0 = 0
+                wx = 0.0
+            if x0 >= wc - 1:
+                x0 = wc - 2
+                wx = 1.0
+            x1 = x0 + 1
+            w00 = (1 - wx) * (1 - wy)
+            w01 = wx * (1 - wy)
+            w10 = (1 - wx) * wy
+            w11 = wx * wy
+            e = E[y0, x0] * w00 + E[y0, x1] * w01 + E[y1, x0] * w10 + E[y1, x1] * w11
+            m00 = 1.0 if surf[y0, x0] == 1 else 0.0
+            m01 = 1.0 if surf[y0, x1] == 1 else 0.0
+            m10 = 1.0 if surf[y1, x0] == 1 else 0.0
+            m11 = 1.0 if surf[y1, x1] == 1 else 0.0
+            q00 = w00 * m00
+            q01 = w01 * m01
+            q10 = w10 * m10
+            q11 = w11 * m11
+            sw = q00 + q01 + q10 + q11
+            g = 255.0 * e * vign[v, u]
+            if sw > 0.5:
+                s = (S[y0, x0] * q00 + S[y0, x1] * q01 + S[y1, x0] * q10 + S[y1, x1] * q11) / sw
+                # interpolate the angle unwrapped about the first wall corner
+                pr = PH[y0, x0] if m00 else (PH[y0, x1] if m01 else (PH[y1, x0] if m10 else PH[y1, x1]))
+                ph = (q00 * _wrap(PH[y0, x0] - pr) + q01 * _wrap(PH[y0, x1] - pr)
+                      + q10 * _wrap(PH[y1, x0] - pr) + q11 * _wrap(PH[y1, x1] - pr)) / sw + pr
+                a0, a1, a2 = tex_sample(tile, spacing, off_s, off_phi, joint_w, dfx, s, ph)
+            elif surf[y0, x0] == 2 or surf[y0, x1] == 2 or surf[y1, x0] == 2 or surf[y1, x1] == 2:
+                a0 = water_bgr[0]
+                a1 = water_bgr[1]
+                a2 = water_bgr[2]
+            else:
+                a0 = 1.0
+                a1 = 1.0
+                a2 = 1.0
+            out[v, u, 0] = g * a0 + read_noise * noise[k]
+            out[v, u, 1] = g * a1 + read_noise * noise[k + 1]
+            out[v, u, 2] = g * a2 + read_noise * noise[k + 2]
+            k += 3
+            if k + 3 > nn:
+                k = 0
+
+
+@njit(cache=True)
+def _splat_stripe(uv, ok, inten, sigma, img):
+    """max-splat a Gaussian (sigma px) across the polyline uv[i] -> uv[i+1] (both ok)."""
+    H = img.shape[0]
+    W = img.shape[1]
+    rad = 3.5 * sigma
+    inv2s2 = 1.0 / (2.0 * sigma * sigma)
+    n = uv.shape[0]
+    for i in range(n):
+        j = (i + 1) % n
+        if not (ok[i] and ok[j]):
+            continue
+        ax = uv[i, 0]
+        ay = uv[i, 1]
+        bx = uv[j, 0]
+        by = uv[j, 1]
+        dx = bx - ax
+        dy = by - ay
+        L2 = dx * dx + dy * dy
+        if L2 > 100.0:  # a jump (occlusion/edge): do not bridge it
+            continue
+        u0 = max(int(math.floor(min(ax, bx) - rad)), 0)
+        u1 = min(int(math.ceil(max(ax, bx) + rad)), W - 1)
+        v0 = max(int(math.floor(min(ay, by) - rad)), 0)
+        v1 = min(int(math.ceil(max(ay, by) + rad)), H - 1)
+        for v in range(v0, v1 + 1):
+            for u in range(u0, u1 + 1):
+                px = u - ax
+                py = v - ay
+                t = 0.0
+                if L2 > 0.0:
+                    t = (px * dx + py * dy) / L2
+                    t = min(max(t, 0.0), 1.0)
+                ex = px - t * dx
+                ey = py - t * dy
+                d2 = ex * ex + ey * ey
+                if d2 > rad * rad:
+                    continue
+                val = (inten[i] * (1.0 - t) + inten[j] * t) * math.exp(-d2 * inv2s2)
+                if val > img[v, u]:
+                    img[v, u] = val
+
+
+class CameraRenderer:
+    """Renders visual and profile frames of the robot's fisheye camera in a PipeWorld."""
+
+    def __init__(self, world, robot: RobotDescription, lowres: int = 4, ring_samples: int = 2048,
+                 laser_peak_dn: float = 230.0):
+        cam_cfg = robot.camera
+        self.world = world
+        self.robot = robot
+        self.camera = FisheyeCamera.from_config(cam_cfg)
+        self.H, self.W = cam_cfg.height, cam_cfg.width
+        if self.H % lowres or self.W % lowres:
+            raise ConfigError(f"camera {self.W}x{self.H}: size must be a multiple of the render factor {lowres}")
+        self.F = int(lowres)
+        hc, wc = self.H // self.F, self.W // self.F
+        v, u = np.mgrid[0:hc, 0:wc].astype(np.float64)
+        uv = np.stack([(u + 0.5) * self.F - 0.5, (v + 0.5) * self.F - 0.5], axis=-1)
+        self.rays_coarse_C = self.camera.unproject(uv).reshape(-1, 3)
+        self.coarse_shape = (hc, wc)
+        theta_c = np.arccos(np.clip(self.rays_coarse_C[:, 2], -1, 1))
+        self.beam_coarse = np.clip(np.cos(theta_c), 0.0, None) ** 0.5  # wide LED beam
+        rays_full = self.camera.pixel_rays()
+        theta = np.arccos(np.clip(rays_full[..., 2], -1.0, 1.0))
+        tmax = float(theta.max())
+        self.vignetting = (1.0 - cam_cfg.sim.vignetting * (theta / tmax) ** 2).astype(np.float64)
+        self.T_BC = cam_cfg.T_BC.matrix()
+        # laser plane basis in C
+        n = np.array(robot.laser.normal_C, dtype=np.float64)
+        a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        e1 = np.cross(n, a)
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n, e1)
+        psi = np.linspace(0.0, 2 * np.pi, ring_samples, endpoint=False)
+        self.laser_foot_C = n * robot.laser.offset_m
+        self.laser_dirs_C = np.cos(psi)[:, None] * e1 + np.sin(psi)[:, None] * e2
+        self.stripe_sigma_px = robot.laser.stripe_width_px / (2.0 * math.sqrt(2.0 * math.log(2.0)))
+        self.laser_peak_dn = float(laser_peak_dn)
+        seed = int(getattr(world, "seed", 0))
+        nrng = np.random.default_rng([seed, 0xCA3])
+        self._noise = nrng.standard_normal(self.H * self.W * 3 + 7919).astype(np.float32)
+        self._tex = world.texture
+        self._water_bgr = np.array([0.10, 0.12, 0.12])
+        self._seed = seed
+
+    # ------------------------------------------------------------------ helpers
+    def _rng(self, t_s: float, kind: str) -> np.random.Generator:
+        return np.random.default_rng([self._seed, zlib.crc32(kind.encode()), int(round(t_s * 1e9)) & 0x7FFFFFFFFFFFFFFF])
+
+    def T_WC(self, T_WB: np.ndarray) -> np.ndarray:
+        return np.asarray(T_WB, dtype=np.float64) @ self.T_BC
+
+    def _coarse(self, T_WC: np.ndarray):
+        D = self.rays_coarse_C @ T_WC[:3, :3].T
+        return self.world.raycast(T_WC[:3, 3], D)
+
+    def _ambient_bgr(self, hits) -> np.ndarray:
+        amb = np.where(hits.surface > 0, self.world.ambient(np.nan_to_num(hits.s, nan=0.0)), 0.0)
+        return amb
+
+    # ------------------------------------------------------------------ frames
+    def render(self, t_s: float, T_WB: np.ndarray, kind: str, rng: np.random.Generator | None = None) -> np.ndarray:
+        """(H, W, 3) uint8 BGR frame of ``kind`` "visual" or "profile" at pose T_WB."""
+        rng = rng if rng is not None else self._rng(t_s, kind)
+        if kind == "visual":
+            return self.render_visual(t_s, T_WB, rng)
+        if kind == "profile":
+            return self.render_profile(t_s, T_WB, rng)
+        raise ConfigError(f"camera render: kind must be 'visual' or 'profile' (got {kind!r})")
+
+    def render_visual(self, t_s: float, T_WB: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        T_WC = self.T_WC(T_WB)
+        h = self._coarse(T_WC)
+        lit = self.world.env.lighting
+        fall = self.robot.camera.sim.led_falloff_exponent
+        rng_m = np.where(h.surface > 0, h.range_m, 1.0)
+        E = lit.led_power * h.cos_incidence * self.beam_coarse / np.maximum(rng_m / R_REF_M, 0.2) ** fall
+        E = np.where(h.surface > 0, E, 0.0) + self._ambient_bgr(h)
+        E = np.where(h.surface == 0, lit.ambient_at_ends * 1.5, E)  # daylight through an open end
+        hc, wc = self.coarse_shape
+        surf = h.surface.reshape(hc, wc)
+        S = np.nan_to_num(h.s, nan=0.0).reshape(hc, wc)
+        PH = np.nan_to_num(h.phi).reshape(hc, wc)
+        out = np.empty((self.H, self.W, 3), dtype=np.float32)
+        tex = self._tex
+        _compose_visual(E.reshape(hc, wc), S, PH, surf, self.H, self.W, self.F, tex.tile, tex.spacing,
+                        tex.off_s, tex.off_phi, tex.joint_w, tex._dfx if tex._dfx is not None else np.zeros((0, 8)),
+                        self.vignetting, self._noise, int(rng.integers(0, self._noise.size)),
+                        float(self.robot.camera.sim.read_noise_dn), self._water_bgr, out)
+        s_cam = float(self.world.pipe_coords(T_WC[:3, 3])[0])
+        loss, blur = self.world.fog(t_s, s_cam)
+        if loss > 0 or blur > 0:
+            out = self._fog(out, loss, blur)
+        return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+    @staticmethod
+    def _fog(img: np.ndarray, loss: float, blur: float) -> np.ndarray:
+        veil = img.reshape(-1, 3).mean(axis=0)
+        img = (1.0 - loss) * img + loss * veil
+        if blur > 0.05:
+            img = cv2.GaussianBlur(img, (0, 0), sigmaX=blur, sigmaY=blur)
+        return img
+
+    def ring_points_W(self, T_WB: np.ndarray):
+        """True laser-ring points: (hits, (N, 3) p_W) where the laser plane meets the wall."""
+        T_WC = self.T_WC(T_WB)
+        O = T_WC[:3, :3] @ self.laser_foot_C + T_WC[:3, 3]
+        D = self.laser_dirs_C @ T_WC[:3, :3].T
+        h = self.world.raycast(O, D)
+        P = O + D * np.where(h.surface > 0, h.range_m, 0.0)[:, None]
+        return h, P
+
+    def render_profile(self, t_s: float, T_WB: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        T_WC = self.T_WC(T_WB)
+        h, P_W = self.ring_points_W(T_WB)
+        P_C = (P_W - T_WC[:3, 3]) @ T_WC[:3, :3]
+        uv, valid = self.camera.project(P_C)
+        ok = valid & (h.surface > 0)
+        n = len(ok)
+        speck = np.exp(0.25 * np.convolve(rng.standard_normal(n + 8), np.ones(9) / 3.0, mode="valid")[:n])
+        gain = np.where(h.surface == 2, 0.35, 1.0) * np.clip(R_REF_M / np.maximum(np.nan_to_num(h.range_m, nan=1.0), 1e-3), 0.4, 1.5)
+        inten = self.laser_peak_dn * np.clip(speck * gain, 0.2, 1.6)
+        stripe = np.zeros((self.H, self.W), dtype=np.float64)
+        _splat_stripe(np.ascontiguousarray(uv), ok, inten, self.stripe_sigma_px, stripe)
+        img = np.empty((self.H, self.W, 3), dtype=np.float32)
+        # dark wall: ambient daylight near the ends only (skip the ray cast deep inside)
+        s_cam = float(self.world.pipe_coords(T_WC[:3, 3])[0])
+        amb_max = float(np.max(self.world.ambient(np.array([s_cam - 0.3, s_cam + 8.0]))))
+        if amb_max * 255.0 * 0.4 > 2.0:
+            hc = self._coarse(T_WC)
+            E = self._ambient_bgr(hc)
+            E = np.where(hc.surface == 0, self.world.env.lighting.ambient_at_ends * 1.5, E)
+            bg = cv2.resize(E.reshape(self.coarse_shape).astype(np.float32), (self.W, self.H), interpolation=cv2.INTER_LINEAR)
+            bg = 255.0 * 0.4 * bg
+        else:
+            bg = np.zeros((self.H, self.W), dtype=np.float32)
+        off = int(rng.integers(0, self._noise.size - self.H * self.W * 3))
+        noise = self._noise[off: off + self.H * self.W * 3].reshape(self.H, self.W, 3)
+        rn = float(self.robot.camera.sim.read_noise_dn)
+        img[..., 0] = bg + 0.04 * stripe + rn * noise[..., 0]
+        img[..., 1] = bg + 0.12 * stripe + rn * noise[..., 1]
+        img[..., 2] = bg + stripe + rn * noise[..., 2]
+        loss, blur = self.world.fog(t_s, s_cam)
+        if loss > 0 or blur > 0:
+            img = self._fog(img, loss, blur)
+        return np.clip(img + 0.5, 0, 255).astype(np.uint8)

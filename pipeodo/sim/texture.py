@@ -1,0 +1,196 @@
+"""Procedural wall texture in pipe coordinates (chainage s, pipe angle phi), per material.
+
+A periodic tile (1 m of chainage x the full circumference, 768 x 768 texels, stored as uint8) is synthesised once per world from the seed with FFT-filtered noise, so it wraps
+seamlessly around the pipe. Each pipe section (``joint_spacing_m`` long) reads the tile with
+its own random chainage/angle offset, and joints are dark rings, so neighbouring sections
+differ and joints are visible as in real pipe. Materials:
+
+* ``cast_iron``: dark iron with orange-brown rust blotches and pits (rich in corners);
+* ``steel``: grey mill scale, sparse rust patches, fine scratches;
+* ``concrete``: grey with aggregate speckle and stains;
+* ``painted``: near-uniform paint with a few sparse marks (few features, as real ducts);
+* ``pvc``: almost uniform.
+
+Crack grooves (defects) are darkened. Values are BGR reflectance in [0, 1].
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+TILE_S_M = 1.0
+TILE_NS = 768
+TILE_NPHI = 768
+
+
+def _periodic_noise(shape: tuple[int, int], sigma_px: tuple[float, float], rng: np.random.Generator) -> np.ndarray:
+    """Unit-variance Gaussian-filtered white noise that wraps in both axes."""
+    white = rng.standard_normal(shape)
+    fy = np.fft.fftfreq(shape[0])[:, None]
+    fx = np.fft.rfftfreq(shape[1])[None, :]
+    g = np.exp(-2.0 * np.pi**2 * ((fy * sigma_px[0]) ** 2 + (fx * sigma_px[1]) ** 2))
+    out = np.fft.irfft2(np.fft.rfft2(white) * g, s=shape)
+    return (out - out.mean()) / (out.std() + 1e-12)
+
+
+def _smooth_threshold(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    y = np.clip((x - lo) / (hi - lo), 0.0, 1.0)
+    return y * y * (3.0 - 2.0 * y)
+
+
+def _spots(shape, density: float, sigma_px: float, rng) -> np.ndarray:
+    """Sparse blurred dots (0..1), ``density`` dots per texel."""
+    img = np.zeros(shape)
+    n = rng.poisson(density * shape[0] * shape[1])
+    img[rng.integers(0, shape[0], n), rng.integers(0, shape[1], n)] = 1.0
+    fy = np.fft.fftfreq(shape[0])[:, None]
+    fx = np.fft.rfftfreq(shape[1])[None, :]
+    g = np.exp(-2.0 * np.pi**2 * ((fy * sigma_px) ** 2 + (fx * sigma_px) ** 2))
+    out = np.fft.irfft2(np.fft.rfft2(img) * g, s=shape) * (2 * np.pi * sigma_px**2)
+    return np.clip(out, 0.0, 1.0)
+
+
+def make_tile(material: str, rng: np.random.Generator, contrast: float = 1.0) -> np.ndarray:
+    """(TILE_NS, TILE_NPHI, 3) uint8 BGR reflectance tile (255 = 1) for a material."""
+    sh = (TILE_NS, TILE_NPHI)
+    grain = _periodic_noise(sh, (0.7, 0.7), rng)
+    if material == "cast_iron":
+        base = np.array([0.20, 0.23, 0.26])
+        rust = np.array([0.10, 0.24, 0.47])
+        blot = _smooth_threshold(_periodic_noise(sh, (30, 30), rng) + 0.6 * _periodic_noise(sh, (6, 6), rng), 0.1, 0.6)
+        pits = _spots(sh, 2e-3, 1.5, rng)
+        shade = 1.0 + 0.12 * _periodic_noise(sh, (3, 3), rng) + 0.05 * grain
+        img = (base * (1 - blot[..., None]) + rust * blot[..., None]) * shade[..., None]
+        img *= (1.0 - 0.7 * pits)[..., None]
+    elif material == "steel":
+        base = np.array([0.40, 0.41, 0.42])
+        rust = np.array([0.15, 0.28, 0.45])
+        blot = _smooth_threshold(_periodic_noise(sh, (40, 40), rng), 0.9, 1.4)
+        scratches = _smooth_threshold(np.abs(_periodic_noise(sh, (0.7, 60), rng)), 2.2, 3.0)
+        shade = 1.0 + 0.08 * _periodic_noise(sh, (4, 4), rng) + 0.04 * grain
+        img = (base * (1 - blot[..., None]) + rust * blot[..., None]) * shade[..., None]
+        img *= (1.0 + 0.4 * scratches)[..., None]
+    elif material == "concrete":
+        base = np.array([0.50, 0.52, 0.53])
+        agg = _periodic_noise(sh, (2.0, 2.0), rng)
+        light = _smooth_threshold(agg, 1.2, 1.8)
+        dark = _smooth_threshold(-agg, 1.3, 1.9)
+        stain = _periodic_noise(sh, (50, 50), rng)
+        shade = 1.0 + 0.1 * stain + 0.06 * grain + 0.25 * light - 0.35 * dark
+        img = base * shade[..., None]
+    elif material == "painted":
+        base = np.array([0.72, 0.75, 0.76])
+        marks = _spots(sh, 2e-5, 2.0, rng)
+        shade = 1.0 + 0.01 * grain + 0.02 * _periodic_noise(sh, (80, 80), rng) - 0.6 * marks
+        img = base * shade[..., None]
+    elif material == "pvc":
+        base = np.array([0.62, 0.66, 0.68])
+        shade = 1.0 + 0.005 * grain + 0.01 * _periodic_noise(sh, (100, 100), rng)
+        img = base * shade[..., None]
+    else:  # pragma: no cover - the scenario schema restricts materials
+        raise ValueError(material)
+    mean = img.mean(axis=(0, 1))
+    img = mean + contrast * (img - mean)
+    return np.clip(img * 255.0 + 0.5, 0.0, 255.0).astype(np.uint8)
+
+
+@njit(cache=True, inline="always")
+def tex_sample(tile, spacing, off_s, off_phi, joint_w, dfx, s, phi):
+    """Bilinear, wrapped tile lookup at (s, phi) with per-section offsets; dark joints, cracks.
+    Returns (b, g, r)."""
+    ns = tile.shape[0]
+    nphi = tile.shape[1]
+    nsec = off_s.shape[0]
+    j = int(math.floor(s / spacing))
+    u = s - j * spacing
+    jj = j & (nsec - 1)  # nsec is a power of two
+    fs = (u + off_s[jj]) * (ns / TILE_S_M)
+    fp = (phi + off_phi[jj]) * (nphi / (2.0 * math.pi))
+    i0 = math.floor(fs)
+    p0 = math.floor(fp)
+    ws = fs - i0
+    wp = fp - p0
+    a0 = int(i0)
+    while a0 >= ns:
+        a0 -= ns
+    while a0 < 0:
+        a0 += ns
+    a1 = a0 + 1
+    if a1 == ns:
+        a1 = 0
+    b0 = int(p0)
+    while b0 >= nphi:
+        b0 -= nphi
+    while b0 < 0:
+        b0 += nphi
+    b1 = b0 + 1
+    if b1 == nphi:
+        b1 = 0
+    dark = 1.0
+    dj = min(u, spacing - u)
+    if dj < joint_w:
+        dark = 0.35 + 0.65 * (dj / joint_w) ** 2
+    for d in range(dfx.shape[0]):
+        kind = dfx[d, 0]
+        if kind == 2.0:
+            if abs(s - dfx[d, 1]) < dfx[d, 2]:
+                a = abs((phi - dfx[d, 5] + math.pi) % (2.0 * math.pi) - math.pi)
+                if a < dfx[d, 6]:
+                    dark *= 0.25
+        elif kind == 3.0:
+            if s > dfx[d, 1] and s < dfx[d, 1] + dfx[d, 2]:
+                a = abs((phi - dfx[d, 5] + math.pi) % (2.0 * math.pi) - math.pi)
+                if a * 0.15 < dfx[d, 6]:
+                    dark *= 0.25
+    dark *= 1.0 / 255.0
+    w00 = (1 - ws) * (1 - wp) * dark
+    w10 = ws * (1 - wp) * dark
+    w01 = (1 - ws) * wp * dark
+    w11 = ws * wp * dark
+    vb = tile[a0, b0, 0] * w00 + tile[a1, b0, 0] * w10 + tile[a0, b1, 0] * w01 + tile[a1, b1, 0] * w11
+    vg = tile[a0, b0, 1] * w00 + tile[a1, b0, 1] * w10 + tile[a0, b1, 1] * w01 + tile[a1, b1, 1] * w11
+    vr = tile[a0, b0, 2] * w00 + tile[a1, b0, 2] * w10 + tile[a0, b1, 2] * w01 + tile[a1, b1, 2] * w11
+    return vb, vg, vr
+
+
+@njit(cache=True)
+def albedo_kernel(S, PHI, tile, spacing, off_s, off_phi, joint_w, dfx, out):
+    for i in range(S.shape[0]):
+        s = S[i]
+        if not (s == s):
+            out[i, 0] = 0.0
+            out[i, 1] = 0.0
+            out[i, 2] = 0.0
+            continue
+        vb, vg, vr = tex_sample(tile, spacing, off_s, off_phi, joint_w, dfx, s, PHI[i])
+        out[i, 0] = vb
+        out[i, 1] = vg
+        out[i, 2] = vr
+
+
+class WallTexture:
+    """Albedo of the wall of a :class:`~pipeodo.sim.world.PipeWorld` (built lazily by it)."""
+
+    def __init__(self, env, seed: int = 0):
+        rng = np.random.default_rng([int(seed), 0x7E47])
+        self.tile = make_tile(env.material, rng, env.texture_contrast)
+        self.spacing = float(env.joint_spacing_m)
+        nsec = 64  # a power of two (the kernel masks the section index)
+        self.off_s = rng.uniform(0.0, TILE_S_M, nsec)
+        self.off_phi = rng.uniform(0.0, 2 * np.pi, nsec)
+        self.joint_w = 0.006
+        self._dfx = None
+
+    def bind_defects(self, dfx: np.ndarray) -> None:
+        self._dfx = np.ascontiguousarray(dfx)
+
+    def albedo(self, s, phi) -> np.ndarray:
+        S, PHI = np.broadcast_arrays(np.asarray(s, dtype=np.float64), np.asarray(phi, dtype=np.float64))
+        out = np.empty((S.size, 3), dtype=np.float32)
+        dfx = self._dfx if self._dfx is not None else np.zeros((0, 8))
+        albedo_kernel(np.ascontiguousarray(S.ravel()), np.ascontiguousarray(PHI.ravel()), self.tile, self.spacing,
+                      self.off_s, self.off_phi, self.joint_w, dfx, out)
+        return out.reshape(S.shape + (3,))
