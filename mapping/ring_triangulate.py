@@ -70,6 +70,12 @@ class LaserPlane:
         E = self.basis_C
         return self.origin_C + np.asarray(xy, dtype=np.float64) @ E[:2]
 
+    def directions_to_C(self, d_plane: np.ndarray) -> np.ndarray:
+        """(..., 3) directions in plane coordinates (e1, e2, normal) -> (..., 3) in C.
+
+        E.g. ``plane.directions_to_C(ring_fit.axis_candidates())`` for the pipe axis in C."""
+        return np.asarray(d_plane, dtype=np.float64) @ self.basis_C
+
 
 @dataclass(frozen=True, slots=True)
 class RingPoints:

@@ -105,8 +105,9 @@ def test_ring_fit_noiseless(tilt_deg):
     assert np.allclose(fit.centre_xy, c[:2], atol=1e-5)
     if tilt_deg > 0:
         assert abs(np.degrees(fit.tilt_rad) - tilt_deg) < 0.2
-        cand = fit.axis_candidates()
+        cand = _plane().directions_to_C(fit.axis_candidates())
         assert max(abs(cand @ d)) > np.cos(np.radians(0.2))
+        assert np.allclose(_plane().from_plane(fit.centre_xy)[:2], c[:2], atol=1e-5)
 
 
 def test_ring_fit_realistic_noise_and_outliers():
