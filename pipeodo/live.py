@@ -235,6 +235,7 @@ class SensorHealth:
             "rate_hz": round(rate, 2),
             "rate_hz_expected": self.rate_hz_expected,
             "age_s": None if age_s is None else round(age_s, 3),
+            "span_s": None if self.first_t_ns is None else round((self.last_t_ns - self.first_t_ns) / 1e9, 3),
             "gaps": self.gaps,
             "reordered": self.reordered,
             "non_finite": self.non_finite,

@@ -105,7 +105,10 @@ def main() -> None:
     warm = t >= min(120.0, 0.2 * sim_s)
     slope = float(np.polyfit(t[warm] / 60.0, m[warm], 1)[0]) if warm.sum() >= 3 else float("nan")
     rec = summary.received
-    imu_expected = summary.duration_s * robot.imu.rate_hz
+    imu_h = summary.sensors.get("imu", {})
+    # samples expected over the span the IMU stream covers (the driver starts after the session)
+    imu_expected = (imu_h.get("span_s") or 0.0) * robot.imu.rate_hz + 1
+    drv = imu_h.get("driver") or {}
     cam_total = rec.get("camera", 0)
     cam_dropped = summary.dropped.get("camera", 0)
     row = {
@@ -123,16 +126,20 @@ def main() -> None:
         "imu_received": rec.get("imu", 0),
         "imu_received_ratio": round(rec.get("imu", 0) / imu_expected, 4) if imu_expected else None,
         "imu_dropped": summary.dropped.get("imu", 0),
+        "imu_gaps": imu_h.get("gaps"),
+        "imu_fifo_overflows": drv.get("overflows"),
+        "imu_fifo_lost_samples": drv.get("lost_samples"),
         "camera_received": cam_total,
         "camera_dropped": cam_dropped,
         "poses": summary.poses,
         "log_mb": round(sum(f.stat().st_size for f in (out / "log").iterdir()) / 2**20, 1),
     }
-    print("| machine | date | mode | simulated min | speed | wall s | RSS start/after warm-up/end MB | RSS slope MB per sim-min | IMU received / expected | IMU dropped | camera frames in / dropped |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| machine | date | mode | simulated min | speed | wall s | RSS start/after warm-up/end MB | RSS slope MB per sim-min "
+          "| IMU received / expected | IMU dropped by runner | IMU lost in device FIFO | camera frames in / dropped |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     print(f"| {row['machine']} | {row['date']} | {row['mode']} | {row['simulated_min']} | {row['speed']}x | {row['wall_s']} | "
           f"{row['rss_start_mb']} / {row['rss_after_warmup_mb']} / {row['rss_end_mb']} | {row['rss_slope_mb_per_sim_min']} | "
-          f"{row['imu_received_ratio']} | {row['imu_dropped']} | {cam_total} / {cam_dropped} |")
+          f"{row['imu_received_ratio']} | {row['imu_dropped']} | {row['imu_fifo_lost_samples']} | {cam_total} / {cam_dropped} |")
     print(json.dumps({"row": row, "rss_samples": [[round(a, 1), round(b, 1)] for a, b in samples]}))
     if args.keep is None:
         shutil.rmtree(out.parent, ignore_errors=True)
