@@ -135,6 +135,20 @@ class DirectoryCapture:
         self.loop = False
 
 
+def _is_finite(capture) -> bool:
+    """True for captures that end (image directories, video files), False for cameras."""
+    if isinstance(capture, DirectoryCapture):
+        return True
+    if hasattr(capture, "on_shutter"):
+        return False
+    try:
+        import cv2
+
+        return float(capture.get(cv2.CAP_PROP_FRAME_COUNT)) > 0
+    except Exception:
+        return False
+
+
 def open_capture(spec: str | int, width: int | None = None, height: int | None = None, rate_hz: float | None = None):
     """Open a camera index / device path / video file (cv2.VideoCapture) or an image directory."""
     import cv2
@@ -175,8 +189,11 @@ class CameraSource:
         jpeg_quality: int = 85,
         raw_queue_size: int = 4,
         encoder_threads: int = 1,
+        finite: bool | None = None,
     ) -> None:
         self.capture = capture
+        # a file or directory ends; a camera that fails a read is retried (and counted)
+        self.finite = _is_finite(capture) if finite is None else bool(finite)
         self.triggers = triggers
         self._clock = clock or time.time_ns
         self.window_ns = int(window_s * 1e9)
@@ -238,8 +255,10 @@ class CameraSource:
                     if self._stop.is_set():
                         break
                     self.read_failures += 1
-                    if self.read_failures > 3 and not hasattr(self.capture, "on_shutter"):
-                        break  # end of file / camera gone
+                    if self.finite and self.read_failures > 3:
+                        break  # end of the file / directory
+                    if not hasattr(self.capture, "on_shutter"):
+                        self._stop.wait(0.01)  # a camera hiccup (USB): retry
                     continue
                 # a capture that knows when its frame was read out (a driver buffer stamp, the
                 # simulator) gives that time; else the host stamps it now
