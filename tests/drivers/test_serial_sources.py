@@ -1,6 +1,5 @@
 """TriggerSource and GpsSource read their device models through a real pty with pyserial."""
 
-import threading
 import time
 
 import pytest
