@@ -134,8 +134,11 @@ class FifoTimestamper:
             if den > 0:
                 T = float(Kc[keep] @ tc[keep]) / den
                 res = tc[keep] - T * Kc[keep]
-        dof = max(1, int(keep.sum()) - len(np.unique(seg)) - 1)
-        var_ls = max(float(res @ res) / dof, mad * mad) / max(den, 1e-30)
+        n_used = int(keep.sum())
+        dof = max(1, n_used - len(np.unique(seg)) - 1)
+        # small-sample inflation: with a handful of skewed (one-sided) residuals the
+        # variance estimate itself is unreliable, so let the prior lead early on
+        var_ls = max(float(res @ res) / dof, mad * mad) / max(den, 1e-30) * (1.0 + 20.0 / n_used)
         var_prior = (self.rate_prior_sigma * T0) ** 2
         T = (T0 / var_prior + T / var_ls) / (1.0 / var_prior + 1.0 / var_ls)
         lo, hi = T0 * (1 - self.max_rate_error), T0 * (1 + self.max_rate_error)
