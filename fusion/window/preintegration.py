@@ -20,9 +20,9 @@ Alongside, the first-order Jacobians of the deltas with respect to the biases
 ``dR(b) = dR Exp(J_R_bg (b_g - b_g0))``, ``dv(b) = dv + J_v_bg db_g + J_v_ba db_a`` (same for p),
 and the 9x9 covariance of the delta errors ordered ``[dtheta, dv, dp]`` from the white gyro
 and accelerometer noise densities (continuous-time, per sqrt(Hz)): per piece,
-``Sigma <- A Sigma A^T + B_g sigma_g^2 dt B_g^T + B_a sigma_a^2 dt B_a^T`` with
-``B_g = [Jr(w dt) dt; 0; 0]``, ``B_a = [0; dR dt; dR dt^2 / 2]`` (Forster, eq. 62-63; the
-noise of a piece is the density integrated over the piece).
+``Sigma <- A Sigma A^T + B_g (sigma_g^2 / dt) B_g^T + B_a (sigma_a^2 / dt) B_a^T`` with
+``B_g = [Jr(w dt) dt; 0; 0]``, ``B_a = [0; dR dt; dR dt^2 / 2]`` (Forster, eq. 62-63: the
+mean of white noise of density sigma over a piece of length dt has variance sigma^2 / dt).
 
 Everything runs in one numba call per keyframe interval.
 """
@@ -82,6 +82,7 @@ def _preintegrate(it, ig, ia, t0, t1, bg, ba, sg2, sa2, out_R, out_v, out_p, J, 
     E = np.empty((3, 3))
     Eh = np.empty((3, 3))
     Jr = np.empty((3, 3))
+    Jh = np.empty((3, 3))
     A = np.zeros((9, 9))
     Bg = np.zeros((9, 3))
     Ba = np.zeros((9, 3))
@@ -134,9 +135,11 @@ def _preintegrate(it, ig, ia, t0, t1, bg, ba, sg2, sa2, out_R, out_v, out_p, J, 
             A[3 + r, 3 + r] = 1.0
             A[6 + r, 6 + r] = 1.0
             A[6 + r, 3 + r] = dt
-        S = A @ S @ A.T + (sg2 * dt) * (Bg @ Bg.T) + (sa2 * dt) * (Ba @ Ba.T)
+        S = A @ S @ A.T + (sg2 / dt) * (Bg @ Bg.T) + (sa2 / dt) * (Ba @ Ba.T)
         # bias Jacobians (p before v before R: each uses the previous values)
-        RaJ = Ra @ JRg
+        # the mid-piece rotation dR Exp(w dt / 2) depends on b_g through J_R_bg at mid-piece
+        _jr(0.5 * w[0] * dt, 0.5 * w[1] * dt, 0.5 * w[2] * dt, Jh)
+        RaJ = Ra @ (Eh.T @ JRg - (0.5 * dt) * Jh)
         Jpa = Jpa + Jva * dt - h * Rm
         Jpg = Jpg + Jvg * dt - h * RaJ
         Jva = Jva - dt * Rm
