@@ -16,7 +16,7 @@ Pipeline (:func:`fit_ring`):
    water-line chords, reflections, stray pixels;
 2. algebraic fits on the inliers: Taubin circle (Chernov's Newton form), Fitzgibbon direct
    ellipse (Halir-Flusser, numerically stable form) on normalised coordinates;
-3. geometric refinement by ``scipy.optimize.least_squares`` with a Huber loss: orthogonal
+3. geometric refinement by Gauss-Newton (:func:`gauss_newton`) with a Huber loss: orthogonal
    distance for the circle, first-order (Sampson) orthogonal distance in the ellipse's own
    frame for the ellipse (exact to second order for the near-circles seen here);
 4. inliers re-classified on the refined ellipse (3 robust sigma) and the ellipse refitted;
@@ -29,7 +29,6 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from pipeodo.errors import PipeodoError
 
@@ -147,6 +146,72 @@ def fit_circle_taubin(xy) -> tuple[np.ndarray, float]:
     return np.array([xc, yc]) + m, float(np.sqrt(xc * xc + yc * yc + Mz))
 
 
+@dataclass(frozen=True, slots=True)
+class GNResult:
+    x: np.ndarray
+    fun: np.ndarray  # residuals at x
+    jac: np.ndarray  # Jacobian at x (unweighted)
+    iterations: int
+
+
+def gauss_newton(fun, x0, jac=None, f_scale: float | None = None, max_iter: int = 20, xtol: float = 1e-9, ftol: float = 1e-10) -> GNResult:
+    """Small dense Levenberg-damped Gauss-Newton with Huber IRLS weights (``f_scale``; None: L2).
+
+    Cheaper than ``scipy.optimize.least_squares`` for the 3-6 parameter fits here (no per-call
+    set-up, vectorised forward-difference Jacobian when ``jac`` is None).
+    """
+    x = np.asarray(x0, dtype=np.float64).copy()
+    p = x.size
+
+    def J_of(x, r):
+        if jac is not None:
+            return jac(x)
+        h = 1e-7 * np.maximum(np.abs(x), 1e-3)
+        J = np.empty((r.size, p))
+        for k in range(p):  # p residual evaluations, each vectorised over all points
+            xk = x.copy()
+            xk[k] += h[k]
+            J[:, k] = (fun(xk) - r) / h[k]
+        return J
+
+    def cost(r):
+        if f_scale is None:
+            return 0.5 * float(r @ r)
+        a = np.abs(r)
+        return float(np.sum(np.where(a <= f_scale, 0.5 * r * r, f_scale * (a - 0.5 * f_scale))))
+
+    r = fun(x)
+    c = cost(r)
+    lam = 1e-6
+    it = 0
+    for it in range(1, max_iter + 1):
+        J = J_of(x, r)
+        w = np.ones_like(r) if f_scale is None else np.minimum(1.0, f_scale / np.maximum(np.abs(r), 1e-300))
+        JW = J * w[:, None]
+        H = JW.T @ J
+        g = JW.T @ r
+        improved = False
+        for _ in range(10):
+            try:
+                dx = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-300), g)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            xn = x + dx
+            rn = fun(xn)
+            cn = cost(rn)
+            if np.isfinite(cn) and cn <= c:
+                small_step = c - cn <= ftol * c
+                x, r, c = xn, rn, cn
+                lam = max(lam / 10, 1e-9)
+                improved = True
+                break
+            lam *= 10
+        if not improved or small_step or np.linalg.norm(dx) <= xtol * (np.linalg.norm(x) + xtol):
+            break
+    return GNResult(x, r, J_of(x, r), it)
+
+
 def _lsq_cov(res, n_inliers: int, residuals: np.ndarray) -> tuple[np.ndarray, float]:
     p = res.x.size
     dof = max(n_inliers - p, 1)
@@ -172,30 +237,53 @@ def fit_circle_geometric(xy, init: tuple[np.ndarray, float] | None = None, f_sca
         rho = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
         return np.column_stack([-d[:, 0] / rho, -d[:, 1] / rho, -np.ones(len(d))])
 
-    res = least_squares(fun, np.array([c0[0], c0[1], r0]), jac=jac, loss="huber", f_scale=f_scale, x_scale="jac")
-    r = fun(res.x)
+    res = gauss_newton(fun, np.array([c0[0], c0[1], r0]), jac=jac, f_scale=f_scale)
+    r = res.fun
     cov, rms = _lsq_cov(res, len(xy), r)
     return CircleFit(res.x[:2].copy(), float(res.x[2]), cov, rms)
 
 
-def ransac_circle(xy, threshold: float, iterations: int = 200, rng: np.random.Generator | None = None) -> np.ndarray:
-    """(N,) bool inliers of the circle through 3 random points that gathers most points."""
-    xy = _check_xy(xy, 3)
-    rng = np.random.default_rng(0) if rng is None else rng
-    n = len(xy)
-    idx = np.stack([rng.choice(n, 3, replace=False) for _ in range(iterations)]) if n < 64 else rng.integers(0, n, (iterations, 3))
-    a, b, c = xy[idx[:, 0]], xy[idx[:, 1]], xy[idx[:, 2]]
-    # circumcentre
+def _circumcircles(a, b, c):
     d = 2 * (a[:, 0] * (b[:, 1] - c[:, 1]) + b[:, 0] * (c[:, 1] - a[:, 1]) + c[:, 0] * (a[:, 1] - b[:, 1]))
     ok = np.abs(d) > 1e-12
     d = np.where(ok, d, 1.0)
     a2, b2, c2 = (a * a).sum(1), (b * b).sum(1), (c * c).sum(1)
     ux = (a2 * (b[:, 1] - c[:, 1]) + b2 * (c[:, 1] - a[:, 1]) + c2 * (a[:, 1] - b[:, 1])) / d
     uy = (a2 * (c[:, 0] - b[:, 0]) + b2 * (a[:, 0] - c[:, 0]) + c2 * (b[:, 0] - a[:, 0])) / d
-    r = np.hypot(a[:, 0] - ux, a[:, 1] - uy)
-    dist = np.abs(np.hypot(xy[None, :, 0] - ux[:, None], xy[None, :, 1] - uy[:, None]) - r[:, None])
-    counts = np.where(ok, (dist < threshold).sum(axis=1), -1)
-    return dist[int(np.argmax(counts))] < threshold
+    return ux, uy, np.hypot(a[:, 0] - ux, a[:, 1] - uy), ok
+
+
+def ransac_circle(
+    xy, threshold: float, iterations: int = 200, rng: np.random.Generator | None = None,
+    confidence: float = 0.999, chunk: int = 32, max_score_points: int = 256,
+) -> np.ndarray:
+    """(N,) bool inliers of the circle through 3 random points that gathers most points.
+
+    Hypotheses are drawn and scored in vectorised chunks on at most ``max_score_points``
+    points; sampling stops once ``confidence`` of having drawn an all-inlier triplet is
+    reached for the best inlier ratio so far (at most ``iterations`` hypotheses).
+    """
+    xy = _check_xy(xy, 3)
+    rng = np.random.default_rng(0) if rng is None else rng
+    n = len(xy)
+    score_pts = xy if n <= max_score_points else xy[rng.choice(n, max_score_points, replace=False)]
+    best, best_c = -1, None
+    drawn = 0
+    needed = iterations
+    while drawn < min(iterations, needed):
+        k = min(chunk, iterations - drawn)
+        idx = rng.integers(0, n, (k, 3))
+        ux, uy, r, ok = _circumcircles(xy[idx[:, 0]], xy[idx[:, 1]], xy[idx[:, 2]])
+        dist = np.abs(np.hypot(score_pts[None, :, 0] - ux[:, None], score_pts[None, :, 1] - uy[:, None]) - r[:, None])
+        counts = np.where(ok, (dist < threshold).sum(axis=1), -1)
+        j = int(np.argmax(counts))
+        if counts[j] > best:
+            best, best_c = int(counts[j]), (ux[j], uy[j], r[j])
+            w = best / len(score_pts)
+            needed = iterations if w <= 0 else (0 if w >= 1 else int(np.ceil(np.log(1 - confidence) / np.log(1 - w**3))))
+        drawn += k
+    ux, uy, r = best_c
+    return np.abs(np.hypot(xy[:, 0] - ux, xy[:, 1] - uy) - r) < threshold
 
 
 # --------------------------------------------------------------------------------------
@@ -280,9 +368,9 @@ def fit_ellipse_geometric(xy, init=None, f_scale: float = 1e-3) -> EllipseFit:
     if a - b < 1e-9 * a:  # near circle: the angle is free; keep the solve well posed
         b = a * (1 - 1e-6)
     p0 = np.array([centre[0], centre[1], a, b, t])
-    res = least_squares(ellipse_residuals, p0, args=(xy,), loss="huber", f_scale=f_scale, x_scale="jac", method="trf")
+    res = gauss_newton(lambda p: ellipse_residuals(p, xy), p0, f_scale=f_scale)
     cx, cy, a, b, t = res.x
-    cov, rms = _lsq_cov(res, len(xy), ellipse_residuals(res.x, xy))
+    cov, rms = _lsq_cov(res, len(xy), res.fun)
     if b > a:  # keep a >= b: swap axes and turn the angle by 90 deg (and the covariance)
         a, b, t = b, a, t + np.pi / 2
         P = np.eye(5)[[0, 1, 3, 2, 4]]

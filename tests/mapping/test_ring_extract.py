@@ -48,8 +48,8 @@ def test_red_dominance_ignores_white_light():
     img[0, 0] = (255, 255, 255)
     img[1, 1] = (10, 20, 200)
     D = red_dominance(img)
-    assert D[0, 0] == 0 and D[1, 1] == 180 and D.dtype == np.float32
-    with pytest.raises(PipeodoError, match=r"expected an \(H, W, 3\) BGR profiling frame"):
+    assert D[0, 0] == 0 and D[1, 1] == 180 and D[2, 2] == 0 and D.dtype == np.uint8
+    with pytest.raises(PipeodoError, match=r"expected an \(H, W, 3\) uint8 BGR profiling frame"):
         red_dominance(np.zeros((4, 4)))
 
 
