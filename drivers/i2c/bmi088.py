@@ -28,7 +28,11 @@ estimated from the host time and the overrun flag cleared by re-writing FIFO_CON
 (which also clears the FIFO: the frames that arrived during the readout are lost too, and
 estimated at the next readout). The accelerometer's skip frame gives the exact count.
 A frame header the parser does not know means the byte stream lost sync: the FIFO is
-flushed (ACC_SOFTRESET = 0xB0) and counted in ``stats.fifo_resyncs``.
+flushed (ACC_SOFTRESET = 0xB0) and counted in ``stats.fifo_resyncs``. A readout whose FIFO
+read had to be retried may hold frames newer than its count, so it is not used to fit the
+clock (``observe=False``); gyro bytes lost in such a read cannot be detected (the gyro
+frames carry no header) and shift that readout's times by the lost frames until the
+envelope window (1 s) has moved past it.
 """
 
 from __future__ import annotations
@@ -191,7 +195,9 @@ class Bmi088:
         t_read = self.now_ns()
         n = st & 0x7F
         overrun = bool(st & 0x80)
+        nacks0 = b.stats.nacks
         raw = b.read_fifo(ga, GYRO_FIFO_DATA, n * 6, chunk=30) if n else b""
+        retried = b.stats.nacks != nacks0
         lost = None if (overrun or self._gyro_gap_unknown) else 0
         self._gyro_gap_unknown = False
         if overrun:
@@ -200,7 +206,7 @@ class Bmi088:
             log.warning("BMI088 gyro 0x%02X: FIFO overrun", ga)
         ts = self.timestamper.stats
         before = ts.lost_estimated + ts.lost_reported
-        t = self.timestamper.update(t_read, n, lost)
+        t = self.timestamper.update(t_read, n, lost, observe=not retried)
         n_lost = ts.lost_estimated + ts.lost_reported - before
         v = np.frombuffer(raw, dtype="<i2").reshape(n, 3)
         self.stats.saturated_samples += int(np.count_nonzero(np.any((v == 32767) | (v == -32768), axis=1)))
@@ -246,7 +252,9 @@ class Bmi088:
         lo, hi = b.read_block(aa, FIFO_LENGTH_0, 2)
         t_read = self.now_ns()
         length = ((hi & 0x3F) << 8) | lo
+        nacks0 = b.stats.nacks
         data = b.read_fifo(aa, ACC_FIFO_DATA, length) if length else b""
+        retried = b.stats.nacks != nacks0
         raw, lost, desync = self._parse_accel(data)
         overflow = lost is None or lost > 0
         if self._acc_gap_unknown:
@@ -259,7 +267,7 @@ class Bmi088:
             log.warning("BMI088 accelerometer 0x%02X: FIFO frame sync lost, FIFO flushed", aa)
         ts = self.accel_timestamper.stats
         before = ts.lost_estimated + ts.lost_reported
-        t = self.accel_timestamper.update(t_read, raw.shape[0], lost)
+        t = self.accel_timestamper.update(t_read, raw.shape[0], lost, observe=not retried)
         self.stats.extra["accel_lost"] += ts.lost_estimated + ts.lost_reported - before
         self.stats.saturated_samples += int(np.count_nonzero(np.any((raw == 32767) | (raw == -32768), axis=1)))
         return t, raw.astype(np.float64) * self.accel_lsb, overflow

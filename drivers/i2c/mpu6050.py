@@ -192,7 +192,8 @@ class Mpu6050:
             return ImuBatch.empty()
         ts = self.timestamper.stats
         before = ts.lost_estimated + ts.lost_reported
-        t_ns = self.timestamper.update(t_read, n, lost)
+        # a retried read may have fetched frames newer than the count: do not fit the clock on it
+        t_ns = self.timestamper.update(t_read, n, lost, observe=b.stats.nacks == nacks0)
         lost = ts.lost_estimated + ts.lost_reported - before
         self.stats.lost_samples += lost
         self._gap_unknown = False
