@@ -376,3 +376,224 @@ class CylinderAxisFactor(Factor):
         J[2:4, _TH] = self.Bm.T @ hat(q)
         J[2:4, _P] = self.Bm.T @ Rt @ self.Pa
         return np.concatenate([self.Bm.T @ aB, self.Bm.T @ q - self.o]), [(k, J)]
+
+
+# --------------------------------------------------------------------------------------------
+# Batched evaluation: the solver evaluates all factors of one kind in one vectorised call.
+# Each batch is built once per solve from a list of factors of the same class (and residual
+# size) and gives ``evaluate(st) -> (r (n, m), [(keys (n,), J (n, m, d))])`` with the same
+# values as the per-factor ``evaluate`` (tested), and ``W`` (n, m, m), the square-root
+# informations padded with zero rows where a covariance is rank-deficient.
+# --------------------------------------------------------------------------------------------
+def _padded_W(fs) -> np.ndarray:
+    m = fs[0].sqrt_info.shape[1]
+    W = np.zeros((len(fs), m, m))
+    for a, f in enumerate(fs):
+        W[a, : f.sqrt_info.shape[0]] = f.sqrt_info
+    return W
+
+
+def _T(M):
+    return np.swapaxes(M, -1, -2)
+
+
+def _mv(M, v):
+    return (M @ v[..., None])[..., 0]
+
+
+class _Loop:
+    """Fallback: per-factor evaluation stacked."""
+
+    def __init__(self, fs):
+        self.fs = fs
+        self.W = _padded_W(fs)
+
+    def evaluate(self, st):
+        rs, blocks = [], None
+        for f in self.fs:
+            r, b = f.evaluate(st)
+            rs.append(r)
+            if blocks is None:
+                blocks = [([k], [J]) for k, J in b]
+            else:
+                for slot, (k, J) in zip(blocks, b):
+                    slot[0].append(k)
+                    slot[1].append(J)
+        return np.stack(rs), [(np.asarray(k), np.stack(J)) for k, J in blocks]
+
+
+class _ImuBatch:
+    def __init__(self, fs):
+        self.i = np.array([f.i for f in fs])
+        self.j = np.array([f.j for f in fs])
+        P = [f.pre for f in fs]
+        g = lambda name: np.stack([getattr(p, name) for p in P])  # noqa: E731
+        self.dt = np.array([p.dt for p in P])
+        self.dR, self.dv, self.dp = g("dR"), g("dv"), g("dp")
+        self.JRg, self.Jvg, self.Jva, self.Jpg, self.Jpa = g("J_R_bg"), g("J_v_bg"), g("J_v_ba"), g("J_p_bg"), g("J_p_ba")
+        self.bg0, self.ba0 = g("b_g0"), g("b_a0")
+        self.W = _padded_W(fs)
+
+    def evaluate(self, st):
+        i, j, dt = self.i, self.j, self.dt
+        n = i.shape[0]
+        Ri, Rj = st.R[i], st.R[j]
+        RiT = _T(Ri)
+        dbg = st.b_g[i] - self.bg0
+        dba = st.b_a[i] - self.ba0
+        phi_b = _mv(self.JRg, dbg)
+        dR = self.dR @ so3_exp(phi_b)
+        dv = self.dv + _mv(self.Jvg, dbg) + _mv(self.Jva, dba)
+        dp = self.dp + _mv(self.Jpg, dbg) + _mv(self.Jpa, dba)
+        rR = so3_log(_T(dR) @ RiT @ Rj)
+        av = _mv(RiT, st.v[j] - st.v[i] - GRAVITY_W * dt[:, None])
+        ap = _mv(RiT, st.p[j] - st.p[i] - st.v[i] * dt[:, None] - 0.5 * GRAVITY_W * (dt * dt)[:, None])
+        r = np.concatenate([rR, av - dv, ap - dp], axis=1)
+        Jri = so3_right_jacobian_inv(rR)
+        Ji = np.zeros((n, 9, KF_DIM))
+        Jj = np.zeros((n, 9, KF_DIM))
+        Ji[:, 0:3, _TH] = -Jri @ _T(Rj) @ Ri
+        Ji[:, 0:3, _BG] = -Jri @ _T(so3_exp(rR)) @ so3_right_jacobian(phi_b) @ self.JRg
+        Jj[:, 0:3, _TH] = Jri
+        Ji[:, 3:6, _TH] = hat(av)
+        Ji[:, 3:6, _V] = -RiT
+        Ji[:, 3:6, _BG] = -self.Jvg
+        Ji[:, 3:6, _BA] = -self.Jva
+        Jj[:, 3:6, _V] = RiT
+        Ji[:, 6:9, _TH] = hat(ap)
+        Ji[:, 6:9, _P] = -RiT
+        Ji[:, 6:9, _V] = -RiT * dt[:, None, None]
+        Ji[:, 6:9, _BG] = -self.Jpg
+        Ji[:, 6:9, _BA] = -self.Jpa
+        Jj[:, 6:9, _P] = RiT
+        return r, [(i, Ji), (j, Jj)]
+
+
+class _BiasWalkBatch:
+    def __init__(self, fs):
+        self.i = np.array([f.i for f in fs])
+        self.j = np.array([f.j for f in fs])
+        self.W = _padded_W(fs)
+        Jj = np.zeros((6, KF_DIM))
+        Jj[:, 9:15] = np.eye(6)
+        self.Jj = np.broadcast_to(Jj, (len(fs), 6, KF_DIM))
+
+    def evaluate(self, st):
+        i, j = self.i, self.j
+        r = np.concatenate([st.b_g[j] - st.b_g[i], st.b_a[j] - st.b_a[i]], axis=1)
+        return r, [(i, -self.Jj), (j, self.Jj)]
+
+
+class _EncoderBatch:
+    def __init__(self, fs):
+        self.i = np.array([f.i for f in fs])
+        self.j = np.array([f.j for f in fs])
+        self.d = np.array([f.d for f in fs])
+        self.e = np.array([f.e for f in fs])
+        self.E = fs[0].E
+        self.W = _padded_W(fs)
+
+    def evaluate(self, st):
+        i, j = self.i, self.j
+        n = i.shape[0]
+        u = st.R[i][:, :, 0] + st.R[j][:, :, 0]
+        nu = np.linalg.norm(u, axis=1)
+        nv = u / nu[:, None]
+        dp = st.p[j] - st.p[i]
+        r = (st.s[self.e] * self.d - np.sum(nv * dp, axis=1))[:, None]
+        Pn = (np.eye(3) - nv[:, :, None] * nv[:, None, :]) / nu[:, None, None]
+        w = _mv(_T(Pn), dp)  # dp^T Pn
+        He = hat(_E1)
+        Ji = np.zeros((n, 1, KF_DIM))
+        Jj = np.zeros((n, 1, KF_DIM))
+        Ji[:, 0, _P] = nv
+        Jj[:, 0, _P] = -nv
+        Ji[:, 0, _TH] = _mv(_T(st.R[i] @ He), w)
+        Jj[:, 0, _TH] = _mv(_T(st.R[j] @ He), w)
+        Js = np.zeros((n, 1, self.E))
+        Js[np.arange(n), 0, self.e] = self.d
+        return r, [(i, Ji), (j, Jj), (np.full(n, SCALE), Js)]
+
+
+class _BodyVelocityBatch:
+    def __init__(self, fs):
+        self.k = np.array([f.k for f in fs])
+        self.rows = fs[0].rows
+        self.z = np.stack([f.z for f in fs])
+        self.W = _padded_W(fs)
+
+    def evaluate(self, st):
+        k = self.k
+        Rt = _T(st.R[k])
+        vb = _mv(Rt, st.v[k])
+        J = np.zeros((k.shape[0], 3, KF_DIM))
+        J[:, :, _TH] = hat(vb)
+        J[:, :, _V] = Rt
+        return vb[:, self.rows] - self.z, [(k, J[:, self.rows])]
+
+
+class _RelativePoseBatch:
+    def __init__(self, fs):
+        self.i = np.array([f.i for f in fs])
+        self.j = np.array([f.j for f in fs])
+        self.Rz = np.stack([f.Rz for f in fs])
+        self.pz = np.stack([f.pz for f in fs])
+        self.W = _padded_W(fs)
+
+    def evaluate(self, st):
+        i, j = self.i, self.j
+        Ri, Rj = st.R[i], st.R[j]
+        rth = so3_log(_T(self.Rz) @ _T(Ri) @ Rj)
+        a = _mv(_T(Ri), st.p[j] - st.p[i])
+        Jri = so3_right_jacobian_inv(rth)
+        n = i.shape[0]
+        Ji = np.zeros((n, 6, KF_DIM))
+        Jj = np.zeros((n, 6, KF_DIM))
+        Ji[:, 0:3, _TH] = -Jri @ _T(Rj) @ Ri
+        Jj[:, 0:3, _TH] = Jri
+        Ji[:, 3:6, _TH] = hat(a)
+        Ji[:, 3:6, _P] = -_T(Ri)
+        Jj[:, 3:6, _P] = _T(Ri)
+        return np.concatenate([rth, a - self.pz], axis=1), [(i, Ji), (j, Jj)]
+
+
+class _CylinderBatch:
+    def __init__(self, fs):
+        self.k = np.array([f.k for f in fs])
+        self.a = np.stack([f.a for f in fs])
+        self.c = np.stack([f.c for f in fs])
+        self.BmT = _T(np.stack([f.Bm for f in fs]))
+        self.o = np.stack([f.o for f in fs])
+        self.Pa = np.stack([f.Pa for f in fs])
+        self.W = _padded_W(fs)
+
+    def evaluate(self, st):
+        k = self.k
+        Rt = _T(st.R[k])
+        aB = _mv(Rt, self.a)
+        q = _mv(Rt, _mv(self.Pa, st.p[k] - self.c))
+        J = np.zeros((k.shape[0], 4, KF_DIM))
+        J[:, 0:2, _TH] = self.BmT @ hat(aB)
+        J[:, 2:4, _TH] = self.BmT @ hat(q)
+        J[:, 2:4, _P] = self.BmT @ Rt @ self.Pa
+        return np.concatenate([_mv(self.BmT, aB), _mv(self.BmT, q) - self.o], axis=1), [(k, J)]
+
+
+_BATCH = {
+    ImuFactor: _ImuBatch,
+    BiasWalkFactor: _BiasWalkBatch,
+    EncoderFactor: _EncoderBatch,
+    BodyVelocityFactor: _BodyVelocityBatch,
+    NonholonomicFactor: _BodyVelocityBatch,
+    RelativePoseFactor: _RelativePoseBatch,
+    CylinderAxisFactor: _CylinderBatch,
+}
+
+
+def make_batches(factors: list[Factor]) -> list:
+    """Group factors by class and residual size into vectorised batches (order of first appearance)."""
+    groups: dict = {}
+    for f in factors:
+        key = (type(f), f.sqrt_info.shape[1], tuple(getattr(f, "rows", ())))
+        groups.setdefault(key, []).append(f)
+    return [_BATCH.get(key[0], _Loop)(fs) for key, fs in groups.items()]

@@ -24,7 +24,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from fusion.window.factors import KF_DIM, SCALE, Factor, WindowState
+from fusion.window.factors import KF_DIM, SCALE, Factor, WindowState, make_batches
 from pipeodo.errors import PipeodoError
 
 log = logging.getLogger(__name__)
@@ -48,33 +48,37 @@ def _offset(key: int, K: int) -> int:
     return KF_DIM * K if key == SCALE else KF_DIM * key
 
 
-def linearise(factors: list[Factor], st: WindowState):
-    """(r (M,), J (M, N) sparse CSC) of all whitened factors at st."""
+def linearise(batches, st: WindowState):
+    """(r (M,), J (M, N) sparse CSC) of all whitened factors at st (batches from make_batches)."""
     K = st.n_keyframes
     N = st.dim
     rs, rows, cols, vals = [], [], [], []
     m0 = 0
-    for f in factors:
-        r, blocks = f.whitened(st)
-        m = r.shape[0]
-        rs.append(r)
-        for key, J in blocks:
-            d = J.shape[1]
-            o = _offset(key, K)
-            rr, cc = np.nonzero(J)
-            rows.append(rr + m0)
-            cols.append(cc + o)
-            vals.append(J[rr, cc])
-        m0 += m
+    for b in batches:
+        r, blocks = b.evaluate(st)
+        W = b.W
+        n, m = r.shape
+        rs.append(np.einsum("nij,nj->ni", W, r).ravel())
+        base = m0 + (np.arange(n) * m)[:, None, None] + np.arange(m)[None, :, None]
+        for keys, J in blocks:
+            d = J.shape[2]
+            off = np.where(keys == SCALE, KF_DIM * K, KF_DIM * keys)
+            Jw = W @ J
+            rows.append(np.broadcast_to(base, Jw.shape).ravel())
+            cols.append(np.broadcast_to(off[:, None, None] + np.arange(d)[None, None, :], Jw.shape).ravel())
+            vals.append(Jw.ravel())
+        m0 += n * m
     r = np.concatenate(rs) if rs else np.zeros(0)
     if rows:
         J = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(m0, N))
+        J.eliminate_zeros()
     else:
         J = sp.csc_matrix((m0, N))
     return r, J
 
 
 def cost(factors: list[Factor], st: WindowState) -> float:
+    """1/2 sum of squared whitened residuals (per factor, for checks)."""
     c = 0.0
     for f in factors:
         r, _ = f.evaluate(st)
@@ -100,7 +104,8 @@ def solve(
 ) -> SolveResult:
     """Levenberg-Marquardt from st0; returns the solution and H = J^T J there."""
     st = st0
-    r, J = linearise(factors, st)
+    batches = make_batches(factors)
+    r, J = linearise(batches, st)
     c0 = c = 0.5 * float(r @ r)
     lam = lambda0
     it = 0
@@ -116,7 +121,7 @@ def solve(
         if not np.all(np.isfinite(dx)):
             raise SolverError(f"window step: expected a finite step over {N} unknowns, got non-finite values")
         cand = st.plus(dx)
-        r_new, J_new = linearise(factors, cand)
+        r_new, J_new = linearise(batches, cand)
         c_new = 0.5 * float(r_new @ r_new)
         if c_new <= c:
             rel = (c - c_new) / max(c, 1e-300)

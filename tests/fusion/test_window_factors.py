@@ -164,3 +164,34 @@ def test_sqrt_information_keeps_the_range_of_a_singular_covariance():
 def test_bad_input_names_the_field(make, msg):
     with pytest.raises(FactorError, match=msg):
         make()
+
+
+def test_batched_evaluation_equals_the_per_factor_one():
+    from fusion.window.factors import _Loop, make_batches
+
+    tr, st, fs = factors_at_truth()
+    aW = tr.axis_W
+    fs = fs + [
+        CylinderAxisFactor(2, st.R[2].T @ aW, np.zeros(3), np.eye(4) * 1e-6, aW, st.p[2]),
+        ImuFactor(1, 2, fs[0].pre),
+        EncoderFactor(1, 2, 0.1, 7e-4, 0, 1),
+        RelativePoseFactor(1, 2, np.eye(3), np.zeros(3), np.eye(6) * 1e-4),
+    ]
+    st = random_state(st, np.random.default_rng(9))
+    for b in make_batches(fs) + [_Loop([fs[0], fs[-3]])]:
+        members = b.fs if isinstance(b, _Loop) else [f for f in fs if f.sqrt_info.shape[1] == b.W.shape[1] and _matches(b, f)]
+        r, blocks = b.evaluate(st)
+        assert r.shape[0] == len(members)
+        for a, f in enumerate(members):
+            rf, bf = f.evaluate(st)
+            np.testing.assert_allclose(r[a], rf, atol=1e-12)
+            np.testing.assert_allclose(b.W[a][: f.sqrt_info.shape[0]], f.sqrt_info)
+            for (keys, J), (kf, Jf) in zip(blocks, bf):
+                assert keys[a] == kf
+                np.testing.assert_allclose(J[a], Jf, atol=1e-12)
+
+
+def _matches(batch, f):
+    from fusion.window.factors import _BATCH
+
+    return isinstance(batch, _BATCH[type(f)]) and (not hasattr(f, "rows") or tuple(f.rows) == tuple(batch.rows))
