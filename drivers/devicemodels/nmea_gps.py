@@ -12,6 +12,7 @@ from __future__ import annotations
 import datetime as _dt
 import os
 import threading
+from collections import deque
 from collections.abc import Callable
 
 import numpy as np
@@ -49,7 +50,7 @@ class NmeaGpsModel:
         self.p_corrupt = corrupt_probability
         self.p_garbage = garbage_probability
         self.rng = np.random.default_rng(seed)
-        self.sent: list[tuple[int, float, float, float]] = []
+        self.sent: deque[tuple[int, float, float, float]] = deque(maxlen=4096)  # recent epochs with a fix
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 

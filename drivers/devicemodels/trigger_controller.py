@@ -17,6 +17,7 @@ import errno
 import os
 import threading
 import tty
+from collections import deque
 from collections.abc import Callable
 
 import numpy as np
@@ -48,6 +49,7 @@ class TriggerControllerModel:
         drop_probability: float = 0.0,
         seed: int = 0,
         start_seq: int = 0,
+        history: int = 4096,
     ) -> None:
         self.master_fd, self._slave_fd, self.port = open_pty()
         self.clock = clock or HostClock()
@@ -61,7 +63,7 @@ class TriggerControllerModel:
         self.p_drop = drop_probability
         self.rng = np.random.default_rng(seed)
         self.seq = start_seq
-        self.fired: list[tuple[int, str]] = []  # (host ns, kind) of every trigger, for tests
+        self.fired: deque[tuple[int, str]] = deque(maxlen=history)  # (host ns, kind) of recent triggers
         self.bytes_dropped = 0  # UART overflow: the host did not read fast enough
         self.configs: list[tp.ConfigMessage] = []
         self._stop = threading.Event()
