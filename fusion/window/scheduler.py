@@ -4,7 +4,9 @@ The scheduler is asked ``decide(log_t_s, lag_s=None, behind=None)`` when a refin
 (every ``every_s`` seconds of log time). It refuses (counts a skip with its reason) when
 
 * ``behind``: the caller says the pipeline is behind real time, or the reported lag of the
-  processed measurements behind the newest input, ``lag_s``, exceeds ``max_lag_s``;
+  processed measurements behind the newest input, ``lag_s``, exceeds ``max_lag_s``, or the
+  measured real-time factor (log seconds processed per wall second since the first call, the
+  pipeline's real-time margin) is below ``min_realtime_factor`` (1 = just real time);
 * ``budget``: the wall time already spent refining plus the expected cost of this one (the
   running mean of the last ones) would exceed ``budget_fraction`` of one core over the log time
   elapsed since the first call (on the target the log runs in real time, so a fraction of log
@@ -37,7 +39,7 @@ class Decision:
 
 
 class RefinementScheduler:
-    def __init__(self, budget_fraction: float = 0.3, every_s: float = 2.0, max_lag_s: float = 0.25, clock=time.perf_counter, ema: float = 0.3):
+    def __init__(self, budget_fraction: float = 0.3, every_s: float = 2.0, max_lag_s: float = 0.25, min_realtime_factor: float = 1.0, clock=time.perf_counter, ema: float = 0.3):
         if not 0.0 < budget_fraction <= 1.0:
             raise SchedulerError(f"budget_fraction: expected a fraction of one core in (0, 1], got {budget_fraction!r}")
         if not every_s > 0:
@@ -45,6 +47,9 @@ class RefinementScheduler:
         self.budget_fraction = float(budget_fraction)
         self.every_s = float(every_s)
         self.max_lag_s = float(max_lag_s)
+        self.min_rtf = float(min_realtime_factor)
+        self.wall_start: float | None = None
+        self.rtf: float | None = None
         self.clock = clock
         self.ema = float(ema)
         self.t_start: float | None = None
@@ -58,6 +63,7 @@ class RefinementScheduler:
     def due(self, log_t_s: float) -> bool:
         if self.t_start is None:
             self.t_start = float(log_t_s)
+            self.wall_start = self.clock()
         ref = self.t_last if self.t_last is not None else self.t_start
         return log_t_s - ref >= self.every_s
 
@@ -65,7 +71,9 @@ class RefinementScheduler:
         if not self.due(log_t_s):
             return Decision(False, "not_due")
         self.t_last = float(log_t_s)  # one decision per period, taken or skipped
-        if behind or (lag_s is not None and lag_s > self.max_lag_s):
+        wall = self.clock() - self.wall_start
+        self.rtf = (float(log_t_s) - self.t_start) / wall if wall > 0 else float("inf")
+        if behind or (lag_s is not None and lag_s > self.max_lag_s) or self.rtf < self.min_rtf:
             self.skipped["behind"] += 1
             log.debug("refinement skipped at %.3f s: pipeline behind real time (lag %s s)", log_t_s, lag_s)
             return Decision(False, "behind")
@@ -102,4 +110,5 @@ class RefinementScheduler:
             "refine_wall_s_mean": self.spent_s / self.done if self.done else 0.0,
             "refine_wall_s_max": self.max_s,
             "budget_used_fraction": self.spent_s / elapsed if elapsed > 0 else 0.0,
+            "realtime_factor_at_last_decision": self.rtf,
         }

@@ -99,8 +99,8 @@ def solve(
     st0: WindowState,
     max_iterations: int = 10,
     lambda0: float = 1e-4,
-    step_tol: float = 1e-9,
-    cost_rtol: float = 1e-9,
+    step_tol: float = 1e-8,
+    cost_rtol: float = 1e-7,
 ) -> SolveResult:
     """Levenberg-Marquardt from st0; returns the solution and H = J^T J there."""
     st = st0

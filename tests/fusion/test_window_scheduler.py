@@ -66,3 +66,15 @@ def test_cheap_refinements_are_never_skipped():
 def test_bad_settings(kw, msg):
     with pytest.raises(SchedulerError, match=msg):
         RefinementScheduler(**kw)
+
+
+def test_skips_when_the_measured_realtime_factor_falls_below_one():
+    clock = FakeClock()
+    s = RefinementScheduler(budget_fraction=1.0, every_s=1.0, clock=clock)
+    s.due(0.0)
+    clock.t = 0.5  # 1 s of log in 0.5 s of wall: 2x real time
+    assert s.run(1.0, lambda: 1) == 1
+    clock.t = 3.0  # 2 s of log in 3 s of wall: behind
+    assert s.run(2.0, lambda: 1) is None
+    st = s.stats()
+    assert st["skipped_behind"] == 1 and st["realtime_factor_at_last_decision"] == pytest.approx(2.0 / 3.0)
