@@ -12,7 +12,7 @@ DEFAULT_SCENARIO = "elbows-12in"
 
 def command(
     out: Path = typer.Option(Path("pipeodo-demo"), "-o", "--out", help="Directory for the simulated log and the outputs."),
-    duration: float = typer.Option(240.0, "--duration", help="Seconds of the mission to simulate."),
+    duration: Optional[float] = typer.Option(None, "--duration", help="Seconds of the mission to simulate (default: the whole mission, ~100 m, ~8.5 min of log)."),
     scenario: str = typer.Option(DEFAULT_SCENARIO, "--scenario", help="Shipped scenario name or TOML path."),
     sensors: str = typer.Option("imu,can", "--sensors", help="Sensors to simulate and fuse."),
 ) -> None:
@@ -34,7 +34,7 @@ def command(
             raise LogError(f"{log_path}: exists and is not a run log; choose another -o")
         shutil.rmtree(log_path)
     sim_sensors = ",".join(s for s in sensors.split(",") if s in ("imu", "can", "camera", "lidar", "gps"))
-    typer.echo(f"simulating {duration:.0f} s of {scenario} ({sim_sensors}) ...")
+    typer.echo(f"simulating {'the whole mission' if duration is None else f'{duration:.0f} s'} of {scenario} ({sim_sensors}) ...")
     res = simulate(scenario, log_path, duration_s=duration, sensors=sim_sensors, progress=True)
     est_dir = out / "estimate"
     s = run_log(log_path, est_dir, sensors=sensors, progress=True)
