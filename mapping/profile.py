@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -73,6 +73,7 @@ class RingPoints:
     axis_W: np.ndarray
     up_W: np.ndarray
     right_W: np.ndarray
+    chainage_m: float = float("nan")  # set by ProfileBuilder.add: the ring's own chainage
 
     def oor_pct(self, nominal_radius_m: float) -> np.ndarray:
         return self.deviation_m / nominal_radius_m * 100.0
@@ -264,9 +265,10 @@ class ProfileBuilder:
         # the ring cuts the pipe ahead of (or behind) the body: its chainage is the body's plus the
         # along-axis distance of the ring centre from the body origin
         ahead = float((rp.centre_W - np.asarray(T_WB)[:3, 3]) @ rp.axis_W)
-        self._scalars.append((ring.t_ns, float(chainage_m) + ahead, float(ring.diameter_m), float(ring.quality)))
+        s_ring = float(chainage_m) + ahead
+        self._scalars.append((ring.t_ns, s_ring, float(ring.diameter_m), float(ring.quality)))
         self._vecs.append(np.concatenate([rp.centre_W, np.asarray(T_WB)[:3, 3], rp.axis_W, rp.up_W, rp.right_W]))
-        return rp
+        return replace(rp, chainage_m=s_ring)
 
     def finish(self) -> Profile:
         if not self._rows:

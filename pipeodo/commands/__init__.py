@@ -25,6 +25,9 @@ def _register() -> None:
     from pipeodo.commands import info
 
     COMMANDS.append(("info", info.command))
+    from pipeodo.commands import check
+
+    COMMANDS.append(("check", check.command))
     from pipeodo.commands import live
 
     COMMANDS.append(("live", live.command))

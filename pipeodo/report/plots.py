@@ -136,8 +136,9 @@ def plot_diameter_oor(
 def plot_oor_heatmap(path, chainage_m, angle_deg, oor_grid_pct, defects=(), max_columns: int = 1500) -> Path | None:
     """Unrolled pipe: OOR (percent of nominal radius) over chainage (x) and clock position (y).
 
-    Long runs are binned to ``max_columns`` image columns keeping, per bin and sector, the value
-    of largest magnitude, so a short dent or bump stays visible; defects with an angle are circled."""
+    The rings are binned on a uniform chainage grid (at most ``max_columns`` columns) keeping, per
+    bin and sector, the value of largest magnitude, so a short dent or bump stays visible; empty
+    bins stay blank; defects with an angle are circled."""
     s = np.asarray(chainage_m, dtype=np.float64)
     g = np.asarray(oor_grid_pct, dtype=np.float64)
     a = np.asarray(angle_deg, dtype=np.float64)
@@ -145,17 +146,21 @@ def plot_oor_heatmap(path, chainage_m, angle_deg, oor_grid_pct, defects=(), max_
         return None
     order = np.argsort(s, kind="stable")
     s, g = s[order], g[order]
-    if s.size > max_columns:
-        edges = np.linspace(s[0], s[-1], max_columns + 1)
-        idx = np.clip(np.searchsorted(edges, s, side="right") - 1, 0, max_columns - 1)
-        mag = np.where(np.isfinite(g), np.abs(g), -1.0)
-        # per bin and sector the row of largest |OOR|: sort rows by (bin, magnitude), take the last
-        out = np.full((max_columns, g.shape[1]), np.nan)
-        for k in range(g.shape[1]):  # per sector (<= a few hundred), vectorised over rows
-            o = np.lexsort((mag[:, k], idx))
-            last = np.r_[idx[o][1:] != idx[o][:-1], True]
-            out[idx[o][last], k] = g[o[last], k]
-        s, g = 0.5 * (edges[:-1] + edges[1:]), out
+    # always on a uniform chainage grid (rings are not evenly spaced: acceleration, stops); at most
+    # max_columns columns, no finer than the median ring spacing
+    ds = np.diff(s)
+    ds = float(np.median(ds[ds > 0])) if np.any(ds > 0) else 1.0
+    n_cols = int(min(max_columns, max(2, np.ceil((s[-1] - s[0]) / ds))))
+    edges = np.linspace(s[0], s[-1], n_cols + 1)
+    idx = np.clip(np.searchsorted(edges, s, side="right") - 1, 0, n_cols - 1)
+    mag = np.where(np.isfinite(g), np.abs(g), -1.0)
+    # per bin and sector the row of largest |OOR|: sort rows by (bin, magnitude), take the last
+    out = np.full((n_cols, g.shape[1]), np.nan)
+    for k in range(g.shape[1]):  # per sector (<= a few hundred), vectorised over rows
+        o = np.lexsort((mag[:, k], idx))
+        last = np.r_[idx[o][1:] != idx[o][:-1], True]
+        out[idx[o][last], k] = g[o[last], k]
+    s, g = 0.5 * (edges[:-1] + edges[1:]), out
     finite = g[np.isfinite(g)]
     # colour range: the bulk of the wall (99.9th percentile) unless local extremes are far beyond
     # it, then up to 5x that, so a dent stands out darker than the ovality

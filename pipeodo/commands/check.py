@@ -1,0 +1,488 @@
+"""``pipeodo check LOG -o REPORT``: the field sanity check right after a run.
+
+Wiring (this module may combine drivers, fusion and mapping):
+
+1. sensor health from the log's stamps (rate against the configured rate, gaps, time jumps),
+   per sensor verdict OK / DEGRADED / FAILED / MISSING;
+2. the trajectory: the ES-UKF over the log (``pipeodo.pipeline.run_log``, written to
+   REPORT/estimate/), or ``--trajectory`` TUM, or ``--ground-truth`` for a simulated log;
+3. one pass over the camera frames: visual frames -> image-quality monitor (fogged intervals)
+   and the colour source of the ring map; every ``--ring-stride``-th profiling frame -> laser ring
+   (extract, triangulate, fit) -> :class:`mapping.profile.ProfileBuilder` and the streamed PLY;
+4. profile, defects, elbows, georeference (GPS markers), exports, plots, report.
+
+REPORT/ gets summary.json, report.html (+ PNGs), ring_map.ply, frames.csv and run.geojson
+(with two GPS markers). Missing inputs are reported, never fatal, except a log without IMU and
+without any trajectory source.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import typer
+
+logger = logging.getLogger(__name__)
+
+M_PER_FT = 0.3048
+
+
+def command(
+    log_path: Path = typer.Argument(..., metavar="LOG", help="Run log: rosbag2 directory, .mcap file or ROS 1 .bag."),
+    out: Path = typer.Option(..., "--out", "-o", help="Report directory to create (summary.json, report.html, PLY, CSV, GeoJSON)."),
+    robot_path: Path = typer.Option(None, "--robot", "-c", help="Robot TOML for a foreign bag (topics, extrinsics, nominal diameter)."),
+    trajectory: Path = typer.Option(None, "--trajectory", help="Use this TUM trajectory instead of running the estimator."),
+    ground_truth: bool = typer.Option(False, "--ground-truth", help="Simulated logs: use /ground_truth/pose as the trajectory."),
+    ring_stride: int = typer.Option(2, min=1, help="Use every N-th profiling frame (fast path; 2 = a ring every ~1.3 cm at 0.2 m/s)."),
+    voxel_mm: float = typer.Option(5.0, help="Ring-map voxel edge, mm."),
+    start_chainage_m: float = typer.Option(0.0, help="Chainage of the start of the run, m."),
+    progress: bool = typer.Option(True, help="Show progress bars."),
+) -> None:
+    """Check a run: sensor verdicts, distance, diameter against records, elbows, defects, map."""
+    from rich.console import Console
+
+    from pipeodo.config import load_robot
+
+    robot = load_robot(robot_path) if robot_path is not None else None
+    summary = run_check(log_path, out, robot, trajectory, ground_truth, ring_stride, voxel_mm * 1e-3, start_chainage_m, progress)
+    _print_summary(Console(), summary)
+
+
+# ------------------------------------------------------------------------------ the check
+def run_check(log_path, out_dir, robot=None, trajectory=None, ground_truth=False, ring_stride=2, voxel_m=0.005, start_chainage_m=0.0, progress=True) -> dict:
+    from pipeodo.io import open_log
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    notes: list[str] = []
+    with open_log(log_path, robot) as log:
+        robot = log.robot
+        sensors, missing = _sensor_health(log, robot)
+        duration = float(log.duration_s)
+        has_gt = robot.topics.ground_truth in log.topics
+    traj, est_summary, traj_source = _trajectory(log_path, out, robot, trajectory, ground_truth, has_gt, progress, notes)
+    if est_summary:
+        _merge_estimator_health(sensors, est_summary)
+    enc = _encoder_distance(log_path, robot) if "encoders" not in missing else None
+    rings = _ring_pass(log_path, robot, traj, out, ring_stride, voxel_m, start_chainage_m, progress, notes, missing)
+    summary = _analyse(log_path, robot, traj, rings, out, start_chainage_m, notes)
+    fog = rings.get("fogged", [])
+    if fog:
+        cam = sensors.setdefault("camera", {"verdict": "ok", "notes": []})
+        cam["verdict"] = "degraded" if cam["verdict"] == "ok" else cam["verdict"]
+        cam.setdefault("notes", []).append(
+            "fogged " + ", ".join(f"{iv['start_s']:.1f}-{iv['end_s']:.1f} s" for iv in fog)
+        )
+    summary.update(
+        {
+            "log": str(log_path),
+            "duration_s": duration,
+            "sensors": sensors,
+            "missing": missing,
+            "trajectory_source": traj_source,
+            "distance": {
+                "encoder_m": enc,
+                "estimate_m": float(summary.pop("_path_length_m")) if traj is not None else None,
+            },
+            "intervals": [*(summary.get("intervals") or []), *fog, *((est_summary or {}).get("_intervals") or [])],
+            "notes": notes + summary.get("notes", []),
+        }
+    )
+    _report(summary, out)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
+    return summary
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+# ------------------------------------------------------------------------------ sensor health
+def _sensor_health(log, robot) -> tuple[dict, list[str]]:
+    from pipeodo.io.stats import log_timing
+
+    t = robot.topics
+    plan = {
+        "imu": ([t.imu], robot.imu.rate_hz),
+        "camera": ([t.camera_visual, t.camera_profile], robot.camera.rate_hz),
+        "lidar": ([t.lidar], robot.lidar.rate_hz),
+        "encoders": ([t.can], None),
+        "gps": ([t.gps], None),
+    }
+    present = [tp for tps, _ in plan.values() for tp in tps if tp in log.topics]
+    timing = log_timing(log, present) if present else {}
+    sensors: dict[str, dict] = {}
+    missing: list[str] = []
+    for name, (topics, expected) in plan.items():
+        have = [tp for tp in topics if tp in log.topics]
+        if not have:
+            sensors[name] = {"verdict": "missing", "notes": [f"no {', '.join(topics)} in the log"]}
+            missing.append(name)
+            continue
+        tm = timing[have[0]]
+        notes: list[str] = []
+        verdict = "ok"
+        if name == "gps":
+            n = sum(timing[tp].count for tp in have)
+            if n < 2:
+                verdict = "degraded"
+                notes.append(f"{n} GPS marker(s); two (entry and one along the pipe) are needed to georeference")
+            sensors[name] = {"verdict": verdict, "count": n, "notes": notes}
+            continue
+        if tm.count < 2:
+            sensors[name] = {"verdict": "failed", "count": tm.count, "notes": [f"{tm.count} message(s) on {have[0]}"]}
+            continue
+        if expected and tm.rate_hz is not None and tm.rate_hz < 0.8 * expected:
+            verdict = "degraded"
+            notes.append(f"rate {tm.rate_hz:.1f} Hz, expected {expected:.1f} Hz")
+        for tp in have:
+            ti = timing[tp]
+            if ti.n_gaps:
+                verdict = "degraded"
+                notes.append(f"{ti.n_gaps} gap(s) on {tp}, longest {ti.max_gap_s:.2f} s")
+            if ti.n_backwards:
+                verdict = "degraded"
+                notes.append(f"{ti.n_backwards} time jump(s) backwards on {tp}")
+        if name == "camera" and len(have) < 2:
+            verdict = "degraded"
+            notes.append("only " + have[0] + " in the log")
+        sensors[name] = {"verdict": verdict, "rate_hz": tm.rate_hz, "expected_hz": expected, "count": tm.count, "notes": notes}
+    return sensors, missing
+
+
+def _merge_estimator_health(sensors: dict, est: dict) -> None:
+    ivs = est.get("intervals") or []
+    by_src: dict[str, list] = {}
+    for iv in ivs:
+        by_src.setdefault(str(iv.get("source", "")), []).append(iv)
+    est["_intervals"] = [{"source": iv.get("source"), "start_s": iv.get("t0_s"), "end_s": iv.get("t1_s"), "cause": iv.get("cause")} for iv in ivs]
+    for src, items in by_src.items():
+        name = "encoders" if src in ("encoder", "can", "wheel", "wheel_odometry") or src.startswith("wheel") else ("imu" if src.startswith("imu") else None)
+        if name and name in sensors and sensors[name]["verdict"] == "ok":
+            sensors[name]["verdict"] = "degraded"
+        if name and name in sensors:
+            causes = sorted({str(i.get("cause")) for i in items})
+            sensors[name].setdefault("notes", []).append(f"{len(items)} estimator interval(s): {', '.join(causes)}")
+    for dec, st in (est.get("can_decoders") or {}).items():
+        bad = int(st.get("garbage", 0)) + int(st.get("missing", 0))
+        if bad and "encoders" in sensors:
+            sensors["encoders"].setdefault("notes", []).append(f"{dec}: {st.get('garbage', 0)} garbled, {st.get('missing', 0)} missing frames")
+            if sensors["encoders"]["verdict"] == "ok":
+                sensors["encoders"]["verdict"] = "degraded"
+
+
+# ------------------------------------------------------------------------------ trajectory
+def _trajectory(log_path, out: Path, robot, trajectory, ground_truth: bool, has_gt: bool, progress: bool, notes: list):
+    from pipeodo.errors import PipeodoError
+    from pipeodo.trajectory import ground_truth_from_log, read_tum
+
+    if trajectory is not None:
+        return read_tum(trajectory), None, f"file {trajectory}"
+    if ground_truth:
+        if not has_gt:
+            notes.append("--ground-truth: the log has no /ground_truth/pose; running the estimator instead")
+        else:
+            return ground_truth_from_log(log_path), None, "ground truth (simulated log)"
+    try:
+        from pipeodo.pipeline import run_log
+
+        est = run_log(log_path, out / "estimate", robot=robot, progress=progress, write_bag=False)
+        return read_tum(out / "estimate" / "trajectory.tum"), est, "ES-UKF estimate"
+    except PipeodoError as exc:
+        notes.append(f"estimator: {exc}")
+        logger.warning("check: estimator failed: %s", exc)
+        if has_gt:
+            notes.append("falling back to the simulated ground truth for the map")
+            return ground_truth_from_log(log_path), None, "ground truth (estimator failed)"
+        return None, None, "none"
+
+
+def _encoder_distance(log_path, robot) -> float | None:
+    """Distance by encoder (metres): tether if there is one, else the mean of the wheels."""
+    from drivers.can.decode import EncoderDecoder, unwrap_ticks
+    from pipeodo.io import open_log
+    from pipeodo.types import CanFrame
+
+    if not robot.encoders:
+        return None
+    decs = [EncoderDecoder(e) for e in robot.encoders]
+    first: dict[str, int] = {}
+    last: dict[str, int] = {}
+    with open_log(log_path, robot) as log:
+        for m in log.messages(types={CanFrame}):
+            for d in decs:
+                r = d.decode(m)
+                if r is None:
+                    continue
+                name = d.cfg.name
+                last[name] = unwrap_ticks(last.get(name), int(r.ticks), int(r.bits))
+                first.setdefault(name, last[name])
+    dist = {d.cfg.name: abs(last[d.cfg.name] - first[d.cfg.name]) * d.cfg.metres_per_tick for d in decs if d.cfg.name in last}
+    if not dist:
+        return None
+    tethers = [dist[d.cfg.name] for d in decs if d.cfg.kind == "tether" and d.cfg.name in dist]
+    vals = tethers or list(dist.values())
+    return float(sum(vals) / len(vals))
+
+
+# ------------------------------------------------------------------------------ camera pass
+def _ring_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, start_chainage_m: float, progress: bool, notes: list, missing: list) -> dict:
+    """Fog monitor on visual frames; rings of profiling frames into the profile and the PLY."""
+    import numpy as np
+
+    from mapping.circle_fit import fit_ring
+    from mapping.image_quality import ImageQualityMonitor, measure
+    from mapping.profile import ProfileBuilder, chainage_at, poses_at
+    from mapping.profile_types import RingObservation
+    from mapping.ring_extract import extract_ring
+    from mapping.ring_map import RingMapWriter
+    from mapping.ring_triangulate import LaserPlane, triangulate_ring
+    from pipeodo import lie
+    from pipeodo.camera import FisheyeCamera
+    from pipeodo.errors import PipeodoError
+    from pipeodo.io import open_log
+    from pipeodo.types import ImageFrame
+
+    res: dict = {"builder": None, "fogged": [], "n_profile": 0, "n_rings": 0}
+    if "camera" in missing:
+        notes.append("no camera: no laser rings, so no diameter, OOR, defects or ring map")
+        return res
+    cam = FisheyeCamera.from_config(robot.camera)
+    plane = LaserPlane.from_config(robot.laser)
+    T_BC = robot.camera.T_BC.matrix()
+    R_CB, t_CB = T_BC[:3, :3].T, -T_BC[:3, :3].T @ T_BC[:3, 3]
+    builder = ProfileBuilder(robot.pipe.nominal_diameter_m)
+    monitor = ImageQualityMonitor()
+    rng = np.random.default_rng(0)
+    last_visual = None
+    n_fail = 0
+    writer = RingMapWriter(out / "ring_map.ply", voxel_m=voxel_m) if traj is not None else None
+    t_lo, t_hi = (traj.t_s[0], traj.t_s[-1]) if traj is not None else (0.0, -1.0)
+    chain_pose = chainage_at(traj, traj.t_s, start_chainage_m, 0.1) if traj is not None else None
+    bar = _bar(progress, "camera frames")
+    k = 0
+    with open_log(log_path, robot) as log:
+        start_ns, end_ns, dur = log.start_ns, log.end_ns, max(log.duration_s, 1e-9)
+        for m in log.messages(types={ImageFrame}):
+            if not isinstance(m, ImageFrame):
+                continue
+            if m.kind == "visual":
+                img = m.decode()
+                monitor.update(m.t_ns, measure(img))
+                last_visual = img
+                continue
+            res["n_profile"] += 1
+            k += 1
+            if (k - 1) % stride:
+                continue
+            if bar is not None:
+                bar[0].update(bar[1], completed=100.0 * (m.t_ns - start_ns) * 1e-9 / dur)
+            t_s = m.t_ns * 1e-9
+            if traj is None or not (t_lo <= t_s <= t_hi):
+                continue
+            try:
+                img = m.decode()
+                px = extract_ring(img, (robot.camera.cx, robot.camera.cy))
+                if px.uv.shape[0] < 30:
+                    n_fail += 1
+                    continue
+                rp = triangulate_ring(px.uv, cam, plane, T_BC)
+                fit = fit_ring(rp.plane_xy, rng=rng)
+            except PipeodoError:
+                n_fail += 1
+                continue
+            c_B = T_BC[:3, :3] @ plane.from_plane(fit.centre_xy) + T_BC[:3, 3]
+            ring = RingObservation(m.t_ns, rp.points_B, c_B, fit.diameter_m, fit.ellipse.semi_major, fit.ellipse.semi_minor, fit.inlier_fraction)
+            R, p = poses_at(traj, [t_s])
+            T = lie.se3_from_Rp(R[0], p[0])
+            s_body = float(np.interp(t_s, traj.t_s, chain_pose))
+            pts = builder.add(ring, T, s_body)
+            res["n_rings"] += 1
+            if writer is not None:
+                rgb = _colours(last_visual, cam, rp.points_B @ R_CB.T + t_CB) if last_visual is not None else None
+                writer.add(pts.points_W, pts.chainage_m, rgb, pts.deviation_m)
+    if writer is not None:
+        res["ply_vertices"] = writer.close()
+        res["ply"] = str(out / "ring_map.ply")
+    if bar is not None:
+        bar[0].update(bar[1], completed=100.0)
+        bar[0].stop()
+    end_s = (end_ns - start_ns) * 1e-9
+    for iv in monitor.intervals:
+        a = (iv.start_ns - start_ns) * 1e-9
+        b = ((iv.end_ns if iv.end_ns is not None else end_ns) - start_ns) * 1e-9
+        res["fogged"].append({"source": "camera", "start_s": a, "end_s": min(b, end_s), "cause": f"fogged ({iv.cause})"})
+    if n_fail:
+        notes.append(f"{n_fail} profiling frame(s) without a usable laser ring")
+    if res["n_rings"]:
+        res["builder"] = builder
+    elif traj is None:
+        notes.append("no trajectory: laser rings cannot be placed along the pipe")
+    return res
+
+
+def _colours(img, cam, p_C):
+    """BGR image -> (N, 3) RGB of the pixels where the points p_C (N, 3) project (grey outside)."""
+    import numpy as np
+
+    uv, ok = cam.project(p_C)
+    h, w = img.shape[:2]
+    u = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, w - 1)
+    v = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, h - 1)
+    inside = np.asarray(ok, dtype=bool) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    rgb = img[v, u, ::-1].copy()
+    rgb[~inside] = 128
+    return rgb
+
+
+def _bar(enabled: bool, label: str):
+    if not enabled:
+        return None
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    p = Progress(TextColumn(f"check: {label}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(), transient=True)
+    p.start()
+    return p, p.add_task(label, total=100.0)
+
+
+# ------------------------------------------------------------------------------ analysis and exports
+def _analyse(log_path, robot, traj, rings: dict, out: Path, start_chainage_m: float, notes: list) -> dict:
+    import numpy as np
+
+    from mapping.defects import detect_defects
+    from mapping.elbows import ElbowParams, detect_elbows, path_on_chainage
+    from mapping.georef import GeorefError, georef_from_trajectory, to_geojson, write_frames_csv, write_geojson
+    from pipeodo.io import open_log
+    from pipeodo.types import GpsFix
+
+    D = robot.pipe.nominal_diameter_m
+    s: dict = {
+        "nominal_diameter_mm": D * 1e3,
+        "diameter_tolerance_mm": robot.pipe.mismatch_tolerance_m * 1e3,
+        "diameter_mm": None,
+        "elbows": None,
+        "defects": None,
+        "georef": None,
+        "outputs": {},
+        "_path_length_m": 0.0,
+    }
+    s["_arrays"] = {}
+    path_s = path_p = None
+    if traj is not None:
+        from pipeodo.trajectory import path_length_m
+
+        s["_path_length_m"] = path_length_m(traj)
+        elbows = detect_elbows(traj, start_chainage_m, ElbowParams(diameter_m=D))
+        s["elbows"] = [e.to_dict() for e in elbows]
+        path_s, path_p = path_on_chainage(traj, start_chainage_m, 0.05)
+    prof = rings["builder"].finish() if rings.get("builder") is not None else None
+    if prof is not None:
+        defects = detect_defects(prof)
+        s["defects"] = [d.to_dict() for d in defects]
+        s["diameter_mm"] = prof.median_diameter_m() * 1e3
+        s["ovality_pct"] = float(np.nanmedian(prof.ovality_pct))
+        s["oor_max_pct"] = float(np.nanmax(prof.oor_max_pct))
+        s["rings"] = len(prof)
+        mism = abs(s["diameter_mm"] - s["nominal_diameter_mm"]) > s["diameter_tolerance_mm"]
+        s["diameter_mismatch"] = bool(mism)
+        s["measured_diameter_in"] = s["diameter_mm"] / 25.4
+        s["nominal_diameter_in"] = s["nominal_diameter_mm"] / 25.4
+    if rings.get("ply"):
+        s["outputs"]["ply"] = rings["ply"]
+    # georeference from the GPS markers
+    fixes = []
+    if robot.topics.gps in _topics(log_path, robot):
+        with open_log(log_path, robot) as log:
+            fixes = [m for m in log.messages(types={GpsFix}) if isinstance(m, GpsFix)]
+    geo = None
+    if traj is not None and fixes:
+        try:
+            geo = georef_from_trajectory(traj, fixes)
+            s["georef"] = geo.to_dict()
+        except GeorefError as exc:
+            notes.append(str(exc))
+    elif traj is not None:
+        notes.append("no GPS markers: not georeferenced (GeoJSON not written; CSV without latitude/longitude)")
+    if geo is not None and path_s is not None:
+        gj = to_geojson(geo, path_s, path_p, s["defects"] or [], s["elbows"] or [], properties={"log": str(log_path)})
+        s["outputs"]["geojson"] = str(write_geojson(out / "run.geojson", gj))
+    if prof is not None:
+        lat = lon = None
+        if geo is not None:
+            lat, lon, _ = geo.W_to_geodetic(prof.centre_W)
+        s["outputs"]["csv"] = str(
+            write_frames_csv(out / "frames.csv", prof.t_ns, prof.chainage_m, prof.oor_max_pct, prof.diameter_m * 1e3, lat, lon, prof.ovality_pct)
+        )
+    s["_arrays"] = {"profile": prof, "path_s": path_s, "path_p": path_p, "geo": geo}
+    return s
+
+
+def _topics(log_path, robot) -> set:
+    from pipeodo.io import open_log
+
+    with open_log(log_path, robot) as log:
+        return set(log.topics)
+
+
+def _report(summary: dict, out: Path) -> None:
+    import numpy as np
+
+    from pipeodo.report.html import render_report
+    from pipeodo.report.plots import plot_diameter_oor, plot_oor_heatmap, plot_plan_elevation
+
+    arr = summary.pop("_arrays", {}) or {}
+    prof, path_s, path_p, geo = arr.get("profile"), arr.get("path_s"), arr.get("path_p"), arr.get("geo")
+    plots = {}
+    if path_s is not None and len(path_s) >= 2:
+        p = geo.W_to_ENU(path_p) if geo is not None else path_p
+        plots["Plan and elevation of the path"] = plot_plan_elevation(
+            out / "path.png", path_s, p, summary.get("elbows") or [], summary.get("defects") or [], frame="ENU at the entry" if geo is not None else "local frame W"
+        )
+    else:
+        plots["Plan and elevation of the path"] = None
+    if prof is not None:
+        plots["Diameter and out-of-roundness along the pipe"] = plot_diameter_oor(
+            out / "diameter.png", prof.chainage_m, prof.diameter_m * 1e3, summary["nominal_diameter_mm"], prof.ovality_pct, prof.oor_max_pct,
+            summary.get("defects") or [], summary.get("diameter_tolerance_mm", 25.4),
+        )
+        plots["Unrolled pipe: out-of-roundness map"] = plot_oor_heatmap(
+            out / "oor_map.png", prof.chainage_m, np.degrees(prof.sector_angle_rad), prof.oor_grid_pct, summary.get("defects") or []
+        )
+    else:
+        plots["Diameter and out-of-roundness along the pipe"] = None
+        plots["Unrolled pipe: out-of-roundness map"] = None
+    summary["outputs"]["report"] = str(out / "report.html")
+    summary["outputs"]["summary"] = str(out / "summary.json")
+    render_report(summary, plots, out / "report.html")
+
+
+def _print_summary(console, s: dict) -> None:
+    console.print(f"[bold]pipeodo check[/] {s['log']}  ({s['duration_s']:.1f} s, trajectory: {s['trajectory_source']})")
+    for name, v in s["sensors"].items():
+        colour = {"ok": "green", "degraded": "yellow", "failed": "red", "missing": "bright_black"}.get(v["verdict"], "white")
+        notes = "; ".join(v.get("notes") or [])
+        console.print(f"  {name:9s} [{colour}]{v['verdict'].upper():9s}[/] {notes}")
+    d = s["distance"]
+    for label, key in (("encoder", "encoder_m"), ("estimate", "estimate_m")):
+        if d.get(key) is not None:
+            console.print(f"  distance by {label}: {d[key]:.2f} m ({d[key] / M_PER_FT:.1f} ft)")
+    if s.get("diameter_mm") is not None:
+        line = f"  diameter {s['diameter_mm']:.1f} mm ({s['diameter_mm'] / 25.4:.1f} in), records {s['nominal_diameter_mm']:.1f} mm ({s['nominal_diameter_mm'] / 25.4:.1f} in)"
+        console.print(("[bold red]" + line + "  MISMATCH[/]") if s.get("diameter_mismatch") else line)
+    for e in s.get("elbows") or []:
+        console.print(f"  elbow {e['angle_deg']:.1f} deg at {e['chainage_m']:.2f} m ({e['chainage_m'] / M_PER_FT:.1f} ft)")
+    for df in s.get("defects") or []:
+        console.print(f"  {df['kind']} {df['size_mm']:.1f} mm at {df['chainage_m']:.2f} m ({df['chainage_m'] / M_PER_FT:.1f} ft)")
+    for n in s.get("notes") or []:
+        console.print(f"  [bright_black]{n}[/]")
+    console.print(f"  report: {s['outputs'].get('report')}")
