@@ -14,7 +14,7 @@ Pipeline (:func:`fit_cylinder`), all in the frame of the input cloud (L for the 
    locally optimised (axis = direction most orthogonal to the inlier normals, the smallest
    eigenvector of sum n n^T; centre and radius by a Kasa circle across it), because an axis
    from two noisy normals is degrees off and would only cover a short stretch of the pipe;
-5. least squares (``scipy.optimize.least_squares``, Huber) on the inliers of the *cropped,
+5. Gauss-Newton (Huber, analytic Jacobian) on the inliers of the *cropped,
    not downsampled* cloud over 5 parameters: two for the axis direction (tangent plane of
    the sphere at the RANSAC axis), two for the axis point (plane orthogonal to the axis),
    the radius; covariance ``s^2 (J^T J)^-1`` in those coordinates.
@@ -45,9 +45,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
-from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 
+from mapping.circle_fit import gauss_newton
 from pipeodo.errors import PipeodoError
 
 log = logging.getLogger(__name__)
@@ -126,16 +126,51 @@ def voxel_downsample(points, voxel_m: float) -> np.ndarray:
     return out
 
 
-def estimate_normals(points, k: int = 12) -> np.ndarray:
-    """(N, 3) unit normals: eigenvector of the smallest eigenvalue of each k-NN covariance."""
-    p = _as_points(points)
+@njit(cache=True)
+def _pca_normals(P, idx):
+    n, k = idx.shape
+    out = np.empty((n, 3))
+    C = np.empty((3, 3))
+    for i in range(n):
+        mx = my = mz = 0.0
+        for j in range(k):
+            q = P[idx[i, j]]
+            mx += q[0]
+            my += q[1]
+            mz += q[2]
+        mx /= k
+        my /= k
+        mz /= k
+        C[:, :] = 0.0
+        for j in range(k):
+            q = P[idx[i, j]]
+            dx, dy, dz = q[0] - mx, q[1] - my, q[2] - mz
+            C[0, 0] += dx * dx
+            C[0, 1] += dx * dy
+            C[0, 2] += dx * dz
+            C[1, 1] += dy * dy
+            C[1, 2] += dy * dz
+            C[2, 2] += dz * dz
+        C[1, 0] = C[0, 1]
+        C[2, 0] = C[0, 2]
+        C[2, 1] = C[1, 2]
+        _, V = np.linalg.eigh(C)
+        out[i, 0] = V[0, 0]
+        out[i, 1] = V[1, 0]
+        out[i, 2] = V[2, 0]
+    return out
+
+
+def estimate_normals(points, k: int = 12, at: np.ndarray | None = None) -> np.ndarray:
+    """Unit normals: eigenvector of the smallest eigenvalue of each k-NN covariance.
+
+    Normals of ``points`` (N, 3), or of the query points ``at`` (M, 3) using neighbours
+    among ``points``."""
+    p = np.ascontiguousarray(_as_points(points))
+    q = p if at is None else np.ascontiguousarray(_as_points(at))
     k = min(k, len(p))
-    _, idx = cKDTree(p).query(p, k=k)
-    nb = p[idx]  # (N, k, 3)
-    q = nb - nb.mean(axis=1, keepdims=True)
-    C = np.einsum("nki,nkj->nij", q, q)
-    _, V = np.linalg.eigh(C)
-    return V[:, :, 0]
+    _, idx = cKDTree(p).query(q, k=k)
+    return _pca_normals(p, np.ascontiguousarray(idx.reshape(len(q), k).astype(np.int64)))
 
 
 @njit(cache=True)
@@ -271,12 +306,13 @@ def fit_cylinder(
     points,
     crop_min_m: float = 0.4,
     crop_max_m: float = 6.0,
-    voxel_m: float = 0.02,
+    voxel_m: float = 0.03,
     threshold_m: float = 0.012,
     normal_tol_deg: float = 25.0,
-    iterations: int = 300,
+    iterations: int = 200,
     radius_bounds_m: tuple[float, float] = (0.03, 1.5),
-    k_normals: int = 12,
+    k_normals: int = 10,
+    max_ransac_points: int = 2000,
     seed: int = 0,
     min_points: int = 50,
 ) -> CylinderFit | None:
@@ -289,7 +325,11 @@ def fit_cylinder(
     V = voxel_downsample(P, voxel_m)
     if len(V) < 10:
         return None
-    Nrm = estimate_normals(V, k_normals)
+    S = V
+    if len(V) > max_ransac_points:  # bound the cost: hypotheses and scores on a random subset
+        S = V[np.random.default_rng(seed).choice(len(V), max_ransac_points, replace=False)]
+    Nrm = estimate_normals(V, k_normals, at=S)
+    V = S
     cnt, a, c, r = _ransac_cylinder(
         V, Nrm, iterations, threshold_m, np.cos(np.radians(normal_tol_deg)), radius_bounds_m[0], radius_bounds_m[1], seed
     )
@@ -306,22 +346,46 @@ def fit_cylinder(
         ax = ax / np.linalg.norm(ax)
         return ax, c + x[2] * E[0] + x[3] * E[1], x[4]
 
-    def fun(x, Q):
-        ax, pt, rr = unpack(x)
-        return cylinder_residuals(Q, ax, pt, rr)
+    def make(Q):
+        def fun(x):
+            ax, pt, rr = unpack(x)
+            return cylinder_residuals(Q, ax, pt, rr)
 
-    x0 = np.array([0.0, 0.0, 0.0, 0.0, r])
-    res = least_squares(fun, x0, args=(P[inl],), loss="huber", f_scale=threshold_m / 3, x_scale="jac")
-    ax, pt, rr = unpack(res.x)
-    resid = cylinder_residuals(P, ax, pt, rr)
-    inl = np.abs(resid) < threshold_m
+        def jac(x):
+            # analytic: with q = p - c, w = q - (q.a) a, u = w / |w| (radial, u . a = 0):
+            # dr/d(axis tangent k) = -(q.a)(u.e_k) / |a_raw|, dr/d(point tangent k) = -u.e_k (to first order)
+            ax, pt, _ = unpack(x)
+            q = Q - pt
+            qa = q @ ax
+            w = q - qa[:, None] * ax
+            u = w / np.maximum(np.linalg.norm(w, axis=1, keepdims=True), 1e-12)
+            ue = u @ E.T  # (M, 2)
+            scale = 1.0 / np.linalg.norm(a + x[0] * E[0] + x[1] * E[1])
+            return np.column_stack([-qa * ue[:, 0] * scale, -qa * ue[:, 1] * scale, -ue[:, 0], -ue[:, 1], -np.ones(len(Q))])
+
+        return fun, jac
+
+    fs = threshold_m / 3
+    x = np.array([0.0, 0.0, 0.0, 0.0, r])
+    for _ in range(6):  # refit and re-gate while the inlier set grows (LO on the raw cloud)
+        fun, jac = make(P[inl])
+        res = gauss_newton(fun, x, jac=jac, f_scale=fs)
+        x = res.x
+        ax, pt, rr = unpack(x)
+        resid = cylinder_residuals(P, ax, pt, rr)
+        new = np.abs(resid) < threshold_m
+        grew = new.sum() > inl.sum() * 1.001
+        inl = new
+        if not grew:
+            break
     # second pass with a gate from the residual spread itself (3 robust sigma, never wider
     # than threshold_m): sparse outliers near the wall then hardly pull the fit
     mad = 1.4826 * float(np.median(np.abs(resid[inl])))
     ref = np.abs(resid) < min(threshold_m, max(3.0 * mad, 1e-4))
     if ref.sum() >= min_points:
         inl = ref
-    res = least_squares(fun, res.x, args=(P[inl],), loss="huber", f_scale=threshold_m / 3, x_scale="jac")
+    fun, jac = make(P[inl])
+    res = gauss_newton(fun, res.x, jac=jac, f_scale=fs)
     ax, pt, rr = unpack(res.x)
     resid = cylinder_residuals(P, ax, pt, rr)
     ri = resid[np.abs(resid) < min(threshold_m, max(3.0 * mad, 1e-4))]
