@@ -79,15 +79,31 @@ def icp_information(
     sigma_m: float,
     k_normal: int = 30,
     tree: cKDTree | None = None,
+    max_points: int = 800,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Point-to-plane information of the increment ``T_prev_curr`` (see module docstring).
 
-    Returns (Lambda (6, 6) over [dtheta, dp], residuals (M,), number of correspondences M).
+    At most ``max_points`` scan points (a fixed random subset) are evaluated and the
+    information is scaled by (all / evaluated), an unbiased estimate of the full sum.
+    Returns (Lambda (6, 6) over [dtheta, dp], residuals (M,), number of correspondences M,
+    counted over the evaluated subset and scaled to the whole scan).
     """
-    tree = cKDTree(map_points) if tree is None else tree
+    n_all = len(points_curr)
+    scale = 1.0
+    if n_all > max_points:
+        sel = np.random.default_rng(0).choice(n_all, max_points, replace=False)
+        points_curr = points_curr[sel]
+        scale = n_all / max_points
     T_map_curr = T_map_prev @ T_prev_curr
     R_new, R_prev = T_map_curr[:3, :3], T_map_prev[:3, :3]
     q = points_curr @ R_new.T + T_map_curr[:3, 3]
+    if tree is None:  # only the map near this scan matters
+        lo, hi = q.min(axis=0) - max_distance_m, q.max(axis=0) + max_distance_m
+        near = np.all((map_points >= lo) & (map_points <= hi), axis=1)
+        map_points = map_points[near]
+        if len(map_points) < 6:
+            return np.zeros((6, 6)), np.zeros(0), 0
+        tree = cKDTree(map_points)
     dist, idx = tree.query(q, k=1, distance_upper_bound=max_distance_m)
     ok = np.isfinite(dist)
     if ok.sum() < 6:
@@ -104,7 +120,7 @@ def icp_information(
     J_rot = -np.einsum("ni,nij->nj", n @ R_new, hat(p))
     J_pos = n @ R_prev
     J = np.concatenate([J_rot, J_pos], axis=1)
-    return (J.T @ J) / sigma_m**2, r, int(len(r))
+    return scale * (J.T @ J) / sigma_m**2, r, int(round(scale * len(r)))
 
 
 def analyse_information(Lam: np.ndarray, length_m: float, ratio: float = 1e-3):
@@ -144,10 +160,10 @@ class IcpOdometry:
 
     def __init__(
         self,
-        voxel_m: float = 0.03,
+        voxel_m: float = 0.05,
         max_range_m: float = 6.0,
         min_range_m: float = 0.4,
-        max_points_per_voxel: int = 20,
+        max_points_per_voxel: int = 10,
         max_iterations: int = 30,
         convergence: float = 1e-4,
         initial_threshold_m: float = 0.1,
