@@ -77,6 +77,7 @@ class FifoTimestamper:
         max_rate_error: float = 0.05,
         latency_s: float = 0.0,
         correction_reads: int = 25,
+        refit_every: int = 10,
     ) -> None:
         if not odr_hz > 0:
             raise ValueError(f"odr_hz must be positive, got {odr_hz}")
@@ -87,6 +88,7 @@ class FifoTimestamper:
         self.max_rate_error = float(max_rate_error)
         self.latency_s = float(latency_s)
         self.correction_reads = int(correction_reads)
+        self.refit_every = int(refit_every)
         self.stats = TimestampStats(rate_hz=float(odr_hz))
         self.reset()
 
@@ -99,6 +101,7 @@ class FifoTimestamper:
         self._segment = 0
         self._estimated_gap_segment: int | None = None  # segment opened by an estimated gap
         self._segment_reads = 0
+        self._since_fit = 0
         self._modulo: int | None = None
         self._K_next = 0
         self.period_s = self.nominal_period_s
@@ -145,6 +148,35 @@ class FifoTimestamper:
         return float(min(max(T, lo), hi))
 
     def _refresh(self) -> None:
+        # the period changes slowly: refit it every `refit_every` reads (always while young
+        # or while an estimated gap may still need correcting); the envelope every read
+        self._since_fit += 1
+        if self._estimated_gap_segment is not None or len(self._K) < 64 or self._since_fit >= self.refit_every:
+            self._since_fit = 0
+            self._refit()
+        T = self.period_s
+        t_last = self._t[-1]
+        rk: list[int] = []
+        rt: list[float] = []
+        # envelope over the recent reads only: a period error then tilts it by at most
+        # (error x envelope_s) instead of (error x window)
+        for k_, t_ in zip(reversed(self._K), reversed(self._t)):
+            if t_ < t_last - self.envelope_s and len(rk) >= 8:
+                break
+            rk.append(k_)
+            rt.append(t_)
+        Kc = self._K[-1]
+        r = np.asarray(rt) - (np.asarray(rk, dtype=np.float64) - Kc) * T
+        # E[min of n uniform phases] = T / (n + 1): unbiased for the phase, exact in the limit
+        b = float(r.min()) - T / (r.size + 1)
+        if self._since_fit == 0:
+            self.stats.residual_median_s = float(np.median(r) - b)
+        self._anchor_K = int(Kc)
+        self._anchor_t = b
+        self._have_anchor = True
+        self.stats.rate_hz = 1.0 / T
+
+    def _refit(self) -> None:
         K = np.asarray(self._K, dtype=np.float64)
         t = np.asarray(self._t, dtype=np.float64)
         seg = np.asarray(self._seg)
@@ -162,31 +194,15 @@ class FifoTimestamper:
                 shift = m * int(round(r_new / (T * m)))
                 if shift != 0:
                     # residual too big -> indices too small (gap underestimated), and vice versa
-                    idx = [i for i, s in enumerate(self._seg) if s == self._estimated_gap_segment]
-                    for i in idx:
-                        self._K[i] += shift
+                    for i, s_ in enumerate(self._seg):
+                        if s_ == self._estimated_gap_segment:
+                            self._K[i] += shift
                     self._K_next += shift
                     self.stats.lost_estimated += shift
                     self.stats.gap_corrections += 1
                     log.debug("FIFO gap estimate corrected by %+d samples", shift)
-                    K = np.asarray(self._K, dtype=np.float64)
-                    Kc = K[-1]
             elif self._segment_reads > self.correction_reads:
                 self._estimated_gap_segment = None
-        resid = t - (K - Kc) * T
-        # envelope over the recent reads only: a period error then tilts it by at most
-        # (error x envelope_s) instead of (error x window)
-        recent = t >= t[-1] - self.envelope_s
-        if recent.sum() < 8:
-            recent[-8:] = True
-        r = resid[recent]
-        # E[min of n uniform phases] = T / (n + 1): unbiased for the phase, exact in the limit
-        b = float(np.min(r)) - T / (r.size + 1)
-        self.stats.residual_median_s = float(np.median(r) - b)
-        self._anchor_K = int(Kc)
-        self._anchor_t = b
-        self._have_anchor = True
-        self.stats.rate_hz = 1.0 / T
 
     def _time_of(self, k: np.ndarray | int) -> np.ndarray:
         return self._anchor_t + (np.asarray(k, dtype=np.float64) - self._anchor_K) * self.period_s - self.latency_s
