@@ -52,7 +52,7 @@ def main(argv=None) -> int:
         st = pr.window.initial_state()
         b = make_batches(fs)
         t0 = time.perf_counter()
-        r, J = linearise(b, st)
+        r, J, _ = linearise(b, st)
         lin.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         res = solve(fs, st, max_iterations=1)

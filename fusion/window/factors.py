@@ -131,6 +131,7 @@ class Factor:
     keys: tuple = ()
     sqrt_info: np.ndarray
     name = "factor"
+    huber: float | None = None  # Huber threshold on the whitened residual norm (None: least squares)
 
     def evaluate(self, st: WindowState):  # pragma: no cover - interface
         raise NotImplementedError
@@ -239,7 +240,8 @@ class EncoderFactor(Factor):
 
     name = "encoder"
 
-    def __init__(self, i: int, j: int, d_nominal_m: float, sigma_m: float, encoder: int, n_encoders: int):
+    def __init__(self, i: int, j: int, d_nominal_m: float, sigma_m: float, encoder: int, n_encoders: int, huber: float | None = None):
+        self.huber = huber
         if not sigma_m > 0:
             raise FactorError(f"encoder increment {i}->{j}: expected sigma > 0 m, got {sigma_m!r}")
         self.keys = (i, j, SCALE)
@@ -385,6 +387,19 @@ class CylinderAxisFactor(Factor):
 # values as the per-factor ``evaluate`` (tested), and ``W`` (n, m, m), the square-root
 # informations padded with zero rows where a covariance is rank-deficient.
 # --------------------------------------------------------------------------------------------
+def huber_weights(rw: np.ndarray, k: float | None):
+    """IRLS weights (n,) and robust cost terms (n,) for whitened residuals rw (n, m).
+
+    Huber: rho(e) = e^2 / 2 for |e| <= k, k |e| - k^2 / 2 beyond; weight min(1, k / |e|).
+    """
+    e = np.linalg.norm(rw, axis=1)
+    if k is None:
+        return np.ones_like(e), 0.5 * e * e
+    out = e > k
+    w = np.where(out, k / np.where(out, e, 1.0), 1.0)
+    return w, np.where(out, k * e - 0.5 * k * k, 0.5 * e * e)
+
+
 def _padded_W(fs) -> np.ndarray:
     m = fs[0].sqrt_info.shape[1]
     W = np.zeros((len(fs), m, m))
@@ -594,6 +609,11 @@ def make_batches(factors: list[Factor]) -> list:
     """Group factors by class and residual size into vectorised batches (order of first appearance)."""
     groups: dict = {}
     for f in factors:
-        key = (type(f), f.sqrt_info.shape[1], tuple(getattr(f, "rows", ())))
+        key = (type(f), f.sqrt_info.shape[1], tuple(getattr(f, "rows", ())), f.huber)
         groups.setdefault(key, []).append(f)
-    return [_BATCH.get(key[0], _Loop)(fs) for key, fs in groups.items()]
+    out = []
+    for key, fs in groups.items():
+        b = _BATCH.get(key[0], _Loop)(fs)
+        b.huber = key[3]
+        out.append(b)
+    return out

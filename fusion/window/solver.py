@@ -5,7 +5,8 @@ the current estimate (right perturbation, :meth:`WindowState.plus`). Each iterat
 whitened residuals and Jacobians of all factors into one sparse (scipy.sparse CSC) Jacobian J,
 forms ``H = J^T J``, ``g = J^T r`` and solves ``(H + lambda diag(H)) dx = -g`` with a sparse LU
 (SuperLU, scipy.sparse.linalg.splu; H is block tridiagonal plus the scale column, so the fill-in
-is small). A step is accepted when the cost ``1/2 |r|^2`` decreases (lambda / 10), else
+is small). Robust factors (Huber, e.g. encoder increments during wheel slip) are reweighted at
+every linearisation (IRLS). A step is accepted when the cost ``1/2 |r|^2`` decreases (lambda / 10), else
 rejected (lambda x 10); Gauss-Newton is the limit lambda -> 0. Stops at ``max_iterations`` or
 when the step or the relative cost decrease is below tolerance.
 
@@ -24,7 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from fusion.window.factors import KF_DIM, SCALE, Factor, WindowState, make_batches
+from fusion.window.factors import KF_DIM, SCALE, Factor, WindowState, huber_weights, make_batches
 from pipeodo.errors import PipeodoError
 
 log = logging.getLogger(__name__)
@@ -49,16 +50,27 @@ def _offset(key: int, K: int) -> int:
 
 
 def linearise(batches, st: WindowState):
-    """(r (M,), J (M, N) sparse CSC) of all whitened factors at st (batches from make_batches)."""
+    """(r (M,), J (M, N) sparse CSC, cost) of all whitened factors at st (batches from make_batches).
+
+    Robust factors (``huber``) are reweighted (IRLS: rows scaled by sqrt(weight)); cost is the
+    robust cost (sum of Huber terms, 1/2 |r|^2 for plain least squares).
+    """
     K = st.n_keyframes
     N = st.dim
     rs, rows, cols, vals = [], [], [], []
     m0 = 0
+    total = 0.0
     for b in batches:
         r, blocks = b.evaluate(st)
         W = b.W
         n, m = r.shape
-        rs.append(np.einsum("nij,nj->ni", W, r).ravel())
+        rw = np.einsum("nij,nj->ni", W, r)
+        w, c = huber_weights(rw, b.huber)
+        total += float(np.sum(c))
+        if b.huber is not None:
+            W = W * np.sqrt(w)[:, None, None]
+            rw = rw * np.sqrt(w)[:, None]
+        rs.append(rw.ravel())
         base = m0 + (np.arange(n) * m)[:, None, None] + np.arange(m)[None, :, None]
         for keys, J in blocks:
             d = J.shape[2]
@@ -74,16 +86,15 @@ def linearise(batches, st: WindowState):
         J.eliminate_zeros()
     else:
         J = sp.csc_matrix((m0, N))
-    return r, J
+    return r, J, total
 
 
 def cost(factors: list[Factor], st: WindowState) -> float:
-    """1/2 sum of squared whitened residuals (per factor, for checks)."""
+    """Robust cost summed per factor (for checks)."""
     c = 0.0
     for f in factors:
         r, _ = f.evaluate(st)
-        w = f.sqrt_info @ r
-        c += 0.5 * float(w @ w)
+        c += float(huber_weights((f.sqrt_info @ r)[None, :], f.huber)[1][0])
     return c
 
 
@@ -105,8 +116,8 @@ def solve(
     """Levenberg-Marquardt from st0; returns the solution and H = J^T J there."""
     st = st0
     batches = make_batches(factors)
-    r, J = linearise(batches, st)
-    c0 = c = 0.5 * float(r @ r)
+    r, J, c0 = linearise(batches, st)
+    c = c0
     lam = lambda0
     it = 0
     converged = False
@@ -121,8 +132,7 @@ def solve(
         if not np.all(np.isfinite(dx)):
             raise SolverError(f"window step: expected a finite step over {N} unknowns, got non-finite values")
         cand = st.plus(dx)
-        r_new, J_new = linearise(batches, cand)
-        c_new = 0.5 * float(r_new @ r_new)
+        r_new, J_new, c_new = linearise(batches, cand)
         if c_new <= c:
             rel = (c - c_new) / max(c, 1e-300)
             st, r, J, c = cand, r_new, J_new, c_new

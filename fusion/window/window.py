@@ -15,7 +15,7 @@ Measurements (int64 ns stamps):
 * encoder cumulative nominal distance (``add_encoder``: unwrapped ticks x nominal metres per tick
   x direction): the increment between two keyframes is interpolated linearly between readings;
   sigma = sqrt(2) x ``distance_noise_m`` (the correlation of consecutive increments through their
-  shared reading is neglected).
+  shared reading is neglected); Huber-robust beyond ``encoder_huber`` sigma (wheel slip).
 * body velocity (visual velocity, wheel odometry), cylinder axis: attached to the nearest keyframe
   within ``assoc_tol_s``, else not used (counted in ``unassociated``).
 * relative pose (ICP increment T_B0B1 in the body frame): both stamps must fall within
@@ -97,6 +97,7 @@ class KeyframeWindow:
         max_iterations: int = 10,
         assoc_tol_s: float = 0.02,
         nonholonomic: bool = True,
+        encoder_huber: float | None = 3.0,
     ):
         if max_keyframes < 2:
             raise WindowError(f"max_keyframes: expected >= 2, got {max_keyframes}")
@@ -108,6 +109,7 @@ class KeyframeWindow:
         self.enc_sigma = [np.sqrt(2.0) * e.distance_noise_m for e in robot.encoders]
         self.enc_index = {e.name: i for i, e in enumerate(robot.encoders)}
         self.nhc_sigma = robot.filter.nonholonomic_sigma_m_s if nonholonomic else None
+        self.encoder_huber = encoder_huber
         self.every_s = float(keyframe_every_s)
         self.every_m = keyframe_every_m
         self.max_keyframes = int(max_keyframes)
@@ -239,7 +241,7 @@ class KeyframeWindow:
             for e in range(self.E):
                 da, db = self._enc_at(e, a.t_ns), self._enc_at(e, b.t_ns)
                 if da is not None and db is not None:
-                    out.append(EncoderFactor(i, i + 1, db - da, self.enc_sigma[e], e, self.E))
+                    out.append(EncoderFactor(i, i + 1, db - da, self.enc_sigma[e], e, self.E, huber=self.encoder_huber))
         if self.nhc_sigma is not None:
             out += [NonholonomicFactor(k, self.nhc_sigma) for k in range(K)]
         for t, v, C in self._vel:

@@ -156,3 +156,16 @@ def test_unassociated_measurements_are_counted_not_used():
     pr.window.add_body_velocity(int(pr.t_kf[1] * 1e9) + 100_000_000, np.zeros(3), np.eye(3))  # 0.1 s off
     assert len(pr.window.factors()) == n0
     assert pr.window.unassociated == 1
+
+
+def test_a_wheel_slip_is_down_weighted_by_the_huber_loss():
+    """5 cm of slip in one encoder increment: the robust window keeps the last keyframe, plain LS is pulled."""
+    e_rob, e_ls = [], []
+    for seed in range(4):
+        kw = dict(icp=False, velocity=False, slip=(5, 0.05))
+        pr = make_problem(ROBOT, np.random.default_rng(300 + seed), **kw)
+        pl = make_problem(ROBOT, np.random.default_rng(300 + seed), encoder_huber=None, **kw)
+        ref, rel = pr.window.refine(), pl.window.refine()
+        e_rob.append(np.linalg.norm(core_error(ref.x, pr.truth_last)[3:6]))
+        e_ls.append(np.linalg.norm(core_error(rel.x, pl.truth_last)[3:6]))
+    assert np.mean(e_rob) < 0.6 * np.mean(e_ls), (np.mean(e_rob), np.mean(e_ls))

@@ -170,8 +170,10 @@ class Problem:
     t_kf: np.ndarray
 
 
-def make_problem(robot, rng, kind="curve", K=10, dt_kf=0.5, t_start=None, icp=True, icp_degenerate=True, velocity=True, encoder=True, cylinder=False, max_iterations=10, nonholonomic=True, phase=None):
+def make_problem(robot, rng, kind="curve", K=10, dt_kf=0.5, t_start=None, icp=True, icp_degenerate=True, velocity=True, encoder=True, cylinder=False, max_iterations=10, nonholonomic=True, phase=None, slip=None, encoder_huber=3.0):
     """A window of K keyframes with noisy IMU (robot noise densities), encoder, ICP, body velocity.
+
+    slip: (keyframe interval k, extra metres) the wheel turns beyond the travel in that interval.
 
     Keyframes are offered with a dead-reckoned state (the prior mean propagated through the noisy
     IMU with the prior biases), i.e. the unaided filter's prediction; the prior is drawn
@@ -209,7 +211,7 @@ def make_problem(robot, rng, kind="curve", K=10, dt_kf=0.5, t_start=None, icp=Tr
     x_prior[0:9] = (R[0] @ so3_exp(e[0:3])).ravel()
     x_prior[9:21] += e[3:15]
     x_prior[21:21 + E] += e[15:15 + E]
-    win = KeyframeWindow(robot, keyframe_every_s=dt_kf * 0.99, max_keyframes=K, max_iterations=max_iterations, nonholonomic=nonholonomic)
+    win = KeyframeWindow(robot, keyframe_every_s=dt_kf * 0.99, max_keyframes=K, max_iterations=max_iterations, nonholonomic=nonholonomic, encoder_huber=encoder_huber)
     win.add_imu(np.round(it * 1e9).astype(np.int64), ig, ia)
     # dead reckoning from the prior
     x = x_prior.copy()
@@ -234,6 +236,8 @@ def make_problem(robot, rng, kind="curve", K=10, dt_kf=0.5, t_start=None, icp=Tr
             for k in range(1, K):
                 # increments with independent noise (the factor's model)
                 cum += truth.arc(t_kf[k - 1], t_kf[k]) / s_true[e_i] + rng.normal() * sig
+                if slip is not None and slip[0] == k:
+                    cum += slip[1]
                 win.add_encoder(int(t_ns[k]), e_i, cum)
     if velocity:
         Cv = np.eye(3) * 0.01 ** 2
