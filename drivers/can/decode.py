@@ -22,6 +22,9 @@ Protocols (``encoder_cfg.protocol``):
   ``node_id << 5 | 0x009``): little-endian float32 ``pos_estimate`` [turns] at byte 0 and
   ``vel_estimate`` [turns/s] at byte 4. ``ticks = round(pos * counts_per_turn) mod 2**32``
   (bits = 32, so the same unwrapping applies), ``velocity_ticks_s = vel * counts_per_turn``.
+  float32 carries 24 significant bits: once ``|pos| * counts_per_turn`` exceeds 2**24 ticks
+  (4096 turns at 4096 counts, ~770 m on a 3 cm wheel) the position resolution coarsens
+  to 2, 4, ... ticks; the decoder reports what was sent, the noise model must allow for it.
 * ``dbc`` -- signal ``dbc_signal`` of message ``dbc_message`` in ``dbc_file`` (cantools,
   imported lazily). ``ticks`` is the *raw* (unscaled) signal value modulo ``2**length``,
   ``bits`` the signal length; a relative ``dbc_file`` is resolved against ``base_dir``.
