@@ -287,6 +287,13 @@ class Bmi088:
         if tg.size:
             self._pend_t = np.concatenate([self._pend_t, tg])
             self._pend_g = np.concatenate([self._pend_g, g])
+        if self._acc_t.size == 0 and self._pend_t.size and self._pend_t[0] < self.now_ns() - 2 * self.max_accel_wait_ns:
+            self._pend_t = self._pend_t[:0]
+            self._pend_g = self._pend_g[:0]
+            raise DeviceError(
+                f"I2C bus {self.bus.name}, device 0x{self.accel_address:02X}: BMI088 accelerometer delivered no "
+                f"FIFO data for {2 * self.max_accel_wait_ns / 1e9:g} s while the gyro did (suspended or FIFO disabled?)"
+            )
         if self._pend_t.size == 0 or self._acc_t.size == 0:
             return ImuBatch.empty(lost=0, overflow=bool(g_over or a_over))
         # gyro samples the accelerometer covers, plus any that waited too long

@@ -140,3 +140,13 @@ def test_accel_loss_accounted(stall_s):
     assert true_lost > 0
     assert ts.lost_reported + ts.lost_estimated == true_lost
     assert (ts.lost_reported > 0) == (stall_s == 1.0)
+
+
+def test_silent_accelerometer_is_a_device_error():
+    clock, sim, bus, acc, gyr, drv, _ = make()
+    drv.open()
+    acc.regs[M.ACC_PWR_CTRL] = 0x00  # the accelerometer falls into suspend behind the driver's back
+    acc._restart()
+    acc.fifo.clear()
+    with pytest.raises(DeviceError, match=r"device 0x18: BMI088 accelerometer delivered no FIFO data for 1 s"):
+        poll(drv, clock, 3.0)
