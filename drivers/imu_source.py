@@ -223,8 +223,9 @@ class LiveImuSource:
 
     name = "imu"
 
-    def __init__(self, source: ImuSource) -> None:
+    def __init__(self, source: ImuSource, owned_bus: Any | None = None) -> None:
         self.source = source
+        self._owned_bus = owned_bus  # closed when the source ends (open_imu_source opened it)
         self._stop: Any = None
 
     def frames(self, stop: Any | None = None) -> Iterator[ImuSample]:
@@ -235,6 +236,9 @@ class LiveImuSource:
             yield from self.source.samples(stop=self._stop)
         finally:
             self.source.close()
+            if self._owned_bus is not None:
+                self._owned_bus.close()
+                self._owned_bus = None
 
     def __iter__(self) -> Iterator[ImuSample]:
         return self.frames()
@@ -266,13 +270,19 @@ def open_imu_source(
     """
     from drivers.i2c.bus import I2CBus, open_i2c_bus
 
+    owned = None
     if isinstance(bus, (int, str)):
-        i2c = open_i2c_bus(bus)
+        i2c = owned = open_i2c_bus(bus)
     elif isinstance(bus, I2CBus):
         i2c = bus
     else:
         i2c = I2CBus(bus, name=str(getattr(bus, "name", "i2c")))
     drv = driver_from_config(robot.imu, i2c, address=address, now_ns=clock)
     src = ImuSource(drv, poll_interval_s=poll_interval_s)
-    src.open()
-    return LiveImuSource(src)
+    try:
+        src.open()
+    except Exception:
+        if owned is not None:
+            owned.close()
+        raise
+    return LiveImuSource(src, owned_bus=owned)

@@ -10,6 +10,7 @@ Interface::
     bus.read_fifo(addr, reg, n, chunk=32) -> bytes   # repeated reads *starting at* reg
     bus.write_block(addr, reg, data)
     bus.stats                                # BusStats: transactions, nacks, recovered, failures
+    bus.close()                              # closes the SMBus-like object if it has close()
 
 The SMBus-like object needs ``read_byte_data``, ``write_byte_data``, ``read_i2c_block_data``
 and ``write_i2c_block_data`` with smbus2's signatures.
@@ -140,6 +141,13 @@ class I2CBus:
             out += bytes(self._call("FIFO read", addr, reg, lambda k=k: self.smbus.read_i2c_block_data(addr, reg, k)))
         self.stats.bytes_read += n
         return bytes(out)
+
+
+    def close(self) -> None:
+        """Close the underlying adapter (smbus2's ``close``), if it has one."""
+        close = getattr(self.smbus, "close", None)
+        if close is not None:
+            close()
 
 
 def open_i2c_bus(bus: int | str = 1, **kwargs: Any) -> I2CBus:
