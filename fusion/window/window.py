@@ -116,9 +116,11 @@ class KeyframeWindow:
         self.max_iterations = int(max_iterations)
         self.tol_ns = int(round(assoc_tol_s * 1e9))
         self.keyframes: list[_Keyframe] = []
-        self._imu_t = np.empty(0, dtype=np.int64)
-        self._imu_g = np.empty((0, 3))
-        self._imu_a = np.empty((0, 3))
+        # IMU ring: preallocated, grown by doubling, compacted when keyframes drop out
+        self._it = np.empty(4096, dtype=np.int64)
+        self._ig = np.empty((4096, 3))
+        self._ia = np.empty((4096, 3))
+        self._n = 0
         self._enc: list[list[tuple[int, float]]] = [[] for _ in range(self.E)]
         self._vel: list[tuple[int, np.ndarray, np.ndarray]] = []
         self._rel: list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]] = []
@@ -133,9 +135,30 @@ class KeyframeWindow:
         a = np.asarray(accel_B, dtype=float).reshape(-1, 3)
         if not (t.shape[0] == g.shape[0] == a.shape[0]):
             raise WindowError(f"IMU samples: expected equal counts of stamps, gyro and accel rows, got {t.shape[0]}, {g.shape[0]}, {a.shape[0]}")
-        self._imu_t = np.concatenate([self._imu_t, t])
-        self._imu_g = np.concatenate([self._imu_g, g])
-        self._imu_a = np.concatenate([self._imu_a, a])
+        n, m = self._n, t.shape[0]
+        if n + m > self._it.shape[0]:
+            cap = max(2 * self._it.shape[0], n + m)
+            for name in ("_it", "_ig", "_ia"):
+                old = getattr(self, name)
+                new = np.empty((cap,) + old.shape[1:], dtype=old.dtype)
+                new[:n] = old[:n]
+                setattr(self, name, new)
+        self._it[n:n + m] = t
+        self._ig[n:n + m] = g
+        self._ia[n:n + m] = a
+        self._n = n + m
+
+    @property
+    def _imu_t(self):
+        return self._it[: self._n]
+
+    @property
+    def _imu_g(self):
+        return self._ig[: self._n]
+
+    @property
+    def _imu_a(self):
+        return self._ia[: self._n]
 
     def add_encoder(self, t_ns: int, encoder, distance_nominal_m: float) -> None:
         e = self.enc_index.get(encoder, encoder) if isinstance(encoder, str) else int(encoder)
@@ -186,11 +209,13 @@ class KeyframeWindow:
 
     def _prune(self) -> None:
         t0 = self.keyframes[0].t_ns
-        keep = self._imu_t >= t0 - 200_000_000
-        if not np.all(keep):
-            first = int(np.argmax(keep)) if np.any(keep) else len(keep)
-            first = max(first - 1, 0)
-            self._imu_t, self._imu_g, self._imu_a = self._imu_t[first:], self._imu_g[first:], self._imu_a[first:]
+        first = max(int(np.searchsorted(self._imu_t, t0 - 200_000_000)) - 1, 0)
+        if first > self._it.shape[0] // 2:  # compact: amortised O(1) per sample
+            m = self._n - first
+            self._it[:m] = self._it[first:self._n]
+            self._ig[:m] = self._ig[first:self._n]
+            self._ia[:m] = self._ia[first:self._n]
+            self._n = m
         lo = t0 - self.tol_ns
         for e in range(self.E):
             r = self._enc[e]

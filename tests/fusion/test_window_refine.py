@@ -14,6 +14,7 @@ from fusion.window.factors import KF_DIM
 from fusion.window.solver import marginal_covariance_last, solve
 from fusion.window.window import WindowError
 from pipeodo.config import RobotDescription
+from pipeodo.lie import so3_exp
 
 from test_window_synthetic import core_error, make_problem
 
@@ -169,3 +170,20 @@ def test_a_wheel_slip_is_down_weighted_by_the_huber_loss():
         e_rob.append(np.linalg.norm(core_error(ref.x, pr.truth_last)[3:6]))
         e_ls.append(np.linalg.norm(core_error(rel.x, pl.truth_last)[3:6]))
     assert np.mean(e_rob) < 0.6 * np.mean(e_ls), (np.mean(e_rob), np.mean(e_ls))
+
+
+def test_imu_buffer_grows_and_compacts_without_losing_samples():
+    win = KeyframeWindow(ROBOT, keyframe_every_s=0.5, max_keyframes=2)
+    t = np.arange(20000, dtype=np.int64) * 5_000_000  # 100 s at 200 Hz, one sample at a time for the first
+    g = np.tile([0.0, 0.0, 0.01], (t.size, 1))
+    a = np.tile([0.0, 0.0, 9.80665], (t.size, 1))
+    for k in range(10):
+        win.add_imu(t[k], g[k], a[k])
+    win.add_imu(t[10:], g[10:], a[10:])
+    x = new_nominal(Layout())
+    for tk in (98_000_000_000, 98_500_000_000, 99_000_000_000):
+        assert win.offer_keyframe(tk, x, np.eye(16) * 1e-2)
+    assert win._imu_t.size < 1000 and win._imu_t[0] <= 98_500_000_000 - 200_000_000
+    assert np.all(np.diff(win._imu_t) == 5_000_000) and win._imu_t[-1] == t[-1]
+    pre = win.factors()[1].pre  # IMU factor between the two keyframes: 0.5 s of 0.01 rad/s yaw
+    np.testing.assert_allclose(pre.dR, so3_exp(np.array([0, 0, 0.005])), atol=1e-12)
