@@ -35,7 +35,7 @@ from fusion.models.zupt import ZuptModel
 from fusion.queue import MeasurementQueue
 from fusion.sigma_points import make_spd, merwe_weights
 from fusion.state import NP, NR, NV, Layout
-from fusion.update import gate_threshold, stacked_update, unscented_update
+from fusion.update import UpdateResult, gate_threshold, stacked_update, unscented_update
 from pipeodo.errors import PipeodoError
 from pipeodo.lie import R_to_quat_wxyz, hat, quat_wxyz_to_R
 from pipeodo.types import EncoderReading, ImuSample, PoseWithCovariance, TwistMeasurement
@@ -411,8 +411,11 @@ class Estimator:
             self._save()
 
     def _update(self, name, dim, fn, z, R, params, force=False):
+        if not self.health.enabled(name, self.t_s):
+            self.health.reject(name, "switched_off")
+            return UpdateResult(float("nan"), False, dim)
         res = unscented_update(self.x, self.P, self.weights, self.n_enc, self.n_clones, fn, z, R, gate_threshold(dim, self.gate_p), params, force)
-        self.health.nis_record(name, dim, res.nis, res.accepted)
+        self.health.nis_record(name, dim, res.nis, res.accepted, self.t_s)
         if res.spd_repaired:
             self.health.spd_repairs += 1
         return res
@@ -432,17 +435,19 @@ class Estimator:
             z, R, params, force = out
             use_nhc = "nonholonomic" in self.sensors and m.source == self.robot.encoders[0].name
             done_nhc = False
-            if "encoder" in self.sensors:
+            if "encoder" in self.sensors and not self.health.enabled(model.name, t):
+                self.health.reject(model.name, "switched_off")
+            elif "encoder" in self.sensors:
                 z_hat = model.predicted_speed(self.x)
                 nis = None
-                if use_nhc and not force:
+                if use_nhc and not force and self.health.enabled(model.name, t) and self.health.enabled("nonholonomic", t):
                     # encoder and NHC in one joint update (marginal NIS gated per model)
                     zz, RR, pp = self.nhc.measurement()
                     nis = stacked_update(self.x, self.P, self.weights, self.n_enc, self.n_clones,
                                          [(enc_model.residual, z, R, params), (nonholonomic.residual, zz, RR, pp)], self.gate_p)
                 if nis is not None:
-                    self.health.nis_record(model.name, 1, nis[0], True)
-                    self.health.nis_record("nonholonomic", 2, nis[1], True)
+                    self.health.nis_record(model.name, 1, nis[0], True, t)
+                    self.health.nis_record("nonholonomic", 2, nis[1], True, t)
                     done_nhc = True
                     accepted = True
                 else:

@@ -10,6 +10,10 @@ Two kinds of bookkeeping:
 
 NIS is summarised per model as the mean (expected: the measurement dimension m) and the
 fraction of values inside the two-sided 95% chi-square band of dimension m (expected 0.95).
+
+Self-switching (DESIGN.md "Health"): when the mean NIS of a model's last ``NIS_WINDOW`` values
+exceeds the 99.9% quantile of chi2(W m) / W, the model is switched off for ``OFF_S`` seconds
+(an interval ``nis_out_of_band`` is recorded) and then back on with a fresh window.
 """
 
 from __future__ import annotations
@@ -18,9 +22,20 @@ from collections import defaultdict
 
 import numpy as np
 
+from functools import lru_cache
+
+from scipy.stats import chi2
+
 from fusion.update import nis_band
 
+
+@lru_cache(maxsize=16)
+def _window_limit(dim: int) -> float:
+    return float(chi2.ppf(0.999, NIS_WINDOW * dim) / NIS_WINDOW)
+
 MAX_EVENTS = 500
+NIS_WINDOW = 50
+OFF_S = 2.0
 
 
 class Health:
@@ -35,6 +50,8 @@ class Health:
         self.nis_dim: dict[str, int] = {}
         self.intervals: list[dict] = []
         self.spd_repairs = 0
+        self.off_until: dict[str, float] = {}
+        self.window_start: dict[str, int] = {}
 
     # -- arrival -------------------------------------------------------------------------
     def receive(self, source: str) -> None:
@@ -47,7 +64,16 @@ class Health:
             self.events.append({"t_s": round(float(t_s), 6), "source": source, "reason": reason})
 
     # -- application (rewindable) ----------------------------------------------------------
-    def nis_record(self, model: str, dim: int, nis: float, accepted: bool) -> None:
+    def enabled(self, model: str, t_s: float) -> bool:
+        off = self.off_until.get(model)
+        if off is None:
+            return True
+        if t_s < off:
+            return False
+        del self.off_until[model]
+        return True
+
+    def nis_record(self, model: str, dim: int, nis: float, accepted: bool, t_s: float | None = None) -> None:
         lst = self.nis.get(model)
         if lst is None:
             lst = self.nis[model] = []
@@ -57,6 +83,14 @@ class Health:
             self.fused[model] += 1
         else:
             self.rejected[f"{model}:gate"] += 1
+        n = len(lst)
+        start = self.window_start.get(model, 0)
+        if t_s is not None and n - start >= NIS_WINDOW and n % 10 == 0:
+            w = lst[n - NIS_WINDOW:]
+            if sum(min(v, 1e6) for v in w) / NIS_WINDOW > _window_limit(dim):
+                self.off_until[model] = t_s + OFF_S
+                self.window_start[model] = n
+                self.interval(model, "nis_out_of_band", t_s, t_s + OFF_S)
 
     def reject(self, model: str, reason: str) -> None:
         self.rejected[f"{model}:{reason}"] += 1
@@ -77,10 +111,14 @@ class Health:
             [dict(iv) for iv in self.intervals[-8:]],
             len(self.intervals),
             self.spd_repairs,
+            dict(self.off_until),
+            dict(self.window_start),
         )
 
     def restore(self, s) -> None:
-        fused, rejected, nis_len, tail, n_iv, spd = s
+        fused, rejected, nis_len, tail, n_iv, spd, off, ws = s
+        self.off_until = off
+        self.window_start = ws
         self.fused = defaultdict(int, fused)
         self.rejected = defaultdict(int, rejected)
         for k in list(self.nis):

@@ -187,3 +187,25 @@ def test_nees_small_monte_carlo(robot):
     lo, hi = chi2.ppf(0.025, 6 * M) / M, chi2.ppf(0.975, 6 * M) / M
     assert 0.7 * lo < mean.mean() < hi
     assert np.mean(mean < hi) > 0.9
+
+
+def test_model_with_nis_out_of_band_is_switched_off_and_back_on(robot):
+    """A wheel-odometry source that is biased (and claims to be precise) is switched off by itself."""
+    from pipeodo.types import TwistMeasurement
+
+    run = make_run(robot, 20.0, seed=9)
+    ms = run.measurements()
+    tt = (run.t_ns - run.t_ns[0]) * 1e-9
+    for k in range(0, run.t_ns.size, 20):  # 10 Hz twists, 5 cm/s too fast sideways, sigma 2 mm/s
+        v_B = run.R_WB[k].T @ run.v_W[k] + np.array([0.0, 0.05, 0.0])
+        ms.append(TwistMeasurement(int(run.t_ns[k]) + 1, v_B, np.zeros(3), np.eye(6) * 4e-6))
+    ms.sort(key=lambda m: m.t_ns)
+    est = _run_est(robot, ms)
+    s = est.stats()
+    offs = [iv for iv in s["intervals"] if iv["source"] == "wheel_odometry" and iv["cause"] == "nis_out_of_band"]
+    assert s["rejected"].get("wheel_odometry:switched_off", 0) > 0
+    # back on after each off interval (tried again, still out of band, off again)
+    assert len(offs) >= 2 and all(b["t0_s"] >= a["t1_s"] for a, b in zip(offs, offs[1:]))
+    assert s["rejected"].get("wheel_odometry:gate", 0) > 0
+    t, p, q = est.trajectory_arrays()
+    assert np.all(np.isfinite(p))
