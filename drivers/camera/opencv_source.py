@@ -106,7 +106,7 @@ class DirectoryCapture:
         self.rate_hz = rate_hz
         self.loop = loop
         self._i = 0
-        self._t_next = time.monotonic()
+        self._t_next: float | None = None
 
     def isOpened(self) -> bool:  # noqa: N802 (cv2 API)
         return True
@@ -119,10 +119,13 @@ class DirectoryCapture:
                 return False, None
             self._i = 0
         if self.rate_hz:
+            if self._t_next is None:
+                self._t_next = time.monotonic()
             dt = self._t_next - time.monotonic()
             if dt > 0:
                 time.sleep(dt)
-            self._t_next = max(self._t_next, time.monotonic() - 1.0) + 1.0 / self.rate_hz
+            # a late reader does not get a burst: the next frame is one period after now at the earliest
+            self._t_next = max(self._t_next, time.monotonic()) + 1.0 / self.rate_hz
         f = self.files[self._i]
         self._i += 1
         img = cv2.imread(str(f), cv2.IMREAD_COLOR)

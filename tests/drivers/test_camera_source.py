@@ -130,3 +130,15 @@ def test_depth_to_points_filters_invalid():
     p = depth_to_points(v, 0.25, 9.0)
     np.testing.assert_array_equal(p, v[1:2])
     assert p.dtype == np.float32
+
+
+def test_directory_capture_paces_without_burst(tmp_path):
+    for i in range(6):
+        cv2.imwrite(str(tmp_path / f"{i:03d}.png"), _render(0, "visual"))
+    cap = DirectoryCapture(tmp_path, rate_hz=50.0)
+    time.sleep(0.3)  # a late start must not release a burst of frames
+    t = []
+    while cap.read()[0]:
+        t.append(time.monotonic())
+    assert len(t) == 6
+    assert min(np.diff(t)) > 0.015  # 20 ms period, never back to back
