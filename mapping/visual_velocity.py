@@ -11,7 +11,7 @@ feature, weighted by ``1/|X|`` so that residuals are angles.
 
 1. RANSAC over pairs of features (vectorised: every hypothesis solves its 3x3 normal
    equations at once), inliers by the angular reprojection error (``ransac_threshold_px``);
-2. weighted linear least squares on the inliers, then Gauss-Newton (``least_squares``) on the
+2. weighted linear least squares on the inliers, then Gauss-Newton on the
    exact angular reprojection residuals (two tangent components of ``R^T (X - t) / |.| - b1``);
 3. covariance ``s^2 (J^T J)^-1`` with ``s`` the residual RMS (this includes the wall-model and
    tracking errors actually present, not only a nominal pixel noise).
@@ -26,8 +26,8 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
 
+from mapping.circle_fit import gauss_newton
 from pipeodo.camera import FisheyeCamera
 from pipeodo.errors import PipeodoError
 from pipeodo.lie import hat
@@ -160,10 +160,13 @@ def estimate_translation(
         return None
     Ai, yi = A[inl].reshape(-1, 3), y[inl].reshape(-1)
     t0, *_ = np.linalg.lstsq(Ai, yi, rcond=None)
-    fun = lambda t, s: _angular_residuals(t, X[s], B1[s], R, e1[s], e2[s])  # noqa: E731
-    res = least_squares(fun, t0, args=(inl,), method="lm")
+    def fit(t_init, s):
+        Xs, Bs, e1s, e2s = X[s], B1[s], e1[s], e2[s]
+        return gauss_newton(lambda t: _angular_residuals(t, Xs, Bs, R, e1s, e2s), t_init)
+
+    res = fit(t0, inl)
     inl = ang_err(res.x[None])[0] < thr  # re-classify at the refined solution
-    res = least_squares(fun, res.x, args=(inl,), method="lm")
+    res = fit(res.x, inl)
     r = res.fun
     dof = max(r.size - 3, 1)
     s2 = float(r @ r) / dof

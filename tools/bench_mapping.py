@@ -5,9 +5,10 @@
 Renders consecutive camera frames (pipeodo.sim.camera_render) and LiDAR scans (rays of the
 LiDAR grid cast into the simulator's PipeWorld with the configured range noise) along the
 true trajectory, then times each stage on one core. Prints rows for BENCHMARKS.md: machine,
-date, stage, median cost per call and the real-time factor at the sensor's configured rate
-(period / cost), then the factor of all front-ends together, plus accuracy figures that
-come for free (ring diameter against the nominal, visual speed against truth).
+date, stage, median CPU time per call (process time, single-threaded OpenCV and numba, so
+other users of the shared machine count less) and the real-time factor at the sensor's
+configured rate (period / cost), then the factor of all front-ends together, plus accuracy
+figures that come for free (ring diameter against the nominal, visual speed against truth).
 """
 
 from __future__ import annotations
@@ -21,15 +22,6 @@ import time
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
-
-
-def _median_time(fn, reps: int):
-    out, ts = None, []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        out = fn()
-        ts.append(time.perf_counter() - t0)
-    return out, float(np.median(ts))
 
 
 def main(argv=None) -> int:
@@ -98,9 +90,9 @@ def main(argv=None) -> int:
     def per_frame(fn, items):
         out, t = [], []
         for it in items:
-            t0 = time.perf_counter()
+            t0 = time.process_time()  # CPU time of this process: the machine is shared
             out.append(fn(it))
-            t.append(time.perf_counter() - t0)
+            t.append(time.process_time() - t0)
         return out, float(np.median(t))
 
     rings_px, cost["ring extraction (profile frame)"] = per_frame(lambda im: extract_ring(im, (cam.cx, cam.cy)), prof)
