@@ -617,3 +617,27 @@ def make_batches(factors: list[Factor]) -> list:
         b.huber = key[3]
         out.append(b)
     return out
+
+
+def relative_pose_to_body(R_L0L1, p_L0L1, cov_L, R_BL, p_BL):
+    """An increment measured in the LiDAR frame (ICP) -> (R_B0B1, p_B0B1, cov_B) in the body frame.
+
+    T_B0B1 = T_BL T_L0L1 T_LB. The covariance is over [dtheta, dp] in the convention of
+    :class:`RelativePoseFactor` (R_z = R Exp(dtheta), p_z = p + dp): with p_LB = -R_BL^T p_BL,
+    ``dtheta_B = R_BL dtheta_L``, ``dp_B = R_BL dp_L - R_BL R_L0L1 hat(p_LB) dtheta_L``.
+    """
+    R_L = np.asarray(R_L0L1, dtype=float)
+    p_L = np.asarray(p_L0L1, dtype=float)
+    R_BL = np.asarray(R_BL, dtype=float)
+    p_BL = np.asarray(p_BL, dtype=float)
+    C = np.asarray(cov_L, dtype=float)
+    if C.shape != (6, 6):
+        raise FactorError(f"LiDAR increment covariance: expected (6, 6) over [dtheta, dp], got {C.shape}")
+    p_LB = -R_BL.T @ p_BL
+    R_B = R_BL @ R_L @ R_BL.T
+    p_B = R_BL @ (R_L @ p_LB + p_L) + p_BL
+    J = np.zeros((6, 6))
+    J[0:3, 0:3] = R_BL
+    J[3:6, 0:3] = -R_BL @ R_L @ hat(p_LB)
+    J[3:6, 3:6] = R_BL
+    return R_B, p_B, J @ C @ J.T

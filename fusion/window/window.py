@@ -46,6 +46,7 @@ from fusion.window.factors import (
     PriorFactor,
     RelativePoseFactor,
     WindowState,
+    relative_pose_to_body,
 )
 from fusion.window.preintegration import preintegrate
 from fusion.window.solver import marginal_covariance_last, solve
@@ -173,6 +174,11 @@ class KeyframeWindow:
         if not t1_ns > t0_ns:
             raise WindowError(f"relative pose: expected t1 > t0, got t0={t0_ns} ns, t1={t1_ns} ns")
         self._rel.append((int(t0_ns), int(t1_ns), np.asarray(R_B0B1, dtype=float), np.asarray(p_B0B1, dtype=float), np.asarray(cov, dtype=float)))
+
+    def add_relative_pose_lidar(self, t0_ns: int, t1_ns: int, R_L0L1, p_L0L1, cov_L, R_BL, p_BL) -> None:
+        """An ICP increment in the LiDAR frame, moved into the body frame with the extrinsic T_BL."""
+        R, p, C = relative_pose_to_body(R_L0L1, p_L0L1, cov_L, R_BL, p_BL)
+        self.add_relative_pose(t0_ns, t1_ns, R, p, C)
 
     def add_cylinder(self, t_ns: int, axis_B, offset_B, cov, axis_W, point_W) -> None:
         self._cyl.append((int(t_ns), axis_B, offset_B, cov, axis_W, point_W))

@@ -195,3 +195,49 @@ def _matches(batch, f):
     from fusion.window.factors import _BATCH
 
     return isinstance(batch, _BATCH[type(f)]) and (not hasattr(f, "rows") or tuple(f.rows) == tuple(batch.rows))
+
+
+def test_lidar_increment_to_body_frame():
+    from fusion.window.factors import relative_pose_to_body
+
+    rng = np.random.default_rng(4)
+    R_BL = so3_exp(np.array([1.2, -1.1, 1.3]))
+    p_BL = np.array([0.12, 0.0, 0.08])
+    R_L = so3_exp(np.array([0.02, -0.05, 0.01]))
+    p_L = np.array([0.01, -0.02, 0.3])
+    T = lambda R, p: np.block([[R, p[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]])  # noqa: E731
+    T_BL = T(R_BL, p_BL)
+    C = np.diag([1e-6, 2e-6, 3e-6, 4e-6, 5e-6, 0.0])
+    R_B, p_B, C_B = relative_pose_to_body(R_L, p_L, C, R_BL, p_BL)
+    T_B = T_BL @ T(R_L, p_L) @ np.linalg.inv(T_BL)
+    np.testing.assert_allclose(R_B, T_B[:3, :3], atol=1e-12)
+    np.testing.assert_allclose(p_B, T_B[:3, 3], atol=1e-12)
+    # the factor's residual of a perturbed LiDAR measurement, seen in B, is J xi to first order
+    f0 = RelativePoseFactor(0, 1, R_B, p_B, np.eye(6))
+    st = WindowState(np.stack([np.eye(3), R_B]), np.stack([np.zeros(3), p_B]), np.zeros((2, 3)), np.zeros((2, 3)), np.zeros((2, 3)), np.zeros(1))
+    for _ in range(5):
+        xi = rng.normal(size=6) * 1e-5
+        Rz, pz, _ = relative_pose_to_body(R_L @ so3_exp(xi[:3]), p_L + xi[3:], C, R_BL, p_BL)
+        r = RelativePoseFactor(0, 1, Rz, pz, np.eye(6)).evaluate(st)[0]
+        # residual = -(measurement perturbation in B); the covariance maps the same way
+        assert np.allclose(r, -(_J_lidar(R_L, R_BL, p_BL) @ xi), atol=1e-9)
+    Jfd = _J_lidar(R_L, R_BL, p_BL)
+    np.testing.assert_allclose(C_B, Jfd @ C @ Jfd.T, rtol=1e-5, atol=1e-14)
+    assert f0.evaluate(st)[0] @ f0.evaluate(st)[0] < 1e-24
+
+
+def _J_lidar(R_L, R_BL, p_BL):
+    """Finite-difference Jacobian of the body-frame increment w.r.t. the LiDAR perturbation."""
+    from fusion.window.factors import relative_pose_to_body
+    from pipeodo.lie import so3_log
+
+    p_L = np.array([0.01, -0.02, 0.3])
+    R0, p0, _ = relative_pose_to_body(R_L, p_L, np.eye(6), R_BL, p_BL)
+    J = np.zeros((6, 6))
+    h = 1e-7
+    for c in range(6):
+        xi = np.zeros(6)
+        xi[c] = h
+        R1, p1, _ = relative_pose_to_body(R_L @ so3_exp(xi[:3]), p_L + xi[3:], np.eye(6), R_BL, p_BL)
+        J[:, c] = np.r_[so3_log(R0.T @ R1), p1 - p0] / h
+    return J

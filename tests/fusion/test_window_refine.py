@@ -187,3 +187,15 @@ def test_imu_buffer_grows_and_compacts_without_losing_samples():
     assert np.all(np.diff(win._imu_t) == 5_000_000) and win._imu_t[-1] == t[-1]
     pre = win.factors()[1].pre  # IMU factor between the two keyframes: 0.5 s of 0.01 rad/s yaw
     np.testing.assert_allclose(pre.dR, so3_exp(np.array([0, 0, 0.005])), atol=1e-12)
+
+
+@pytest.mark.parametrize("encoders", [[], [{"name": "left"}, {"name": "right", "node_id": 6}]])
+def test_any_number_of_encoders(encoders):
+    robot = RobotDescription(encoders=encoders)
+    pr = make_problem(robot, np.random.default_rng(21))
+    x_dr = pr.window.keyframes[-1].x.copy()
+    ref = pr.window.refine()
+    E = len(encoders)
+    assert ref.P.shape == (KF_DIM + E, KF_DIM + E) and ref.x.shape == (21 + E,)
+    assert ref.converged
+    assert np.linalg.norm(core_error(ref.x, pr.truth_last)[3:6]) < np.linalg.norm(core_error(x_dr, pr.truth_last)[3:6])
