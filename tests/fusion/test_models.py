@@ -1,6 +1,7 @@
 """Each model's residual is zero at the true state, and its noise model is consistent."""
 
 import numpy as np
+import pytest
 
 from fusion.models import encoder, nonholonomic, wheel_odometry, zupt
 from fusion.models.encoder import EncoderModel
@@ -102,3 +103,50 @@ def test_zupt_detector_needs_both_witnesses():
     assert not zm.is_stationary(0.1, g, a)  # encoder moved recently
     a2 = a + np.sin(np.arange(50) / 3.0)[:, None] * 0.5
     assert not zm.is_stationary(1.0, g, a2)  # IMU shows motion
+
+
+def test_velocity_models_noise_consistent():
+    """z = h(x_true) + n, n ~ N(0, R): NIS at the true state has mean m (NHC, ZUPT, twist, ZARU)."""
+    rng = np.random.default_rng(5)
+    lay, x = _state(np.array([0.2, 0.0, 0.0]))
+    x[15:18] = [1e-3, -2e-3, 5e-4]
+    X0 = np.zeros((2 * lay.dim + 1, lay.dim))
+    R_WB = x[0:9].reshape(3, 3)
+    cases = [
+        (nonholonomic.residual, np.zeros(2), np.eye(2) * 0.02 ** 2),
+        (wheel_odometry.residual, R_WB.T @ x[12:15], np.diag([1e-4, 4e-4, 9e-4])),
+        (zupt.residual_rate, x[15:18], np.eye(3) * 1e-8),
+    ]
+    for fn, h_true, R in cases:
+        L = np.linalg.cholesky(R)
+        nis = []
+        for _ in range(3000):
+            z = h_true + L @ rng.standard_normal(h_true.size)
+            r = fn(x, X0, z, np.zeros(1))[0]
+            nis.append(r @ np.linalg.solve(R, r))
+        assert abs(np.mean(nis) / h_true.size - 1.0) < 0.08, fn
+    lay, xs = _state(np.zeros(3))
+    R = np.eye(3) * 0.005 ** 2
+    nis = [(r := zupt.residual(xs, X0, rng.normal(0, 0.005, 3), np.zeros(1))[0]) @ np.linalg.solve(R, r) for _ in range(3000)]
+    assert abs(np.mean(nis) / 3 - 1.0) < 0.08
+
+
+def test_straight_pipe_residual_zero_for_pure_roll_and_along_axis_motion():
+    from fusion.models import straight_pipe
+
+    lay = Layout(1, 1)
+    x = new_nominal(lay)
+    Rc = so3_exp(np.array([0.0, 0.1, 0.8]))
+    sp = straight_pipe.StraightPipeModel(lay)
+    x[sp.xa:sp.xa + 9] = Rc.ravel()
+    x[sp.xa + 9:sp.xa + 12] = [1.0, 2.0, 3.0]
+    # later: rolled about the pipe axis (body x) and moved 2 m along it
+    R = Rc @ so3_exp(np.array([0.7, 0.0, 0.0]))
+    x[0:9] = R.ravel()
+    x[9:12] = np.array([1.0, 2.0, 3.0]) + 2.0 * Rc[:, 0]
+    X0 = np.zeros((2 * lay.dim + 1, lay.dim))
+    np.testing.assert_allclose(straight_pipe.residual(x, X0, np.zeros(4), sp.params), 0.0, atol=1e-12)
+    # a yaw of 10 mrad shows up in the direction residual
+    x[0:9] = (R @ so3_exp(np.array([0.0, 0.0, 0.01]))).ravel()
+    Y = straight_pipe.residual(x, X0, np.zeros(4), sp.params)[0]
+    assert np.hypot(Y[0], Y[1]) == pytest.approx(0.01, rel=1e-3)
