@@ -33,14 +33,16 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     robot = RobotDescription()
     make_problem(robot, np.random.default_rng(0)).window.refine()  # warm numba cache
-    walls, iters, lin, solves, marg = [], [], [], [], []
+    walls, cpus, iters, lin, solves, marg = [], [], [], [], [], []
     e_dr, e_one, e_ref = [], [], []
     for w in range(a.windows):
         pr = make_problem(robot, np.random.default_rng(1000 + w))
         x_dr = pr.window.keyframes[-1].x.copy()
         t0 = time.perf_counter()
+        c0 = time.process_time()
         ref = pr.window.refine()
         walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
         iters.append(ref.iterations)
         pr1 = make_problem(robot, np.random.default_rng(1000 + w), max_iterations=1)
         ref1 = pr1.window.refine()
@@ -65,8 +67,8 @@ def main(argv=None) -> int:
     date = datetime.date.today().isoformat()
     print(f"| machine | date | figure |")
     print(f"|---|---|---|")
-    print(f"| {machine} | {date} | window refinement, 10 keyframes / 5 s, {len(fs)} factors: median {np.median(walls) * 1e3:.0f} ms, p90 {np.percentile(walls, 90) * 1e3:.0f} ms, {np.mean(iters):.1f} LM iterations |")
-    print(f"| {machine} | {date} | share of one core when refined every 2 s: {np.median(walls) / 2.0 * 100:.1f} % (every 5 s: {np.median(walls) / 5.0 * 100:.1f} %) |")
+    print(f"| {machine} | {date} | window refinement, 10 keyframes / 5 s, {len(fs)} factors: median {np.median(walls) * 1e3:.0f} ms wall ({np.median(cpus) * 1e3:.0f} ms CPU), p90 {np.percentile(walls, 90) * 1e3:.0f} ms, {np.mean(iters):.1f} LM iterations, load average {os.getloadavg()[0]:.1f} |")
+    print(f"| {machine} | {date} | share of one core when refined every 2 s: {np.median(cpus) / 2.0 * 100:.1f} % CPU (every 5 s: {np.median(cpus) / 5.0 * 100:.1f} %) |")
     print(f"| {machine} | {date} | parts: linearisation {np.median(lin) * 1e3:.1f} ms, one LM iteration incl. relinearisation {np.median(solves) * 1e3:.1f} ms, Schur marginal {np.median(marg) * 1e3:.1f} ms |")
     print(f"| {machine} | {date} | last-keyframe position error vs truth: dead reckoning {np.mean(e_dr):.3f} m, one linearised step {np.mean(e_one):.3f} m, refined {np.mean(e_ref):.3f} m ({np.mean(e_ref) / np.mean(e_one):.2f}x of the linearised) |")
     return 0
