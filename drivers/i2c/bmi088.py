@@ -164,7 +164,7 @@ class Bmi088:
         # FIFO contents from before the last configuration write belong to no one
         b.write_byte(aa, ACC_FIFO_CONFIG_1, 0x50)
         b.write_byte(ga, GYRO_FIFO_CONFIG_1, 0x80)
-        lat = (4 + 2) * 9 / 400e3
+        lat = b.wire_time_s(2)
         self.timestamper = FifoTimestamper(self.odr_hz, latency_s=lat)
         self.accel_timestamper = FifoTimestamper(self.accel_odr_hz, latency_s=lat)
         self._acc_t = np.empty(0, dtype=np.int64)

@@ -70,9 +70,14 @@ class I2CBus:
         retries: int = 4,
         backoff_s: float = 2e-4,
         sleep: Callable[[float], None] = time.sleep,
+        bus_hz: float | None = None,
     ) -> None:
         self.smbus = smbus
         self.name = name
+        # SCL rate: the drivers turn it into the latency between a FIFO count and its stamp.
+        # Default: what the SMBus-like object says (device models do), else the Raspberry
+        # Pi's default i2c_arm_baudrate of 100 kHz
+        self.bus_hz = float(bus_hz or getattr(smbus, "bus_hz", 100_000.0))
         self.retries = int(retries)
         self.backoff_s = float(backoff_s)
         self.sleep = sleep
@@ -142,6 +147,11 @@ class I2CBus:
         self.stats.bytes_read += n
         return bytes(out)
 
+
+    def wire_time_s(self, nbytes: int) -> float:
+        """Duration of a register read of ``nbytes`` on the wire (start, address, register,
+        restart, address, data; 9 clocks per byte)."""
+        return (4 + nbytes) * 9 / self.bus_hz
 
     def close(self) -> None:
         """Close the underlying adapter (smbus2's ``close``), if it has one."""

@@ -108,7 +108,7 @@ class Lsm6dsox:
         ):
             b.write_byte(a, reg, val)
             verify_register(b, a, reg, val, name)
-        self.timestamper = FifoTimestamper(self.odr_hz, latency_s=(4 + 2) * 9 / 400e3)
+        self.timestamper = FifoTimestamper(self.odr_hz, latency_s=b.wire_time_s(2))
         self._pending = b""
         self._gap_unknown = False
         self._last_cnt: int | None = None

@@ -128,7 +128,7 @@ class Mpu6050:
             b.write_byte(a, reg, val)
             verify_register(b, a, reg, val, name)
         # bus time of the status + count read, the latency between a sample and our stamp
-        latency = (4 + 1 + 4 + 2) * 9 / 400e3
+        latency = b.wire_time_s(2)
         self.timestamper = FifoTimestamper(self.odr_hz, latency_s=latency)
         self._reset_fifo()
         b.read_byte(a, INT_STATUS)  # clear stale flags
