@@ -127,7 +127,7 @@ class Mpu6050:
         ) + (((ACCEL_CONFIG2, dlpf, "ACCEL_CONFIG2"),) if who != 0x68 else ()):
             b.write_byte(a, reg, val)
             verify_register(b, a, reg, val, name)
-        # bus time of the status + count read, the latency between a sample and our stamp
+        # bus time of the count read: the latency between the newest sample and our stamp
         latency = b.wire_time_s(2)
         self.timestamper = FifoTimestamper(self.odr_hz, latency_s=latency)
         self._reset_fifo()
