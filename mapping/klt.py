@@ -2,7 +2,9 @@
 
 :class:`KltTracker` keeps the previous grey frame and its corners; ``step(gray)`` tracks them
 into the new frame with a forward-backward check (a track is kept when tracking it back lands
-within ``fb_max_px`` of where it started), tops the set up with new corners away from the
+within ``fb_max_px`` of where it started), refines each track under a gain + bias model
+(:func:`refine_photometric`: LED falloff and vignetting break LK's brightness constancy),
+tops the set up with new corners away from the
 surviving ones when it falls below ``min_tracks``, and returns the matched pairs.
 Grey images are (H, W) uint8; :func:`to_gray` converts BGR frames.
 """
@@ -28,6 +30,8 @@ class KltParams:
     epsilon: float = 0.01
     fb_max_px: float = 1.0
     min_tracks: int = 150
+    photometric_refine: bool = True  # gain + bias refinement after LK (see refine_photometric)
+    refine_half_px: int = 7
 
 
 @dataclass(frozen=True, slots=True)
@@ -84,6 +88,58 @@ def track(gray0: np.ndarray, gray1: np.ndarray, pts0: np.ndarray, params: KltPar
     return p1, ok
 
 
+def refine_photometric(
+    gray0: np.ndarray, gray1: np.ndarray, p0: np.ndarray, p1: np.ndarray, half: int = 7, iterations: int = 5
+) -> tuple[np.ndarray, np.ndarray]:
+    """Refine tracked positions under a gain + bias photometric model (vectorised over features).
+
+    Pyramidal LK assumes brightness constancy; a crawler's own LEDs break it (a wall patch
+    brightens as the camera approaches it, ~1/range^2, and vignetting darkens it as it moves
+    outwards), which biases LK flow short by ~1 % on the simulator's frames. Here each
+    feature's (2 x half + 1)^2 patch of frame 1 is matched to its template in frame 0 by
+    Gauss-Newton on ``I1(p1 + x + d) = a T0(p0 + x) + b`` over ``(d, a, b)``, Gaussian weighted.
+    Returns ((N, 2) refined positions, (N,) bool converged: small last step, sane gain).
+    """
+    import cv2
+
+    p0 = np.asarray(p0, np.float64).reshape(-1, 2)
+    p1 = np.asarray(p1, np.float64).reshape(-1, 2).copy()
+    n = len(p0)
+    if n == 0:
+        return p1, np.zeros(0, bool)
+    g0 = gray0.astype(np.float32)
+    g1 = gray1.astype(np.float32)
+    o = np.arange(-half, half + 1, dtype=np.float64)
+    ox, oy = np.meshgrid(o, o)
+    ox, oy = ox.ravel(), oy.ravel()
+    w = np.exp(-0.5 * (ox**2 + oy**2) / (0.6 * half) ** 2)
+    m = ox.size
+
+    def sample(img, p, dx=0.0, dy=0.0):
+        mx = (p[:, 0:1] + ox[None, :] + dx).astype(np.float32)
+        my = (p[:, 1:2] + oy[None, :] + dy).astype(np.float32)
+        return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+
+    T = sample(g0, p0)
+    step = np.zeros(n)
+    ab = np.ones(n)
+    for _ in range(iterations):
+        I = sample(g1, p1)
+        Gx = 0.5 * (sample(g1, p1, 1.0) - sample(g1, p1, -1.0))
+        Gy = 0.5 * (sample(g1, p1, 0.0, 1.0) - sample(g1, p1, 0.0, -1.0))
+        A = np.stack([Gx, Gy, -T, -np.ones((n, m))], axis=2)  # (n, m, 4)
+        Aw = A * w[None, :, None]
+        H = np.einsum("nmi,nmj->nij", Aw, A) + 1e-9 * np.eye(4)
+        g = np.einsum("nmi,nm->ni", Aw, -I)
+        u = np.linalg.solve(H, g[..., None])[..., 0]
+        d = np.clip(u[:, :2], -2.0, 2.0)
+        p1 += d
+        step = np.linalg.norm(d, axis=1)
+        ab = u[:, 2]
+    ok = (step < 0.05) & (ab > 0.5) & (ab < 2.0)
+    return p1, ok
+
+
 class KltTracker:
     """Stateful frame-to-frame tracker (see module docstring); ``mask`` limits detection."""
 
@@ -105,8 +161,14 @@ class KltTracker:
         pair = None
         if self._gray is not None and len(self._pts):
             p1, ok = track(self._gray, gray, self._pts, self.params)
-            pair = FlowPair(self._pts[ok].astype(np.float64), p1[ok].astype(np.float64))
-            self._pts = p1[ok]
+            q0, q1 = self._pts[ok].astype(np.float64), p1[ok].astype(np.float64)
+            if self.params.photometric_refine and len(q0):
+                q1, good = refine_photometric(self._gray, gray, q0, q1, self.params.refine_half_px)
+                h, w = gray.shape[:2]
+                good &= (q1[:, 0] >= 0) & (q1[:, 0] <= w - 1) & (q1[:, 1] >= 0) & (q1[:, 1] <= h - 1)
+                q0, q1 = q0[good], q1[good]
+            pair = FlowPair(q0, q1)
+            self._pts = q1.astype(np.float32)
         self.n_tracked = 0 if pair is None else len(pair.uv0)
         if len(self._pts) < self.params.min_tracks:
             mask = np.full(gray.shape, 255, np.uint8) if self.mask is None else self.mask.copy()

@@ -130,3 +130,27 @@ def test_errors():
     with pytest.raises(PipeodoError, match="expected an"):
         to_gray(np.zeros((4, 4, 2)))
     assert estimate_translation(np.zeros((3, 2)), np.zeros((3, 2)), cam, wall, np.eye(3)) is None
+
+
+def test_photometric_refinement_under_gain_change():
+    """A shifted frame with a brightness ramp (LEDs, vignetting): refinement recovers the shift."""
+    from mapping.klt import detect_corners, refine_photometric, track
+
+    rng = np.random.default_rng(4)
+    base = cv2.GaussianBlur(rng.normal(0, 1, (240, 320)).astype(np.float32), (0, 0), 2.0)
+    base = 100 + 30 * base / base.std()
+    shift = np.array([2.3, -1.7])
+    M = np.float32([[1, 0, shift[0]], [0, 1, shift[1]]])
+    moved = cv2.warpAffine(base, M, (320, 240), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    v, u = np.mgrid[0:240, 0:320]
+    gain = 1.0 + 0.25 * (u / 320.0) + 0.1 * (v / 240.0)  # smooth illumination change
+    g0 = np.clip(base, 0, 255).astype(np.uint8)
+    g1 = np.clip(gain * moved + 5, 0, 255).astype(np.uint8)
+    p0 = detect_corners(g0)
+    p0 = p0[(p0[:, 0] > 20) & (p0[:, 0] < 300) & (p0[:, 1] > 20) & (p0[:, 1] < 220)]
+    p1, ok = track(g0, g1, p0)
+    lk_err = np.median(np.linalg.norm(p1[ok] - p0[ok] - shift, axis=1))
+    q1, good = refine_photometric(g0, g1, p0[ok], p1[ok])
+    ref_err = np.median(np.linalg.norm(q1[good] - p0[ok][good] - shift, axis=1))
+    assert good.mean() > 0.9
+    assert ref_err < 0.08 and ref_err < 0.5 * lk_err  # LK alone: ~0.22 px here
