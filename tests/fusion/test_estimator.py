@@ -19,7 +19,12 @@ def robot():
     return apply_overrides(r, [f"encoders.0.distance_noise_m={1.5 * q:.3e}", "filter.nonholonomic_sigma_m_s=0.005"])
 
 
+# the analytic S-curve is never straight: the straight-pipe constraint does not apply to it
+CURVED = ("imu", "encoder", "wheel_odometry", "zupt", "nonholonomic")
+
+
 def _run_est(robot, ms, **kw):
+    kw.setdefault("sensors", CURVED)
     est = Estimator(robot, **kw)
     for m in ms:
         est.feed(m)
@@ -115,15 +120,32 @@ def test_bad_input_rejected_reported_never_nan(robot):
 
 
 def test_slip_bursts_detected_and_downweighted(robot):
-    run = make_run(robot, 30.0, seed=6, slip_intervals_s=((10.0, 11.0), (20.0, 21.0)), slip_fraction=0.3, encoder_scale_error=0.0)
+    kw = dict(seed=6, slip_fraction=0.3, encoder_scale_error=0.0)
+    run = make_run(robot, 30.0, slip_intervals_s=((10.0, 11.0), (20.0, 21.0)), **kw)
     est = _run_est(robot, run.measurements())
     s = est.stats()
     slips = [iv for iv in s["intervals"] if iv["cause"] == "slip"]
     assert len(slips) >= 2
     assert s["rejected"].get("encoder:wheel:gate", 0) > 0
     err, _, _ = _pos_err(est, run)
+    clean = make_run(robot, 30.0, **kw)
+    err0, _, _ = _pos_err(_run_est(robot, clean.measurements()), clean)
+    along = err[-1] @ run.R_WB[-1][:, 0]
+    along0 = err0[-1] @ clean.R_WB[-1][:, 0]
     # 2 x 1 s of 30% slip at ~0.3 m/s would put the estimate ~0.18 m ahead if fused blindly
-    assert err[-1] @ run.R_WB[-1][:, 0] < 0.05
+    assert abs(along - along0) < 0.03
+
+
+def test_straight_pipe_constraint_on_a_straight_run(robot):
+    run = make_run(robot, 40.0, seed=10, A=0.0, B=0.0)
+    est = _run_est(robot, run.measurements(), sensors=("imu", "encoder", "zupt", "nonholonomic", "straight_pipe"))
+    s = est.stats()
+    assert s["fused"].get("straight_pipe", 0) > 100
+    err, q, i = _pos_err(est, run)
+    R = quat_wxyz_to_R(q[-1])
+    # heading held: the forward axes agree to well below the free-running gyro drift
+    assert np.degrees(np.arccos(np.clip(R[:, 0] @ run.R_WB[i[-1]][:, 0], -1, 1))) < 0.1
+    assert np.hypot(err[-1, 1], err[-1, 2]) < 0.02
 
 
 def test_pose_at_relative_motion_reanchor(robot):
