@@ -30,6 +30,7 @@ from pipeodo.errors import ConfigError
 from pipeodo.sim.texture import tex_sample
 
 R_REF_M = 0.15
+EXPOSURE = 3.0  # sensor gain: a white wall at 0.15 m, 70 deg incidence, reads ~260 DN before vignetting
 
 
 @njit(cache=True, inline="always")
@@ -226,7 +227,7 @@ class CameraRenderer:
         lit = self.world.env.lighting
         fall = self.robot.camera.sim.led_falloff_exponent
         rng_m = np.where(h.surface > 0, h.range_m, 1.0)
-        E = lit.led_power * h.cos_incidence * self.beam_coarse / np.maximum(rng_m / R_REF_M, 0.2) ** fall
+        E = EXPOSURE * lit.led_power * h.cos_incidence * self.beam_coarse / np.maximum(rng_m / R_REF_M, 0.2) ** fall
         E = np.where(h.surface > 0, E, 0.0) + self._ambient_bgr(h)
         E = np.where(h.surface == 0, lit.ambient_at_ends * 1.5, E)  # daylight through an open end
         hc, wc = self.coarse_shape
