@@ -22,8 +22,8 @@ Sensor model, per axis triad (gyro and accelerometer drawn independently):
 
 The model is stateful so that a long run can be generated in chunks: call :meth:`ImuModel.measure`
 on consecutive chunks of truth and the bias processes continue where they stopped. Everything is
-vectorised over samples (cumsum for the random walk, ``scipy.signal.lfilter`` for the Gauss-Markov
-recursion).
+vectorised over samples (cumsum for the random walk, a blockwise closed form of the first-order
+recursion for the Gauss-Markov process, see :func:`ar1`).
 """
 
 from __future__ import annotations
@@ -32,7 +32,6 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import lfilter
 
 from pipeodo.config import ImuConfig
 from pipeodo.errors import ConfigError
@@ -80,6 +79,30 @@ def specific_force_B(R_WB: np.ndarray, a_W: np.ndarray) -> np.ndarray:
     return np.einsum("nji,nj->ni", R_WB, a_W - G_W)
 
 
+def ar1(drive: np.ndarray, phi: float, x_prev: np.ndarray) -> np.ndarray:
+    """x_k = phi x_{k-1} + drive_k along axis 0, from x_{-1} = x_prev, without a per-sample loop.
+
+    Within a block of B samples, x_{i0+j} = phi^j (phi x_{i0-1} + sum_{m<=j} phi^-m d_m): a cumsum.
+    B keeps phi^-B <= e^10, so the scaled terms lose no more than ~1e-12 relative precision.
+    """
+    n = drive.shape[0]
+    out = np.empty_like(drive)
+    if n == 0:
+        return out
+    if phi <= 0.0:
+        return drive.copy()
+    lam = -np.log(phi)  # > 0
+    B = n if lam * n <= 10.0 else max(1, int(10.0 / lam))
+    x = np.asarray(x_prev, dtype=np.float64)
+    for i0 in range(0, n, B):
+        i1 = min(n, i0 + B)
+        j = np.arange(i1 - i0, dtype=np.float64)[:, None]
+        acc = np.cumsum(np.exp(lam * j) * drive[i0:i1], axis=0)
+        out[i0:i1] = np.exp(-lam * j) * (phi * x + acc)
+        x = out[i1 - 1]
+    return out
+
+
 class _BiasProcess:
     """b(t) = b0 + random walk + first-order Gauss-Markov, continued across chunks."""
 
@@ -104,8 +127,7 @@ class _BiasProcess:
         if self.gm_state is None:
             self.gm_state = self.gm_sigma * rng.standard_normal(3)  # stationary start
         drive = self.gm_drive * rng.standard_normal((n, 3))
-        # x_k = phi x_{k-1} + drive_k ; lfilter with initial condition zi = phi * x_{-1}
-        gm, _ = lfilter([1.0], [1.0, -self.phi], drive, axis=0, zi=(self.phi * self.gm_state)[None, :])
+        gm = ar1(drive, self.phi, self.gm_state)  # x_k = phi x_{k-1} + drive_k
         if n:
             self.gm_state = gm[-1].copy()
         return rw + gm

@@ -7,7 +7,7 @@ import pytest
 from scipy import stats
 
 from pipeodo.config import ImuConfig, ImuSimTruth
-from pipeodo.sim.imu_model import G_W, ImuModel, specific_force_B
+from pipeodo.sim.imu_model import G_W, ImuModel, ar1, specific_force_B
 
 RATE = 200.0
 
@@ -170,3 +170,16 @@ def test_chunks_continue_the_bias_and_same_seed_repeats():
 
 def test_gravity_constant_is_designs():
     assert np.array_equal(G_W, [0.0, 0.0, -9.80665])
+
+
+@pytest.mark.parametrize("phi", [0.0, 0.5, 0.999, 1 - 1e-7])
+def test_ar1_equals_the_recursion(phi):
+    rng = np.random.default_rng(7)
+    d = rng.standard_normal((5000, 3))
+    x0 = rng.standard_normal(3)
+    ref = np.empty_like(d)
+    x = x0
+    for k in range(d.shape[0]):  # the definition, sample by sample
+        x = phi * x + d[k]
+        ref[k] = x
+    assert np.allclose(ar1(d, phi, x0), ref, rtol=1e-9, atol=1e-9)
