@@ -6,8 +6,9 @@
 Cases: (a) all sensors for ``--duration`` simulated seconds (target: wall <= simulated time,
 i.e. >= 1x), (b) IMU + CAN encoders only (target >= 100x real time). The process pins itself to
 one core (``sched_setaffinity``) and sets OMP/NUMBA/OPENBLAS threads to 1 before numpy is
-imported. The first case is preceded by a short warm-up run so that numba compilation (cached on
-disk) is not counted. ``--profile`` prints the 25 most expensive functions of each case.
+imported. The first case is preceded by a short warm-up run so that imports and numba compilation
+(cached on disk) are not counted. Each row gives the wall-clock real-time factor and the one per
+CPU second of the process (less sensitive to a shared machine). ``--profile`` prints the 25 most expensive functions of each case.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import platform  # noqa: E402
 import pstats  # noqa: E402
 import shutil  # noqa: E402
 import tempfile  # noqa: E402
+import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 
@@ -47,12 +49,14 @@ def _run(scenario: str, duration: float, sensors: tuple[str, ...], tmp: Path, pr
     prof = cProfile.Profile() if profile else None
     if prof:
         prof.enable()
+    cpu0 = time.process_time()
     res = simulate(scenario, out, duration_s=duration, sensors=sensors, progress=False)
+    cpu = time.process_time() - cpu0
     if prof:
         prof.disable()
         pstats.Stats(prof).sort_stats("cumulative").print_stats(25)
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
-    return res, size
+    return res, size, cpu
 
 
 def main() -> None:
@@ -80,13 +84,14 @@ def main() -> None:
             cases.append((f"simulate {args.scenario}, all sensors", args.duration, ("imu", "can", "camera", "lidar", "gps"), 1.0))
         cases.append((f"simulate {args.scenario}, IMU + CAN only", args.imu_can_duration, ("imu", "can"), 100.0))
         for label, dur, sensors, target in cases:
-            res, size = _run(args.scenario, dur, sensors, tmp, args.profile)
+            res, size, cpu = _run(args.scenario, dur, sensors, tmp, args.profile)
             rtf = res.real_time_factor
+            rtf_cpu = res.duration_s / cpu if cpu > 0 else float("inf")
             n = sum(res.counts.values())
             rows.append(
-                f"| {machine} | {date} | {label} | {res.duration_s:.0f} s simulated in {res.wall_s:.1f} s, "
-                f"{n} msgs, {size / 1e6:.1f} MB | **{rtf:.1f}x real time** (target >= {target:g}x: "
-                f"{'met' if rtf >= target else 'NOT met'}) |"
+                f"| {machine} | {date} | {label} | {res.duration_s:.0f} s simulated in {res.wall_s:.1f} s wall / "
+                f"{cpu:.1f} s CPU, {n} msgs, {size / 1e6:.1f} MB | **{rtf:.1f}x real time** wall, {rtf_cpu:.1f}x per "
+                f"CPU second (target >= {target:g}x: {'met' if rtf >= target else 'NOT met'}) |"
             )
     print("| machine | date | benchmark | work | figure |")
     print("|---|---|---|---|---|")
