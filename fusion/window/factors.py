@@ -49,9 +49,27 @@ class FactorError(PipeodoError):
     """A factor was given a measurement or covariance of the wrong shape or value."""
 
 
+def axis_key(axis_id: int) -> int:
+    """Key of pipe-axis variable ``axis_id`` (0, 1, ...): -2, -3, ..."""
+    return -2 - int(axis_id)
+
+
+AXIS_DIM = 4  # direction on the sphere (2) and the axis point across the axis (2)
+
+
+def _empty3():
+    return np.zeros((0, 3))
+
+
 @dataclass
 class WindowState:
-    """Keyframe states: R (K, 3, 3), p, v, b_g, b_a (K, 3) and encoder scales s (E,)."""
+    """Keyframe states: R (K, 3, 3), p, v, b_g, b_a (K, 3), encoder scales s (E,), and pipe axes
+    (A, 3) directions ``axis_a`` (unit) and points ``axis_c`` (variables of the window, optional).
+
+    Error vector order: [keyframe 0 (15), ..., keyframe K-1 (15), scales (E), axis 0 (4), ...].
+    An axis moves as ``a <- normalise(a + B(a) d_a)``, ``c <- c + B(a) d_c`` with B(a) the
+    (3, 2) basis of :func:`perpendicular_basis` (moving c along the axis changes nothing).
+    """
 
     R: np.ndarray
     p: np.ndarray
@@ -59,36 +77,62 @@ class WindowState:
     b_g: np.ndarray
     b_a: np.ndarray
     s: np.ndarray
+    axis_a: np.ndarray = field(default_factory=_empty3)
+    axis_c: np.ndarray = field(default_factory=_empty3)
 
     @property
     def n_keyframes(self) -> int:
         return self.R.shape[0]
 
     @property
+    def n_axes(self) -> int:
+        return self.axis_a.shape[0]
+
+    @property
     def dim(self) -> int:
-        return KF_DIM * self.n_keyframes + self.s.shape[0]
+        return KF_DIM * self.n_keyframes + self.s.shape[0] + AXIS_DIM * self.n_axes
+
+    def offsets(self, keys) -> np.ndarray:
+        """Offsets in the error vector of variable keys (keyframe >= 0, SCALE, axis_key(i))."""
+        k = np.asarray(keys)
+        K, E = self.n_keyframes, self.s.shape[0]
+        return np.where(k >= 0, KF_DIM * k, np.where(k == SCALE, KF_DIM * K, KF_DIM * K + E + AXIS_DIM * (-2 - k)))
 
     def copy(self) -> "WindowState":
-        return WindowState(self.R.copy(), self.p.copy(), self.v.copy(), self.b_g.copy(), self.b_a.copy(), self.s.copy())
+        return WindowState(self.R.copy(), self.p.copy(), self.v.copy(), self.b_g.copy(), self.b_a.copy(), self.s.copy(), self.axis_a.copy(), self.axis_c.copy())
 
     def plus(self, dx: np.ndarray) -> "WindowState":
-        """State (+) dx, dx ordered [keyframe 0 (15), ..., keyframe K-1 (15), scales (E)]."""
-        K = self.n_keyframes
-        d = np.asarray(dx, dtype=float)[: KF_DIM * K].reshape(K, KF_DIM)
+        """State (+) dx (order in the class docstring)."""
+        K, E, A = self.n_keyframes, self.s.shape[0], self.n_axes
+        dx = np.asarray(dx, dtype=float)
+        d = dx[: KF_DIM * K].reshape(K, KF_DIM)
+        a, c = self.axis_a, self.axis_c
+        if A:
+            da = dx[KF_DIM * K + E:].reshape(A, AXIS_DIM)
+            B = np.stack([perpendicular_basis(x) for x in self.axis_a])
+            a = self.axis_a + (B @ da[:, 0:2, None])[..., 0]
+            a = a / np.linalg.norm(a, axis=1, keepdims=True)
+            c = self.axis_c + (B @ da[:, 2:4, None])[..., 0]
         return WindowState(
             self.R @ so3_exp(d[:, 0:3]),
             self.p + d[:, 3:6],
             self.v + d[:, 6:9],
             self.b_g + d[:, 9:12],
             self.b_a + d[:, 12:15],
-            self.s + np.asarray(dx, dtype=float)[KF_DIM * K:],
+            self.s + dx[KF_DIM * K:KF_DIM * K + E],
+            a,
+            c,
         )
 
     def minus(self, other: "WindowState") -> np.ndarray:
         """dx with other.plus(dx) == self."""
         th = so3_log(np.swapaxes(other.R, -1, -2) @ self.R)
         kf = np.concatenate([th, self.p - other.p, self.v - other.v, self.b_g - other.b_g, self.b_a - other.b_a], axis=1)
-        return np.concatenate([kf.ravel(), self.s - other.s])
+        ax = []
+        for a0, c0, a1, c1 in zip(other.axis_a, other.axis_c, self.axis_a, self.axis_c):
+            B = perpendicular_basis(a0)
+            ax.append(np.r_[B.T @ a1 / (a0 @ a1), B.T @ (c1 - c0)])
+        return np.concatenate([kf.ravel(), self.s - other.s] + ax)
 
     def keyframe_vector(self, k: int) -> np.ndarray:
         """Nominal keyframe k in the fusion.state layout [R (9), p, v, b_g, b_a, scales]."""
@@ -380,6 +424,38 @@ class CylinderAxisFactor(Factor):
         return np.concatenate([self.Bm.T @ aB, self.Bm.T @ q - self.o]), [(k, J)]
 
 
+class CylinderAxisVariableFactor(CylinderAxisFactor):
+    """As CylinderAxisFactor, but the pipe axis is a window variable (key ``axis_key(axis_id)``):
+    the straight pipe's axis is unknown and held constant over the reference window, so the
+    cylinder fits constrain the keyframes relative to each other (tilt and lateral offset)."""
+
+    name = "cylinder_axis_variable"
+
+    def __init__(self, k: int, axis_B, offset_B, cov, axis_id: int):
+        super().__init__(k, axis_B, offset_B, cov, np.array([1.0, 0.0, 0.0]), np.zeros(3))
+        self.axis_id = int(axis_id)
+        self.keys = (k, axis_key(axis_id))
+
+    def evaluate(self, st):
+        k, ia = self.k, self.axis_id
+        a, c = st.axis_a[ia], st.axis_c[ia]
+        Ba = perpendicular_basis(a)
+        Rt = st.R[k].T
+        Pa = np.eye(3) - np.outer(a, a)
+        w = st.p[k] - c
+        aB = Rt @ a
+        q = Rt @ (Pa @ w)
+        J = np.zeros((4, KF_DIM))
+        J[0:2, _TH] = self.Bm.T @ hat(aB)
+        J[2:4, _TH] = self.Bm.T @ hat(q)
+        J[2:4, _P] = self.Bm.T @ Rt @ Pa
+        Jax = np.zeros((4, AXIS_DIM))
+        Jax[0:2, 0:2] = self.Bm.T @ Rt @ Ba
+        Jax[2:4, 0:2] = -self.Bm.T @ Rt @ ((a @ w) * Ba + np.outer(a, w @ Ba))
+        Jax[2:4, 2:4] = -self.Bm.T @ Rt @ Ba
+        return np.concatenate([self.Bm.T @ aB, self.Bm.T @ q - self.o]), [(k, J), (self.keys[1], Jax)]
+
+
 # --------------------------------------------------------------------------------------------
 # Batched evaluation: the solver evaluates all factors of one kind in one vectorised call.
 # Each batch is built once per solve from a list of factors of the same class (and residual
@@ -429,7 +505,7 @@ class _Loop:
             r, b = f.evaluate(st)
             rs.append(r)
             if blocks is None:
-                blocks = [([k], [J]) for k, J in b]
+                blocks = [([k], [J]) for k, J in b]  # same key slots and block widths in a batch
             else:
                 for slot, (k, J) in zip(blocks, b):
                     slot[0].append(k)
@@ -609,7 +685,7 @@ def make_batches(factors: list[Factor]) -> list:
     """Group factors by class and residual size into vectorised batches (order of first appearance)."""
     groups: dict = {}
     for f in factors:
-        key = (type(f), f.sqrt_info.shape[1], tuple(getattr(f, "rows", ())), f.huber)
+        key = (type(f), f.sqrt_info.shape[1], tuple(getattr(f, "rows", ())), f.huber, getattr(f, "axis_id", None))
         groups.setdefault(key, []).append(f)
     out = []
     for key, fs in groups.items():

@@ -45,10 +45,6 @@ class SolveResult:
     H: sp.csc_matrix  # information matrix J^T J at the solution
 
 
-def _offset(key: int, K: int) -> int:
-    return KF_DIM * K if key == SCALE else KF_DIM * key
-
-
 def linearise(batches, st: WindowState):
     """(r (M,), J (M, N) sparse CSC, cost) of all whitened factors at st (batches from make_batches).
 
@@ -74,7 +70,7 @@ def linearise(batches, st: WindowState):
         base = m0 + (np.arange(n) * m)[:, None, None] + np.arange(m)[None, :, None]
         for keys, J in blocks:
             d = J.shape[2]
-            off = np.where(keys == SCALE, KF_DIM * K, KF_DIM * keys)
+            off = st.offsets(keys)
             Jw = W @ J
             rows.append(np.broadcast_to(base, Jw.shape).ravel())
             cols.append(np.broadcast_to(off[:, None, None] + np.arange(d)[None, None, :], Jw.shape).ravel())
@@ -148,6 +144,16 @@ def solve(
     H = (J.T @ J).tocsc()
     log.debug("window LM: cost %.6g -> %.6g in %d iterations", c0, c, it)
     return SolveResult(st, c0, c, it, converged, H)
+
+
+def marginal_covariance(H: sp.spmatrix, idx) -> np.ndarray:
+    """Covariance of the unknowns idx (in that order): inverse of the Schur complement of the rest."""
+    H = sp.csc_matrix(H)
+    idx = np.asarray(idx)
+    rest = np.setdiff1d(np.arange(H.shape[0]), idx)
+    order = np.r_[rest, idx]
+    Hp = H[order][:, order]
+    return marginal_covariance_last(Hp, idx.shape[0])
 
 
 def marginal_covariance_last(H: sp.spmatrix, n_last: int) -> np.ndarray:

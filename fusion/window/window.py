@@ -17,7 +17,9 @@ Measurements (int64 ns stamps):
   sigma = sqrt(2) x ``distance_noise_m`` (the correlation of consecutive increments through their
   shared reading is neglected); Huber-robust beyond ``encoder_huber`` sigma (wheel slip).
 * body velocity (visual velocity, wheel odometry), cylinder axis: attached to the nearest keyframe
-  within ``assoc_tol_s``, else not used (counted in ``unassociated``).
+  within ``assoc_tol_s``, else not used (counted in ``unassociated``). A cylinder fit refers to a
+  known axis (axis_W, point_W) or to an estimated one (``axis_id``, a variable of the window,
+  initialised from its first fit).
 * relative pose (ICP increment T_B0B1 in the body frame): both stamps must fall within
   ``assoc_tol_s`` of keyframes (the pipeline takes keyframes at scan times, or chains increments
   between the scans nearest to keyframes).
@@ -39,6 +41,7 @@ from fusion.window.factors import (
     BiasWalkFactor,
     BodyVelocityFactor,
     CylinderAxisFactor,
+    CylinderAxisVariableFactor,
     EncoderFactor,
     Factor,
     ImuFactor,
@@ -49,7 +52,7 @@ from fusion.window.factors import (
     relative_pose_to_body,
 )
 from fusion.window.preintegration import preintegrate
-from fusion.window.solver import marginal_covariance_last, solve
+from fusion.window.solver import marginal_covariance, solve
 from pipeodo.errors import PipeodoError
 
 log = logging.getLogger(__name__)
@@ -180,8 +183,15 @@ class KeyframeWindow:
         R, p, C = relative_pose_to_body(R_L0L1, p_L0L1, cov_L, R_BL, p_BL)
         self.add_relative_pose(t0_ns, t1_ns, R, p, C)
 
-    def add_cylinder(self, t_ns: int, axis_B, offset_B, cov, axis_W, point_W) -> None:
-        self._cyl.append((int(t_ns), axis_B, offset_B, cov, axis_W, point_W))
+    def add_cylinder(self, t_ns: int, axis_B, offset_B, cov, axis_W=None, point_W=None, axis_id: int = 0) -> None:
+        """A cylinder fit: pipe axis direction axis_B and the body's offset from it offset_B, cov (4, 4).
+
+        With axis_W, point_W the axis is known (fixed); without, the axis ``axis_id`` (one per
+        straight section, held constant over the reference window) is a variable of the window.
+        """
+        if (axis_W is None) != (point_W is None):
+            raise WindowError("cylinder axis: expected both axis_W and point_W (a known axis) or neither (an estimated axis)")
+        self._cyl.append((int(t_ns), axis_B, offset_B, cov, axis_W, point_W, int(axis_id)))
 
     def keyframe_due(self, t_ns: int, p_WB=None) -> bool:
         if not self.keyframes:
@@ -251,7 +261,8 @@ class KeyframeWindow:
 
     def initial_state(self) -> WindowState:
         xs = np.stack([k.x_lin for k in self.keyframes])
-        return WindowState(xs[:, 0:9].reshape(-1, 3, 3).copy(), xs[:, 9:12].copy(), xs[:, 12:15].copy(), xs[:, 15:18].copy(), xs[:, 18:21].copy(), xs[-1, 21:21 + self.E].copy())
+        a, c = self._axis_init()
+        return WindowState(xs[:, 0:9].reshape(-1, 3, 3).copy(), xs[:, 9:12].copy(), xs[:, 12:15].copy(), xs[:, 15:18].copy(), xs[:, 18:21].copy(), xs[-1, 21:21 + self.E].copy(), a, c)
 
     def factors(self) -> list[Factor]:
         kfs = self.keyframes
@@ -287,13 +298,42 @@ class KeyframeWindow:
                 self.unassociated += 1
                 continue
             out.append(RelativePoseFactor(i, j, R, p, C))
-        for t, aB, oB, C, aW, cW in self._cyl:
+        ids = self._axis_ids()
+        for t, aB, oB, C, aW, cW, ia in self._cyl:
             k = self._nearest(t)
             if k is None:
                 self.unassociated += 1
                 continue
-            out.append(CylinderAxisFactor(k, aB, oB, C, aW, cW))
+            if aW is None:
+                out.append(CylinderAxisVariableFactor(k, aB, oB, C, ids[ia]))
+            else:
+                out.append(CylinderAxisFactor(k, aB, oB, C, aW, cW))
         return out
+
+    def _axis_ids(self) -> dict:
+        """Estimated axes seen in the window -> contiguous indices, in order of first use."""
+        ids: dict = {}
+        for t, *_, aW, _, ia in self._cyl:
+            if aW is None and ia not in ids and self._nearest(t) is not None:
+                ids[ia] = len(ids)
+        return ids
+
+    def _axis_init(self):
+        """Initial axes from their first fit and the keyframe's current estimate: a = R a_B, c = p - R o_B."""
+        ids = self._axis_ids()
+        a = np.zeros((len(ids), 3))
+        c = np.zeros((len(ids), 3))
+        seen = set()
+        for t, aB, oB, _, aW, _, ia in self._cyl:
+            if aW is None and ia in ids and ia not in seen:
+                k = self._nearest(t)
+                x = self.keyframes[k].x_lin
+                R = x[0:9].reshape(3, 3)
+                v = R @ np.asarray(aB, dtype=float)
+                a[ids[ia]] = v / np.linalg.norm(v)
+                c[ids[ia]] = x[9:12] - R @ np.asarray(oB, dtype=float)
+                seen.add(ia)
+        return a, c
 
     # ------------------------------------------------------------------ refine
     def refine(self) -> Refinement | None:
@@ -303,9 +343,10 @@ class KeyframeWindow:
         fs = self.factors()
         st0 = self.initial_state()
         res = solve(fs, st0, max_iterations=self.max_iterations)
-        P = marginal_covariance_last(res.H, self.core_dim)
         st = res.state
         K = st.n_keyframes
+        a0 = KF_DIM * (K - 1)
+        P = marginal_covariance(res.H, np.arange(a0, a0 + self.core_dim))
         # refined states become the linearisation points of the next refinement (priors stay)
         for k in range(K):
             self.keyframes[k].x_lin = st.keyframe_vector(k)

@@ -46,7 +46,7 @@ def check_jacobians(f, st: WindowState, eps=1e-6, tol=1e-5):
     r0, blocks = f.evaluate(st)
     K = st.n_keyframes
     for key, J in blocks:
-        off = KF_DIM * K if key == SCALE else KF_DIM * key
+        off = int(st.offsets(key))
         for c in range(J.shape[1]):
             d = np.zeros(st.dim)
             d[off + c] = eps
@@ -241,3 +241,23 @@ def _J_lidar(R_L, R_BL, p_BL):
         R1, p1, _ = relative_pose_to_body(R_L @ so3_exp(xi[:3]), p_L + xi[3:], np.eye(6), R_BL, p_BL)
         J[:, c] = np.r_[so3_log(R0.T @ R1), p1 - p0] / h
     return J
+
+
+def test_estimated_axis_factor_and_its_manifold():
+    from fusion.window.factors import CylinderAxisVariableFactor, axis_key
+
+    tr, st = truth_state("straight")
+    aW = tr.axis_W
+    st = WindowState(st.R, st.p, st.v, st.b_g, st.b_a, st.s, aW[None, :].copy(), tr.c_W[None, :] + 0.7 * aW)
+    k = 2
+    f = CylinderAxisVariableFactor(k, st.R[k].T @ aW, st.R[k].T @ tr.o_W, np.diag([1e-6, 1e-6, 4e-6, 4e-6]), 0)
+    assert f.keys == (k, axis_key(0))
+    assert np.max(np.abs(f.evaluate(st)[0])) < 1e-12  # any point on the axis will do
+    rng = np.random.default_rng(12)
+    check_jacobians(f, st)
+    check_jacobians(f, random_state(st, rng, 0.02))
+    # plus / minus round trip including the axis block
+    d = rng.normal(size=st.dim) * 0.05
+    st2 = st.plus(d)
+    assert abs(np.linalg.norm(st2.axis_a[0]) - 1) < 1e-12
+    np.testing.assert_allclose(st2.minus(st), d, atol=1e-12)

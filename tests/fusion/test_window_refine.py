@@ -14,7 +14,7 @@ from fusion.window.factors import KF_DIM
 from fusion.window.solver import marginal_covariance_last, solve
 from fusion.window.window import WindowError
 from pipeodo.config import RobotDescription
-from pipeodo.lie import so3_exp
+from pipeodo.lie import so3_exp, so3_log
 
 from test_window_synthetic import core_error, make_problem
 
@@ -199,3 +199,29 @@ def test_any_number_of_encoders(encoders):
     assert ref.P.shape == (KF_DIM + E, KF_DIM + E) and ref.x.shape == (21 + E,)
     assert ref.converged
     assert np.linalg.norm(core_error(ref.x, pr.truth_last)[3:6]) < np.linalg.norm(core_error(x_dr, pr.truth_last)[3:6])
+
+
+def test_estimated_pipe_axis_ties_the_keyframes_together():
+    """Straight pipe, axis unknown: the cylinder fits still cut the relative tilt drift of the window."""
+    tilt, tilt_none = [], []
+    for seed in range(8):
+        kw = dict(kind="straight", icp=False, velocity=False)
+        pc = make_problem(ROBOT, np.random.default_rng(400 + seed), cylinder=True, cylinder_axis="estimated", **kw)
+        pn = make_problem(ROBOT, np.random.default_rng(400 + seed), cylinder=False, **kw)
+        assert [f.name for f in pc.window.factors()].count("cylinder_axis_variable") == 10
+        rc, rn = pc.window.refine(), pn.window.refine()
+        assert rc.converged and np.all(np.linalg.eigvalsh(rc.P) > 0)
+        # tilt of the last keyframe relative to the first (pitch/yaw drift within the window)
+        for pr, ref, out in ((pc, rc, tilt), (pn, rn, tilt_none)):
+            st = pr.window.initial_state()  # linearisation points = refined states now
+            R0t, R1t = pr.truth_states.R[0], pr.truth_states.R[-1]
+            rel = (st.R[0].T @ st.R[-1]) @ (R0t.T @ R1t).T
+            out.append(np.linalg.norm(so3_log_(rel)[1:]))
+    # gyro noise + bias over 5 s vs 1 mrad fits at every keyframe: measured 0.9 vs 1.8 mrad
+    assert np.mean(tilt) < 0.7 * np.mean(tilt_none), (np.mean(tilt), np.mean(tilt_none))
+
+
+def so3_log_(R):
+    from pipeodo.lie import so3_log
+
+    return so3_log(R)

@@ -170,7 +170,7 @@ class Problem:
     t_kf: np.ndarray
 
 
-def make_problem(robot, rng, kind="curve", K=10, dt_kf=0.5, t_start=None, icp=True, icp_degenerate=True, velocity=True, encoder=True, cylinder=False, max_iterations=10, nonholonomic=True, phase=None, slip=None, encoder_huber=3.0):
+def make_problem(robot, rng, kind="curve", K=10, dt_kf=0.5, t_start=None, icp=True, icp_degenerate=True, velocity=True, encoder=True, cylinder=False, max_iterations=10, nonholonomic=True, phase=None, slip=None, encoder_huber=3.0, cylinder_axis="known"):
     """A window of K keyframes with noisy IMU (robot noise densities), encoder, ICP, body velocity.
 
     slip: (keyframe interval k, extra metres) the wheel turns beyond the travel in that interval.
@@ -268,7 +268,10 @@ def make_problem(robot, rng, kind="curve", K=10, dt_kf=0.5, t_start=None, icp=Tr
             Bm = perpendicular_basis(aB)
             aBn = aB + Bm @ (rng.normal(size=2) * 1e-3)
             oBn = oB + perpendicular_basis(aBn) @ (rng.normal(size=2) * 2e-3)
-            win.add_cylinder(int(t_ns[k]), aBn / np.linalg.norm(aBn), oBn, Cc, aW, truth.c_W)
+            if cylinder_axis == "known":
+                win.add_cylinder(int(t_ns[k]), aBn / np.linalg.norm(aBn), oBn, Cc, aW, truth.c_W)
+            else:
+                win.add_cylinder(int(t_ns[k]), aBn / np.linalg.norm(aBn), oBn, Cc, axis_id=7)
     ts = WindowState(R.copy(), p.copy(), v.copy(), bg.copy(), ba.copy(), s_true.copy())
     return Problem(win, xs_true[-1], ts, t_kf)
 
