@@ -117,9 +117,11 @@ class _DbcEncoder:
 class EncoderModel:
     """One simulated CAN encoder (``robot.encoders[i]``); call :meth:`frames` on consecutive chunks.
 
-    ``distance_fn`` style inputs: the caller passes the truth time grid ``t_s`` (float64 s, inside)
-    and the true distance on it; frames fall at ``t0 + k / rate_hz + jitter`` and the distance is
-    interpolated linearly onto them (the truth grid is the IMU rate, much finer than the frames).
+    The caller passes the truth time grid ``t_s`` (float64 s after ``t0_ns``) and the true distance
+    on it; frames fall at ``t0 + k / rate_hz + jitter`` and the distance is interpolated linearly
+    onto them (the truth grid is the IMU rate, much finer than the frames). ``jitter_s`` is the
+    standard deviation of the frame timing, ``error_frame_probability`` the chance of an error
+    frame just before a frame slot.
     """
 
     def __init__(
