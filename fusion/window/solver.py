@@ -1,7 +1,7 @@
 """Sparse Levenberg-Marquardt over the keyframe window, and the last keyframe's marginal.
 
-Unknowns: the error vector ``dx = [keyframe 0 (15), ..., keyframe K-1 (15), scales (E)]`` about
-the current estimate (right perturbation, :meth:`WindowState.plus`). Each iteration stacks the
+Unknowns: the error vector ``dx = [keyframe 0 (15), ..., keyframe K-1 (15), scales (E), axes (4 A)]``
+about the current estimate (right perturbation, :meth:`WindowState.plus`). Each iteration stacks the
 whitened residuals and Jacobians of all factors into one sparse (scipy.sparse CSC) Jacobian J,
 forms ``H = J^T J``, ``g = J^T r`` and solves ``(H + lambda diag(H)) dx = -g`` with a sparse LU
 (SuperLU, scipy.sparse.linalg.splu; H is block tridiagonal plus the scale column, so the fill-in
@@ -10,8 +10,8 @@ every linearisation (IRLS). A step is accepted when the cost ``1/2 |r|^2`` decre
 rejected (lambda x 10); Gauss-Newton is the limit lambda -> 0. Stops at ``max_iterations`` or
 when the step or the relative cost decrease is below tolerance.
 
-Marginal covariance of the last keyframe and the scales (the last ``15 + E`` unknowns, in the
-order of :mod:`fusion.state`): with ``H = [[A, B], [B^T, C]]``, the Schur complement
+Marginal covariance of the last keyframe and the scales (``15 + E`` unknowns, in the order of
+:mod:`fusion.state`), permuted last: with ``H = [[A, B], [B^T, C]]``, the Schur complement
 ``S = C - B^T A^-1 B`` is the information of the marginal, ``Sigma_last = S^-1`` (A is
 factorised once, sparse; B has only 15 + E columns).
 """
