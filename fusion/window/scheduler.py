@@ -13,7 +13,9 @@ The scheduler is asked ``decide(log_t_s, lag_s=None, behind=None)`` when a refin
   time is a fraction of a core).
 
 ``run(log_t_s, fn, ...)`` decides, and when allowed times ``fn()`` with the injected clock
-(``time.perf_counter`` by default) and returns its result, else None. ``stats()`` gives the counts
+(``time.perf_counter`` by default) and returns its result, else None. A refinement that raises a
+:class:`~pipeodo.errors.PipeodoError` (e.g. a singular window) is logged and counted as failed;
+the pipeline goes on with the filter's own state. ``stats()`` gives the counts
 for the run summary: done, skipped (by reason), wall time per refinement and budget used.
 """
 
@@ -58,6 +60,7 @@ class RefinementScheduler:
         self.expected_s = 0.0
         self.max_s = 0.0
         self.done = 0
+        self.failed = 0
         self.skipped = {"behind": 0, "budget": 0}
 
     def due(self, log_t_s: float) -> bool:
@@ -96,7 +99,13 @@ class RefinementScheduler:
         if not d.run:
             return None
         t0 = self.clock()
-        out = fn()
+        try:
+            out = fn()
+        except PipeodoError as e:
+            self.failed += 1
+            self.spent_s += self.clock() - t0
+            log.warning("refinement at %.3f s failed: %s", log_t_s, e)
+            return None
         self.record(self.clock() - t0)
         return out
 
@@ -105,6 +114,7 @@ class RefinementScheduler:
         return {
             "refinements_done": self.done,
             "refinements_skipped": sum(self.skipped.values()),
+            "refinements_failed": self.failed,
             "skipped_behind": self.skipped["behind"],
             "skipped_budget": self.skipped["budget"],
             "refine_wall_s_mean": self.spent_s / self.done if self.done else 0.0,

@@ -78,3 +78,18 @@ def test_skips_when_the_measured_realtime_factor_falls_below_one():
     assert s.run(2.0, lambda: 1) is None
     st = s.stats()
     assert st["skipped_behind"] == 1 and st["realtime_factor_at_last_decision"] == pytest.approx(2.0 / 3.0)
+
+
+def test_a_failing_refinement_is_counted_and_does_not_stop_the_pipeline():
+    from fusion.window.solver import SolverError
+
+    s = RefinementScheduler(every_s=1.0, clock=FakeClock())
+    s.due(0.0)
+
+    def bad():
+        raise SolverError("window normal equations: expected a non-singular information matrix")
+
+    assert s.run(1.0, bad) is None
+    assert s.run(2.0, lambda: 5) == 5
+    st = s.stats()
+    assert (st["refinements_failed"], st["refinements_done"]) == (1, 1)
