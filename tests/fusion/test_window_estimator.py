@@ -57,3 +57,49 @@ def test_window_on_the_filter_agrees_with_the_filter():
     x_new, P_new = apply_to_filter(est.x, est.P, ref, est.layout)
     np.testing.assert_allclose(x_new[:22], ref.x)
     assert np.all(np.linalg.eigvalsh(P_new) > 0)
+
+
+def _run_filter(robot, run, refine: bool):
+    from fusion.window import RefinementScheduler
+
+    enc = robot.encoders[0]
+    d = np.diff(run.enc_ticks.astype(np.int64))
+    d = (d + 2 ** 31) % 2 ** 32 - 2 ** 31
+    cum = np.r_[0, np.cumsum(d)] * enc.metres_per_tick * enc.direction
+    est = Estimator(robot, sensors={"imu", "encoder", "nonholonomic"})
+    win = KeyframeWindow(robot, keyframe_every_s=0.5, max_keyframes=10)
+    win.add_imu(run.t_ns, run.gyro_B, run.accel_B)
+    for t, c in zip(run.enc_t_ns, cum):
+        win.add_encoder(int(t), enc.name, float(c))
+    sched = RefinementScheduler(every_s=2.0, budget_fraction=1.0)
+    last, applied = None, 0
+    for m in run.measurements():
+        est.feed(m)
+        if refine and isinstance(m, EncoderReading) and est.initialised and est.state_time_ns() != last:
+            last = est.state_time_ns()
+            if win.offer_keyframe(last, est.x, est.P):
+                ref = sched.run(last * 1e-9, win.refine)
+                if ref is not None and ref.t_ns == est.state_time_ns():
+                    est.x[:], est.P[:] = apply_to_filter(est.x, est.P, ref, est.layout)
+                    applied += 1
+    est.flush()
+    i = int(np.argmin(np.abs(run.t_ns - est.state_time_ns())))
+    e = np.r_[so3_log(run.R_WB[i].T @ est.x[:9].reshape(3, 3)), est.x[9:12] - run.p_WB[i]]
+    return e, est.P[:6, :6].copy(), applied
+
+
+def test_closed_loop_replacement_does_not_count_information_twice():
+    """60 s with a refinement every 2 s replacing the filter's state: the covariance does not
+    collapse below the filter's own (it would if the window's information were fused again),
+    and the estimate stays consistent with the truth."""
+    robot = RobotDescription()
+    run = make_run(robot, 60.0, seed=5)
+    e0, P0, _ = _run_filter(robot, run, False)
+    e1, P1, applied = _run_filter(robot, run, True)
+    assert applied >= 25
+    ratio = np.sqrt(np.diag(P1) / np.diag(P0))
+    # never overconfident against the filter; somewhat wider where the filter used more
+    # (non-holonomic at 50 Hz, the window at its keyframes only)
+    assert np.all((ratio > 0.7) & (ratio < 1.6)), ratio
+    assert e1 @ np.linalg.solve(P1, e1) < 22.5  # chi2(6) 0.999
+    assert np.linalg.norm(e1[3:]) < 1.5 * np.linalg.norm(e0[3:]) + 0.05
