@@ -81,15 +81,36 @@ class CylinderFit:
         return self.origin_offset_m < 0.5 * self.radius
 
     def transformed(self, T_BL: np.ndarray) -> "CylinderFit":
-        """The same fit in another frame (``T_BL`` maps this frame into it, e.g. L -> B)."""
+        """The same fit in another frame (``T_BL`` maps this frame into it, e.g. L -> B).
+
+        The tangent basis rotates with the frame; the axis point moves along the axis to the
+        point closest to the new origin, which couples its uncertainty with the axis tilt.
+        """
         T = np.asarray(T_BL, dtype=np.float64)
         R, t = T[:3, :3], T[:3, 3]
         ax = R @ self.axis
         pt = R @ self.point + t
-        pt = pt - (pt @ ax) * ax
-        # the tangent basis rotates with the frame, so the covariance keeps its numbers
-        return CylinderFit(ax, pt, self.radius, self.regularity, self.cov.copy(), self.tangent_basis @ R.T,
-                           self.rms, self.n_points, self.n_inliers, self.n_input)
+        lam = -(pt @ ax)
+        return CylinderFit(ax, pt + lam * ax, self.radius, self.regularity, _shift_cov(self.cov, lam),
+                           self.tangent_basis @ R.T, self.rms, self.n_points, self.n_inliers, self.n_input)
+
+    def offset_from_axis(self) -> np.ndarray:
+        """(3,) position of the frame origin relative to the axis, orthogonal to it (= -point)."""
+        return -self.point
+
+    def cov_tilt_offset(self, basis: np.ndarray) -> np.ndarray:
+        """(4, 4) covariance over [axis tilt (2), origin offset (2)] in the columns of ``basis``.
+
+        ``basis`` (3, 2): two unit vectors orthogonal to the axis (e.g. the estimator's
+        perpendicular basis of the measured axis). The tilt is the change of the unit axis,
+        the offset that of :meth:`offset_from_axis` (``-point``).
+        """
+        B = np.asarray(basis, dtype=np.float64).reshape(3, 2)
+        M = B.T @ self.tangent_basis.T  # (2, 2): tangent-basis coordinates -> basis coordinates
+        J = np.zeros((4, 4))
+        J[:2, :2] = M
+        J[2:, 2:] = -M  # offset = -point: flips its correlation with the tilt
+        return J @ self.cov[:4, :4] @ J.T
 
     @property
     def axis_sigma_rad(self) -> float:
@@ -289,6 +310,13 @@ def _ransac_cylinder(P, N, iters, thr, cos_tol, r_lo, r_hi, seed):
     return best, best_a, best_cu * u + best_cw * w, best_r
 
 
+def _shift_cov(cov: np.ndarray, lam: float) -> np.ndarray:
+    """Covariance of (tilt, point, radius) after moving the axis point by ``lam`` along the axis."""
+    J = np.eye(5)
+    J[2, 0] = J[3, 1] = lam  # d(point + lam axis) = d point + lam d axis (components orthogonal to it)
+    return J @ cov @ J.T
+
+
 def _tangent(a: np.ndarray) -> np.ndarray:
     s = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     u = s - (s @ a) * a
@@ -398,9 +426,13 @@ def fit_cylinder(
     except np.linalg.LinAlgError:
         cov_x = np.full((5, 5), np.inf)
     # express in the tangent basis of the refined axis (to first order the same as at a)
-    if ax @ P.mean(axis=0) < 0:
+    if ax @ P.mean(axis=0) < 0:  # point the axis away from the sensor; its perturbation flips too
         ax = -ax
-    pt = pt - (pt @ ax) * ax
+        F = np.diag([-1.0, -1.0, 1.0, 1.0, 1.0])
+        cov_x = F @ cov_x @ F
+    lam = -(pt @ ax)
+    pt = pt + lam * ax
+    cov_x = _shift_cov(cov_x, lam)
     return CylinderFit(
         axis=ax,
         point=pt,

@@ -78,6 +78,25 @@ def test_transformed_to_body_frame():
     assert np.isclose(fit_B.axis @ [1.0, 0, 0], fit_L.axis @ [0, 0, 1.0])  # L looks along x_B
     q = fit_B.point - fit_B2.point
     assert np.linalg.norm(q - (q @ fit_B.axis) * fit_B.axis) < 1e-3
+    assert abs(fit_B.point @ fit_B.axis) < 1e-12
+
+
+def test_covariance_is_consistent_over_many_clouds():
+    """Monte Carlo: the tilt/offset errors match cov_tilt_offset (NEES near 4)."""
+    d = np.array([0.03, -0.02, 1.0])
+    d /= np.linalg.norm(d)
+    c = np.array([0.02, -0.01, 0.0])
+    B = np.stack(orthonormal(d)[1:], axis=1)
+    nees = []
+    for seed in range(30):
+        rng = np.random.default_rng(100 + seed)
+        P = cylinder_cloud(rng, 3000, c, d, R_PIPE, (0.4, 4.0), 0.004)
+        fit = fit_cylinder(P, seed=seed)
+        e_tilt = B.T @ (fit.axis - d)
+        e_off = B.T @ (fit.offset_from_axis() - (-(c - (c @ d) * d)))
+        e = np.concatenate([e_tilt, e_off])
+        nees.append(e @ np.linalg.solve(fit.cov_tilt_offset(B), e))
+    assert 2.0 < np.mean(nees) < 8.0
 
 
 @pytest.mark.parametrize("bend_over_d", [3.0, 5.0])
