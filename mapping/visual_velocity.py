@@ -72,6 +72,24 @@ class WallCylinder:
         return np.where(good & (t > 0), t, np.inf)
 
 
+def wall_from_ring(ring_fit, plane, T_BC: np.ndarray, axis_hint_B=(1.0, 0.0, 0.0)) -> WallCylinder:
+    """Local wall cylinder in B from one ring fit (:class:`mapping.circle_fit.RingFit`).
+
+    Axis point = where the axis crosses the laser plane (the ellipse centre), radius = semi-minor
+    axis, direction = the one of the two tilt candidates closest to ``axis_hint_B`` (the
+    previous wall axis, or the body's forward axis x_B), pointing along the hint.
+    """
+    T_BC = np.asarray(T_BC, np.float64)
+    R_BC, t_BC = T_BC[:3, :3], T_BC[:3, 3]
+    cand_B = plane.directions_to_C(ring_fit.axis_candidates()) @ R_BC.T
+    hint = np.asarray(axis_hint_B, np.float64)
+    dots = cand_B @ hint
+    k = int(np.argmax(np.abs(dots)))
+    axis = cand_B[k] * (1.0 if dots[k] >= 0 else -1.0)
+    point = R_BC @ plane.from_plane(ring_fit.centre_xy) + t_BC
+    return WallCylinder.make(point, axis, ring_fit.diameter_m / 2)
+
+
 @dataclass(frozen=True, slots=True)
 class TranslationEstimate:
     t_C0: np.ndarray  # (3,) camera displacement, expressed in C0

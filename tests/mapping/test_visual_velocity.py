@@ -154,3 +154,34 @@ def test_photometric_refinement_under_gain_change():
     ref_err = np.median(np.linalg.norm(q1[good] - p0[ok][good] - shift, axis=1))
     assert good.mean() > 0.9
     assert ref_err < 0.08 and ref_err < 0.5 * lk_err  # LK alone: ~0.22 px here
+
+
+def test_wall_from_ring_matches_the_true_cylinder():
+    from mapping_synth import dist_to_cylinder, ring_on_cylinder
+
+    from mapping.circle_fit import fit_ring
+    from mapping.ring_triangulate import LaserPlane
+    from mapping.visual_velocity import wall_from_ring
+
+    robot = RobotDescription()
+    T_BC = robot.camera.T_BC.matrix()
+    plane = LaserPlane.from_config(robot.laser)
+    # pipe axis in B: forward, tilted 6 deg up and 2 deg left, passing 8 mm beside B
+    d_B = np.array([np.cos(0.1047), 0.035, np.sin(0.1047)])
+    d_B /= np.linalg.norm(d_B)
+    c_B = np.array([0.0, 0.008, -0.004])
+    R_CB, t_CB = T_BC[:3, :3].T, -T_BC[:3, :3].T @ T_BC[:3, 3]
+    phi = np.linspace(0, 2 * np.pi, 360, endpoint=False)
+    ring_C = ring_on_cylinder(R_CB @ c_B + t_CB, R_CB @ d_B, R_PIPE, plane.normal_C, plane.offset_m, phi)
+    fit = fit_ring(plane.to_plane(ring_C))
+    # one ring leaves the sign of the tilt open: the hint (the estimator's axis, 3 deg off) picks it
+    hint = so3_exp([0.0, 0.0, np.radians(3.0)]) @ d_B
+    wall = wall_from_ring(fit, plane, T_BC, axis_hint_B=hint)
+    assert np.degrees(np.arccos(wall.axis @ d_B)) < 0.1
+    mirror = wall_from_ring(fit, plane, T_BC, axis_hint_B=so3_exp([0.0, np.radians(12), 0.0]) @ d_B)
+    assert np.degrees(np.arccos(mirror.axis @ d_B)) > 10.0  # the other candidate
+    assert abs(wall.radius - R_PIPE) < 1e-5
+    probe = np.array([[0.5, 0.0, 0.0], [1.0, 0.1, 0.0]])  # points on the true axis' neighbourhood
+    q = probe - wall.point
+    on_axis = wall.point + (q @ wall.axis)[:, None] * wall.axis
+    assert np.abs(dist_to_cylinder(on_axis, c_B, d_B, 0.0)).max() < 1e-3
