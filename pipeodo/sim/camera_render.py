@@ -4,7 +4,9 @@ Visual frame (LED on): the wall geometry is ray cast on a grid ``lowres`` times 
 the image (pixel-centre aligned) and upsampled bilinearly (chainage, pipe angle as cos/sin,
 and irradiance are smooth across the wall); the albedo is looked up per full-resolution pixel.
 Irradiance = led_power * cos(incidence) * beam(theta) / (range / 0.15 m)^falloff + ambient(s),
-times vignetting 1 - v (theta / theta_max)^2, plus Gaussian read noise (robot.camera.sim).
+scaled by a per-frame auto exposure (the 98th percentile of the wall irradiance times the
+material's bright albedo at 85 % of full scale), times vignetting 1 - v (theta / theta_max)^2, plus Gaussian read
+noise (robot.camera.sim).
 Fog: contrast loss c mixes the image with its mean veil, then a Gaussian blur.
 
 Profile frame (LED off, laser on): the laser plane ``n_C . p_C = offset`` is intersected with
@@ -30,7 +32,8 @@ from pipeodo.errors import ConfigError
 from pipeodo.sim.texture import tex_sample
 
 R_REF_M = 0.15
-EXPOSURE = 3.0  # sensor gain: a white wall at 0.15 m, 70 deg incidence, reads ~260 DN before vignetting
+AE_TARGET = 0.85  # auto exposure: 98th percentile of wall irradiance x bright albedo -> 85 % of full scale
+AE_GAIN_MIN, AE_GAIN_MAX = 0.3, 30.0
 
 
 @njit(cache=True, inline="always")
@@ -193,6 +196,8 @@ class CameraRenderer:
         nrng = np.random.default_rng([seed, 0xCA3])
         self._noise = nrng.standard_normal(self.H * self.W * 3 + 7919).astype(np.float32)
         self._tex = world.texture
+        # bright end of the material (95th percentile of the brightest channel), for auto exposure
+        self._tex_hi = float(np.quantile(self._tex.tile[::4, ::4].max(axis=-1), 0.95)) / 255.0
         self._water_bgr = np.array([0.10, 0.12, 0.12])
         self._seed = seed
 
@@ -227,8 +232,12 @@ class CameraRenderer:
         lit = self.world.env.lighting
         fall = self.robot.camera.sim.led_falloff_exponent
         rng_m = np.where(h.surface > 0, h.range_m, 1.0)
-        E = EXPOSURE * lit.led_power * h.cos_incidence * self.beam_coarse / np.maximum(rng_m / R_REF_M, 0.2) ** fall
+        E = lit.led_power * h.cos_incidence * self.beam_coarse / np.maximum(rng_m / R_REF_M, 0.2) ** fall
         E = np.where(h.surface > 0, E, 0.0) + self._ambient_bgr(h)
+        # auto exposure: the brightest 2 % of the wall at AE_TARGET of full scale
+        wall = E[h.surface == 1]
+        q = float(np.quantile(wall, 0.98)) if wall.size else 1.0
+        E = E * float(np.clip(AE_TARGET / max(q * self._tex_hi, 1e-6), AE_GAIN_MIN, AE_GAIN_MAX))
         E = np.where(h.surface == 0, lit.ambient_at_ends * 1.5, E)  # daylight through an open end
         hc, wc = self.coarse_shape
         surf = h.surface.reshape(hc, wc)
