@@ -89,7 +89,7 @@ def track(gray0: np.ndarray, gray1: np.ndarray, pts0: np.ndarray, params: KltPar
 
 
 def refine_photometric(
-    gray0: np.ndarray, gray1: np.ndarray, p0: np.ndarray, p1: np.ndarray, half: int = 7, iterations: int = 5
+    gray0: np.ndarray, gray1: np.ndarray, p0: np.ndarray, p1: np.ndarray, half: int = 7, iterations: int = 4
 ) -> tuple[np.ndarray, np.ndarray]:
     """Refine tracked positions under a gain + bias photometric model (vectorised over features).
 
@@ -109,34 +109,43 @@ def refine_photometric(
         return p1, np.zeros(0, bool)
     g0 = gray0.astype(np.float32)
     g1 = gray1.astype(np.float32)
-    o = np.arange(-half, half + 1, dtype=np.float64)
+    # one sampled (2 half + 3)^2 patch per feature and iteration; gradients by central
+    # differences inside it (bilinear samples on a unit grid)
+    o = np.arange(-half - 1, half + 2, dtype=np.float64)
     ox, oy = np.meshgrid(o, o)
-    ox, oy = ox.ravel(), oy.ravel()
-    w = np.exp(-0.5 * (ox**2 + oy**2) / (0.6 * half) ** 2)
-    m = ox.size
+    size = o.size
+    inner = (slice(1, -1), slice(1, -1))
+    oi = np.arange(-half, half + 1, dtype=np.float64)
+    wx, wy = np.meshgrid(oi, oi)
+    w = np.exp(-0.5 * (wx**2 + wy**2) / (0.6 * half) ** 2).ravel()
 
-    def sample(img, p, dx=0.0, dy=0.0):
-        mx = (p[:, 0:1] + ox[None, :] + dx).astype(np.float32)
-        my = (p[:, 1:2] + oy[None, :] + dy).astype(np.float32)
-        return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    def patches(img, p):
+        mx = (p[:, 0, None, None] + ox[None]).astype(np.float32).reshape(n * size, size)
+        my = (p[:, 1, None, None] + oy[None]).astype(np.float32).reshape(n * size, size)
+        out = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return out.reshape(n, size, size).astype(np.float64)
 
-    T = sample(g0, p0)
+    T = patches(g0, p0)[:, 1:-1, 1:-1].reshape(n, -1)
     step = np.zeros(n)
-    ab = np.ones(n)
+    gain = np.ones(n)
+    ones = np.ones_like(T)
     for _ in range(iterations):
-        I = sample(g1, p1)
-        Gx = 0.5 * (sample(g1, p1, 1.0) - sample(g1, p1, -1.0))
-        Gy = 0.5 * (sample(g1, p1, 0.0, 1.0) - sample(g1, p1, 0.0, -1.0))
-        A = np.stack([Gx, Gy, -T, -np.ones((n, m))], axis=2)  # (n, m, 4)
-        Aw = A * w[None, :, None]
-        H = np.einsum("nmi,nmj->nij", Aw, A) + 1e-9 * np.eye(4)
-        g = np.einsum("nmi,nm->ni", Aw, -I)
+        P1 = patches(g1, p1)
+        I = P1[(slice(None),) + inner].reshape(n, -1)
+        Gx = (0.5 * (P1[:, 1:-1, 2:] - P1[:, 1:-1, :-2])).reshape(n, -1)
+        Gy = (0.5 * (P1[:, 2:, 1:-1] - P1[:, :-2, 1:-1])).reshape(n, -1)
+        A = np.stack([Gx, Gy, -T, -ones], axis=2)  # (n, m, 4)
+        At = np.swapaxes(A * w[None, :, None], 1, 2)  # (n, 4, m)
+        H = At @ A + 1e-9 * np.eye(4)
+        g = (At @ (-I)[..., None])[..., 0]
         u = np.linalg.solve(H, g[..., None])[..., 0]
         d = np.clip(u[:, :2], -2.0, 2.0)
         p1 += d
         step = np.linalg.norm(d, axis=1)
-        ab = u[:, 2]
-    ok = (step < 0.05) & (ab > 0.5) & (ab < 2.0)
+        gain = u[:, 2]
+        if step.max() < 0.01:
+            break
+    ok = (step < 0.05) & (gain > 0.5) & (gain < 2.0)
     return p1, ok
 
 
