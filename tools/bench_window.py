@@ -23,7 +23,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from test_window_synthetic import core_error, make_problem  # noqa: E402
 
-from fusion.window.solver import make_batches, linearise, marginal_covariance_last, solve  # noqa: E402
+from fusion.window.factors import make_batches  # noqa: E402
+from fusion.window.solver import linearise, marginal_covariance_last, solve  # noqa: E402
 from pipeodo.config import RobotDescription  # noqa: E402
 
 

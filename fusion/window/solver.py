@@ -25,7 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from fusion.window.factors import KF_DIM, SCALE, Factor, WindowState, huber_weights, make_batches
+from fusion.window.factors import Factor, WindowState, huber_weights, make_batches
 from pipeodo.errors import PipeodoError
 
 log = logging.getLogger(__name__)

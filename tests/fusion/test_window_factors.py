@@ -9,7 +9,6 @@ import pytest
 from fusion.state import GRAVITY_W
 from fusion.window.factors import (
     KF_DIM,
-    SCALE,
     BiasWalkFactor,
     BodyVelocityFactor,
     CylinderAxisFactor,
