@@ -114,7 +114,6 @@ def refine_photometric(
     o = np.arange(-half - 1, half + 2, dtype=np.float64)
     ox, oy = np.meshgrid(o, o)
     size = o.size
-    inner = (slice(1, -1), slice(1, -1))
     oi = np.arange(-half, half + 1, dtype=np.float64)
     wx, wy = np.meshgrid(oi, oi)
     w = np.exp(-0.5 * (wx**2 + wy**2) / (0.6 * half) ** 2).ravel()
@@ -126,19 +125,34 @@ def refine_photometric(
         return out.reshape(n, size, size).astype(np.float64)
 
     T = patches(g0, p0)[:, 1:-1, 1:-1].reshape(n, -1)
+    wT = T * w
+    sw, swT, swTT = w.sum(), wT.sum(axis=1), (wT * T).sum(axis=1)
     step = np.zeros(n)
     gain = np.ones(n)
-    ones = np.ones_like(T)
+    H = np.empty((n, 4, 4))
+    g = np.empty((n, 4))
     for _ in range(iterations):
         P1 = patches(g1, p1)
-        I = P1[(slice(None),) + inner].reshape(n, -1)
+        I = P1[:, 1:-1, 1:-1].reshape(n, -1)
         Gx = (0.5 * (P1[:, 1:-1, 2:] - P1[:, 1:-1, :-2])).reshape(n, -1)
         Gy = (0.5 * (P1[:, 2:, 1:-1] - P1[:, :-2, 1:-1])).reshape(n, -1)
-        A = np.stack([Gx, Gy, -T, -ones], axis=2)  # (n, m, 4)
-        At = np.swapaxes(A * w[None, :, None], 1, 2)  # (n, 4, m)
-        H = At @ A + 1e-9 * np.eye(4)
-        g = (At @ (-I)[..., None])[..., 0]
-        u = np.linalg.solve(H, g[..., None])[..., 0]
+        wGx, wGy = Gx * w, Gy * w
+        # normal equations of [Gx, Gy, -T, -1] (dx, dy, a, b) = -I, weighted, in closed form
+        H[:, 0, 0] = (wGx * Gx).sum(1)
+        H[:, 0, 1] = H[:, 1, 0] = (wGx * Gy).sum(1)
+        H[:, 0, 2] = H[:, 2, 0] = -(wGx * T).sum(1)
+        H[:, 0, 3] = H[:, 3, 0] = -wGx.sum(1)
+        H[:, 1, 1] = (wGy * Gy).sum(1)
+        H[:, 1, 2] = H[:, 2, 1] = -(wGy * T).sum(1)
+        H[:, 1, 3] = H[:, 3, 1] = -wGy.sum(1)
+        H[:, 2, 2] = swTT
+        H[:, 2, 3] = H[:, 3, 2] = swT
+        H[:, 3, 3] = sw
+        g[:, 0] = -(wGx * I).sum(1)
+        g[:, 1] = -(wGy * I).sum(1)
+        g[:, 2] = (wT * I).sum(1)
+        g[:, 3] = (w * I).sum(1)
+        u = np.linalg.solve(H + 1e-9 * np.eye(4), g[..., None])[..., 0]
         d = np.clip(u[:, :2], -2.0, 2.0)
         p1 += d
         step = np.linalg.norm(d, axis=1)
