@@ -224,6 +224,11 @@ class IcpOdometry:
         T_inc = np.linalg.inv(self.pose) @ new_pose
         map_pts = self._map.point_cloud()
         Lam, res, m = icp_information(source, self.pose, T_inc, map_pts, 3 * sigma, self.sigma_m)
+        if len(res):
+            # residuals at the solution wider than the range noise (voxel map, registration
+            # error): scale the information down to them (never up)
+            rms = float(np.sqrt(np.mean(res**2)))
+            Lam = Lam * min(1.0, (self.sigma_m / max(rms, 1e-12)) ** 2)
         L = self._length(source)
         _, _, deg = analyse_information(Lam, L, self.degeneracy_ratio)
         if self.remap_degenerate and len(deg):
