@@ -48,69 +48,85 @@ def _wrap(d):
 @njit(cache=True)
 def _compose_visual(E, S, PH, surf, H, W, F, tile, spacing, off_s, off_phi, joint_w, dfx,
                     vign, noise, noise_off, read_noise, water_bgr, out):
-    """Full-resolution visual frame from the coarse grids (E irradiance, S chainage, PH pipe angle)."""
+    """Full-resolution visual frame from the coarse grids (E irradiance, S chainage, PH pipe angle).
+
+    The coarse samples sit at full-resolution pixel coordinates (i + 0.5) F - 0.5; pixels are
+    visited cell by cell (the F x F pixels between four coarse samples share their corners).
+    """
     hc = E.shape[0]
     wc = E.shape[1]
     nn = noise.shape[0]
-    k = noise_off
-    for v in range(H):
-        fy = (v + 0.5) / F - 0.5
-        y0 = int(math.floor(fy))
-        wy = fy - y0
-        if y0 < 0:
-            y0 = 0
-            wy = 0.0
-        if y0 >= hc - 1:
-            y0 = hc - 2
-            wy = 1.0
+    half = F // 2
+    for cy in range(-1, hc):
+        y0 = min(max(cy, 0), hc - 2)
         y1 = y0 + 1
-        for u in range(W):
-            fx = (u + 0.5) / F - 0.5
-            x0 = int(math.floor(fx))
-            wx = fx - x0
-            if x0 < 0:
-                x0 = 0
-                wx = 0.0
-            if x0 >= wc - 1:
-                x0 = wc - 2
-                wx = 1.0
+        v_lo = 0 if cy < 0 else cy * F + half
+        v_hi = H if cy >= hc - 1 else (cy + 1) * F + half
+        if cy < 0:
+            v_hi = half
+        for cx in range(-1, wc):
+            x0 = min(max(cx, 0), wc - 2)
             x1 = x0 + 1
-            w00 = (1 - wx) * (1 - wy)
-            w01 = wx * (1 - wy)
-            w10 = (1 - wx) * wy
-            w11 = wx * wy
-            e = E[y0, x0] * w00 + E[y0, x1] * w01 + E[y1, x0] * w10 + E[y1, x1] * w11
+            u_lo = 0 if cx < 0 else cx * F + half
+            u_hi = W if cx >= wc - 1 else (cx + 1) * F + half
+            if cx < 0:
+                u_hi = half
+            e00 = E[y0, x0]
+            e01 = E[y0, x1]
+            e10 = E[y1, x0]
+            e11 = E[y1, x1]
             m00 = 1.0 if surf[y0, x0] == 1 else 0.0
             m01 = 1.0 if surf[y0, x1] == 1 else 0.0
             m10 = 1.0 if surf[y1, x0] == 1 else 0.0
             m11 = 1.0 if surf[y1, x1] == 1 else 0.0
-            q00 = w00 * m00
-            q01 = w01 * m01
-            q10 = w10 * m10
-            q11 = w11 * m11
-            sw = q00 + q01 + q10 + q11
-            g = 255.0 * e * vign[v, u]
-            if sw > 0.5:
-                s = (S[y0, x0] * q00 + S[y0, x1] * q01 + S[y1, x0] * q10 + S[y1, x1] * q11) / sw
-                # interpolate the angle unwrapped about the first wall corner
-                pr = PH[y0, x0] if m00 else (PH[y0, x1] if m01 else (PH[y1, x0] if m10 else PH[y1, x1]))
-                ph = (q00 * _wrap(PH[y0, x0] - pr) + q01 * _wrap(PH[y0, x1] - pr)
-                      + q10 * _wrap(PH[y1, x0] - pr) + q11 * _wrap(PH[y1, x1] - pr)) / sw + pr
-                a0, a1, a2 = tex_sample(tile, spacing, off_s, off_phi, joint_w, dfx, s, ph)
-            elif surf[y0, x0] == 2 or surf[y0, x1] == 2 or surf[y1, x0] == 2 or surf[y1, x1] == 2:
-                a0 = water_bgr[0]
-                a1 = water_bgr[1]
-                a2 = water_bgr[2]
-            else:
-                a0 = 1.0
-                a1 = 1.0
-                a2 = 1.0
-            out[v, u, 0] = g * a0 + read_noise * noise[k]
-            out[v, u, 1] = g * a1 + read_noise * noise[k + 1]
-            out[v, u, 2] = g * a2 + read_noise * noise[k + 2]
-            k += 3
-            if k + 3 > nn:
-                k = 0
+            wet = surf[y0, x0] == 2 or surf[y0, x1] == 2 or surf[y1, x0] == 2 or surf[y1, x1] == 2
+            s00 = S[y0, x0]
+            s01 = S[y0, x1]
+            s10 = S[y1, x0]
+            s11 = S[y1, x1]
+            pr = PH[y0, x0] if m00 else (PH[y0, x1] if m01 else (PH[y1, x0] if m10 else PH[y1, x1]))
+            p00 = _wrap(PH[y0, x0] - pr)
+            p01 = _wrap(PH[y0, x1] - pr)
+            p10 = _wrap(PH[y1, x0] - pr)
+            p11 = _wrap(PH[y1, x1] - pr)
+            for v in range(v_lo, v_hi):
+                wy = min(max((v + 0.5) / F - 0.5 - y0, 0.0), 1.0)
+                k = (noise_off + 3 * (v * W + u_lo)) % (nn - 3)
+                for u in range(u_lo, u_hi):
+                    wx = min(max((u + 0.5) / F - 0.5 - x0, 0.0), 1.0)
+                    w00 = (1 - wx) * (1 - wy)
+                    w01 = wx * (1 - wy)
+                    w10 = (1 - wx) * wy
+                    w11 = wx * wy
+                    g = 255.0 * (e00 * w00 + e01 * w01 + e10 * w10 + e11 * w11) * vign[v, u]
+                    q00 = w00 * m00
+                    q01 = w01 * m01
+                    q10 = w10 * m10
+                    q11 = w11 * m11
+                    sw = q00 + q01 + q10 + q11
+                    if g < 0.25:  # black: the texture would not show
+                        a0 = 0.0
+                        a1 = 0.0
+                        a2 = 0.0
+                    elif sw > 0.5:
+                        inv = 1.0 / sw
+                        s = (s00 * q00 + s01 * q01 + s10 * q10 + s11 * q11) * inv
+                        ph = (p00 * q00 + p01 * q01 + p10 * q10 + p11 * q11) * inv + pr
+                        a0, a1, a2 = tex_sample(tile, spacing, off_s, off_phi, joint_w, dfx, s, ph)
+                    elif wet:
+                        a0 = water_bgr[0]
+                        a1 = water_bgr[1]
+                        a2 = water_bgr[2]
+                    else:
+                        a0 = 1.0
+                        a1 = 1.0
+                        a2 = 1.0
+                    out[v, u, 0] = g * a0 + read_noise * noise[k]
+                    out[v, u, 1] = g * a1 + read_noise * noise[k + 1]
+                    out[v, u, 2] = g * a2 + read_noise * noise[k + 2]
+                    k += 3
+                    if k + 3 > nn:
+                        k = 0
 
 
 @njit(cache=True)
@@ -156,6 +172,28 @@ def _splat_stripe(uv, ok, inten, sigma, img):
                     img[v, u] = val
 
 
+@njit(cache=True)
+def _compose_profile(stripe, bg, noise, noise_off, read_noise, out):
+    """uint8 BGR: dark background + red stripe (a little green/blue spill) + read noise."""
+    H = stripe.shape[0]
+    W = stripe.shape[1]
+    nn = noise.shape[0]
+    k = noise_off
+    for v in range(H):
+        for u in range(W):
+            st = stripe[v, u]
+            b = bg[v, u]
+            x0 = b + 0.04 * st + read_noise * noise[k] + 0.5
+            x1 = b + 0.12 * st + read_noise * noise[k + 1] + 0.5
+            x2 = b + st + read_noise * noise[k + 2] + 0.5
+            out[v, u, 0] = min(max(x0, 0.0), 255.0)
+            out[v, u, 1] = min(max(x1, 0.0), 255.0)
+            out[v, u, 2] = min(max(x2, 0.0), 255.0)
+            k += 3
+            if k + 3 > nn:
+                k = 0
+
+
 class CameraRenderer:
     """Renders visual and profile frames of the robot's fisheye camera in a PipeWorld."""
 
@@ -174,6 +212,12 @@ class CameraRenderer:
         uv = np.stack([(u + 0.5) * self.F - 0.5, (v + 0.5) * self.F - 0.5], axis=-1)
         self.rays_coarse_C = self.camera.unproject(uv).reshape(-1, 3)
         self.coarse_shape = (hc, wc)
+        # an even coarser grid for the (smooth) ambient light of profile frames
+        fa = 4 * self.F if (self.H % (4 * self.F) == 0 and self.W % (4 * self.F) == 0) else self.F
+        va, ua = np.mgrid[0:self.H // fa, 0:self.W // fa].astype(np.float64)
+        uva = np.stack([(ua + 0.5) * fa - 0.5, (va + 0.5) * fa - 0.5], axis=-1)
+        self.rays_ambient_C = self.camera.unproject(uva).reshape(-1, 3)
+        self.ambient_shape = (self.H // fa, self.W // fa)
         theta_c = np.arccos(np.clip(self.rays_coarse_C[:, 2], -1, 1))
         self.beam_coarse = np.clip(np.cos(theta_c), 0.0, None) ** 0.5  # wide LED beam
         rays_full = self.camera.pixel_rays()
@@ -282,27 +326,32 @@ class CameraRenderer:
         speck = np.exp(0.25 * np.convolve(rng.standard_normal(n + 8), np.ones(9) / 3.0, mode="valid")[:n])
         gain = np.where(h.surface == 2, 0.35, 1.0) * np.clip(R_REF_M / np.maximum(np.nan_to_num(h.range_m, nan=1.0), 1e-3), 0.4, 1.5)
         inten = self.laser_peak_dn * np.clip(speck * gain, 0.2, 1.6)
-        stripe = np.zeros((self.H, self.W), dtype=np.float64)
+        stripe = np.zeros((self.H, self.W), dtype=np.float32)
         _splat_stripe(np.ascontiguousarray(uv), ok, inten, self.stripe_sigma_px, stripe)
-        img = np.empty((self.H, self.W, 3), dtype=np.float32)
-        # dark wall: ambient daylight near the ends only (skip the ray cast deep inside)
+        # dark wall: ambient daylight near the ends only (a coarse ray cast; skipped deep inside)
         s_cam = float(self.world.pipe_coords(T_WC[:3, 3])[0])
         amb_max = float(np.max(self.world.ambient(np.array([s_cam - 0.3, s_cam + 8.0]))))
         if amb_max * 255.0 * 0.4 > 2.0:
-            hc = self._coarse(T_WC)
+            D = self.rays_ambient_C @ T_WC[:3, :3].T
+            hc = self.world.raycast(T_WC[:3, 3], D)
             E = self._ambient_bgr(hc)
             E = np.where(hc.surface == 0, self.world.env.lighting.ambient_at_ends * 1.5, E)
-            bg = cv2.resize(E.reshape(self.coarse_shape).astype(np.float32), (self.W, self.H), interpolation=cv2.INTER_LINEAR)
-            bg = 255.0 * 0.4 * bg
+            bg = cv2.resize(E.reshape(self.ambient_shape).astype(np.float32), (self.W, self.H),
+                            interpolation=cv2.INTER_LINEAR)
+            bg = (255.0 * 0.4) * bg
         else:
             bg = np.zeros((self.H, self.W), dtype=np.float32)
-        off = int(rng.integers(0, self._noise.size - self.H * self.W * 3))
-        noise = self._noise[off: off + self.H * self.W * 3].reshape(self.H, self.W, 3)
         rn = float(self.robot.camera.sim.read_noise_dn)
-        img[..., 0] = bg + 0.04 * stripe + rn * noise[..., 0]
-        img[..., 1] = bg + 0.12 * stripe + rn * noise[..., 1]
-        img[..., 2] = bg + stripe + rn * noise[..., 2]
         loss, blur = self.world.fog(t_s, s_cam)
         if loss > 0 or blur > 0:
+            off = int(rng.integers(0, self._noise.size - self.H * self.W * 3))
+            noise = self._noise[off: off + self.H * self.W * 3].reshape(self.H, self.W, 3)
+            img = np.empty((self.H, self.W, 3), dtype=np.float32)
+            img[..., 0] = bg + 0.04 * stripe + rn * noise[..., 0]
+            img[..., 1] = bg + 0.12 * stripe + rn * noise[..., 1]
+            img[..., 2] = bg + stripe + rn * noise[..., 2]
             img = self._fog(img, loss, blur)
-        return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+            return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+        out = np.empty((self.H, self.W, 3), dtype=np.uint8)
+        _compose_profile(stripe, bg.astype(np.float32), self._noise, int(rng.integers(0, self._noise.size)), rn, out)
+        return out

@@ -185,7 +185,9 @@ class WallTexture:
         self._dfx = None
 
     def bind_defects(self, dfx: np.ndarray) -> None:
-        self._dfx = np.ascontiguousarray(dfx)
+        """Defect table of the world (pipeodo.sim.raycast layout); only cracks darken the texture."""
+        dfx = np.asarray(dfx, dtype=np.float64).reshape(-1, 8)
+        self._dfx = np.ascontiguousarray(dfx[(dfx[:, 0] == 2.0) | (dfx[:, 0] == 3.0)])
 
     def albedo(self, s, phi) -> np.ndarray:
         S, PHI = np.broadcast_arrays(np.asarray(s, dtype=np.float64), np.asarray(phi, dtype=np.float64))
