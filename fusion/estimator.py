@@ -58,17 +58,20 @@ class Estimator:
     robot: :class:`pipeodo.config.RobotDescription`. sensors: subset of :data:`ALL_SENSORS`
     (None: all); "straight_pipe" assumes a network of straight pipes joined by elbows. init_pose: start from an external
     pose instead of the static interval. record: keep the trajectory and odometry rows.
+    estimate_accel_scale: carry the accelerometer scale errors k_a (3 states) in the filter.
     """
 
-    def __init__(self, robot, *, sensors=None, init_pose: PoseWithCovariance | None = None, init_velocity_W=None, record: bool = True, chunk: int = 64):
+    def __init__(self, robot, *, sensors=None, init_pose: PoseWithCovariance | None = None, init_velocity_W=None, record: bool = True, chunk: int = 64, estimate_accel_scale: bool = False):
         self.robot = robot
         fc = robot.filter
         self.sensors = set(sensors) if sensors is not None else set(ALL_SENSORS)
         unknown = self.sensors - set(ALL_SENSORS)
         if unknown:
             raise EstimatorError(f"unknown sensor(s) {sorted(unknown)}; expected a subset of {list(ALL_SENSORS)}")
-        self.layout = Layout(n_encoders=len(robot.encoders), n_clones=1 if "straight_pipe" in self.sensors else 0)
+        self.layout = Layout(n_encoders=len(robot.encoders), n_clones=1 if "straight_pipe" in self.sensors else 0, accel_scale=estimate_accel_scale)
         self.n_clones = self.layout.n_clones
+        self.ika = self.layout.nominal_k_a
+        self.eka = self.layout.k_a.start if estimate_accel_scale else -1
         self.n_enc = self.layout.n_encoders
         self.weights = merwe_weights(self.layout.dim)
         self.gate_p = fc.chi2_gate_probability
@@ -364,7 +367,7 @@ class Estimator:
             rt, rx = _EMPTY_T, _EMPTY_X
         self.k, n_rec = propagation.propagate(
             self.x, self.P, self.t_s, t1, self.imu_t, self.imu_g, self.imu_a, self.k, self.n_imu,
-            self.q, self.gap_s, self.gap_q, self.per_sample, rt, rx, self.n_rec if self.record else 0,
+            self.q, self.gap_s, self.gap_q, self.per_sample, rt, rx, self.n_rec if self.record else 0, self.ika, self.eka,
         )
         if self.record:
             self.n_rec = n_rec
@@ -579,7 +582,7 @@ class Estimator:
         """(x, P) at t >= filter time, by propagating copies (the filter itself is not touched)."""
         x, P = self.x.copy(), self.P.copy()
         if t > self.t_s:
-            propagation.propagate(x, P, self.t_s, t, self.imu_t, self.imu_g, self.imu_a, self.k, self.n_imu, self.q, self.gap_s, self.gap_q, self.per_sample, _EMPTY_T, _EMPTY_X, 0)
+            propagation.propagate(x, P, self.t_s, t, self.imu_t, self.imu_g, self.imu_a, self.k, self.n_imu, self.q, self.gap_s, self.gap_q, self.per_sample, _EMPTY_T, _EMPTY_X, 0, self.ika, self.eka)
         return x, P
 
     def _pose_cov_at(self, t: float):

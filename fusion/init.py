@@ -20,6 +20,7 @@ from pipeodo.lie import hat, quat_wxyz_to_R
 # priors the robot description does not carry (turn-on biases of a BMI088-class IMU)
 ACCEL_BIAS_PRIOR_M_S2 = 0.08
 GYRO_BIAS_PRIOR_RAD_S = 5e-3
+ACCEL_SCALE_PRIOR = 3e-3  # relative, per axis (BMI088 class sensitivity tolerance)
 YAW_PRIOR_RAD = 1e-3  # the world frame is defined by the initial heading
 VELOCITY_PRIOR_M_S = 0.05  # for an external-pose start while moving: overridden by the caller
 
@@ -51,6 +52,8 @@ def initial_covariance(layout: Layout, encoder_scale_sigmas, theta_sigma=(1e-3, 
     P[layout.scale, layout.scale] = np.diag(np.asarray(encoder_scale_sigmas, dtype=float) ** 2)
     for c in range(layout.n_clones):
         P[layout.clone(c), layout.clone(c)] = np.eye(6) * 1e-12
+    if layout.accel_scale:
+        P[layout.k_a, layout.k_a] = np.eye(3) * ACCEL_SCALE_PRIOR ** 2
     return P
 
 

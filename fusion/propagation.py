@@ -41,10 +41,15 @@ G_Z = -9.80665
 
 
 @njit(cache=True)
-def _cov_step(P, dt, wx, wy, wz, fx, fy, fz, Rm, q, gap, gap_q):
-    """P <- F P F^T + Q for one step of length dt (see module docstring)."""
+def _cov_step(P, dt, wx, wy, wz, fx, fy, fz, Rm, q, gap, gap_q, eka):
+    """P <- F P F^T + Q for one step of length dt (see module docstring).
+
+    eka >= 0: error index of the accelerometer scale states k_a (f = (f_m - b_a) / (1 + k_a),
+    so dv' = ... - R diag(f) dk_a).
+    """
     n = P.shape[0]
     F = np.zeros((9, 15))
+    Fk = np.zeros((9, 3))
     dR = np.empty((3, 3))
     if gap:
         for i in range(9):
@@ -71,12 +76,21 @@ def _cov_step(P, dt, wx, wy, wz, fx, fy, fz, Rm, q, gap, gap_q):
             F[3 + i, 3 + i] = 1.0
             F[3 + i, 6 + i] = dt
             F[6 + i, 6 + i] = 1.0
+        if eka >= 0:
+            fv = (fx, fy, fz)
+            for i in range(3):
+                for j in range(3):
+                    Fk[3 + i, j] = -h * Rm[i, j] * fv[j]
+                    Fk[6 + i, j] = -dt * Rm[i, j] * fv[j]
     FP = np.empty((9, n))
     for i in range(9):
         for j in range(n):
             s = 0.0
             for k in range(15):
                 s += F[i, k] * P[k, j]
+            if eka >= 0:
+                for c in range(3):
+                    s += Fk[i, c] * P[eka + c, j]
             FP[i, j] = s
     # new columns 0..8 for all rows: rows 0..8 from FP, rows 9.. from P
     newc = np.empty((n, 9))
@@ -86,9 +100,15 @@ def _cov_step(P, dt, wx, wy, wz, fx, fy, fz, Rm, q, gap, gap_q):
             if i < 9:
                 for k in range(15):
                     s += FP[i, k] * F[j, k]
+                if eka >= 0:
+                    for c in range(3):
+                        s += FP[i, eka + c] * Fk[j, c]
             else:
                 for k in range(15):
                     s += P[i, k] * F[j, k]
+                if eka >= 0:
+                    for c in range(3):
+                        s += P[i, eka + c] * Fk[j, c]
             newc[i, j] = s
     for i in range(9):
         for j in range(9, n):
@@ -115,7 +135,7 @@ def _cov_step(P, dt, wx, wy, wz, fx, fy, fz, Rm, q, gap, gap_q):
 
 
 @njit(cache=True)
-def propagate(x, P, t0, t1, it, ig, ia, k, n_imu, q, gap_s, gap_q, per_sample, rec_t, rec_x, n_rec):
+def propagate(x, P, t0, t1, it, ig, ia, k, n_imu, q, gap_s, gap_q, per_sample, rec_t, rec_x, n_rec, ika=-1, eka=-1):
     """Integrate nominal state x and covariance P from t0 to t1 (seconds) over IMU samples.
 
     it, ig, ia: sample times (n_imu used), gyro and accelerometer rows; k: index hint (last
@@ -180,11 +200,11 @@ def propagate(x, P, t0, t1, it, ig, ia, k, n_imu, q, gap_s, gap_q, per_sample, r
             for j in range(3):
                 x[9 + j] += x[12 + j] * dt
             if not per_sample and acc_dt > 0:
-                _flush(P, acc_dt, aw, af, R0, q, gap_q)
+                _flush(P, acc_dt, aw, af, R0, q, gap_q, eka)
                 acc_dt = 0.0
                 aw[:] = 0.0
                 af[:] = 0.0
-            _cov_step(P, dt, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, R, q, True, gap_q)
+            _cov_step(P, dt, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, R, q, True, gap_q, eka)
             R0[:, :] = R
         else:
             wx -= x[15]
@@ -193,6 +213,10 @@ def propagate(x, P, t0, t1, it, ig, ia, k, n_imu, q, gap_s, gap_q, per_sample, r
             fx -= x[18]
             fy -= x[19]
             fz -= x[20]
+            if ika >= 0:
+                fx /= 1.0 + x[ika]
+                fy /= 1.0 + x[ika + 1]
+                fz /= 1.0 + x[ika + 2]
             exp3(0.5 * wx * dt, 0.5 * wy * dt, 0.5 * wz * dt, dR)
             Rm[:, :] = R @ dR
             awx = Rm[0, 0] * fx + Rm[0, 1] * fy + Rm[0, 2] * fz
@@ -206,7 +230,7 @@ def propagate(x, P, t0, t1, it, ig, ia, k, n_imu, q, gap_s, gap_q, per_sample, r
             x[13] += awy * dt
             x[14] += awz * dt
             if per_sample:
-                _cov_step(P, dt, wx, wy, wz, fx, fy, fz, Rm, q, False, gap_q)
+                _cov_step(P, dt, wx, wy, wz, fx, fy, fz, Rm, q, False, gap_q, eka)
             else:
                 acc_dt += dt
                 aw[0] += wx * dt
@@ -229,21 +253,21 @@ def propagate(x, P, t0, t1, it, ig, ia, k, n_imu, q, gap_s, gap_q, per_sample, r
                 rec_x[n_rec, 3:7] = qtmp
                 n_rec += 1
     if not per_sample and acc_dt > 0:
-        _flush(P, acc_dt, aw, af, R0, q, gap_q)
+        _flush(P, acc_dt, aw, af, R0, q, gap_q, eka)
     orthonormalise(R)
     x[0:9] = R.ravel()
     return k, n_rec
 
 
 @njit(cache=True)
-def _flush(P, T, aw, af, R0, q, gap_q):
+def _flush(P, T, aw, af, R0, q, gap_q, eka):
     """One covariance step over a merged interval of length T (at_update mode)."""
     wx, wy, wz = aw[0] / T, aw[1] / T, aw[2] / T
     fx, fy, fz = af[0] / T, af[1] / T, af[2] / T
     dR = np.empty((3, 3))
     exp3(0.5 * wx * T, 0.5 * wy * T, 0.5 * wz * T, dR)
     Rm = R0 @ dR
-    _cov_step(P, T, wx, wy, wz, fx, fy, fz, Rm, q, False, gap_q)
+    _cov_step(P, T, wx, wy, wz, fx, fy, fz, Rm, q, False, gap_q, eka)
     R0[:, :] = Rm @ dR
 
 

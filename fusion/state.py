@@ -6,12 +6,14 @@ Nominal state (one flat float64 array ``x``, preallocated, numba-friendly):
     x[15:18]  b_g (gyro bias, rad/s)     x[18:21] b_a (accelerometer bias, m/s^2)
     x[21:21+E]  encoder scale s_e = true metres per tick / nominal metres per tick
     then C clone slots of a past pose, 12 each: R (9, row-major), p (3)
+    then, if ``accel_scale``, k_a (3): accelerometer scale errors, f_m - b_a = (1 + k_a) * f
 
 Error state (tangent space, dimension ``n = 15 + E + 6 C``), right perturbation as in
 :mod:`pipeodo.lie`:
 
     R = R_hat @ Exp(dtheta), p = p_hat + dp, v = v_hat + dv, b = b_hat + db, s = s_hat + ds,
-    clones: R_c = R_c_hat @ Exp(dtheta_c), p_c = p_c_hat + dp_c
+    clones: R_c = R_c_hat @ Exp(dtheta_c), p_c = p_c_hat + dp_c; everything after the clones
+    (k_a) is additive, in both layouts.
 
 ``plus(x, dx)`` applies an error vector, ``minus(x1, x2)`` returns ``dx`` with
 ``plus(x2, dx) == x1``. Both have batched numba versions over sigma points.
@@ -40,14 +42,25 @@ class Layout:
 
     n_encoders: int = 1
     n_clones: int = 0
+    accel_scale: bool = False
 
     @property
     def nominal_dim(self) -> int:
-        return NS + self.n_encoders + 12 * self.n_clones
+        return NS + self.n_encoders + 12 * self.n_clones + (3 if self.accel_scale else 0)
 
     @property
     def dim(self) -> int:
-        return ES + self.n_encoders + 6 * self.n_clones
+        return ES + self.n_encoders + 6 * self.n_clones + (3 if self.accel_scale else 0)
+
+    @property
+    def nominal_k_a(self) -> int:
+        """Nominal index of k_a (-1 without accelerometer scale states)."""
+        return NS + self.n_encoders + 12 * self.n_clones if self.accel_scale else -1
+
+    @property
+    def k_a(self) -> slice:
+        a = ES + self.n_encoders + 6 * self.n_clones
+        return slice(a, a + 3) if self.accel_scale else slice(a, a)
 
     # error-state slices
     theta = slice(ETH, ETH + 3)
@@ -74,6 +87,8 @@ class Layout:
         out += [f"scale_{i}" for i in range(self.n_encoders)]
         for c in range(self.n_clones):
             out += [f"clone{c}_{b}_{a}" for b in ("theta", "p") for a in "xyz"]
+        if self.accel_scale:
+            out += [f"ka_{a}" for a in "xyz"]
         return out
 
 
@@ -113,12 +128,18 @@ def plus_inplace(x, dx, n_enc, n_clones):
         x[xa:xa + 9] = Rcn.ravel()
         for j in range(3):
             x[xa + 9 + j] += dx[ea + 3 + j]
+    xt = 21 + n_enc + 12 * n_clones
+    et = 15 + n_enc + 6 * n_clones
+    for j in range(dx.shape[0] - et):
+        x[xt + j] += dx[et + j]
 
 
 @njit(cache=True)
 def minus(x1, x2, n_enc, n_clones):
     """dx with x2 (+) dx == x1."""
-    n = 15 + n_enc + 6 * n_clones
+    xt = 21 + n_enc + 12 * n_clones
+    et = 15 + n_enc + 6 * n_clones
+    n = et + (x1.shape[0] - xt)
     dx = np.empty(n)
     R1 = x1[0:9].reshape(3, 3)
     R2 = x2[0:9].reshape(3, 3)
@@ -134,6 +155,8 @@ def minus(x1, x2, n_enc, n_clones):
         dx[ea:ea + 3] = th
         for j in range(3):
             dx[ea + 3 + j] = x1[xa + 9 + j] - x2[xa + 9 + j]
+    for j in range(n - et):
+        dx[et + j] = x1[xt + j] - x2[xt + j]
     return dx
 
 

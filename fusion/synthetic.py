@@ -81,6 +81,7 @@ def make_run(
     gyro_bias_B=None,
     accel_bias_B=None,
     encoder_scale_error: float = 0.005,
+    accel_scale_error=(0.0, 0.0, 0.0),
     slip_intervals_s: tuple = (),
     slip_fraction: float = 0.3,
     t0_ns: int = 1_700_000_000_000_000_000,
@@ -112,7 +113,7 @@ def make_run(
     sg = imu.gyro_noise_density_rad_s_sqrt_hz * np.sqrt(imu.rate_hz)
     sa = imu.accel_noise_density_m_s2_sqrt_hz * np.sqrt(imu.rate_hz)
     gyro = w_B + bg + rng.normal(0, sg, (N, 3))
-    accel = f_B + ba + rng.normal(0, sa, (N, 3))
+    accel = f_B * (1.0 + np.asarray(accel_scale_error)) + ba + rng.normal(0, sa, (N, 3))
     # encoder at its rate, with jitter-free stamps offset from the IMU grid
     e = robot.encoders[0]
     te = np.arange(0.0137, duration_s, 1.0 / e.rate_hz)

@@ -119,6 +119,7 @@ class KeyframeWindow:
         self.max_keyframes = int(max_keyframes)
         self.max_iterations = int(max_iterations)
         self.tol_ns = int(round(assoc_tol_s * 1e9))
+        self.gap_s = max(5.0 / robot.imu.rate_hz, 0.05)  # as the filter's IMU gap
         self.keyframes: list[_Keyframe] = []
         # IMU ring: preallocated, grown by doubling, compacted when keyframes drop out
         self._it = np.empty(4096, dtype=np.int64)
@@ -276,6 +277,11 @@ class KeyframeWindow:
             if pre is None:
                 if self._imu_t.shape[0] == 0 or self._imu_t[0] > a.t_ns + self.tol_ns or self._imu_t[-1] < b.t_ns - self.tol_ns:
                     raise WindowError(f"IMU samples: expected samples covering keyframes {a.t_ns}..{b.t_ns} ns")
+                i0 = max(int(np.searchsorted(self._imu_t, a.t_ns)) - 1, 0)
+                i1 = min(int(np.searchsorted(self._imu_t, b.t_ns)) + 1, self._imu_t.shape[0])
+                gap = float(np.max(np.diff(self._imu_t[i0:i1]))) * 1e-9 if i1 - i0 > 1 else np.inf
+                if gap > self.gap_s:
+                    raise WindowError(f"IMU samples: expected no gap longer than {self.gap_s:.3f} s between keyframes {a.t_ns}..{b.t_ns} ns, got {gap:.3f} s")
                 pre = preintegrate(ts, self._imu_g, self._imu_a, a.t_ns * 1e-9, b.t_ns * 1e-9, a.x[15:18], a.x[18:21], self.sigma_g, self.sigma_a)
                 self._pre[key] = pre
             out.append(ImuFactor(i, i + 1, pre))

@@ -231,3 +231,16 @@ def test_model_with_nis_out_of_band_is_switched_off_and_back_on(robot):
     assert s["rejected"].get("wheel_odometry:gate", 0) > 0
     t, p, q = est.trajectory_arrays()
     assert np.all(np.isfinite(p))
+
+
+def test_accelerometer_scale_states(robot):
+    """With k_a in the state, an accelerometer scale error is absorbed (not by the encoder scale)."""
+    run = make_run(robot, 40.0, seed=11, B=0.6, k2=0.5, accel_scale_error=(0.004, -0.003, 0.0), encoder_scale_error=0.0)
+    est = _run_est(robot, run.measurements(), estimate_accel_scale=True)
+    ka = est.x[est.layout.nominal_k_a:est.layout.nominal_k_a + 3]
+    sig = np.sqrt(np.diag(est.P)[est.layout.k_a])
+    assert np.all(np.isfinite(ka)) and np.all(sig <= 3e-3 + 1e-12)
+    assert np.all(np.abs(ka - [0.004, -0.003, 0.0]) < 3 * 3e-3)
+    err, _, _ = _pos_err(est, run)
+    assert np.linalg.norm(err[-1]) < 0.05 * run.s_m[-1] + 0.02
+    assert est.layout.dim == 16 + 3 and len(est.layout.names()) == est.layout.dim
