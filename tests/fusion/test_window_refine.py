@@ -225,3 +225,16 @@ def so3_log_(R):
     from pipeodo.lie import so3_log
 
     return so3_log(R)
+
+
+def test_an_imu_gap_inside_the_window_is_reported_not_integrated():
+    pr = make_problem(ROBOT, np.random.default_rng(31), K=4)
+    win = pr.window
+    t = win._imu_t
+    keep = (t < int(pr.t_kf[1] * 1e9) + 100_000_000) | (t > int(pr.t_kf[2] * 1e9) - 50_000_000)
+    n = int(keep.sum())
+    win._it[:n], win._ig[:n], win._ia[:n] = win._it[: win._n][keep], win._ig[: win._n][keep], win._ia[: win._n][keep]
+    win._n = n
+    win._pre.clear()
+    with pytest.raises(WindowError, match=r"IMU samples: expected no gap longer than 0.050 s between keyframes \d+..\d+ ns, got 0.3\d\d s"):
+        win.refine()
