@@ -210,7 +210,11 @@ def detect_dislocations(profile: Profile, params: DefectParams = DefectParams())
     dd = dd[:, 0]
     val0, _ = edge_filters(n, 0)
     sig_raw = _robust_sigma(np.diff(diam_raw[valid])) / np.sqrt(2.0) if valid.sum() > 3 else 0.0
-    sig_d = max(_robust_sigma(dd), sig_raw * np.sqrt(2.0) * float(np.linalg.norm(val0)), 1e-6)
+    # null spread of the statistic: its robust spread over the run, between the white-noise value
+    # the raw series implies and 3x that (a short run whose step covers most windows would
+    # otherwise hide its own step; correlated noise raises it up to the cap)
+    th_d = sig_raw * np.sqrt(2.0) * float(np.linalg.norm(val0))
+    sig_d = max(min(_robust_sigma(dd), 3.0 * th_d), th_d, 1e-6)
     z_d = np.abs(dd) / sig_d
     thr_d = max(_bonferroni_z(params.alpha, n_eff), params.min_step_frac * D / sig_d)
     # --- lateral steps of the axis (order 2 on W coordinates, along-path component removed)
@@ -228,7 +232,10 @@ def detect_dislocations(profile: Profile, params: DefectParams = DefectParams())
     lat_mag = np.linalg.norm(lat, axis=1)
     lat_mag[~straight] = np.nan
     med = np.nanmedian(lat_mag) if np.isfinite(lat_mag).any() else np.nan
-    sig_l = max(float(med) / 1.1774 if np.isfinite(med) else 0.0, 1e-6)
+    val2, _ = edge_filters(n, 2)
+    sig_c = np.array([_robust_sigma(np.diff(cen[:, i])) for i in range(3)]) / np.sqrt(2.0)
+    th_l = float(np.sqrt(np.mean(sig_c**2))) * np.sqrt(2.0) * float(np.linalg.norm(val2))
+    sig_l = max(min(float(med) / 1.1774 if np.isfinite(med) else 0.0, 3.0 * th_l), th_l, 1e-6)
     z_l = lat_mag / sig_l
     thr_l = max(float(np.sqrt(-2.0 * np.log(params.alpha / max(n_eff, 1.0)))), params.min_step_frac * D / sig_l)
     # --- change points: either statistic, merged within a window

@@ -187,12 +187,38 @@ def fit_georef(p_W, fixes: Sequence, yaw_rad: float | None = None) -> Georef:
     return g
 
 
-def georef_from_trajectory(traj: Trajectory, fixes: Sequence, yaw_rad: float | None = None) -> Georef:
-    """Georeference with the trajectory's positions at the fix times (clamped to its time span)."""
+def georef_from_trajectory(
+    traj: Trajectory,
+    fixes: Sequence,
+    yaw_rad: float | None = None,
+    entry_chainage_m: float | None = None,
+    start_chainage_m: float = 0.0,
+) -> Georef:
+    """Georeference with the trajectory's positions at the fix times (clamped to its time span).
+
+    A fix labelled "entry" is surveyed at the pipe entry, which the crawler may not stand on when
+    the fix is taken: with ``entry_chainage_m`` (e.g. 0) its W position is the path point at that
+    chainage, extrapolated along the first metre of the path if the run starts further in
+    (``start_chainage_m`` = chainage of the first pose)."""
     if not fixes:
         raise GeorefError("georef: no GPS fixes in the log (expected /gps/fix markers at the entry and along the pipe)")
     t = np.clip(np.array([f.t_ns for f in fixes], dtype=np.float64) * 1e-9, traj.t_s[0], traj.t_s[-1])
     p = np.stack([np.interp(t, traj.t_s, traj.p_WB[:, i]) for i in range(3)], axis=1)
+    if entry_chainage_m is not None:
+        from pipeodo.trajectory import distance_travelled
+
+        s = start_chainage_m + distance_travelled(traj)
+        for i, f in enumerate(fixes):
+            if str(getattr(f, "label", "")).lower() != "entry":
+                continue
+            if entry_chainage_m >= s[0]:
+                p[i] = point_at_chainage([entry_chainage_m], s, traj.p_WB)[0]
+            else:  # before the first pose: straight back along the start of the path
+                j = min(int(np.searchsorted(s, s[0] + 1.0)), len(s) - 1)
+                d = traj.p_WB[j] - traj.p_WB[0]
+                nd = float(np.linalg.norm(d))
+                if nd > 0:
+                    p[i] = traj.p_WB[0] - (s[0] - entry_chainage_m) * d / nd
     return fit_georef(p, list(fixes), yaw_rad)
 
 

@@ -407,7 +407,8 @@ def _analyse(log_path, robot, traj, rings: dict, out: Path, start_chainage_m: fl
     geo = None
     if traj is not None and fixes:
         try:
-            geo = georef_from_trajectory(traj, fixes)
+            # the entry marker is surveyed at the pipe entry: chainage 0
+            geo = georef_from_trajectory(traj, fixes, entry_chainage_m=0.0, start_chainage_m=start_chainage_m)
             s["georef"] = geo.to_dict()
         except GeorefError as exc:
             notes.append(str(exc))
