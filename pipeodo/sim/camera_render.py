@@ -30,6 +30,7 @@ from pipeodo.camera import FisheyeCamera
 from pipeodo.config import RobotDescription
 from pipeodo.errors import ConfigError
 from pipeodo.sim.texture import tex_sample
+from pipeodo.sim.world import RayHits
 
 R_REF_M = 0.15
 AE_TARGET = 0.85  # auto exposure: 98th percentile of wall irradiance x bright albedo -> 85 % of full scale
@@ -121,9 +122,12 @@ def _compose_visual(E, S, PH, surf, H, W, F, tile, spacing, off_s, off_phi, join
                         a0 = 1.0
                         a1 = 1.0
                         a2 = 1.0
-                    out[v, u, 0] = g * a0 + read_noise * noise[k]
-                    out[v, u, 1] = g * a1 + read_noise * noise[k + 1]
-                    out[v, u, 2] = g * a2 + read_noise * noise[k + 2]
+                    x0 = g * a0 + read_noise * noise[k] + 0.5
+                    x1 = g * a1 + read_noise * noise[k + 1] + 0.5
+                    x2 = g * a2 + read_noise * noise[k + 2] + 0.5
+                    out[v, u, 0] = min(max(x0, 0.0), 255.0)
+                    out[v, u, 1] = min(max(x1, 0.0), 255.0)
+                    out[v, u, 2] = min(max(x2, 0.0), 255.0)
                     k += 3
                     if k + 3 > nn:
                         k = 0
@@ -220,6 +224,7 @@ class CameraRenderer:
         self.ambient_shape = (self.H // fa, self.W // fa)
         theta_c = np.arccos(np.clip(self.rays_coarse_C[:, 2], -1, 1))
         self.beam_coarse = np.clip(np.cos(theta_c), 0.0, None) ** 0.5  # wide LED beam
+        self._lit = self.beam_coarse > 0.0
         rays_full = self.camera.pixel_rays()
         theta = np.arccos(np.clip(rays_full[..., 2], -1.0, 1.0))
         tmax = float(theta.max())
@@ -252,9 +257,21 @@ class CameraRenderer:
     def T_WC(self, T_WB: np.ndarray) -> np.ndarray:
         return np.asarray(T_WB, dtype=np.float64) @ self.T_BC
 
-    def _coarse(self, T_WC: np.ndarray):
-        D = self.rays_coarse_C @ T_WC[:3, :3].T
-        return self.world.raycast(T_WC[:3, 3], D)
+    def _coarse(self, T_WC: np.ndarray, lit_only: bool = False):
+        if not lit_only:
+            D = self.rays_coarse_C @ T_WC[:3, :3].T
+            return self.world.raycast(T_WC[:3, 3], D)
+        # rays at or beyond 90 deg from the optical axis get no LED light (beam = 0): not cast
+        D = self.rays_coarse_C[self._lit] @ T_WC[:3, :3].T
+        h = self.world.raycast(T_WC[:3, 3], D)
+        n = self.rays_coarse_C.shape[0]
+        out = RayHits(np.full(n, np.inf), np.full(n, np.nan), np.full(n, np.nan), np.zeros(n, np.int8), np.zeros(n))
+        out.range_m[self._lit] = h.range_m
+        out.s[self._lit] = h.s
+        out.phi[self._lit] = h.phi
+        out.surface[self._lit] = h.surface
+        out.cos_incidence[self._lit] = h.cos_incidence
+        return out
 
     def _ambient_bgr(self, hits) -> np.ndarray:
         amb = np.where(hits.surface > 0, self.world.ambient(np.nan_to_num(hits.s, nan=0.0)), 0.0)
@@ -272,8 +289,10 @@ class CameraRenderer:
 
     def render_visual(self, t_s: float, T_WB: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         T_WC = self.T_WC(T_WB)
-        h = self._coarse(T_WC)
         lit = self.world.env.lighting
+        s_cam = float(self.world.pipe_coords(T_WC[:3, 3])[0])
+        amb_max = float(np.max(self.world.ambient(np.array([s_cam - 0.3, s_cam + 8.0]))))
+        h = self._coarse(T_WC, lit_only=amb_max * 255.0 < 0.5)
         fall = self.robot.camera.sim.led_falloff_exponent
         rng_m = np.where(h.surface > 0, h.range_m, 1.0)
         E = lit.led_power * h.cos_incidence * self.beam_coarse / np.maximum(rng_m / R_REF_M, 0.2) ** fall
@@ -287,17 +306,16 @@ class CameraRenderer:
         surf = h.surface.reshape(hc, wc)
         S = np.nan_to_num(h.s, nan=0.0).reshape(hc, wc)
         PH = np.nan_to_num(h.phi).reshape(hc, wc)
-        out = np.empty((self.H, self.W, 3), dtype=np.float32)
+        out = np.empty((self.H, self.W, 3), dtype=np.uint8)
         tex = self._tex
         _compose_visual(E.reshape(hc, wc), S, PH, surf, self.H, self.W, self.F, tex.tile, tex.spacing,
                         tex.off_s, tex.off_phi, tex.joint_w, tex._dfx if tex._dfx is not None else np.zeros((0, 8)),
                         self.vignetting, self._noise, int(rng.integers(0, self._noise.size)),
                         float(self.robot.camera.sim.read_noise_dn), self._water_bgr, out)
-        s_cam = float(self.world.pipe_coords(T_WC[:3, 3])[0])
         loss, blur = self.world.fog(t_s, s_cam)
         if loss > 0 or blur > 0:
-            out = self._fog(out, loss, blur)
-        return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+            out = np.clip(self._fog(out.astype(np.float32), loss, blur) + 0.5, 0, 255).astype(np.uint8)
+        return out
 
     @staticmethod
     def _fog(img: np.ndarray, loss: float, blur: float) -> np.ndarray:
