@@ -13,6 +13,7 @@ run faster than real time for soak tests):
   :class:`~drivers.serial.trigger_source.TriggerSource` and :class:`~drivers.serial.gps_source.GpsSource`;
 * camera: the trigger model's shutter line exposes a :class:`~drivers.camera.opencv_source.TriggeredCapture`
   whose frames :class:`~drivers.camera.opencv_source.CameraSource` pairs and compresses;
+* LiDAR: scans ray-cast in the scenario world (when the scenario's world is available);
 * ground truth ``/ground_truth/pose`` at the IMU rate (simulated logs only).
 
 The true motion comes from the scenario (:mod:`pipeodo.sim.motion`) when that module is
@@ -314,6 +315,48 @@ class SimTruthSource(_Paced):
             k = b
 
 
+class SimLidarSource(_Paced):
+    """LiDAR scans ray-cast in the scenario world (pipeodo.sim.lidar_render) at ``lidar.rate_hz``,
+    stamped at the scan time; a scan that took too long to render is skipped, as a depth
+    camera drops frames nobody dequeues."""
+
+    name = "lidar"
+
+    def __init__(self, clock, t0_ns, truth, world, robot, seed: int = 0) -> None:
+        from pipeodo.sim.lidar_render import LidarRenderer
+
+        super().__init__(clock, t0_ns, truth)
+        self.renderer = LidarRenderer(world, robot)
+        self.period_ns = int(round(1e9 / robot.lidar.rate_hz))
+        self.rng = np.random.default_rng(seed)
+        self.skipped = 0
+
+    def health(self) -> dict:
+        return {"count": self.count, "skipped": self.skipped}
+
+    def __iter__(self):
+        from pipeodo.lie import se3_from_Rp
+
+        t_next = self.t0_ns
+        tr = self.truth
+        while not self._closed.is_set():
+            self.clock.sleep_until(t_next, self._closed)
+            if self._closed.is_set():
+                return
+            now = self.clock.now_ns()
+            if now - t_next > 2 * self.period_ns:  # fell behind: skip to the current scan
+                n = (now - t_next) // self.period_ns
+                self.skipped += int(n)
+                t_next += int(n) * self.period_ns
+            k = tr.index((t_next - self.t0_ns) / 1e9)
+            if k >= tr.t_s.size - 1:
+                return
+            pts = self.renderer.render(se3_from_Rp(tr.R_WB[k], tr.p_WB[k]), self.rng)
+            self.count += 1
+            yield pt.PointCloud(int(t_next), np.ascontiguousarray(pts, dtype=np.float32))
+            t_next += self.period_ns
+
+
 class SimEncoderNode:
     """A CAN node on a python-can virtual channel sending the encoders' frames on the clock."""
 
@@ -433,6 +476,7 @@ class SimRig:
         camera: bool = True,
         realistic_camera: bool = False,
         imu_path: str = "i2c",
+        lidar: bool = True,
     ) -> None:
         from drivers.serial.clock_sync import HostClock
 
@@ -457,7 +501,7 @@ class SimRig:
         self.geo = (georef.latitude_deg, georef.longitude_deg, georef.altitude_m) if georef else GEO_DEFAULT
         self._models: list = []
         self._specs = []
-        self._opts = (camera, realistic_camera)
+        self._opts = (camera, realistic_camera, lidar)
 
     # -- pieces ----------------------------------------------------------------------------
     def _renderer(self, realistic: bool):
@@ -491,7 +535,7 @@ class SimRig:
         lat, lon, h = enu_to_geodetic(self.truth.p_WB[k], *self.geo)
         return float(lat), float(lon), float(h)
 
-    def _build(self, camera: bool, realistic_camera: bool) -> None:
+    def _build(self, camera: bool, realistic_camera: bool, lidar: bool) -> None:
         import os
 
         from drivers.camera.opencv_source import CameraSource, TriggerBuffer, TriggeredCapture
@@ -518,6 +562,12 @@ class SimRig:
         self._specs.append(SourceSpec("gps", GpsSource(gps_model.port, clock=clk.now_ns,
                                                        horizontal_sigma_m=r.gps.horizontal_sigma_m,
                                                        vertical_sigma_m=r.gps.vertical_sigma_m, label="entry")))
+        if lidar and self.world is not None:
+            try:
+                lid = SimLidarSource(clk, self.t0_ns, self.truth, self.world, r, seed=self.seed + 4)
+                self._specs.append(SourceSpec("lidar", lid, droppable=True, cap=2, rate_hz=r.lidar.rate_hz))
+            except ImportError as exc:
+                log.info("no simulated LiDAR (%s)", exc)
         if camera:
             capture = TriggeredCapture(self._renderer(realistic_camera), clk, readout_s=0.006)
             trig_model = TriggerControllerModel(r.camera.rate_hz, 2000, clock=clk, on_shutter=capture.on_shutter,
