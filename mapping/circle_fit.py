@@ -7,9 +7,17 @@ its centre where the axis crosses the plane. So one ring gives the diameter ``2 
 lateral offset of the camera against the axis (the centre) and the tilt
 ``alpha = arccos(b / a)`` of the laser plane (and so of the body) against the pipe axis. The
 sign of the tilt about the minor axis is not observable from one ellipse: both candidates
-``cos(alpha) n +- sin(alpha) u_major`` are returned. ``a + b`` (mean diameter) is also given
-because on an oval (deformed) pipe ``a != b`` holds without tilt; telling ovality from tilt
-needs the body attitude (the estimator) or the LiDAR axis.
+``cos(alpha) n +- sin(alpha) u_major`` are returned.
+
+Ovality and tilt look alike: an oval (deformed) pipe gives ``a != b`` without any tilt, and a
+1 % ovality reads as a 10-degree tilt (seen on the simulator's ``gas-main-500ft`` and
+``stormwater-18in``, whose walls are 0.75-1 % oval). So the reported ``diameter_m`` is the
+mean ``a + b``: exact for an oval pipe seen square-on, and for a round pipe biased only to
+second order in the tilt (``r (1 + 1 / cos(alpha))``: +0.07 % at 3 degrees, +0.19 % at 5),
+where ``2 b`` would be off to first order in the ovality (-0.75 % on the gas main).
+``min_diameter_m = 2 b`` and ``max_diameter_m = 2 a`` are given too. The ellipse tilt is a
+round-pipe reading: on a deformed pipe use the LiDAR axis or the estimator's attitude for
+the tilt, and the ellipse for ovality.
 
 Pipeline (:func:`fit_ring`):
 1. RANSAC circle (vectorised circumcircles of random triplets) rejects gross outliers:
@@ -64,14 +72,19 @@ class RingFit:
     circle: CircleFit
     ellipse: EllipseFit
     inliers: np.ndarray  # (N,) bool over the input points
-    diameter_m: float  # 2 * semi-minor: the pipe diameter if the pipe is round
+    diameter_m: float  # a + b: mean of the ring's largest and smallest diameter (see module doc)
     diameter_sigma_m: float
-    mean_diameter_m: float  # a + b
+    min_diameter_m: float  # 2 b: the pipe diameter exactly if the pipe is round (any tilt)
+    max_diameter_m: float  # 2 a
     centre_xy: np.ndarray  # (2,) where the pipe axis crosses the laser plane
     centre_cov: np.ndarray  # (2, 2)
     tilt_rad: float  # angle between plane normal and pipe axis
     tilt_sigma_rad: float
     tilt_axis_angle: float  # direction of the major axis in the plane (where the axis leans)
+
+    @property
+    def mean_diameter_m(self) -> float:
+        return self.diameter_m
 
     @property
     def inlier_fraction(self) -> float:
@@ -435,9 +448,10 @@ def fit_ring(
         circle=circ,
         ellipse=ell,
         inliers=inl,
-        diameter_m=2 * ell.semi_minor,
-        diameter_sigma_m=float(2 * np.sqrt(max(ell.cov[3, 3], 0.0))),
-        mean_diameter_m=ell.semi_major + ell.semi_minor,
+        diameter_m=ell.semi_major + ell.semi_minor,
+        diameter_sigma_m=float(np.sqrt(max(ell.cov[2, 2] + ell.cov[3, 3] + 2 * ell.cov[2, 3], 0.0))),
+        min_diameter_m=2 * ell.semi_minor,
+        max_diameter_m=2 * ell.semi_major,
         centre_xy=ell.centre.copy(),
         centre_cov=ell.cov[:2, :2].copy(),
         tilt_rad=alpha,

@@ -75,8 +75,8 @@ class WallCylinder:
 def wall_from_ring(ring_fit, plane, T_BC: np.ndarray, axis_hint_B=(1.0, 0.0, 0.0)) -> WallCylinder:
     """Local wall cylinder in B from one ring fit (:class:`mapping.circle_fit.RingFit`).
 
-    Axis point = where the axis crosses the laser plane (the ellipse centre), radius = semi-minor
-    axis, direction = the one of the two tilt candidates closest to ``axis_hint_B`` (the
+    Axis point = where the axis crosses the laser plane (the ellipse centre), radius = half
+    the ring's mean diameter, direction = the one of the two tilt candidates closest to ``axis_hint_B`` (the
     previous wall axis, or the body's forward axis x_B), pointing along the hint.
     """
     T_BC = np.asarray(T_BC, np.float64)

@@ -101,7 +101,9 @@ def test_ring_fit_noiseless(tilt_deg):
     xy = _plane().to_plane(pts)
     fit = fit_ring(xy)
     assert fit is not None
-    assert abs(fit.diameter_m - 2 * R_PIPE) < 1e-4
+    assert abs(fit.min_diameter_m - 2 * R_PIPE) < 1e-4  # exact at any tilt
+    assert abs(fit.max_diameter_m - 2 * R_PIPE / np.cos(np.radians(tilt_deg))) < 1e-4
+    assert np.isclose(fit.diameter_m, R_PIPE * (1 + 1 / np.cos(np.radians(tilt_deg))), atol=1e-4)
     assert np.allclose(fit.centre_xy, c[:2], atol=1e-5)
     if tilt_deg > 0:
         assert abs(np.degrees(fit.tilt_rad) - tilt_deg) < 0.2
@@ -123,7 +125,7 @@ def test_ring_fit_realistic_noise_and_outliers():
     xy[k] = rng.uniform(-0.12, 0.12, (len(k), 2))
     fit = fit_ring(xy, sigma_m=2e-4, rng=rng)
     assert fit is not None
-    assert abs(fit.diameter_m - 2 * R_PIPE) < 1e-3
+    assert abs(fit.min_diameter_m - 2 * R_PIPE) < 1e-3
     assert abs(np.degrees(fit.tilt_rad) - tilt) < 0.2
     assert np.linalg.norm(fit.centre_xy - c[:2]) < 1e-3
     assert fit.inliers[water].mean() < 0.3 and fit.inliers[k].mean() < 0.2
@@ -134,15 +136,27 @@ def test_ring_fit_realistic_noise_and_outliers():
 
 def test_diameter_sigma_is_consistent_over_many_rings():
     rng = np.random.default_rng(5)
-    pts, _, _ = _tilted_ring(6.0)
+    pts, _, _ = _tilted_ring(2.0)
     xy0 = _plane().to_plane(pts)
+    true_mean = R_PIPE * (1 + 1 / np.cos(np.radians(2.0)))
     errs, sig = [], []
     for _ in range(40):
         fit = fit_ring(xy0 + rng.normal(0, 2e-4, xy0.shape), rng=rng)
-        errs.append(fit.diameter_m - 2 * R_PIPE)
+        errs.append(fit.diameter_m - true_mean)
         sig.append(fit.diameter_sigma_m)
     z = np.array(errs) / np.array(sig)
     assert 0.5 < np.sqrt(np.mean(z**2)) < 2.0
+
+
+def test_oval_pipe_mean_diameter_and_apparent_tilt():
+    """An oval pipe seen square-on: a + b is its mean diameter; the ellipse 'tilt' is ovality."""
+    phi = np.linspace(0, 2 * np.pi, 720, endpoint=False)
+    a, b = 0.1535, 0.1513  # 1.4 % ovality
+    xy = np.column_stack([a * np.cos(phi) + 0.003, b * np.sin(phi)])
+    fit = fit_ring(xy)
+    assert abs(fit.diameter_m - (a + b)) < 1e-5
+    assert abs(fit.min_diameter_m - 2 * b) < 1e-5 and abs(fit.max_diameter_m - 2 * a) < 1e-5
+    assert np.degrees(fit.tilt_rad) > 9.0  # why the ellipse tilt is a round-pipe reading only
 
 
 def test_ring_fit_errors_and_too_few_points():

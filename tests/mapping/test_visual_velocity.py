@@ -180,7 +180,7 @@ def test_wall_from_ring_matches_the_true_cylinder():
     assert np.degrees(np.arccos(wall.axis @ d_B)) < 0.1
     mirror = wall_from_ring(fit, plane, T_BC, axis_hint_B=so3_exp([0.0, np.radians(12), 0.0]) @ d_B)
     assert np.degrees(np.arccos(mirror.axis @ d_B)) > 10.0  # the other candidate
-    assert abs(wall.radius - R_PIPE) < 1e-5
+    assert abs(wall.radius - R_PIPE * (1 + 1 / d_B[0]) / 2) < 1e-5  # half the mean diameter (+0.47 mm here)
     probe = np.array([[0.5, 0.0, 0.0], [1.0, 0.1, 0.0]])  # points on the true axis' neighbourhood
     q = probe - wall.point
     on_axis = wall.point + (q @ wall.axis)[:, None] * wall.axis
