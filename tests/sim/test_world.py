@@ -225,3 +225,38 @@ def test_albedo_per_material_has_texture_where_expected():
     assert std["duct-90"] < 0.5 * std["stormwater-18in"]
     w = PipeWorld.from_scenario(load_scenario("gas-main-500ft"))
     assert np.array_equal(w.albedo(s, phi), PipeWorld.from_scenario(load_scenario("gas-main-500ft")).albedo(s, phi))
+
+
+REDUCER = """
+name = "r"
+[environment]
+diameter_m = 0.3048
+[[environment.segments]]
+kind = "straight"
+length_m = 3.0
+[[environment.segments]]
+kind = "reducer"
+length_m = 0.5
+diameter_m = 0.2032
+[[environment.segments]]
+kind = "straight"
+length_m = 3.0
+"""
+
+
+def test_reducer_cone_and_hits():
+    w = _world(REDUCER)
+    assert w.radius(2.0, 0.3) == pytest.approx(0.1524)
+    assert w.radius(3.25, 0.3) == pytest.approx(0.5 * (0.3048 + 0.2032) / 2)
+    assert w.radius(5.0, 0.3) == pytest.approx(0.1016)
+    c, R = w.centreline(np.array([2.6]))
+    rng = np.random.default_rng(6)
+    d = _random_dirs(rng, 5000)
+    d[:, :] = d + 1.5 * R[0][:, 0]  # mostly forward, into the cone
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    h = w.raycast(c[0], d)
+    hit = h.surface == 1
+    P = c[0] + d[hit] * h.range_m[hit, None]
+    s, rho, phi = w.pipe_coords(P)
+    assert np.count_nonzero((s > 3.0) & (s < 3.5)) > 300
+    assert np.max(np.abs(rho - w.radius(s, phi))) < 1e-5
