@@ -338,6 +338,58 @@ class BodyVelocityFactor(Factor):
         return vb[self.rows] - self.z, [(k, J[self.rows])]
 
 
+class BodyVelocityAtFactor(Factor):
+    """Body velocity v_B measured at a time t between keyframes i and the next one.
+
+    The state at t follows from keyframe i through the IMU preintegrated over [t_i, t]
+    (``pre``): ``R(t) = R_i dR(b)``, ``v(t) = v_i + g tau + R_i dv(b)``, so
+    ``r = dR^T (R_i^T (v_i + g tau) + dv) - v_B``. The preintegration noise over [t_i, t] is added
+    to the measurement covariance.
+    """
+
+    name = "body_velocity_at"
+
+    def __init__(self, i: int, pre: Preintegrated, v_B, cov):
+        self.keys = (i,)
+        self.i, self.pre = i, pre
+        self.z = np.asarray(v_B, dtype=float).reshape(3)
+        C = np.asarray(cov, dtype=float)
+        if C.shape != (3, 3):
+            raise FactorError(f"body velocity after keyframe {i}: expected a (3, 3) covariance, got {C.shape}")
+        # preintegration noise: r depends on [dtheta_pre, dv_pre] through [hat(dR^T (u + dv)), dR^T]
+        self._C = C
+        self.sqrt_info = sqrt_information(C, f"body velocity covariance after keyframe {i}")
+        self._noise_set = False
+
+    def _parts(self, st):
+        i, pre = self.i, self.pre
+        dbg = st.b_g[i] - pre.b_g0
+        dba = st.b_a[i] - pre.b_a0
+        phi_b = pre.J_R_bg @ dbg
+        dR = pre.dR @ so3_exp(phi_b)
+        dv = pre.dv + pre.J_v_bg @ dbg + pre.J_v_ba @ dba
+        u = st.R[i].T @ (st.v[i] + GRAVITY_W * pre.dt)
+        return phi_b, dR, dv, u
+
+    def set_noise(self, st) -> None:
+        """Fold the preintegration noise in, linearised at st (done once, by the window)."""
+        _, dR, dv, u = self._parts(st)
+        G = np.concatenate([hat(dR.T @ (u + dv)), dR.T], axis=1)
+        self.sqrt_info = sqrt_information(self._C + G @ self.pre.cov[0:6, 0:6] @ G.T, f"body velocity covariance after keyframe {self.i}")
+        self._noise_set = True
+
+    def evaluate(self, st):
+        i, pre = self.i, self.pre
+        phi_b, dR, dv, u = self._parts(st)
+        y = dR.T @ (u + dv)
+        J = np.zeros((3, KF_DIM))
+        J[:, _TH] = dR.T @ hat(u)
+        J[:, _V] = dR.T @ st.R[i].T
+        J[:, _BG] = hat(y) @ so3_right_jacobian(phi_b) @ pre.J_R_bg + dR.T @ pre.J_v_bg
+        J[:, _BA] = dR.T @ pre.J_v_ba
+        return y - self.z, [(i, J)]
+
+
 class NonholonomicFactor(BodyVelocityFactor):
     """The crawler does not slide sideways or jump: (v_B)_y = (v_B)_z = 0 with sigma (m/s)."""
 

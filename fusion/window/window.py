@@ -16,8 +16,10 @@ Measurements (int64 ns stamps):
   x direction): the increment between two keyframes is interpolated linearly between readings;
   sigma = sqrt(2) x ``distance_noise_m`` (the correlation of consecutive increments through their
   shared reading is neglected); Huber-robust beyond ``encoder_huber`` sigma (wheel slip).
-* body velocity (visual velocity, wheel odometry), cylinder axis: attached to the nearest keyframe
-  within ``assoc_tol_s``, else not used (counted in ``unassociated``). A cylinder fit refers to a
+* body velocity (visual velocity, wheel odometry): at the nearest keyframe within ``assoc_tol_s``;
+  between keyframes through the IMU preintegrated from the earlier keyframe to its time.
+* cylinder axis: attached to the nearest keyframe within ``assoc_tol_s``, else not used
+  (counted in ``unassociated``). A cylinder fit refers to a
   known axis (axis_W, point_W) or to an estimated one (``axis_id``, a variable of the window,
   initialised from its first fit).
 * relative pose (ICP increment T_B0B1 in the body frame): both stamps must fall within
@@ -39,6 +41,7 @@ from fusion.state import Layout, plus, state_minus
 from fusion.window.factors import (
     KF_DIM,
     BiasWalkFactor,
+    BodyVelocityAtFactor,
     BodyVelocityFactor,
     CylinderAxisFactor,
     CylinderAxisVariableFactor,
@@ -292,12 +295,23 @@ class KeyframeWindow:
                     out.append(EncoderFactor(i, i + 1, db - da, self.enc_sigma[e], e, self.E, huber=self.encoder_huber))
         if self.nhc_sigma is not None:
             out += [NonholonomicFactor(k, self.nhc_sigma) for k in range(K)]
+        kt = np.array([k.t_ns for k in kfs], dtype=np.int64)
         for t, v, C in self._vel:
             k = self._nearest(t)
-            if k is None:
+            if k is not None:
+                out.append(BodyVelocityFactor(k, v, C))
+                continue
+            i = int(np.searchsorted(kt, t)) - 1
+            if i < 0 or i >= K - 1:
                 self.unassociated += 1
                 continue
-            out.append(BodyVelocityFactor(k, v, C))
+            # between keyframes: through the IMU preintegrated from keyframe i to t
+            a = kfs[i]
+            pre = preintegrate(ts, self._imu_g, self._imu_a, a.t_ns * 1e-9, t * 1e-9, a.x[15:18], a.x[18:21], self.sigma_g, self.sigma_a)
+            f = BodyVelocityAtFactor(i, pre, v, C)
+            st = self._lin_state_of(i)
+            f.set_noise(st)
+            out.append(f)
         for t0, t1, R, p, C in self._rel:
             i, j = self._nearest(t0), self._nearest(t1)
             if i is None or j is None or j <= i:
@@ -315,6 +329,13 @@ class KeyframeWindow:
             else:
                 out.append(CylinderAxisFactor(k, aB, oB, C, aW, cW))
         return out
+
+    def _lin_state_of(self, i: int) -> WindowState:
+        """A WindowState whose keyframe i is the current linearisation point (others copies)."""
+        x = self.keyframes[i].x_lin
+        K = i + 1
+        rep = lambda v: np.tile(v, (K, 1))  # noqa: E731
+        return WindowState(np.tile(x[0:9].reshape(1, 3, 3), (K, 1, 1)), rep(x[9:12]), rep(x[12:15]), rep(x[15:18]), rep(x[18:21]), x[21:21 + self.E].copy())
 
     def _axis_ids(self) -> dict:
         """Estimated axes seen in the window -> contiguous indices, in order of first use."""

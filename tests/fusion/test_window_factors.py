@@ -260,3 +260,20 @@ def test_estimated_axis_factor_and_its_manifold():
     st2 = st.plus(d)
     assert abs(np.linalg.norm(st2.axis_a[0]) - 1) < 1e-12
     np.testing.assert_allclose(st2.minus(st), d, atol=1e-12)
+
+
+def test_body_velocity_between_keyframes():
+    from fusion.window.factors import BodyVelocityAtFactor
+
+    tr, st = truth_state()
+    bg, ba = st.b_g[0], st.b_a[0]
+    t, g, a = imu_samples(tr, 0.5, 2.5, 1000.0, lambda t: np.tile(bg, (np.size(t), 1)), lambda t: np.tile(ba, (np.size(t), 1)))
+    tm = T_KF[0] + 0.237
+    pre = preintegrate(t, g, a, T_KF[0], tm, bg + [2e-4, -1e-4, 0.0], ba + [0.003, 0.0, -0.002], 2.4e-4, 1.8e-3)
+    R, p, v, _, _ = tr.at(np.array([tm]))
+    f = BodyVelocityAtFactor(0, pre, R[0].T @ v[0], np.eye(3) * 1e-4)
+    assert np.max(np.abs(f.evaluate(st)[0])) < 1e-6
+    f.set_noise(st)
+    assert f.sqrt_info.shape == (3, 3)
+    check_jacobians(f, st)
+    check_jacobians(f, random_state(st, np.random.default_rng(13)))

@@ -154,7 +154,7 @@ def test_window_bookkeeping_and_errors():
 def test_unassociated_measurements_are_counted_not_used():
     pr = make_problem(ROBOT, np.random.default_rng(3), K=4)
     n0 = len(pr.window.factors())
-    pr.window.add_body_velocity(int(pr.t_kf[1] * 1e9) + 100_000_000, np.zeros(3), np.eye(3))  # 0.1 s off
+    pr.window.add_body_velocity(int(pr.t_kf[-1] * 1e9) + 100_000_000, np.zeros(3), np.eye(3))  # after the last keyframe
     assert len(pr.window.factors()) == n0
     assert pr.window.unassociated == 1
 
@@ -238,3 +238,24 @@ def test_an_imu_gap_inside_the_window_is_reported_not_integrated():
     win._pre.clear()
     with pytest.raises(WindowError, match=r"IMU samples: expected no gap longer than 0.050 s between keyframes \d+..\d+ ns, got 0.3\d\d s"):
         win.refine()
+
+
+def test_velocity_between_keyframes_is_as_consistent_as_at_keyframes():
+    """Visual velocity 0.23 s after keyframes (through the preintegration) vs at keyframes: same NEES."""
+    n_at, n_between, e_between, e_none = [], [], [], []
+    for seed in range(10):
+        for off, out in ((0.0, n_at), (0.23, n_between)):
+            pr = make_problem(ROBOT, np.random.default_rng(500 + seed), velocity_offset_s=off)
+            if off:
+                assert [f.name for f in pr.window.factors()].count("body_velocity_at") == 4  # 5th after the last keyframe
+            ref = pr.window.refine()
+            e = core_error(ref.x, pr.truth_last)
+            out.append(e @ np.linalg.solve(ref.P, e))
+            if off:
+                e_between.append(np.linalg.norm(e[6:9]))
+        pn = make_problem(ROBOT, np.random.default_rng(500 + seed), velocity=False, icp=False)
+        pv = make_problem(ROBOT, np.random.default_rng(500 + seed), velocity_offset_s=0.23, icp=False)
+        e_none.append(np.linalg.norm(core_error(pn.window.refine().x, pn.truth_last)[6:9]))
+        e_between[-1] = np.linalg.norm(core_error(pv.window.refine().x, pv.truth_last)[6:9])
+    assert abs(np.mean(n_between) / np.mean(n_at) - 1.0) < 0.1, (np.mean(n_between), np.mean(n_at))
+    assert np.mean(e_between) < np.mean(e_none), (np.mean(e_between), np.mean(e_none))

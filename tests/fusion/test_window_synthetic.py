@@ -170,7 +170,7 @@ class Problem:
     t_kf: np.ndarray
 
 
-def make_problem(robot, rng, kind="curve", K=10, dt_kf=0.5, t_start=None, icp=True, icp_degenerate=True, velocity=True, encoder=True, cylinder=False, max_iterations=10, nonholonomic=True, phase=None, slip=None, encoder_huber=3.0, cylinder_axis="known"):
+def make_problem(robot, rng, kind="curve", K=10, dt_kf=0.5, t_start=None, icp=True, icp_degenerate=True, velocity=True, encoder=True, cylinder=False, max_iterations=10, nonholonomic=True, phase=None, slip=None, encoder_huber=3.0, cylinder_axis="known", velocity_offset_s=0.0):
     """A window of K keyframes with noisy IMU (robot noise densities), encoder, ICP, body velocity.
 
     slip: (keyframe interval k, extra metres) the wheel turns beyond the travel in that interval.
@@ -241,9 +241,11 @@ def make_problem(robot, rng, kind="curve", K=10, dt_kf=0.5, t_start=None, icp=Tr
                 win.add_encoder(int(t_ns[k]), e_i, cum)
     if velocity:
         Cv = np.eye(3) * 0.01 ** 2
-        for k in range(1, K, 2):
-            vB = R[k].T @ v[k]
-            win.add_body_velocity(int(t_ns[k]), vB + rng.normal(size=3) * 0.01, Cv)
+        tv = t_kf[1::2] + velocity_offset_s  # between keyframes when offset
+        Rv, _, vv, _, _ = truth.at(tv)
+        for k in range(tv.shape[0]):
+            vB = Rv[k].T @ vv[k]
+            win.add_body_velocity(int(round(tv[k] * 1e9)), vB + rng.normal(size=3) * 0.01, Cv)
     if icp:
         C = icp_cov(degenerate=icp_degenerate)
         for k in range(1, K):
