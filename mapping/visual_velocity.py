@@ -205,12 +205,16 @@ def estimate_body_velocity(
     wall_B: WallCylinder,
     T_BC: np.ndarray,
     R_B0B1: np.ndarray,
+    depth_scale_sigma: float = 0.0,
     **kwargs,
 ) -> VisualVelocity | None:
     """Mean body velocity (in B0) between two visual frames ``dt_s`` apart.
 
     ``wall_B`` is the local wall cylinder in B0, ``R_B0B1`` the body rotation over the interval
     (from the gyro), ``T_BC`` the camera extrinsic; ``kwargs`` go to :func:`estimate_translation`.
+    ``depth_scale_sigma`` is the relative uncertainty of the wall model's scale (e.g. the ring
+    radius sigma over the radius): every depth, and so the camera translation, scales with
+    it, so ``(sigma t)(sigma t)^T`` is added to the covariance (the fit residuals cannot see it).
     """
     if not dt_s > 0:
         raise PipeodoError(f"visual velocity: the time between frames must be positive (got {dt_s} s)")
@@ -224,5 +228,6 @@ def estimate_body_velocity(
     if est is None:
         return None
     v = (R_BC @ est.t_C0 + (np.eye(3) - R_B) @ t_BC) / dt_s
-    cov = R_BC @ est.cov @ R_BC.T / dt_s**2
+    cov_t = est.cov + depth_scale_sigma**2 * np.outer(est.t_C0, est.t_C0)
+    cov = R_BC @ cov_t @ R_BC.T / dt_s**2
     return VisualVelocity(v, cov, est)

@@ -100,6 +100,10 @@ def test_velocity_from_rendered_frames_within_3pct():
     z = np.linalg.solve(np.linalg.cholesky(vv.cov), vv.v_B - v_true)
     assert np.linalg.norm(z) < 4 * np.sqrt(3)
     assert vv.translation.n_used > 50
+    # a 1 % wall-scale uncertainty adds (0.01 v)^2 along the motion
+    vv2 = estimate_body_velocity(pair.uv0, pair.uv1, dt, cam, _wall_B(T_WB0), T_BC, T_B0B1[:3, :3], depth_scale_sigma=0.01)
+    v_cam_B = T_BC[:3, :3] @ vv.translation.t_C0 / dt  # the part of v_B that scales with depth
+    assert np.allclose(vv2.cov - vv.cov, 1e-4 * np.outer(v_cam_B, v_cam_B), atol=1e-12)
 
 
 def test_wrong_rotation_is_not_silently_absorbed():
