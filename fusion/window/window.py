@@ -18,8 +18,9 @@ Measurements (int64 ns stamps):
   shared reading is neglected); Huber-robust beyond ``encoder_huber`` sigma (wheel slip).
 * body velocity (visual velocity, wheel odometry): at the nearest keyframe within ``assoc_tol_s``;
   between keyframes through the IMU preintegrated from the earlier keyframe to its time.
-* cylinder axis: attached to the nearest keyframe within ``assoc_tol_s``, else not used
-  (counted in ``unassociated``). A cylinder fit refers to a
+* cylinder axis: attached to the nearest keyframe within ``cylinder_tol_s`` (0.1 s: tilt and
+  lateral offset change slowly while the crawler moves along the axis; a LiDAR at 10 Hz always
+  has a scan that close), else not used (counted in ``unassociated``). A cylinder fit refers to a
   known axis (axis_W, point_W) or to an estimated one (``axis_id``, a variable of the window,
   initialised from its first fit).
 * relative pose (ICP increment T_B0B1 in the body frame): both stamps must fall within
@@ -103,6 +104,7 @@ class KeyframeWindow:
         max_keyframes: int = 10,
         max_iterations: int = 10,
         assoc_tol_s: float = 0.02,
+        cylinder_tol_s: float = 0.1,
         nonholonomic: bool = True,
         encoder_huber: float | None = 3.0,
     ):
@@ -122,6 +124,7 @@ class KeyframeWindow:
         self.max_keyframes = int(max_keyframes)
         self.max_iterations = int(max_iterations)
         self.tol_ns = int(round(assoc_tol_s * 1e9))
+        self.cyl_tol_ns = int(round(cylinder_tol_s * 1e9))
         self.gap_s = max(5.0 / robot.imu.rate_hz, 0.05)  # as the filter's IMU gap
         self.keyframes: list[_Keyframe] = []
         # IMU ring: preallocated, grown by doubling, compacted when keyframes drop out
@@ -245,15 +248,15 @@ class KeyframeWindow:
             del r[:i]
         self._vel = [m for m in self._vel if m[0] >= lo]
         self._rel = [m for m in self._rel if m[0] >= lo]
-        self._cyl = [m for m in self._cyl if m[0] >= lo]
+        self._cyl = [m for m in self._cyl if m[0] >= t0 - self.cyl_tol_ns]
         ts = {k.t_ns for k in self.keyframes}
         self._pre = {k: v for k, v in self._pre.items() if k[0] in ts and k[1] in ts}
 
     # ------------------------------------------------------------------ factors
-    def _nearest(self, t_ns: int) -> int | None:
+    def _nearest(self, t_ns: int, tol_ns: int | None = None) -> int | None:
         ts = np.array([k.t_ns for k in self.keyframes], dtype=np.int64)
         i = int(np.argmin(np.abs(ts - t_ns)))
-        return i if abs(int(ts[i]) - t_ns) <= self.tol_ns else None
+        return i if abs(int(ts[i]) - t_ns) <= (self.tol_ns if tol_ns is None else tol_ns) else None
 
     def _enc_at(self, e: int, t_ns: int) -> float | None:
         r = self._enc[e]
@@ -320,7 +323,7 @@ class KeyframeWindow:
             out.append(RelativePoseFactor(i, j, R, p, C))
         ids = self._axis_ids()
         for t, aB, oB, C, aW, cW, ia in self._cyl:
-            k = self._nearest(t)
+            k = self._nearest(t, self.cyl_tol_ns)
             if k is None:
                 self.unassociated += 1
                 continue
@@ -341,7 +344,7 @@ class KeyframeWindow:
         """Estimated axes seen in the window -> contiguous indices, in order of first use."""
         ids: dict = {}
         for t, *_, aW, _, ia in self._cyl:
-            if aW is None and ia not in ids and self._nearest(t) is not None:
+            if aW is None and ia not in ids and self._nearest(t, self.cyl_tol_ns) is not None:
                 ids[ia] = len(ids)
         return ids
 
@@ -353,7 +356,7 @@ class KeyframeWindow:
         seen = set()
         for t, aB, oB, _, aW, _, ia in self._cyl:
             if aW is None and ia in ids and ia not in seen:
-                k = self._nearest(t)
+                k = self._nearest(t, self.cyl_tol_ns)
                 x = self.keyframes[k].x_lin
                 R = x[0:9].reshape(3, 3)
                 v = R @ np.asarray(aB, dtype=float)

@@ -259,3 +259,15 @@ def test_velocity_between_keyframes_is_as_consistent_as_at_keyframes():
         e_between[-1] = np.linalg.norm(core_error(pv.window.refine().x, pv.truth_last)[6:9])
     assert abs(np.mean(n_between) / np.mean(n_at) - 1.0) < 0.1, (np.mean(n_between), np.mean(n_at))
     assert np.mean(e_between) < np.mean(e_none), (np.mean(e_between), np.mean(e_none))
+
+
+def test_cylinder_fits_associate_within_their_own_tolerance():
+    pr = make_problem(ROBOT, np.random.default_rng(41), kind="straight", K=4, icp=False, velocity=False)
+    win = pr.window
+    t1 = int(pr.t_kf[1] * 1e9)
+    win.add_cylinder(t1 + 60_000_000, [1.0, 0.0, 0.0], np.zeros(3), np.eye(4) * 1e-4, axis_id=0)  # 60 ms off: used
+    win.add_cylinder(t1 + 240_000_000, [1.0, 0.0, 0.0], np.zeros(3), np.eye(4) * 1e-4, axis_id=0)  # 240 ms: not
+    names = [f.name for f in win.factors()]
+    assert names.count("cylinder_axis_variable") == 1 and win.unassociated == 1
+    with pytest.raises(WindowError, match="cylinder axis: expected both axis_W and point_W"):
+        win.add_cylinder(t1, [1.0, 0.0, 0.0], np.zeros(3), np.eye(4), axis_W=[1.0, 0.0, 0.0])
