@@ -274,6 +274,7 @@ class KeyframeWindow:
     def factors(self) -> list[Factor]:
         kfs = self.keyframes
         K = len(kfs)
+        self.unassociated = 0  # measurements of this build that no keyframe could take
         out: list[Factor] = [PriorFactor(0, kfs[0].x, kfs[0].P, self.E)]
         ts = self._imu_t.astype(np.float64) * 1e-9
         for i in range(K - 1):
