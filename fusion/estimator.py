@@ -116,6 +116,8 @@ class Estimator:
         self._last_imu_ns: int | None = None
         self._stall = 0
         self._stall_t0 = 0.0
+        self._stuck = 0
+        self._last_vals = None
         # outputs
         self.rec_t = np.empty(1 << 15)
         self.rec_x = np.empty((1 << 15, 7))
@@ -212,6 +214,21 @@ class Estimator:
             self._insert_late_imu(t_ns, g0, g1, g2, a0, a1, a2)
             return
         self._stall = 0
+        vals = (g0, g1, g2, a0, a1, a2)
+        # stuck sensor: a noisy MEMS IMU never repeats all six values exactly
+        if vals == self._last_vals:
+            self._stuck += 1
+            if self._stuck >= 2:
+                h.reject_input("imu", "stuck", self._ts(t_ns))
+                h.interval("imu", "stuck", self._ts(t_ns) - self._stuck * self.imu_dt, self._ts(t_ns))
+                return  # dropped: the propagation bridges it as a gap
+        else:
+            self._stuck = 0
+        self._last_vals = vals
+        if max(abs(g0), abs(g1), abs(g2)) >= 0.999 * self.gyro_range or max(abs(a0), abs(a1), abs(a2)) >= 0.999 * self.accel_range:
+            # clipped: still the best rate available; reported with its interval
+            h.reject_input("imu", "saturated", self._ts(t_ns))
+            h.interval("imu", "saturated", self._ts(t_ns) - self.imu_dt, self._ts(t_ns))
         if last is not None:
             dt = (t_ns - last) * 1e-9
             if dt > self.gap_s:

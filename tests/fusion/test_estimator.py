@@ -244,3 +244,26 @@ def test_accelerometer_scale_states(robot):
     err, _, _ = _pos_err(est, run)
     assert np.linalg.norm(err[-1]) < 0.05 * run.s_m[-1] + 0.02
     assert est.layout.dim == 16 + 3 and len(est.layout.names()) == est.layout.dim
+
+
+def test_stuck_and_saturated_imu_reported(robot):
+    run = make_run(robot, 12.0, seed=12)
+    ms = []
+    frozen = None
+    for m in run.measurements():
+        if isinstance(m, ImuSample):
+            t = (m.t_ns - run.t_ns[0]) * 1e-9
+            if 6.0 <= t < 6.5:  # all axes frozen at one reading for 0.5 s
+                frozen = frozen or (m.gyro_B.copy(), m.accel_B.copy())
+                m = ImuSample(m.t_ns, frozen[0], frozen[1])
+            elif 8.0 <= t < 8.05:
+                m = ImuSample(m.t_ns, np.array([0, 0, robot.imu.gyro_range_rad_s]), m.accel_B)
+        ms.append(m)
+    est = _run_est(robot, ms)
+    s = est.stats()
+    assert s["rejected"].get("imu:stuck", 0) >= 90
+    assert s["rejected"].get("imu:saturated", 0) >= 9
+    causes = {iv["cause"] for iv in s["intervals"] if iv["source"] == "imu"}
+    assert {"stuck", "saturated"} <= causes
+    t, p, q = est.trajectory_arrays()
+    assert np.all(np.isfinite(p)) and np.all(np.isfinite(q))
