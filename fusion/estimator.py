@@ -80,6 +80,7 @@ class Estimator:
         imu = robot.imu
         self.imu_dt = 1.0 / imu.rate_hz
         self.gap_s = max(5.0 * self.imu_dt, 0.05)
+        self.time_jump_s = 10.0  # longer IMU silences are clock jumps (a crawler gap is bridged)
         self.q = propagation.noise_densities(imu)
         # crawler motion across an IMU gap: 0.5 rad/s/sqrt(s) turn, 0.5 m/s^2/sqrt(s) accel
         self.gap_q = np.array([0.5 ** 2, 0.5 ** 2])
@@ -229,9 +230,15 @@ class Estimator:
             # clipped: still the best rate available; reported with its interval
             h.reject_input("imu", "saturated", self._ts(t_ns))
             h.interval("imu", "saturated", self._ts(t_ns) - self.imu_dt, self._ts(t_ns))
+        jump = False
         if last is not None:
             dt = (t_ns - last) * 1e-9
-            if dt > self.gap_s:
+            if dt > self.time_jump_s:
+                # a clock jump, not a journey: the filter skips the interval without motion
+                h.interval("imu", "time_jump", self._ts(last), self._ts(t_ns))
+                h.reject_input("imu", "time_jump", self._ts(t_ns))
+                jump = True
+            elif dt > self.gap_s:
                 h.interval("imu", "gap", self._ts(last), self._ts(t_ns))
                 h.reject_input("imu", "gap", self._ts(t_ns))  # reported; the gap is bridged, not integrated
         n = self.n_imu
@@ -246,6 +253,8 @@ class Estimator:
         if not self.initialised:
             self._try_init()
             return
+        if jump:
+            self._skip_time_jump(n)
         if self.imu_t[n] < self.t_s:
             # measurements were released across an IMU silence and the IMU is back: replay
             if not self._rewind(t_ns):
@@ -255,6 +264,24 @@ class Estimator:
             self._next_tick_ns += self.tick_ns
         if self.queue._heap and self.queue._heap[0][0][0] <= t_ns:
             self._advance()
+
+    def _skip_time_jump(self, n: int) -> None:
+        """Bring the filter across a clock jump between samples n-1 and n without integrating it.
+
+        Measurements stamped inside the jump are applied first (their increments are then
+        rejected as gaps by their models); the state keeps its pose, and the velocity
+        uncertainty grows by what the crawler could have done in one IMU period of a gap.
+        """
+        t_prev = self.imu_t[n - 1]
+        self._advance(limit_ns=self._ns(t_prev))
+        if self.t_s < t_prev:
+            self._propagate_to(t_prev)
+        self.t_s = self.imu_t[n]
+        self.k = n
+        self.P[6:9, 6:9] += np.eye(3) * self.gap_q[1] * self.gap_s
+        self._record_row(self.t_s)
+        self._next_tick_ns = (self._ns(self.t_s) // self.tick_ns + 1) * self.tick_ns
+        self._save()
 
     def _insert_late_imu(self, t_ns, g0, g1, g2, a0, a1, a2) -> None:
         h = self.health
@@ -390,7 +417,7 @@ class Estimator:
             self.n_rec = n_rec
         self.t_s = t1
 
-    def _advance(self, flush: bool = False) -> None:
+    def _advance(self, flush: bool = False, limit_ns: int | None = None) -> None:
         if not self.initialised:
             return
         q = self.queue
@@ -401,6 +428,8 @@ class Estimator:
             limit = self._latest_ns - int(self.gap_s * 1e9)
         if flush:
             limit = None
+        if limit_ns is not None:
+            limit = limit_ns
         applied = False
         while q._heap and (limit is None or q._heap[0][0][0] <= limit):
             key, m = q.pop()

@@ -267,3 +267,25 @@ def test_stuck_and_saturated_imu_reported(robot):
     assert {"stuck", "saturated"} <= causes
     t, p, q = est.trajectory_arrays()
     assert np.all(np.isfinite(p)) and np.all(np.isfinite(q))
+
+
+def test_clock_jump_is_skipped_not_integrated(robot):
+    run = make_run(robot, 16.0, seed=13)
+    J = 3600 * 10**9  # every stamp after t = 8 s jumps by one hour
+    cut = run.t_ns[0] + 8 * 10**9
+    ms = []
+    for m in run.measurements():
+        if m.t_ns >= cut:
+            m = ImuSample(m.t_ns + J, m.gyro_B, m.accel_B) if isinstance(m, ImuSample) else EncoderReading(m.t_ns + J, m.ticks, m.bits, None, m.source)
+        ms.append(m)
+    est = _run_est(robot, ms)
+    s = est.stats()
+    assert s["rejected"].get("imu:time_jump", 0) == 1
+    assert any(iv["cause"] == "time_jump" for iv in s["intervals"])
+    t, p, q = est.trajectory_arrays()
+    assert np.all(np.isfinite(p))
+    i = int(np.searchsorted(t, cut + J))
+    assert np.linalg.norm(p[i] - p[i - 1]) < 0.05  # no hour of constant-velocity travel
+    # and it goes on tracking afterwards: the final error stays bounded
+    true_end = run.p_WB[-1]
+    assert np.linalg.norm(p[-1] - true_end) < 0.5
