@@ -38,4 +38,9 @@ def command(
         f"path {s['path_length_m']:.2f} m, {s['rejected_total']} measurements rejected"
     )
     typer.echo(f"NIS mean per model: {nis}")
+    if s["intervals"]:
+        from collections import Counter
+
+        c = Counter(f"{iv['source']} {iv['cause']}" for iv in s["intervals"])
+        typer.echo("intervals: " + ", ".join(f"{k} x{v}" for k, v in sorted(c.items())) + " (times in summary.json)")
     typer.echo(f"wrote {out / 'trajectory.tum'}, {out / 'summary.json'}" + (f", {s['outputs']['odometry_bag']}" if s["outputs"]["odometry_bag"] else ""))
