@@ -11,6 +11,16 @@ Every front-end is a pure function or a small class working on numpy arrays (no 
 * :mod:`mapping.klt`, :mod:`mapping.visual_velocity`: KLT flow -> metric body velocity.
 * :mod:`mapping.image_quality`: contrast / sharpness / features -> fogged or ok, with hysteresis.
 
+Per profiling frame: ``extract_ring(img, (cx, cy))`` -> ``triangulate_ring(px.uv, camera, plane,
+T_BC)`` -> ``fit_ring(ring.plane_xy, laser.stripe_sigma_m)`` (diameter = mean a + b, centre,
+tilt candidates; ``plane.directions_to_C`` / ``plane.from_plane`` take them to C).
+Per visual frame pair: ``KltTracker.step(img)`` -> ``estimate_body_velocity(uv0, uv1, dt, camera,
+wall_B, T_BC, R_B0B1)`` with ``wall_B = wall_from_ring(ring_fit, plane, T_BC, axis_hint_B)``;
+``measure(img, n_tracked)`` -> ``ImageQualityMonitor.update(t_ns, metrics)``.
+Per LiDAR scan: ``fit_cylinder(points_L)`` (``.transformed(T_BL)``, ``.cov_tilt_offset(basis)``,
+gate on ``regularity``, ``origin_inside``) and ``IcpOdometry.register(points_L, T_pred_L0L1)``
+(``T_prev_curr``, ``cov`` over [dtheta, dp], ``degenerate`` directions).
+
 Heavy dependencies (cv2, numba, kiss_icp) are imported by the modules that need them, so
 ``import mapping`` stays light.
 """
