@@ -420,8 +420,8 @@ def fit_ring(
     ``sigma_m`` is the expected point noise (``laser.stripe_sigma_m``); it sets the Huber scale
     and the floor of the inlier gate.
     """
-    xy = _check_xy(xy, 3)
-    if len(xy) < min_points:
+    xy = _check_xy(xy, 0)
+    if len(xy) < max(min_points, 6):
         log.debug("ring fit: %d points < %d, skipped", len(xy), min_points)
         return None
     inl = ransac_circle(xy, ransac_threshold_m, ransac_iterations, rng)

@@ -89,6 +89,8 @@ def icp_information(
     counted over the evaluated subset and scaled to the whole scan).
     """
     n_all = len(points_curr)
+    if n_all == 0 or len(map_points) == 0:
+        return np.zeros((6, 6)), np.zeros(0), 0
     scale = 1.0
     if n_all > max_points:
         sel = np.random.default_rng(0).choice(n_all, max_points, replace=False)
@@ -174,6 +176,7 @@ class IcpOdometry:
         prior_sigma_m: float = 0.1,
         degeneracy_ratio: float = 1e-3,
         remap_degenerate: bool = True,
+        min_points: int = 30,
     ):
         from kiss_icp.mapping import VoxelHashMap
         from kiss_icp.registration import Registration
@@ -184,6 +187,7 @@ class IcpOdometry:
         self.sigma_m = sigma_m
         self.degeneracy_ratio = degeneracy_ratio
         self.remap_degenerate = remap_degenerate
+        self.min_points = min_points
         self._prior = np.diag([prior_sigma_rad**-2] * 3 + [prior_sigma_m**-2] * 3)
         self._map = VoxelHashMap(voxel_size=voxel_m, max_distance=max_range_m, max_points_per_voxel=max_points_per_voxel)
         self._reg = Registration(max_num_iterations=max_iterations, convergence_criterion=convergence, max_num_threads=1)
@@ -211,6 +215,10 @@ class IcpOdometry:
         T_pred = np.eye(4) if T_pred is None else np.asarray(T_pred, dtype=np.float64)
         guess = self.pose @ T_pred
         self.n_scans += 1
+        if len(source) < self.min_points:  # nothing to register (blocked view, dropout)
+            log.debug("ICP: %d points after voxelisation < %d, prediction kept", len(source), self.min_points)
+            self.pose = guess
+            return self._result(T_pred, np.zeros((6, 6)), np.zeros(0), 0, source, converged=False)
         if self._map.empty():
             self._map.update(frame, guess)
             self.pose = guess

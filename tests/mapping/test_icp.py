@@ -83,6 +83,18 @@ def test_analyse_information_scaling():
     assert deg.shape == (2, 6)
 
 
+def test_empty_scans_keep_the_prediction():
+    icp = IcpOdometry()
+    assert not icp.register(np.zeros((0, 3))).converged
+    rng = np.random.default_rng(1)
+    icp.register(_scan(rng, "straight", np.eye(4)))
+    T_pred = se3_from_Rp(np.eye(3), [0.0, 0.0, 0.03])
+    inc = icp.register(np.zeros((5, 3)), T_pred)
+    assert not inc.converged and np.allclose(inc.T_prev_curr, T_pred)
+    assert np.allclose(icp.pose, T_pred)
+    assert np.allclose(inc.cov, np.diag([0.1**2] * 6))  # the prior alone
+
+
 def test_bad_scan_shape():
     with pytest.raises(PipeodoError, match=r"ICP: expected an \(N, 3\) LiDAR scan"):
         IcpOdometry().register(np.zeros((10, 2)))

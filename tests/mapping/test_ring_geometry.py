@@ -163,3 +163,5 @@ def test_ring_fit_errors_and_too_few_points():
     with pytest.raises(FitError, match=r"expected \(N, 2\)"):
         fit_ring(np.zeros((10, 3)))
     assert fit_ring(np.random.default_rng(0).normal(size=(10, 2))) is None
+    assert fit_ring(np.zeros((0, 2))) is None  # no laser seen (fog, open pipe end)
+    assert fit_ring(np.random.default_rng(0).normal(size=(200, 2))) is None  # no ring in noise
