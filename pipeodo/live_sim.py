@@ -13,7 +13,8 @@ run faster than real time for soak tests):
   :class:`~drivers.serial.trigger_source.TriggerSource` and :class:`~drivers.serial.gps_source.GpsSource`;
 * camera: the trigger model's shutter line exposes a :class:`~drivers.camera.opencv_source.TriggeredCapture`
   whose frames :class:`~drivers.camera.opencv_source.CameraSource` pairs and compresses;
-* LiDAR: scans ray-cast in the scenario world (when the scenario's world is available);
+* LiDAR (``lidar=True``, ``--lidar``): scans ray-cast in the scenario world (numba; the
+  first scan is rendered before the session starts so that a compile does not stall it);
 * ground truth ``/ground_truth/pose`` at the IMU rate (simulated logs only).
 
 The true motion comes from the scenario (:mod:`pipeodo.sim.motion`) when that module is
@@ -330,6 +331,11 @@ class SimLidarSource(_Paced):
         self.period_ns = int(round(1e9 / robot.lidar.rate_hz))
         self.rng = np.random.default_rng(seed)
         self.skipped = 0
+        # one scan now: numba compiles (or loads) the ray caster here, holding the GIL, and
+        # not in the middle of the session where it would starve the IMU thread
+        from pipeodo.lie import se3_from_Rp
+
+        self.renderer.render(se3_from_Rp(truth.R_WB[0], truth.p_WB[0]), self.rng)
 
     def health(self) -> dict:
         return {"count": self.count, "skipped": self.skipped}
@@ -476,7 +482,7 @@ class SimRig:
         camera: bool = True,
         realistic_camera: bool = False,
         imu_path: str = "i2c",
-        lidar: bool = True,
+        lidar: bool = False,
     ) -> None:
         from drivers.serial.clock_sync import HostClock
 

@@ -84,7 +84,7 @@ def session(
             from pipeodo.live_sim import SimRig
 
             clock = HostClock(speed)
-            rig = SimRig(robot, scenario, clock=clock, duration_s=duration or 60.0, seed=seed)
+            rig = SimRig(robot, scenario, clock=clock, duration_s=duration or 60.0, seed=seed, lidar=lidar)
             sources = rig.sources  # called by run_session once the log is open
             texts = rig.texts()
             now = clock.now_ns
@@ -138,7 +138,7 @@ def command(
     trigger_port: str = typer.Option("/dev/ttyACM0", "--trigger-port", help="Serial port of the trigger controller ('none')."),
     gps_port: str = typer.Option("/dev/ttyUSB0", "--gps-port", help="Serial port of the NMEA GPS ('none')."),
     camera: str = typer.Option("0", "--camera", help="Camera index, /dev/videoN, video file or image directory ('none')."),
-    lidar: bool = typer.Option(False, "--lidar/--no-lidar", help="Read a RealSense LiDAR (needs the realsense extra)."),
+    lidar: bool = typer.Option(False, "--lidar/--no-lidar", help="Read a RealSense LiDAR (realsense extra); with --simulate, ray-cast scans."),
     image_scale: float = typer.Option(1.0, "--image-scale", help="Scale of simulated camera images."),
 ) -> None:
     """Run on the crawler: read the sensors, record everything, estimate poses (TUM) and stream status."""

@@ -21,7 +21,7 @@ def command(
     trigger_port: str = typer.Option("/dev/ttyACM0", "--trigger-port", help="Serial port of the trigger controller ('none')."),
     gps_port: str = typer.Option("/dev/ttyUSB0", "--gps-port", help="Serial port of the NMEA GPS ('none')."),
     camera: str = typer.Option("0", "--camera", help="Camera index, /dev/videoN, video file or image directory ('none')."),
-    lidar: bool = typer.Option(False, "--lidar/--no-lidar", help="Read a RealSense LiDAR (needs the realsense extra)."),
+    lidar: bool = typer.Option(False, "--lidar/--no-lidar", help="Read a RealSense LiDAR (realsense extra); with --simulate, ray-cast scans."),
     image_scale: float = typer.Option(1.0, "--image-scale", help="Scale of simulated camera images."),
 ) -> None:
     """Record every sensor into a run log without estimating (crash-safe: a power cut loses < 1 s)."""

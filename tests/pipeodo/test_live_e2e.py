@@ -28,7 +28,7 @@ def test_live_recording_replays_to_the_same_trajectory(tmp_path):
 
     log = open_log(out / "log")
     for topic in ("/imu/data", "/can/rx", "/camera/visual/compressed", "/camera/profile/compressed",
-                  "/gps/fix", "/lidar/points", "/ground_truth/pose", "/odometry/fallback", "/pipeodo/robot"):
+                  "/gps/fix", "/ground_truth/pose", "/odometry/fallback", "/pipeodo/robot"):
         assert topic in log.topics, topic
     # the live poses are in the recording too (nav_msgs/Odometry)
     assert log.topics["/odometry/fallback"].count == live.t_s.size
