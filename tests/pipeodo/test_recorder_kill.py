@@ -40,7 +40,8 @@ def test_sigkill_loses_at_most_one_second(tmp_path):
     t_imu = np.array([m.t_ns for m in log.messages(types=[pt.ImuSample])], dtype=np.int64)
     assert t_imu.size > 200 * 3
     lost_s = (t_kill_ns - t_imu[-1]) / 1e9
-    assert 0.0 <= lost_s <= 1.0, f"lost {lost_s:.3f} s of IMU data before the kill"
+    # (a FIFO-reconstructed IMU stamp may lead the host clock by a few ms)
+    assert -0.05 <= lost_s <= 1.0, f"lost {lost_s:.3f} s of IMU data before the kill"
     # what was recorded is complete: no IMU gap (every sample kept, never dropped)
     assert np.diff(t_imu).max() <= 1.5 * 1e9 / 200
     topics = set(log.topics)
