@@ -30,6 +30,17 @@ def test_live_recording_replays_to_the_same_trajectory(tmp_path):
     for topic in ("/imu/data", "/can/rx", "/camera/visual/compressed", "/camera/profile/compressed",
                   "/gps/fix", "/ground_truth/pose", "/odometry/fallback", "/pipeodo/robot"):
         assert topic in log.topics, topic
+    # camera frames were paired with the right trigger: LED frames show the grey wall, laser
+    # frames only the red ring (the simulated camera renders each kind differently)
+    n = 0
+    for m in log.messages(types=[pt.ImageFrame]):
+        img = m.decode().astype(float)
+        grey = img[:, :, 0].mean() > 20
+        assert grey == (m.kind == "visual"), f"frame at {m.t_ns} classified {m.kind}"
+        n += 1
+        if n == 60:
+            break
+    assert n == 60
     # the live poses are in the recording too (nav_msgs/Odometry)
     assert log.topics["/odometry/fallback"].count == live.t_s.size
 
