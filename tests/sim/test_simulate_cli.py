@@ -59,3 +59,17 @@ def test_unknown_scenario_and_sensor_are_clear_errors(tmp_path, capsys):
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
     assert main(["simulate", "straight-12in", "-o", str(tmp_path / "z"), "--duration", "-1"]) == 2
     assert "--duration must be > 0 s" in capsys.readouterr().err
+
+
+def test_scenario_from_a_toml_path_and_seed(tmp_path, capsys):
+    from pipeodo.sim.scenario import SCENARIO_DIR
+
+    toml = tmp_path / "mine.toml"
+    toml.write_text((SCENARIO_DIR / "straight-12in.toml").read_text().replace('name = "straight-12in"', 'name = "mine"'))
+    out = tmp_path / "log"
+    assert main(["simulate", str(toml), "-o", str(out), "--duration", "1.5", "--sensors", "imu,gps", "--seed", "5"]) == 0
+    said = capsys.readouterr().out
+    assert "1.5 s of mine (seed 5, sensors imu,gps)" in said
+    log = open_log(out)
+    assert 'name = "mine"' in log.text("/sim/scenario")
+    assert log.topics["/gps/fix"].count == 1 and "/can/rx" not in log.topics
