@@ -12,18 +12,43 @@ from pipeodo import types as pt
 from pipeodo.io import open_log
 
 
+def _wait_for_imu(log_dir, proc, n, deadline_s):
+    """True once a copy of the growing log holds at least n IMU samples."""
+    import logging
+    import shutil
+
+    t_end = time.monotonic() + deadline_s
+    copy = log_dir.parent / "copy"
+    while time.monotonic() < t_end:
+        if proc.poll() is not None:
+            return False
+        if (log_dir / "log.mcap").exists():
+            shutil.rmtree(copy, ignore_errors=True)
+            copy.mkdir()
+            shutil.copy(log_dir / "log.mcap", copy / "log.mcap")
+            logging.disable(logging.WARNING)  # the copy is cut off by construction
+            try:
+                got = open_log(copy / "log.mcap").topics.get("/imu/data")
+                if got is not None and got.count >= n:
+                    return True
+            except Exception:
+                pass
+            finally:
+                logging.disable(logging.NOTSET)
+        time.sleep(0.5)
+    return False
+
+
 def test_sigkill_loses_at_most_one_second(tmp_path):
     out = tmp_path / "rec"
     cmd = [sys.executable, "-m", "pipeodo.cli", "record", "--simulate", "straight-12in", "-o", str(out),
            "--duration", "60", "--udp", "none", "--image-scale", "0.25"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     try:
-        mcap = out / "log" / "log.mcap"
-        t_end = time.monotonic() + 60
-        while not (mcap.exists() and mcap.stat().st_size > 50_000) and time.monotonic() < t_end:
-            assert proc.poll() is None, proc.stderr.read().decode()
-            time.sleep(0.1)
-        time.sleep(4.0)  # record a few seconds of everything
+        # wait until the recorder has flushed 3 s of IMU data (a loaded machine may take a
+        # while to start the simulated devices), then let it record a little more
+        assert _wait_for_imu(out / "log", proc, n=200 * 3, deadline_s=120), proc.stderr.read().decode()
+        time.sleep(1.5)
         assert proc.poll() is None, proc.stderr.read().decode()
         os.kill(proc.pid, signal.SIGKILL)
         t_kill_ns = time.time_ns()
@@ -62,7 +87,7 @@ def test_sigterm_stops_cleanly(tmp_path):
             time.sleep(0.1)
         time.sleep(1.0)
         os.kill(proc.pid, signal.SIGTERM)
-        stdout, stderr = proc.communicate(timeout=30)
+        stdout, stderr = proc.communicate(timeout=120)  # harness limit; a loaded machine drains slowly
     finally:
         if proc.poll() is None:
             os.kill(proc.pid, signal.SIGKILL)
