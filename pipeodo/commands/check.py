@@ -6,9 +6,10 @@ Wiring (this module may combine drivers, fusion and mapping):
    per sensor verdict OK / DEGRADED / FAILED / MISSING;
 2. the trajectory: the ES-UKF over the log (``pipeodo.pipeline.run_log``, written to
    REPORT/estimate/), or ``--trajectory`` TUM, or ``--ground-truth`` for a simulated log;
-3. one pass over the camera frames: visual frames -> image-quality monitor (fogged intervals)
-   and the colour source of the ring map; every ``--ring-stride``-th profiling frame -> laser ring
-   (extract, triangulate, fit) -> :class:`mapping.profile.ProfileBuilder` and the streamed PLY;
+3. one pass over camera, CAN and GPS messages: CAN -> encoder distance; GPS markers; visual
+   frames -> image-quality monitor (fogged intervals) and the colour source of the ring map;
+   every ``--ring-stride``-th profiling frame -> laser ring (extract, triangulate, fit) ->
+   :class:`mapping.profile.ProfileBuilder` and the streamed PLY;
 4. profile, defects, elbows, georeference (GPS markers), exports, plots, report.
 
 REPORT/ gets summary.json, report.html (+ PNGs), ring_map.ply, frames.csv and run.geojson
@@ -65,8 +66,8 @@ def run_check(log_path, out_dir, robot=None, trajectory=None, ground_truth=False
     traj, est_summary, traj_source = _trajectory(log_path, out, robot, trajectory, ground_truth, has_gt, progress, notes)
     if est_summary:
         _merge_estimator_health(sensors, est_summary)
-    enc = _encoder_distance(log_path, robot) if "encoders" not in missing else None
-    rings = _ring_pass(log_path, robot, traj, out, ring_stride, voxel_m, start_chainage_m, progress, notes, missing)
+    rings = _log_pass(log_path, robot, traj, out, ring_stride, voxel_m, start_chainage_m, progress, notes, missing)
+    enc = rings["encoder_m"]
     summary = _analyse(log_path, robot, traj, rings, out, start_chainage_m, notes)
     fog = rings.get("fogged", [])
     if fog:
@@ -207,37 +208,43 @@ def _trajectory(log_path, out: Path, robot, trajectory, ground_truth: bool, has_
         return None, None, "none"
 
 
-def _encoder_distance(log_path, robot) -> float | None:
-    """Distance by encoder (metres): tether if there is one, else the mean of the wheels."""
-    from drivers.can.decode import EncoderDecoder, unwrap_ticks
-    from pipeodo.io import open_log
-    from pipeodo.types import CanFrame
+class _EncoderDistance:
+    """Distance by encoder (metres) from the CAN frames fed one at a time: the tether if there
+    is one, else the mean of the wheels."""
 
-    if not robot.encoders:
-        return None
-    decs = [EncoderDecoder(e) for e in robot.encoders]
-    first: dict[str, int] = {}
-    last: dict[str, int] = {}
-    with open_log(log_path, robot) as log:
-        for m in log.messages(types={CanFrame}):
-            for d in decs:
-                r = d.decode(m)
-                if r is None:
-                    continue
-                name = d.cfg.name
-                last[name] = unwrap_ticks(last.get(name), int(r.ticks), int(r.bits))
-                first.setdefault(name, last[name])
-    dist = {d.cfg.name: abs(last[d.cfg.name] - first[d.cfg.name]) * d.cfg.metres_per_tick for d in decs if d.cfg.name in last}
-    if not dist:
-        return None
-    tethers = [dist[d.cfg.name] for d in decs if d.cfg.kind == "tether" and d.cfg.name in dist]
-    vals = tethers or list(dist.values())
-    return float(sum(vals) / len(vals))
+    def __init__(self, robot):
+        from drivers.can.decode import EncoderDecoder, unwrap_ticks
+
+        self._unwrap = unwrap_ticks
+        self.decs = [EncoderDecoder(e) for e in robot.encoders]
+        self.first: dict[str, int] = {}
+        self.last: dict[str, int] = {}
+
+    def feed(self, frame) -> None:
+        for d in self.decs:
+            r = d.decode(frame)
+            if r is None:
+                continue
+            name = d.cfg.name
+            self.last[name] = self._unwrap(self.last.get(name), int(r.ticks), int(r.bits))
+            self.first.setdefault(name, self.last[name])
+
+    def result(self) -> float | None:
+        dist = {d.cfg.name: abs(self.last[d.cfg.name] - self.first[d.cfg.name]) * d.cfg.metres_per_tick for d in self.decs if d.cfg.name in self.last}
+        if not dist:
+            return None
+        tethers = [dist[d.cfg.name] for d in self.decs if d.cfg.kind == "tether" and d.cfg.name in dist]
+        vals = tethers or list(dist.values())
+        return float(sum(vals) / len(vals))
 
 
 # ------------------------------------------------------------------------------ camera pass
-def _ring_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, start_chainage_m: float, progress: bool, notes: list, missing: list) -> dict:
-    """Fog monitor on visual frames; rings of profiling frames into the profile and the PLY."""
+def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, start_chainage_m: float, progress: bool, notes: list, missing: list) -> dict:
+    """One pass over the log: CAN frames -> encoder distance; GPS fixes; visual frames -> fog
+    monitor and ring-map colours; every ``stride``-th profiling frame -> laser ring -> profile + PLY.
+
+    A visual frame is decoded only when a ring needs its colours (the latest one before the ring)
+    or every third frame for the fog monitor (10 Hz at 30 Hz pairs), whichever comes first."""
     import numpy as np
 
     from mapping.circle_fit import fit_ring
@@ -251,35 +258,55 @@ def _ring_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, st
     from pipeodo.camera import FisheyeCamera
     from pipeodo.errors import PipeodoError
     from pipeodo.io import open_log
-    from pipeodo.types import ImageFrame
+    from pipeodo.types import CanFrame, GpsFix, ImageFrame
 
-    res: dict = {"builder": None, "fogged": [], "n_profile": 0, "n_rings": 0}
-    if "camera" in missing:
+    res: dict = {"builder": None, "fogged": [], "n_profile": 0, "n_rings": 0, "fixes": [], "encoder_m": None}
+    enc = _EncoderDistance(robot) if "encoders" not in missing and robot.encoders else None
+    types = set()
+    if enc is not None:
+        types.add(CanFrame)
+    if "gps" not in missing:
+        types.add(GpsFix)
+    camera = "camera" not in missing
+    if camera:
+        types.add(ImageFrame)
+    else:
         notes.append("no camera: no laser rings, so no diameter, OOR, defects or ring map")
+    if not types:
         return res
-    cam = FisheyeCamera.from_config(robot.camera)
+    cam = FisheyeCamera.from_config(robot.camera) if camera else None
     plane = LaserPlane.from_config(robot.laser)
     T_BC = robot.camera.T_BC.matrix()
     R_CB, t_CB = T_BC[:3, :3].T, -T_BC[:3, :3].T @ T_BC[:3, 3]
     builder = ProfileBuilder(robot.pipe.nominal_diameter_m)
     monitor = ImageQualityMonitor()
     rng = np.random.default_rng(0)
-    last_visual = None
+    last_visual = None  # (frame, decoded image or None)
+    n_visual = 0
     n_fail = 0
-    writer = RingMapWriter(out / "ring_map.ply", voxel_m=voxel_m) if traj is not None else None
+    writer = RingMapWriter(out / "ring_map.ply", voxel_m=voxel_m) if (traj is not None and camera) else None
     t_lo, t_hi = (traj.t_s[0], traj.t_s[-1]) if traj is not None else (0.0, -1.0)
     chain_pose = chainage_at(traj, traj.t_s, start_chainage_m, 0.1) if traj is not None else None
-    bar = _bar(progress, "camera frames")
+    bar = _bar(progress, "camera, CAN and GPS")
     k = 0
     with open_log(log_path, robot) as log:
         start_ns, end_ns, dur = log.start_ns, log.end_ns, max(log.duration_s, 1e-9)
-        for m in log.messages(types={ImageFrame}):
+        for m in log.messages(types=types):
+            if isinstance(m, CanFrame):
+                enc.feed(m)
+                continue
+            if isinstance(m, GpsFix):
+                res["fixes"].append(m)
+                continue
             if not isinstance(m, ImageFrame):
                 continue
             if m.kind == "visual":
-                img = m.decode()
-                monitor.update(m.t_ns, measure(img))
-                last_visual = img
+                img = None
+                if n_visual % 3 == 0:
+                    img = m.decode()
+                    monitor.update(m.t_ns, measure(img))
+                n_visual += 1
+                last_visual = [m, img]
                 continue
             res["n_profile"] += 1
             k += 1
@@ -309,7 +336,11 @@ def _ring_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, st
             pts = builder.add(ring, T, s_body)
             res["n_rings"] += 1
             if writer is not None:
-                rgb = _colours(last_visual, cam, rp.points_B @ R_CB.T + t_CB) if last_visual is not None else None
+                rgb = None
+                if last_visual is not None:
+                    if last_visual[1] is None:
+                        last_visual[1] = last_visual[0].decode()
+                    rgb = _colours(last_visual[1], cam, rp.points_B @ R_CB.T + t_CB)
                 writer.add(pts.points_W, pts.chainage_m, rgb, pts.deviation_m)
     if writer is not None:
         res["ply_vertices"] = writer.close()
@@ -322,11 +353,13 @@ def _ring_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, st
         a = (iv.start_ns - start_ns) * 1e-9
         b = ((iv.end_ns if iv.end_ns is not None else end_ns) - start_ns) * 1e-9
         res["fogged"].append({"source": "camera", "start_s": a, "end_s": min(b, end_s), "cause": f"fogged ({iv.cause})"})
+    if enc is not None:
+        res["encoder_m"] = enc.result()
     if n_fail:
         notes.append(f"{n_fail} profiling frame(s) without a usable laser ring")
     if res["n_rings"]:
         res["builder"] = builder
-    elif traj is None:
+    elif traj is None and camera:
         notes.append("no trajectory: laser rings cannot be placed along the pipe")
     return res
 
@@ -362,8 +395,6 @@ def _analyse(log_path, robot, traj, rings: dict, out: Path, start_chainage_m: fl
     from mapping.defects import detect_defects
     from mapping.elbows import ElbowParams, detect_elbows, path_on_chainage
     from mapping.georef import GeorefError, georef_from_trajectory, to_geojson, write_frames_csv, write_geojson
-    from pipeodo.io import open_log
-    from pipeodo.types import GpsFix
 
     D = robot.pipe.nominal_diameter_m
     s: dict = {
@@ -400,10 +431,7 @@ def _analyse(log_path, robot, traj, rings: dict, out: Path, start_chainage_m: fl
     if rings.get("ply"):
         s["outputs"]["ply"] = rings["ply"]
     # georeference from the GPS markers
-    fixes = []
-    if robot.topics.gps in _topics(log_path, robot):
-        with open_log(log_path, robot) as log:
-            fixes = [m for m in log.messages(types={GpsFix}) if isinstance(m, GpsFix)]
+    fixes = rings.get("fixes") or []
     geo = None
     if traj is not None and fixes:
         try:
@@ -426,13 +454,6 @@ def _analyse(log_path, robot, traj, rings: dict, out: Path, start_chainage_m: fl
         )
     s["_arrays"] = {"profile": prof, "path_s": path_s, "path_p": path_p, "geo": geo}
     return s
-
-
-def _topics(log_path, robot) -> set:
-    from pipeodo.io import open_log
-
-    with open_log(log_path, robot) as log:
-        return set(log.topics)
 
 
 def _report(summary: dict, out: Path) -> None:
