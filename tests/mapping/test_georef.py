@@ -169,3 +169,17 @@ def test_frames_csv_loads_with_units_and_blank_coordinates(tmp_path):
     assert r["latitude"] == "" and r["longitude"] == ""
     with pytest.raises(GeorefError, match="column oor_pct has shape"):
         write_frames_csv(tmp_path / "h.csv", t_ns, [1.0, 2.0], [0.1], [300.0, 300.0])
+
+
+def test_entry_marker_is_placed_at_chainage_zero_before_the_run_starts():
+    # the run starts 12 m into the pipe; the entry fix (surveyed at chainage 0) is taken at the start
+    s, p_W, p_ENU, R, t = _w_path()
+    first = 48  # 12 m at 0.25 m spacing
+    t_s = np.arange(s.size - first) * 1.0
+    traj = Trajectory(t_s, p_W[first:], np.tile([1.0, 0, 0, 0], (s.size - first, 1)))
+    fixes = [_fix(0, p_ENU[0], "entry", 1e-3), _fix(int(t_s[400] * 1e9), p_ENU[first + 400], "marker", 1e-3)]
+    naive = georef_from_trajectory(traj, fixes)
+    placed = georef_from_trajectory(traj, fixes, entry_chainage_m=0.0, start_chainage_m=12.0)
+    assert naive.residual_m > 1.0 and abs(naive.scale_check - 1.0) > 0.05  # 12 m off at the entry
+    assert placed.residual_m < 1e-3 and placed.scale_check == pytest.approx(1.0, abs=1e-4)  # the path slopes 0.5 %
+    assert np.abs(placed.W_to_ENU(p_W) - p_ENU).max() < 1e-3
