@@ -205,7 +205,9 @@ def simulate(
         bar.start()
         task = bar.add_task(f"simulate {sc.name}", total=sim_duration)
     try:
-        with LogWriter(out, robot, t0_ns=t0_ns) as w:
+        # crash safety matters for a field recording, not for a re-runnable simulation: flush (fsync)
+        # every 30 s of log time instead of every second (fsync was 40 % of an IMU+CAN run)
+        with LogWriter(out, robot, flush_interval_s=30.0, t0_ns=t0_ns) as w:
             w.write_text(TOPIC_SCENARIO, t0_ns, sc.source_toml)
             if imu is not None:
                 w.write_text(TOPIC_IMU_TRUTH, t0_ns, json.dumps(imu.truth.to_dict()))
