@@ -69,12 +69,15 @@ def run_check(log_path, out_dir, robot=None, trajectory=None, ground_truth=False
     rings = _log_pass(log_path, robot, traj, out, ring_stride, voxel_m, start_chainage_m, progress, notes, missing)
     enc = rings["encoder_m"]
     summary = _analyse(log_path, robot, traj, rings, out, start_chainage_m, notes)
-    fog = rings.get("fogged", [])
-    if fog:
+    fog = rings.get("fogged", []) + rings.get("ring_lost", [])
+    if rings.get("ring_lost_fraction", 0.0) > 0.05 and "camera" in sensors:
+        sensors["camera"]["verdict"] = "degraded" if sensors["camera"]["verdict"] == "ok" else sensors["camera"]["verdict"]
+        sensors["camera"].setdefault("notes", []).append(f"laser ring lost in {100 * rings['ring_lost_fraction']:.0f} % of profiling frames")
+    if rings.get("fogged"):
         cam = sensors.setdefault("camera", {"verdict": "ok", "notes": []})
         cam["verdict"] = "degraded" if cam["verdict"] == "ok" else cam["verdict"]
         cam.setdefault("notes", []).append(
-            "fogged " + ", ".join(f"{iv['start_s']:.1f}-{iv['end_s']:.1f} s" for iv in fog)
+            "fogged " + ", ".join(f"{iv['start_s']:.1f}-{iv['end_s']:.1f} s" for iv in rings["fogged"])
         )
     summary.update(
         {
@@ -284,6 +287,8 @@ def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, sta
     last_visual = None  # (frame, decoded image or None)
     n_visual = 0
     n_fail = 0
+    fail_t: list[float] = []  # log seconds of profiling frames without a usable ring
+    n_tried = 0
     writer = RingMapWriter(out / "ring_map.ply", voxel_m=voxel_m) if (traj is not None and camera) else None
     t_lo, t_hi = (traj.t_s[0], traj.t_s[-1]) if traj is not None else (0.0, -1.0)
     chain_pose = chainage_at(traj, traj.t_s, start_chainage_m, 0.1) if traj is not None else None
@@ -320,13 +325,16 @@ def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, sta
             try:
                 img = m.decode()
                 px = extract_ring(img, (robot.camera.cx, robot.camera.cy))
+                n_tried += 1
                 if px.uv.shape[0] < 30:
                     n_fail += 1
+                    fail_t.append((m.t_ns - start_ns) * 1e-9)
                     continue
                 rp = triangulate_ring(px.uv, cam, plane, T_BC)
                 fit = fit_ring(rp.plane_xy, rng=rng)
             except PipeodoError:
                 n_fail += 1
+                fail_t.append((m.t_ns - start_ns) * 1e-9)
                 continue
             c_B = T_BC[:3, :3] @ plane.from_plane(fit.centre_xy) + T_BC[:3, 3]
             ring = RingObservation(m.t_ns, rp.points_B, c_B, fit.diameter_m, fit.ellipse.semi_major, fit.ellipse.semi_minor, fit.inlier_fraction)
@@ -356,12 +364,28 @@ def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, sta
     if enc is not None:
         res["encoder_m"] = enc.result()
     if n_fail:
-        notes.append(f"{n_fail} profiling frame(s) without a usable laser ring")
+        notes.append(f"{n_fail} of {n_tried} profiling frame(s) without a usable laser ring")
+        res["ring_lost"] = _runs(fail_t, gap_s=max(0.5, 3.0 * stride / robot.camera.rate_hz))
+        res["ring_lost_fraction"] = n_fail / max(n_tried, 1)
     if res["n_rings"]:
         res["builder"] = builder
     elif traj is None and camera:
         notes.append("no trajectory: laser rings cannot be placed along the pipe")
     return res
+
+
+def _runs(t: list, gap_s: float, min_len: int = 3) -> list[dict]:
+    """Intervals of at least ``min_len`` times closer than ``gap_s`` to each other."""
+    out, start, prev, n = [], None, None, 0
+    for x in t:
+        if prev is None or x - prev > gap_s:
+            if start is not None and n >= min_len:
+                out.append({"source": "camera", "start_s": start, "end_s": prev, "cause": "laser ring lost"})
+            start, n = x, 0
+        prev, n = x, n + 1
+    if start is not None and n >= min_len:
+        out.append({"source": "camera", "start_s": start, "end_s": prev, "cause": "laser ring lost"})
+    return out
 
 
 def _colours(img, cam, p_C):
