@@ -247,7 +247,7 @@ def water_depth(s, wat, wramp):
     return d
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _eval(seg, ov, dfx, wat, wramp, qx, qy, qz, fr):
     """At point q: (s, k, rho, phi, f_wall, f_water); frame in fr (f_water 1e9 if dry)."""
     s, k = nearest(seg, qx, qy, qz)
@@ -276,7 +276,7 @@ def _eval(seg, ov, dfx, wat, wramp, qx, qy, qz, fr):
     return s, k, rho, phi, rw - rho, fw
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _g(seg, ov, dfx, wat, wramp, ox, oy, oz, dx, dy, dz, t, use_water, fr):
     s, k, rho, phi, f1, f2 = _eval(seg, ov, dfx, wat, wramp, ox + t * dx, oy + t * dy, oz + t * dz, fr)
     if use_water and f2 < f1:
@@ -352,6 +352,7 @@ def cast_rays(O, D, seg, ov, dfx, wat, wramp, zone_s, zone_cap, zone_drin, lengt
             r_here = rho + f1
             r_target = r_here
             in_shell = False
+            close = False
             if drin > 0.0:
                 r_target = radius_nom_ov(seg, k, s, phi, ov) - drin
                 if rho >= r_target:
@@ -367,20 +368,29 @@ def cast_rays(O, D, seg, ov, dfx, wat, wramp, zone_s, zone_cap, zone_drin, lengt
                 else:
                     disc = b * b - 4.0 * a * cc
                     tau = (-b + math.sqrt(max(disc, 0.0))) / (2.0 * a)
-                # land just short of the cylinder, so the next (tiny) step brackets the wall tightly
-                tau = tau - 2e-5 if tau > 1e-4 else tau + 2e-5
+                # land just short of the cylinder; once close, step exactly onto it (Newton-like:
+                # exact for a locally cylindrical wall, accepted when |g| < 1e-9 below)
+                close = tau <= 1e-4
+                if not close:
+                    tau = tau - 2e-5
             if seg[k, 2] != 0.0:
                 tau = min(tau, 0.15 * r_here)
             if dt_ax > 1e-9:
                 tau = min(tau, (zone_s[z + 1] - s) / dt_ax + 1e-5)
             elif dt_ax < -1e-9:
                 tau = min(tau, (zone_s[z] - s) / dt_ax + 1e-5)
-            tau = max(tau, 1e-6)
+            tau = max(tau, 1e-9 if close else 1e-6)
             t_new = t + tau
             if t_new > t_max:
                 break
             s, k, rho, phi, f1, f2 = _eval(seg, ov, dfx, wat, wramp, ox + t_new * dx, oy + t_new * dy, oz + t_new * dz, fr)
             g = min(f1, f2) if use_water else f1
+            if close and abs(g) < 1e-9:
+                t_prev = t_new  # on the wall: a zero-width bracket
+                g_prev = g
+                t = t_new
+                found = True
+                break
             if g <= 0.0:
                 t_prev = t
                 t = t_new
