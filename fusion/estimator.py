@@ -26,10 +26,13 @@ from fusion._so3 import mat_to_quat_wxyz
 from fusion.health import Health
 from fusion.init import InitialisationError, pose_init, static_init
 from fusion.models import encoder as enc_model
-from fusion.models import nonholonomic, straight_pipe, wheel_odometry, zupt
+from fusion.models import cylinder_axis, icp_increment, nonholonomic, straight_pipe, visual_velocity, wheel_odometry, zupt
+from fusion.models.cylinder_axis import CylinderAxisModel
 from fusion.models.encoder import EncoderModel
+from fusion.models.icp_increment import IcpIncrementModel
 from fusion.models.nonholonomic import NonholonomicModel
 from fusion.models.straight_pipe import StraightPipeModel
+from fusion.models.visual_velocity import VisualVelocityModel
 from fusion.models.wheel_odometry import WheelOdometryModel
 from fusion.models.zupt import ZuptModel
 from fusion.queue import MeasurementQueue
@@ -38,13 +41,16 @@ from fusion.state import NP, NR, NV, Layout
 from fusion.update import UpdateResult, gate_threshold, stacked_update, unscented_update
 from pipeodo.errors import PipeodoError
 from pipeodo.lie import R_to_quat_wxyz, hat, quat_wxyz_to_R
-from pipeodo.types import EncoderReading, ImuSample, PoseWithCovariance, TwistMeasurement
+from pipeodo.types import (BodyVelocity, CylinderAxisObservation, EncoderReading, ImuSample, PoseWithCovariance, RelativePose,
+                           RingProfile, TwistMeasurement)
 
 log = logging.getLogger(__name__)
 
-_KIND_RANK = {"encoder": 0, "twist": 1}
+_KIND_RANK = {"encoder": 0, "twist": 1, "visual_velocity": 2, "cylinder_axis": 3, "icp": 4}
 _TICK = -1  # queue rank of propagation ticks
-ALL_SENSORS = ("imu", "encoder", "wheel_odometry", "zupt", "nonholonomic", "straight_pipe")
+BASE_SENSORS = ("imu", "encoder", "wheel_odometry", "zupt", "nonholonomic", "straight_pipe")
+PERCEPTION = ("visual_velocity", "cylinder_axis", "icp")
+ALL_SENSORS = BASE_SENSORS + PERCEPTION
 ODO_COLS = 1 + 3 + 4 + 36 + 3 + 9  # t, p, q, cov6, v, vcov
 
 
@@ -56,7 +62,8 @@ class Estimator:
     """Error-state UKF over IMU, CAN encoders, wheel odometry, ZUPT and the crawler constraints.
 
     robot: :class:`pipeodo.config.RobotDescription`. sensors: subset of :data:`ALL_SENSORS`
-    (None: all); "straight_pipe" assumes a network of straight pipes joined by elbows. init_pose: start from an external
+    (None: :data:`BASE_SENSORS`, i.e. without the perception models, which only cost state when
+    asked for: each of cylinder_axis and icp adds a pose clone); "straight_pipe" assumes a network of straight pipes joined by elbows. init_pose: start from an external
     pose instead of the static interval. record: keep the trajectory and odometry rows.
     estimate_accel_scale: carry the accelerometer scale errors k_a (3 states) in the filter.
     """
@@ -64,11 +71,13 @@ class Estimator:
     def __init__(self, robot, *, sensors=None, init_pose: PoseWithCovariance | None = None, init_velocity_W=None, record: bool = True, chunk: int = 64, estimate_accel_scale: bool = False):
         self.robot = robot
         fc = robot.filter
-        self.sensors = set(sensors) if sensors is not None else set(ALL_SENSORS)
+        self.sensors = set(sensors) if sensors is not None else set(BASE_SENSORS)
         unknown = self.sensors - set(ALL_SENSORS)
         if unknown:
             raise EstimatorError(f"unknown sensor(s) {sorted(unknown)}; expected a subset of {list(ALL_SENSORS)}")
-        self.layout = Layout(n_encoders=len(robot.encoders), n_clones=1 if "straight_pipe" in self.sensors else 0, accel_scale=estimate_accel_scale)
+        # clone slots: straight pipe (slot 0, as StraightPipeModel expects), cylinder reference, ICP scan
+        slots = [s for s in ("straight_pipe", "cylinder_axis", "icp") if s in self.sensors]
+        self.layout = Layout(n_encoders=len(robot.encoders), n_clones=len(slots), accel_scale=estimate_accel_scale)
         self.n_clones = self.layout.n_clones
         self.ika = self.layout.nominal_k_a
         self.eka = self.layout.k_a.start if estimate_accel_scale else -1
@@ -90,7 +99,12 @@ class Estimator:
         self.nhc = NonholonomicModel(fc.nonholonomic_sigma_m_s)
         self.zupt = ZuptModel(fc.zupt_velocity_sigma_m_s, imu.rate_hz, imu.gyro_noise_density_rad_s_sqrt_hz, imu.accel_noise_density_m_s2_sqrt_hz)
         self.wheel = WheelOdometryModel()
-        self.straight = StraightPipeModel(self.layout) if self.n_clones else None
+        self.straight = StraightPipeModel(self.layout) if "straight_pipe" in self.sensors else None
+        self.visual = VisualVelocityModel()
+        self.cylinder = CylinderAxisModel(self.layout, slots.index("cylinder_axis")) if "cylinder_axis" in self.sensors else None
+        self.icp = IcpIncrementModel(self.layout, slots.index("icp")) if "icp" in self.sensors else None
+        self.rings: list[RingProfile] = []
+        self.refinement = None  # optional fusion.window refinement hook (see attach_refinement)
         self.scale_sigmas = [e.scale_prior_sigma for e in robot.encoders]
         # propagation ticks on a fixed absolute time grid (deterministic under reordering)
         self.tick_ns = int(round(chunk / imu.rate_hz * 1e9))
@@ -151,6 +165,25 @@ class Estimator:
                 return
             src = "wheel_odometry"
             key = (int(m.t_ns), _KIND_RANK["twist"], "")
+        elif isinstance(m, BodyVelocity):
+            if "visual_velocity" not in self.sensors:
+                return
+            src = "visual_velocity"
+            key = (int(m.t_ns), _KIND_RANK[src], m.source)
+        elif isinstance(m, CylinderAxisObservation):
+            if "cylinder_axis" not in self.sensors:
+                return
+            src = "cylinder_axis"
+            key = (int(m.t_ns), _KIND_RANK[src], m.source)
+        elif isinstance(m, RelativePose):
+            if "icp" not in self.sensors:
+                return
+            src = "icp"
+            key = (int(m.t_ns), _KIND_RANK[src], m.source)
+        elif isinstance(m, RingProfile):
+            self.health.receive("ring_profile")
+            self.rings.append(m)
+            return
         elif isinstance(m, PoseWithCovariance):
             self.reanchor(m)
             return
@@ -526,6 +559,18 @@ class Estimator:
             if self.straight is not None and m.source == self.robot.encoders[0].name:
                 self._straight_pipe(t)
             self._odometry_row(t)
+        elif isinstance(m, BodyVelocity):
+            out = self.visual.measurement(m)
+            if out is None:
+                self.health.reject("visual_velocity", "nonfinite")
+                return
+            z, R, params = out
+            self._update("visual_velocity", 3, visual_velocity.residual, z, R, params)
+            self._odometry_row(t)
+        elif isinstance(m, CylinderAxisObservation):
+            self._cylinder(t, m)
+        elif isinstance(m, RelativePose):
+            self._icp(t, m)
         elif isinstance(m, TwistMeasurement):
             out = self.wheel.measurement(m)
             if out is None:
@@ -534,6 +579,41 @@ class Estimator:
             z, R, params = out
             self._update("wheel_odometry", 3, wheel_odometry.residual, z, R, params)
             self._odometry_row(t)
+
+    def _cylinder(self, t: float, m) -> None:
+        cm = self.cylinder
+        if not self.health.enabled(cm.name, t):
+            self.health.reject(cm.name, "switched_off")
+            return
+        had = cm.ref
+        out, reason = cm.measurement(t, m, self.x, self.P)
+        if out is None:
+            if reason == "reference":
+                if had is not None:
+                    self.health.interval(cm.name, "window", had[0], t)
+                self.health.fused[cm.name + ":references"] += 1
+            else:
+                self.health.reject(cm.name, reason)
+            return
+        z, R, params = out
+        res = self._update(cm.name, 4, cylinder_axis.residual, z, R, params)
+        if res.accepted:
+            cm.accepted(t)
+
+    def _icp(self, t: float, m) -> None:
+        im = self.icp
+        if self.health.enabled(im.name, t):
+            out, reason = im.measurement(m)
+            if out is None:
+                if reason not in ("not_converged",):
+                    self.health.reject(im.name, reason)
+            else:
+                z, R, params, k = out
+                self._update(im.name, k, icp_increment.residual, z, R, params)
+        else:
+            self.health.reject(im.name, "switched_off")
+        # the next increment starts at this scan
+        im.clone(m.t_ns, self.x, self.P)
 
     def _straight_pipe(self, t: float) -> None:
         sp = self.straight
@@ -549,8 +629,12 @@ class Estimator:
         r_short = sp.turn_rate(self.imu_g[i_short:i1], bg)
         was = sp.active
         if sp.step(t, self.x, self.P, r_long, r_short):
-            zz, RR, pp = sp.measurement()
-            self._update("straight_pipe", 4, straight_pipe.residual, zz, RR, pp)
+            if self.cylinder is not None and self.cylinder.active(t):
+                # the cylinder-axis model measures what this constraint assumes: never both
+                self.health.reject("straight_pipe", "cylinder_axis_active")
+            else:
+                zz, RR, pp = sp.measurement()
+                self._update("straight_pipe", 4, straight_pipe.residual, zz, RR, pp)
         if was and not sp.active:
             self.health.interval("straight_pipe", "straight", sp.t_begin, t)
 
@@ -577,6 +661,8 @@ class Estimator:
             self.t_s, self.x.copy(), self.P.copy(), self.k, self.n_rec, self.n_odo,
             tuple(e.snapshot() for e in self.encoders.values()), self.health.snapshot(), self._zaru_t,
             self.straight.snapshot() if self.straight is not None else None,
+            self.cylinder.snapshot() if self.cylinder is not None else None,
+            self.icp.snapshot() if self.icp is not None else None,
         )
 
     def _save(self) -> None:
@@ -586,9 +672,13 @@ class Estimator:
         snap = self.queue.rewind(t_ns)
         if snap is None:
             return False
-        t_s, x, P, k, n_rec, n_odo, encs, hs, self._zaru_t, sps = snap
+        t_s, x, P, k, n_rec, n_odo, encs, hs, self._zaru_t, sps, cys, ics = snap
         if self.straight is not None:
             self.straight.restore(sps)
+        if self.cylinder is not None:
+            self.cylinder.restore(cys)
+        if self.icp is not None:
+            self.icp.restore(ics)
         self.t_s, self.x, self.P, self.k = t_s, x.copy(), P.copy(), k
         self.n_rec, self.n_odo = min(n_rec, self.n_rec), min(n_odo, self.n_odo)
         for e, s in zip(self.encoders.values(), encs):

@@ -25,8 +25,10 @@ from pipeodo.errors import ConfigError, LogError
 
 log = logging.getLogger(__name__)
 
-SENSORS = ("imu", "can", "wheel_odometry")
+SENSORS = ("imu", "can", "wheel_odometry", "camera", "lidar")
 CONSTRAINTS = ("zupt", "nonholonomic", "straight_pipe")
+# models a sensor brings (each can be dropped with a minus, e.g. imu,can,lidar,-icp)
+PERCEPTION = {"camera": ("visual_velocity",), "lidar": ("cylinder_axis", "icp")}
 
 
 def parse_sensors(text: str | None) -> set[str]:
@@ -39,7 +41,7 @@ def parse_sensors(text: str | None) -> set[str]:
         items = [s.strip() for s in text.split(",") if s.strip()]
         minus = {s[1:] for s in items if s.startswith("-")}
         chosen = {s for s in items if not s.startswith("-")}
-        bad = sorted((chosen | minus) - set(SENSORS) - set(CONSTRAINTS) - {"encoder"})
+        bad = sorted((chosen | minus) - set(SENSORS) - set(CONSTRAINTS) - {"encoder", "visual_velocity", "cylinder_axis", "icp"})
         if bad:
             raise ConfigError(f"--sensors: unknown sensor(s) {', '.join(map(repr, bad))}; valid: {','.join(SENSORS + CONSTRAINTS)} (prefix '-' to drop a constraint)")
         if "imu" not in chosen:
@@ -49,16 +51,24 @@ def parse_sensors(text: str | None) -> set[str]:
         out.add("encoder")
     if "wheel_odometry" in chosen:
         out.add("wheel_odometry")
-    out |= set(CONSTRAINTS) - minus
-    return out
+    for sensor, models in PERCEPTION.items():
+        if sensor in chosen:
+            out |= set(models)
+    out |= {m for m in ("visual_velocity", "cylinder_axis", "icp") if m in chosen}
+    out |= set(CONSTRAINTS)
+    return out - minus
 
 
-def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, *, write_bag: bool = True, odometry_rate_hz: float = 50.0) -> dict:
+def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, *, write_bag: bool = True, odometry_rate_hz: float = 50.0,
+            rates=None) -> dict:
+    """Replay a log through the estimator (see the module docstring). ``sensors``: text as
+    ``--sensors`` or a set of fusion sensor names; perception models whose topics are missing
+    from the log are dropped. ``rates``: :class:`pipeodo.frontends.FrontendRates` or its text form."""
     from drivers.can.decode import EncoderDecoder
     from fusion.estimator import Estimator
     from pipeodo.io import open_log
     from pipeodo.trajectory import Trajectory, path_length_m, write_tum
-    from pipeodo.types import CanFrame, ImuSample, TwistMeasurement
+    from pipeodo.types import CameraIntrinsics, CanFrame, ImageFrame, ImuSample, PointCloud, TwistMeasurement
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -71,12 +81,31 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, 
         for d in decoders:
             if hasattr(d, "arbitration_id"):
                 by_id.setdefault((d.arbitration_id, d.is_extended), []).append(d)
+        if robot.topics.camera_visual not in runlog.topics:
+            fusion_sensors.discard("visual_velocity")
+        if robot.topics.lidar not in runlog.topics:
+            fusion_sensors -= {"cylinder_axis", "icp"}
         est = Estimator(robot, sensors=fusion_sensors)
+        fe = None
+        want_ring = robot.topics.camera_profile in runlog.topics and (sensors is None or "camera" in str(sensors) or "visual_velocity" in fusion_sensors)
+        fe_names = [n for n in ("visual_velocity", "cylinder_axis", "icp") if n in fusion_sensors] + (["ring"] if want_ring else [])
+        if fe_names:
+            from pipeodo.frontends import FrontEnds, FrontendRates
+
+            fr = rates if isinstance(rates, FrontendRates) else FrontendRates.parse(rates)
+            fe = FrontEnds(robot, rates=fr, enabled=fe_names, motion=lambda t0, t1: est.relative_motion(t0, t1)[0])
         types = [ImuSample]
         if "encoder" in fusion_sensors or "zupt" in fusion_sensors:
             types.append(CanFrame)
         if "wheel_odometry" in fusion_sensors and robot.topics.wheel_odometry in runlog.topics:
             types.append(TwistMeasurement)
+        if fe is not None:
+            types += [CameraIntrinsics]
+            if {"visual_velocity", "ring"} & set(fe_names):
+                types.append(ImageFrame)
+            if {"cylinder_axis", "icp"} & set(fe_names):
+                types.append(PointCloud)
+        fe_types = (ImageFrame, PointCloud, CameraIntrinsics)
         if robot.topics.imu not in runlog.topics:
             raise LogError(f"{log_path}: no IMU topic {robot.topics.imu} (topics: {', '.join(sorted(runlog.topics))}); set topics.imu with -c or --set")
         duration = runlog.duration_s
@@ -97,6 +126,11 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, 
                     r = d.decode(m)
                     if r is not None:
                         feed(r)
+                continue
+            if type(m) in fe_types:
+                if fe is not None and est.initialised:
+                    for o in fe.process(m):
+                        feed(o)
                 continue
             feed(m)
             if bar is not None:
@@ -143,12 +177,22 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, 
             "covariance_repairs": stats["covariance_repairs"],
             "can_decoders": {d.cfg.name: d.stats.as_dict() for d in decoders},
             "state": stats.get("state"),
+            "frontends": fe.summary(duration) if fe is not None else None,
+            "ring_diameter": _ring_report(est, traj, robot) if fe is not None else None,
             "outputs": {"trajectory": str(out / "trajectory.tum"), "odometry_bag": str(bag_path) if bag_path else None},
         }
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
         return summary
     finally:
         runlog.close()
+
+
+def _ring_report(est, traj, robot) -> dict:
+    from pipeodo.frontends import ring_diameter_report
+
+    d = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(traj.p_WB, axis=0), axis=1))]
+    t_ns = np.round(traj.t_s * 1e9).astype(np.int64)
+    return ring_diameter_report(est.rings, lambda t: np.interp(t, t_ns, d), robot.pipe.nominal_diameter_m)
 
 
 def _json_default(o):

@@ -219,6 +219,86 @@ class RobotDescriptionMessage:
     toml: str
 
 
+# -- perception measurements (front-end outputs the estimator takes; pipeodo.frontends) -----------
+
+
+@dataclass(frozen=True, slots=True)
+class BodyVelocity:
+    """Mean body velocity over [t0_ns, t1_ns] from laser-scaled visual flow, stamped at the midpoint.
+
+    v_B: (3,) velocity of B expressed in B, m/s (rotation over the interval compensated by the
+    gyro, camera lever arm removed). covariance: (3, 3).
+    """
+
+    t_ns: int
+    v_B: np.ndarray
+    covariance: np.ndarray
+    t0_ns: int = 0
+    t1_ns: int = 0
+    n_features: int = 0
+    source: str = "camera"
+
+
+@dataclass(frozen=True, slots=True)
+class CylinderAxisObservation:
+    """The pipe axis seen from the body at t_ns (LiDAR cylinder fit or laser-ring ellipse fit).
+
+    axis_B: (3,) unit direction of the pipe axis in B, pointing forward (x_B . axis_B > 0).
+    offset_B: (3,) position of the origin of B relative to the axis, orthogonal to it.
+    basis_B: (3, 2) two unit vectors orthogonal to ``axis_B``; covariance: (4, 4) over
+    [axis tilt (2, rad), offset (2, m)] in those columns. regularity: cylindrical regularity R
+    (inliers / cropped points); origin_inside: the sensor lies inside the fitted cylinder.
+    """
+
+    t_ns: int
+    axis_B: np.ndarray
+    offset_B: np.ndarray
+    basis_B: np.ndarray
+    covariance: np.ndarray
+    radius_m: float
+    regularity: float = 1.0
+    n_points: int = 0
+    origin_inside: bool = True
+    source: str = "lidar"
+
+
+@dataclass(frozen=True, slots=True)
+class RelativePose:
+    """Relative motion T_B0B1 of the body between two scans at t0_ns and t_ns (e.g. KISS-ICP).
+
+    information: (6, 6) over [dtheta, dp] of the increment (right perturbation, dp in B0); may be
+    rank-deficient (an unobserved axial direction in a straight pipe). covariance: (6, 6) with a
+    weak prior in those directions. converged: False for the first scan of a chain (no increment:
+    the estimator only takes the clone of the pose at t_ns).
+    """
+
+    t_ns: int
+    t0_ns: int
+    T_B0B1: np.ndarray
+    information: np.ndarray
+    covariance: np.ndarray
+    converged: bool = True
+    source: str = "lidar"
+
+
+@dataclass(frozen=True, slots=True)
+class RingProfile:
+    """One laser ring fit: the pipe's cross-section at the laser plane (t_ns).
+
+    diameter_m: mean of the ring's largest and smallest diameter; centre_B: (3,) where the pipe
+    axis crosses the laser plane, in B; tilt_rad: angle between the laser plane normal and the axis.
+    """
+
+    t_ns: int
+    diameter_m: float
+    diameter_sigma_m: float
+    min_diameter_m: float
+    max_diameter_m: float
+    centre_B: np.ndarray
+    tilt_rad: float
+    n_points: int = 0
+
+
 Measurement = (
     ImuSample
     | CanFrame
@@ -232,4 +312,8 @@ Measurement = (
     | Odometry
     | StaticTransform
     | RobotDescriptionMessage
+    | BodyVelocity
+    | CylinderAxisObservation
+    | RelativePose
+    | RingProfile
 )

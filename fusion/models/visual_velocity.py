@@ -1,0 +1,57 @@
+"""Laser-scaled visual velocity: the body velocity v_B measured by KLT flow + ring-laser depth.
+
+The front-end (:mod:`mapping.visual_velocity`, wired by :mod:`pipeodo.frontends`) gives the mean
+velocity of B over a frame interval [t0, t1], expressed in B, with the camera lever arm and the
+gyro-measured rotation over the interval already removed (``v_B = (R_BC t + (I - R_B0B1) t_BC) / dt``).
+The measurement is stamped at the interval's midpoint, where the mean velocity equals the
+instantaneous one to second order in the acceleration:
+
+    h(x) = R_WB^T v_W                        (3,)
+
+R = the front-end's covariance (fit residuals and the wall-model scale), floored at
+``sigma_floor_m_s`` per axis, plus ``(a_max dt)^2 / 12`` for the midpoint approximation and the
+B0-versus-B(mid) frame difference (|w| dt / 2 |v|).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from fusion.models._kinematics import body_velocity
+
+
+@njit(cache=True)
+def residual(x, X, z, params):
+    """Y[i] = z - R_i^T v_i (params unused)."""
+    N = X.shape[0]
+    Y = np.empty((N, 3))
+    E = np.empty((3, 3))
+    vb = np.empty(3)
+    for i in range(N):
+        body_velocity(x, X[i], E, vb)
+        Y[i, 0] = z[0] - vb[0]
+        Y[i, 1] = z[1] - vb[1]
+        Y[i, 2] = z[2] - vb[2]
+    return Y
+
+
+class VisualVelocityModel:
+    name = "visual_velocity"
+    dim = 3
+
+    def __init__(self, *, sigma_floor_m_s: float = 2e-3, accel_max_m_s2: float = 0.2, max_speed_m_s: float = 3.0):
+        self.sigma_floor = sigma_floor_m_s
+        self.accel_max = accel_max_m_s2
+        self.max_speed = max_speed_m_s
+        self.params = np.zeros(1)
+
+    def measurement(self, m):
+        """(z, R, params) for a :class:`pipeodo.types.BodyVelocity`, or None if unusable."""
+        z = np.asarray(m.v_B, dtype=np.float64).reshape(3)
+        C = np.asarray(m.covariance, dtype=np.float64).reshape(3, 3)
+        if not (np.isfinite(z).all() and np.isfinite(C).all()) or float(np.linalg.norm(z)) > self.max_speed:
+            return None
+        dt = max((int(m.t1_ns) - int(m.t0_ns)) * 1e-9, 0.0)
+        R = 0.5 * (C + C.T) + np.eye(3) * (self.sigma_floor ** 2 + (self.accel_max * dt) ** 2 / 12.0)
+        return z.copy(), R, self.params
