@@ -202,27 +202,6 @@ class ModelClock:
         return (np.asarray(t_ns, dtype=np.int64) - self.t0_ns) * 1e-9
 
 
-def table_stimulus(t_s: np.ndarray, gyro_B: np.ndarray, accel_B: np.ndarray):
-    """Stimulus ``f(t_s) -> (gyro_B, accel_B)`` interpolating long sampled tables.
-
-    Cost per call is O(queries x log(table)): a 30-minute table at 200 Hz is read in
-    microseconds (``np.interp`` on a strided column would copy the whole column each call).
-    """
-    t = np.ascontiguousarray(t_s, dtype=np.float64)
-    g = np.ascontiguousarray(gyro_B, dtype=np.float64)
-    a = np.ascontiguousarray(accel_B, dtype=np.float64)
-    n = t.size
-
-    def f(ts):
-        ts = np.asarray(ts, dtype=np.float64)
-        i = np.clip(np.searchsorted(t, ts), 1, n - 1)
-        t0, t1 = t[i - 1], t[i]
-        w = np.clip((ts - t0) / np.where(t1 > t0, t1 - t0, 1.0), 0.0, 1.0)[:, None]
-        return g[i - 1] + w * (g[i] - g[i - 1]), a[i - 1] + w * (a[i] - a[i - 1])
-
-    return f
-
-
 class I2cImuSim:
     """The real I2C IMU driver (drivers.i2c via drivers.imu_source) reading the register-level
     model of ``robot.imu.model`` on a simulated SMBus. The model's stimulus is what the sensor
@@ -233,6 +212,7 @@ class I2cImuSim:
 
     def __init__(self, clock, t0_ns, truth: TruthTable, robot: RobotDescription, seed: int = 0) -> None:
         from drivers.devicemodels.base import SimI2CBus
+        from drivers.devicemodels.stimulus import from_arrays
         from drivers.i2c.bus import I2CBus
         from drivers.imu_source import ImuSource, driver_from_config
 
@@ -241,7 +221,7 @@ class I2cImuSim:
         meas = ImuModel(robot.imu, np.random.default_rng(seed), quantisation_bits=None).measure(
             t0_ns + np.round(truth.t_s * 1e9).astype(np.int64), truth.R_WB, truth.a_W, truth.w_B
         )
-        stim = table_stimulus(truth.t_s, meas.gyro_B, meas.accel_B)
+        stim = from_arrays(truth.t_s, meas.gyro_B, meas.accel_B)
         mclock = ModelClock(clock, t0_ns)
         self.bus_model = SimI2CBus(mclock, bus_hz=400_000.0)
         model = robot.imu.model.lower().replace("-", "").replace("_", "")

@@ -39,17 +39,32 @@ def sinusoid(gyro_amp=(0.5, 0.3, 1.0), accel_amp=(1.0, 0.5, 0.2), freq_hz=(0.7, 
 
 
 def from_arrays(t_s: np.ndarray, gyro_B: np.ndarray, accel_B: np.ndarray):
-    """Linear interpolation of sampled arrays (e.g. the simulator's true IMU signals)."""
-    t = np.asarray(t_s, dtype=np.float64)
-    g = np.asarray(gyro_B, dtype=np.float64)
-    a = np.asarray(accel_B, dtype=np.float64)
+    """Linear interpolation of sampled arrays (e.g. the simulator's true IMU signals).
+
+    ``t_s`` must be increasing. Outside ``[t_s[0], t_s[-1]]`` the end values hold (as
+    ``np.interp``), and at a sample time the sample is returned exactly. The tables are
+    copied once, here; a call costs O(queries x log(table)) -- a binary search, no pass over
+    the table -- so a 30-minute table at 200 Hz is read in microseconds per FIFO burst.
+    """
+    t = np.ascontiguousarray(t_s, dtype=np.float64)
+    g = np.ascontiguousarray(gyro_B, dtype=np.float64)
+    a = np.ascontiguousarray(accel_B, dtype=np.float64)
     if t.ndim != 1 or g.shape != (t.size, 3) or a.shape != (t.size, 3):
         raise ValueError(f"from_arrays needs t (N,), gyro (N, 3), accel (N, 3); got {t.shape}, {g.shape}, {a.shape}")
+    n = t.size
+    if n == 0:
+        raise ValueError("from_arrays needs at least one sample; got an empty table")
+    if n == 1:
+        return constant(g[0], a[0])
+    ga = np.concatenate([g, a], axis=1)  # one gather for both signals
+    dt = np.diff(t)
+    slope = np.diff(ga, axis=0) / np.where(dt > 0, dt, np.inf)[:, None]  # repeated times: step, no NaN
 
     def f(ts: np.ndarray):
-        ts = np.asarray(ts, dtype=np.float64)
-        gi = np.stack([np.interp(ts, t, g[:, i]) for i in range(3)], axis=1)
-        ai = np.stack([np.interp(ts, t, a[:, i]) for i in range(3)], axis=1)
-        return gi, ai
+        x = np.asarray(ts, dtype=np.float64)
+        j = np.clip(np.searchsorted(t, x, side="right") - 1, 0, n - 2)
+        out = ga[j] + (np.clip(x, t[0], t[-1]) - t[j])[:, None] * slope[j]
+        out[x >= t[-1]] = ga[-1]
+        return out[:, :3], out[:, 3:]
 
     return f

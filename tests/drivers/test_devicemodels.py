@@ -145,3 +145,35 @@ def test_candump_line_round_trip(t_ns, ident, ext, data, kind):
         is_remote=kind == "remote",
     )
     assert parse_candump_line(format_candump_line(f)) == f
+
+
+def test_from_arrays_matches_np_interp_and_holds_the_ends():
+    rng = np.random.default_rng(3)
+    t = np.cumsum(rng.uniform(0.001, 0.01, 500))
+    table = rng.normal(size=(500, 6))
+    g_tab, a_tab = table[:, :3], table[:, 3:]  # strided views, as the simulator's columns are
+    f = stimulus.from_arrays(t, g_tab, a_tab)
+    q = np.concatenate([rng.uniform(t[0] - 0.5, t[-1] + 0.5, 300), t[[0, 17, -1]]])
+    g, a = f(q)
+    ref_g = np.stack([np.interp(q, t, g_tab[:, i]) for i in range(3)], axis=1)
+    ref_a = np.stack([np.interp(q, t, a_tab[:, i]) for i in range(3)], axis=1)
+    np.testing.assert_allclose(g, ref_g, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(a, ref_a, rtol=0, atol=1e-12)
+    # at a sample time the sample itself, exactly; outside the table the end values
+    np.testing.assert_array_equal(g[-3:], g_tab[[0, 17, -1]])
+    g_out, a_out = f(np.array([t[0] - 10.0, t[-1] + 10.0]))
+    np.testing.assert_array_equal(g_out, g_tab[[0, -1]])
+    np.testing.assert_array_equal(a_out, a_tab[[0, -1]])
+
+
+def test_from_arrays_is_exact_on_a_linear_signal_and_rejects_bad_tables():
+    t = np.linspace(0.0, 10.0, 11)
+    g_tab = np.stack([t, 2 * t, -t], axis=1)
+    f = stimulus.from_arrays(t, g_tab, np.ones((11, 3)))
+    g, a = f(np.array([0.25, 3.5, 9.99]))
+    np.testing.assert_allclose(g, [[0.25, 0.5, -0.25], [3.5, 7.0, -3.5], [9.99, 19.98, -9.99]], atol=1e-12)
+    np.testing.assert_array_equal(a, np.ones((3, 3)))
+    g1, _ = stimulus.from_arrays(t[:1], g_tab[:1], np.ones((1, 3)))(np.array([-1.0, 5.0]))
+    np.testing.assert_array_equal(g1, np.zeros((2, 3)))
+    with pytest.raises(ValueError, match=r"from_arrays needs t \(N,\), gyro \(N, 3\), accel \(N, 3\); got \(11,\), \(11, 2\), \(11, 3\)"):
+        stimulus.from_arrays(t, g_tab[:, :2], np.ones((11, 3)))
