@@ -292,7 +292,8 @@ class CameraRenderer:
         lit = self.world.env.lighting
         s_cam = float(self.world.pipe_coords(T_WC[:3, 3])[0])
         amb_max = float(np.max(self.world.ambient(np.array([s_cam - 0.3, s_cam + 8.0]))))
-        h = self._coarse(T_WC, lit_only=amb_max * 255.0 < 0.5)
+        lit_only = amb_max * 255.0 < 0.5
+        h = self._coarse(T_WC, lit_only=lit_only)
         fall = self.robot.camera.sim.led_falloff_exponent
         rng_m = np.where(h.surface > 0, h.range_m, 1.0)
         E = lit.led_power * h.cos_incidence * self.beam_coarse / np.maximum(rng_m / R_REF_M, 0.2) ** fall
@@ -302,6 +303,8 @@ class CameraRenderer:
         q = float(np.quantile(wall, 0.98)) if wall.size else 1.0
         E = E * float(np.clip(AE_TARGET / max(q * self._tex_hi, 1e-6), AE_GAIN_MIN, AE_GAIN_MAX))
         E = np.where(h.surface == 0, lit.ambient_at_ends * 1.5, E)  # daylight through an open end
+        if lit_only:
+            E[~self._lit] = 0.0  # not cast: no LED light there and no daylight this deep inside
         hc, wc = self.coarse_shape
         surf = h.surface.reshape(hc, wc)
         S = np.nan_to_num(h.s, nan=0.0).reshape(hc, wc)

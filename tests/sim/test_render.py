@@ -169,3 +169,5 @@ def test_visual_frame_is_lit_by_the_leds(gas):
     centre = g[H // 2 - 20: H // 2 + 20, W // 2 - 20: W // 2 + 20].mean()
     ring = np.r_[g[H // 2 - 10: H // 2 + 10, 30:80].ravel(), g[H // 2 - 10: H // 2 + 10, W - 80: W - 30].ravel()]
     assert ring.mean() > 3 * centre + 10
+    # beyond 90 deg from the optical axis (image corners) the LEDs light nothing; deep inside no daylight
+    assert max(g[:8, :8].mean(), g[-8:, -8:].mean()) < 6
