@@ -1,8 +1,7 @@
 """Georeferencing: W (local odometry frame, z up) -> ENU at the pipe entry -> WGS84; GeoJSON and CSV.
 
-* WGS84 ellipsoid (a = 6378137 m, f = 1/298.257223563). Geodetic <-> ECEF exactly
-  (ECEF -> geodetic by Bowring's iteration to convergence, < 1e-9 m), ENU the local tangent plane
-  at the entry fix: ``x_ECEF = x0_ECEF + R_ECEF_ENU @ p_ENU``.
+* WGS84 geodetic <-> ECEF <-> ENU (the local tangent plane at the entry fix,
+  ``x_ECEF = x0_ECEF + R_ECEF_ENU @ p_ENU``) is :mod:`pipeodo.geodesy`, re-exported here.
 * W -> ENU: W's z is up already (gravity), so the transform is a yaw about up and a translation,
   ``p_ENU = Rz(yaw) p_W + t``: two GPS markers (entry and a point along the axis) fix it; more
   are fitted by weighted least squares (2-D Procrustes, weights from the fixes' horizontal
@@ -30,71 +29,26 @@ from pathlib import Path
 import numpy as np
 
 from pipeodo.errors import PipeodoError
+from pipeodo.geodesy import (  # noqa: F401  (re-exported)
+    WGS84_A,
+    WGS84_B,
+    WGS84_E2,
+    WGS84_F,
+    R_ecef_enu,
+    ecef_to_geodetic,
+    enu_to_geodetic,
+    geodetic_to_ecef,
+    geodetic_to_enu,
+)
 from pipeodo.trajectory import Trajectory
 
 logger = logging.getLogger(__name__)
 
-WGS84_A = 6378137.0
-WGS84_F = 1.0 / 298.257223563
-WGS84_B = WGS84_A * (1.0 - WGS84_F)
-WGS84_E2 = WGS84_F * (2.0 - WGS84_F)
-WGS84_EP2 = WGS84_E2 / (1.0 - WGS84_E2)
 M_PER_FT = 0.3048
 
 
 class GeorefError(PipeodoError):
     """GPS markers cannot georeference the run (too few, coincident, not covered by the trajectory)."""
-
-
-# ------------------------------------------------------------------------------ geodesy
-def geodetic_to_ecef(lat_deg, lon_deg, h_m) -> np.ndarray:
-    lat = np.radians(np.asarray(lat_deg, dtype=np.float64))
-    lon = np.radians(np.asarray(lon_deg, dtype=np.float64))
-    h = np.asarray(h_m, dtype=np.float64)
-    N = WGS84_A / np.sqrt(1.0 - WGS84_E2 * np.sin(lat) ** 2)
-    return np.stack(
-        [(N + h) * np.cos(lat) * np.cos(lon), (N + h) * np.cos(lat) * np.sin(lon), (N * (1.0 - WGS84_E2) + h) * np.sin(lat)],
-        axis=-1,
-    )
-
-
-def ecef_to_geodetic(xyz) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(..., 3) ECEF -> (lat_deg, lon_deg, h_m): Bowring's parametric-latitude iteration."""
-    xyz = np.asarray(xyz, dtype=np.float64)
-    X, Y, Z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
-    p = np.hypot(X, Y)
-    lon = np.arctan2(Y, X)
-    beta = np.arctan2(Z, (1.0 - WGS84_F) * p)
-    lat = beta
-    for _ in range(6):  # quadratic-ish convergence: 1e-15 rad after 3 steps near the surface
-        lat = np.arctan2(Z + WGS84_EP2 * WGS84_B * np.sin(beta) ** 3, p - WGS84_E2 * WGS84_A * np.cos(beta) ** 3)
-        beta = np.arctan2((1.0 - WGS84_F) * np.sin(lat), np.cos(lat))
-    sl = np.sin(lat)
-    N = WGS84_A / np.sqrt(1.0 - WGS84_E2 * sl * sl)
-    h = p * np.cos(lat) + (Z + WGS84_E2 * N * sl) * sl - N
-    return np.degrees(lat), np.degrees(lon), h
-
-
-def R_ecef_enu(lat0_deg: float, lon0_deg: float) -> np.ndarray:
-    """Columns: east, north, up at (lat0, lon0) in ECEF."""
-    la, lo = math.radians(lat0_deg), math.radians(lon0_deg)
-    return np.array(
-        [
-            [-math.sin(lo), -math.sin(la) * math.cos(lo), math.cos(la) * math.cos(lo)],
-            [math.cos(lo), -math.sin(la) * math.sin(lo), math.cos(la) * math.sin(lo)],
-            [0.0, math.cos(la), math.sin(la)],
-        ]
-    )
-
-
-def enu_to_geodetic(p_ENU, lat0_deg: float, lon0_deg: float, h0_m: float):
-    x = geodetic_to_ecef(lat0_deg, lon0_deg, h0_m) + np.asarray(p_ENU, dtype=np.float64) @ R_ecef_enu(lat0_deg, lon0_deg).T
-    return ecef_to_geodetic(x)
-
-
-def geodetic_to_enu(lat_deg, lon_deg, h_m, lat0_deg: float, lon0_deg: float, h0_m: float) -> np.ndarray:
-    d = geodetic_to_ecef(lat_deg, lon_deg, h_m) - geodetic_to_ecef(lat0_deg, lon0_deg, h0_m)
-    return d @ R_ecef_enu(lat0_deg, lon0_deg)
 
 
 # ------------------------------------------------------------------------------ W -> ENU
