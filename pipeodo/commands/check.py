@@ -311,7 +311,7 @@ def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, sta
                     img = m.decode()
                     monitor.update(m.t_ns, measure(img))
                 n_visual += 1
-                last_visual = [m, img]
+                last_visual = [m, img, 1.0]
                 continue
             res["n_profile"] += 1
             k += 1
@@ -346,9 +346,9 @@ def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, sta
             if writer is not None:
                 rgb = None
                 if last_visual is not None:
-                    if last_visual[1] is None:
-                        last_visual[1] = last_visual[0].decode()
-                    rgb = _colours(last_visual[1], cam, rp.points_B @ R_CB.T + t_CB)
+                    if last_visual[1] is None:  # colours only: half-size JPEG decode (DCT scaling, ~3x faster)
+                        last_visual[1], last_visual[2] = _decode_half(last_visual[0]), 0.5
+                    rgb = _colours(last_visual[1], cam, rp.points_B @ R_CB.T + t_CB, last_visual[2])
                 writer.add(pts.points_W, pts.chainage_m, rgb, pts.deviation_m)
     if writer is not None:
         res["ply_vertices"] = writer.close()
@@ -388,11 +388,22 @@ def _runs(t: list, gap_s: float, min_len: int = 3) -> list[dict]:
     return out
 
 
-def _colours(img, cam, p_C):
-    """BGR image -> (N, 3) RGB of the pixels where the points p_C (N, 3) project (grey outside)."""
+def _decode_half(frame):
+    """A visual frame decoded at half size (JPEG DCT scaling); full size if that fails."""
+    import cv2
+    import numpy as np
+
+    img = cv2.imdecode(np.frombuffer(frame.data, dtype=np.uint8), cv2.IMREAD_REDUCED_COLOR_2)
+    return img if img is not None else frame.decode()
+
+
+def _colours(img, cam, p_C, scale: float = 1.0):
+    """BGR image -> (N, 3) RGB of the pixels where the points p_C (N, 3) project (grey outside);
+    ``scale`` = image size / camera model size."""
     import numpy as np
 
     uv, ok = cam.project(p_C)
+    uv = (uv + 0.5) * scale - 0.5
     h, w = img.shape[:2]
     u = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, w - 1)
     v = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, h - 1)
