@@ -14,7 +14,8 @@ Defect table ``dfx`` (m, DEF_W), column 0 the kind:
   0 dislocation: 1 at, 2 length, 3 half diameter step, 4 axis offset, 5 offset angle, 6 edge
   1 bump/dent:   1 centre s, 2 half length, 3 inward height, 4 centre angle, 5 half width (rad)
   2 circ. crack: 1 s, 2 half width (m), 3 depth, 4 lip height, 5 centre angle, 6 half extent (rad)
-  3 long. crack: 1 s start, 2 length, 3 depth, 4 lip height, 5 angle, 6 half width (m)
+  3 long. crack: 1 s start, 2 length, 3 depth, 4 lip height, 5 angle, 6 half width (m),
+                 7 nominal radius (for the texture's arc distance)
 Ovality ``ov`` = (a, major-axis angle, s_start, s_end): r *= 1 + a cos 2(phi - angle).
 Water ``wat`` (k, 3) = (s_start, s_end, depth at the invert), ramped over ``wramp``.
 """

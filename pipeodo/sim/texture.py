@@ -143,7 +143,7 @@ def tex_sample(tile, spacing, off_s, off_phi, joint_w, dfx, s, phi):
         elif kind == 3.0:
             if s > dfx[d, 1] and s < dfx[d, 1] + dfx[d, 2]:
                 a = abs((phi - dfx[d, 5] + math.pi) % (2.0 * math.pi) - math.pi)
-                if a * 0.15 < dfx[d, 6]:
+                if a * dfx[d, 7] < dfx[d, 6]:  # arc distance (nominal radius in column 7) < half width
                     dark *= 0.25
     dark *= 1.0 / 255.0
     w00 = (1 - ws) * (1 - wp) * dark

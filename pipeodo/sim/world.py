@@ -175,7 +175,7 @@ class PipeWorld:
                                math.radians(df.angular_extent_deg) / 2.0]
                     zones.append((df.at_m - 3 * hw, df.at_m + 3 * hw, hw / 2.0, drin))
                 else:
-                    row[:7] = [3, df.at_m, df.length_m, df.depth_m, df.lip_height_m, math.radians(df.angle_deg), hw]
+                    row[:8] = [3, df.at_m, df.length_m, df.depth_m, df.lip_height_m, math.radians(df.angle_deg), hw, r]
                     zones.append((df.at_m, df.at_m + df.length_m, hw / 2.0, drin))
             rows.append(row)
         self.dfx = np.ascontiguousarray(np.array(rows, dtype=np.float64).reshape(-1, rc.DEF_W))

@@ -260,3 +260,14 @@ def test_reducer_cone_and_hits():
     s, rho, phi = w.pipe_coords(P)
     assert np.count_nonzero((s > 3.0) & (s < 3.5)) > 300
     assert np.max(np.abs(rho - w.radius(s, phi))) < 1e-5
+
+
+def test_cracks_are_grooves_with_lips_and_dark_in_the_texture():
+    w = PipeWorld.from_scenario(load_scenario("stormwater-18in"))
+    phi = math.radians(30.0)  # the longitudinal crack at 17.0-18.2 m
+    # references at the same angles before the crack (the pipe is 2 % oval)
+    assert w.radius(17.5, phi) - w.radius(16.5, phi) == pytest.approx(0.002, abs=1e-9)  # groove: 2 mm outward
+    lip = phi + 0.003 / 0.2286  # two half-widths beside it: the raised lip
+    assert w.radius(16.5, lip) - w.radius(17.5, lip) == pytest.approx(0.004, abs=1e-5)
+    a = w.albedo(np.array([17.5, 17.5]), np.array([phi, phi + 0.2])).mean(axis=1)
+    assert a[0] < 0.4 * a[1]
