@@ -46,7 +46,7 @@ def _wrap(d):
     return d
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def _compose_visual(E, S, PH, surf, H, W, F, tile, spacing, off_s, off_phi, joint_w, dfx,
                     vign, noise, noise_off, read_noise, water_bgr, out):
     """Full-resolution visual frame from the coarse grids (E irradiance, S chainage, PH pipe angle).
@@ -133,7 +133,7 @@ def _compose_visual(E, S, PH, surf, H, W, F, tile, spacing, off_s, off_phi, join
                         k = 0
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def _splat_stripe(uv, ok, inten, sigma, img):
     """max-splat a Gaussian (sigma px) across the polyline uv[i] -> uv[i+1] (both ok)."""
     H = img.shape[0]
@@ -176,7 +176,7 @@ def _splat_stripe(uv, ok, inten, sigma, img):
                     img[v, u] = val
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def _compose_profile(stripe, bg, noise, noise_off, read_noise, out):
     """uint8 BGR: dark background + red stripe (a little green/blue spill) + read noise."""
     H = stripe.shape[0]

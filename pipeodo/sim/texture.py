@@ -97,7 +97,7 @@ def make_tile(material: str, rng: np.random.Generator, contrast: float = 1.0) ->
     return np.clip(img * 255.0 + 0.5, 0.0, 255.0).astype(np.uint8)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", fastmath=True)
 def tex_sample(tile, spacing, off_s, off_phi, joint_w, dfx, s, phi):
     """Bilinear, wrapped tile lookup at (s, phi) with per-section offsets; dark joints, cracks.
     Returns (b, g, r)."""
