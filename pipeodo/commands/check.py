@@ -38,7 +38,7 @@ def command(
     ground_truth: bool = typer.Option(False, "--ground-truth", help="Simulated logs: use /ground_truth/pose as the trajectory."),
     ring_stride: int = typer.Option(2, min=1, help="Use every N-th profiling frame (fast path; 2 = a ring every ~1.3 cm at 0.2 m/s)."),
     voxel_mm: float = typer.Option(5.0, help="Ring-map voxel edge, mm."),
-    start_chainage_m: float = typer.Option(0.0, help="Chainage of the start of the run, m."),
+    start_chainage_m: float = typer.Option(None, help="Chainage of the start of the run, m (default: the simulated scenario's, else 0)."),
     progress: bool = typer.Option(True, help="Show progress bars."),
 ) -> None:
     """Check a run: sensor verdicts, distance, diameter against records, elbows, defects, map."""
@@ -52,7 +52,11 @@ def command(
 
 
 # ------------------------------------------------------------------------------ the check
-def run_check(log_path, out_dir, robot=None, trajectory=None, ground_truth=False, ring_stride=2, voxel_m=0.005, start_chainage_m=0.0, progress=True) -> dict:
+def run_check(log_path, out_dir, robot=None, trajectory=None, ground_truth=False, ring_stride=2, voxel_m=0.005, start_chainage_m=None, progress=True) -> dict:
+    """Run the check and write REPORT/ (see the module docstring); returns the summary dict.
+
+    ``start_chainage_m`` None: the ``[mission] start_chainage_m`` of a simulated log's scenario
+    (``/sim/scenario``), else 0 (a real run starts at the entry)."""
     from pipeodo.io import open_log
 
     out = Path(out_dir)
@@ -63,6 +67,8 @@ def run_check(log_path, out_dir, robot=None, trajectory=None, ground_truth=False
         sensors, missing = _sensor_health(log, robot)
         duration = float(log.duration_s)
         has_gt = robot.topics.ground_truth in log.topics
+        if start_chainage_m is None:
+            start_chainage_m = _scenario_start_chainage(log, notes)
     traj, est_summary, traj_source = _trajectory(log_path, out, robot, trajectory, ground_truth, has_gt, progress, notes)
     if est_summary:
         _merge_estimator_health(sensors, est_summary)
@@ -97,6 +103,22 @@ def run_check(log_path, out_dir, robot=None, trajectory=None, ground_truth=False
     _report(summary, out)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
     return summary
+
+
+def _scenario_start_chainage(log, notes: list) -> float:
+    from pipeodo.errors import PipeodoError
+    from pipeodo.tomlio import loads
+
+    text = log.text("/sim/scenario") if "/sim/scenario" in log.topics else None
+    if not text:
+        return 0.0
+    try:
+        s0 = float(loads(text, "/sim/scenario").get("mission", {}).get("start_chainage_m", 0.0))
+    except (PipeodoError, TypeError, ValueError):
+        return 0.0
+    if s0:
+        notes.append(f"chainage starts at {s0:g} m (the simulated scenario's mission.start_chainage_m)")
+    return s0
 
 
 def _json_default(o):
