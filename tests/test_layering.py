@@ -12,7 +12,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("pipeodo", "drivers", "fusion", "mapping")
-WIRING = ("pipeodo/pipeline.py", "pipeodo/live", "pipeodo/cli.py", "pipeodo/commands/")
+WIRING = ("pipeodo/pipeline.py", "pipeodo/frontends.py", "pipeodo/live", "pipeodo/cli.py", "pipeodo/commands/")
 HARDWARE = ("smbus2", "can", "serial", "pyrealsense2")
 
 
