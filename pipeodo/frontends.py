@@ -51,8 +51,9 @@ class FrontendRates:
     on one core here with the reference sensor rates (tools/bench_pipeline.py)."""
 
     ring_hz: float = 2.0
-    visual_hz: float = 5.0
+    visual_hz: float = 3.0  # frame *pairs* per second (two consecutive visual frames each)
     lidar_hz: float = 2.0
+    visual_scale: float = 0.5  # visual frames decoded at this scale (JPEG DCT scaling: 1, 0.5, 0.25)
 
     @classmethod
     def parse(cls, text: str | None) -> "FrontendRates":
@@ -64,7 +65,7 @@ class FrontendRates:
             if not item.strip():
                 continue
             k, _, v = item.partition("=")
-            key = {"ring": "ring_hz", "visual": "visual_hz", "lidar": "lidar_hz"}.get(k.strip())
+            key = {"ring": "ring_hz", "visual": "visual_hz", "lidar": "lidar_hz", "visual_scale": "visual_scale"}.get(k.strip())
             try:
                 f = float(v)
             except ValueError:
@@ -142,7 +143,7 @@ class FrontEnds:
     """Decimated perception front-ends; :meth:`process` returns the measurements of one message."""
 
     def __init__(self, robot, *, rates: FrontendRates | None = None, enabled=FRONTENDS, motion=None,
-                 regularity_on: float = 0.7, regularity_off: float = 0.6, min_points: int = 200):
+                 regularity_on: float = 0.7, regularity_off: float = 0.6, min_points: int = 200, image_filter=None):
         import cv2
 
         from fusion.factor_selection import FactorSelector
@@ -159,12 +160,13 @@ class FrontEnds:
         self.enabled = set(enabled)
         self.rates = rates or FrontendRates()
         self.motion = motion
+        self.image_filter = image_filter  # e.g. a fog model in tools/ablation.py: img -> img
         self.camera = FisheyeCamera.from_config(robot.camera)
         self.plane = LaserPlane.from_config(robot.laser)
         self.T_BC = robot.camera.T_BC.matrix()
         self.T_BL = robot.lidar.T_BL.matrix()
         self.T_LB = _se3_inv(self.T_BL)
-        half = robot.camera.rate_hz / 2.0  # visual and profile frames alternate
+        half = robot.camera.rate_hz  # visual and profile frames each at the camera rate, interleaved
         self.dec_ring = _Decimator(self.rates.ring_hz if "ring" in self.enabled else 0.0, half)
         self.dec_vis = _Decimator(self.rates.visual_hz if "visual_velocity" in self.enabled else 0.0, half)
         self.dec_lidar = _Decimator(self.rates.lidar_hz if ({"cylinder_axis", "icp"} & self.enabled) else 0.0, robot.lidar.rate_hz)
@@ -172,9 +174,11 @@ class FrontEnds:
                                        cylinder_enabled="cylinder_axis" in self.enabled, icp_enabled="icp" in self.enabled,
                                        visual_enabled="visual_velocity" in self.enabled)
         self.monitor = ImageQualityMonitor()
-        self.klt = KltTracker()
-        self._KltTracker = KltTracker
-        self._klt_t_ns: int | None = None
+        from mapping.klt import KltParams
+
+        self.klt = KltTracker(KltParams(max_corners=150, min_tracks=10 ** 6))
+        self._pair_first: int | None = None
+        self._set_visual_camera(self.camera)
         self.wall_B = None
         self._wall_t_ns = -(1 << 62)
         self._wall_sigma = 0.0
@@ -194,7 +198,11 @@ class FrontEnds:
                 self.stats.frames["profile"] += 1
                 return self._profile(m) if self.dec_ring.keep(m.t_ns) else []
             self.stats.frames["visual"] += 1
-            return self._visual(m) if self.dec_vis.keep(m.t_ns) else []
+            if self._pair_first is not None:
+                return self._visual(m)  # second frame of a pair
+            if self.dec_vis.keep(m.t_ns):
+                self._visual_first(m)
+            return []
         if isinstance(m, PointCloud):
             self.stats.frames["lidar"] += 1
             return self._lidar(m) if self.dec_lidar.keep(m.t_ns) else []
@@ -203,7 +211,34 @@ class FrontEnds:
 
             if m.model == "equidistant":
                 self.camera = FisheyeCamera(m.width, m.height, m.fx, m.fy, m.cx, m.cy, tuple(m.distortion)[:4] if len(m.distortion) >= 4 else (0.0,) * 4)
+                self._set_visual_camera(self.camera)
         return []
+
+    def _set_visual_camera(self, cam) -> None:
+        """The camera model of the (scaled) visual frames: pixel centres map as u' = (u + 0.5) s - 0.5."""
+        from pipeodo.camera import FisheyeCamera
+
+        s = self.rates.visual_scale
+        if s not in (1.0, 0.5, 0.25):
+            raise ConfigError(f"front-ends: visual_scale {s} must be 1, 0.5 or 0.25 (JPEG decoder scaling)")
+        self.vis_camera = FisheyeCamera(int(cam.width * s), int(cam.height * s), cam.fx * s, cam.fy * s, (cam.cx + 0.5) * s - 0.5,
+                                        (cam.cy + 0.5) * s - 0.5, cam.k)
+
+    def _decode_visual(self, m: ImageFrame) -> np.ndarray:
+        import cv2
+
+        s = self.rates.visual_scale
+        if s == 1.0:
+            return self._decode(m)
+        c0 = time.process_time()
+        flag = cv2.IMREAD_REDUCED_GRAYSCALE_2 if s == 0.5 else cv2.IMREAD_REDUCED_GRAYSCALE_4
+        img = cv2.imdecode(np.frombuffer(m.data, dtype=np.uint8), flag)
+        self.cost_s["decode"] += time.process_time() - c0
+        if img is None:
+            from pipeodo.errors import LogError
+
+            raise LogError(f"image at t={m.t_ns} ns ({m.kind}) could not be decoded as {m.format}")
+        return img if self.image_filter is None else self.image_filter(img)
 
     def _ts(self, t_ns: int) -> float:
         return (int(t_ns) - (self.t0_ns or 0)) * 1e-9
@@ -221,7 +256,7 @@ class FrontEnds:
         c0 = time.process_time()
         img = m.decode()
         self.cost_s["decode"] += time.process_time() - c0
-        return img
+        return img if self.image_filter is None else self.image_filter(img)
 
     # ------------------------------------------------------------------ laser ring
     def _profile(self, m: ImageFrame) -> list:
@@ -260,36 +295,40 @@ class FrontEnds:
         return out
 
     # ------------------------------------------------------------------ visual velocity
+    def _visual_first(self, m: ImageFrame) -> None:
+        """First frame of a pair: quality check; corners detected afresh (a pair spans one frame period)."""
+        from mapping.image_quality import measure
+
+        img = self._decode_visual(m)
+        self.stats.processed["visual"] += 1
+        c0 = time.process_time()
+        ok = self.monitor.update(int(m.t_ns), measure(img, None))
+        self.cost_s["quality"] += time.process_time() - c0
+        use = self.selector.camera_state(self._ts(m.t_ns), ok, self.monitor._cause)
+        if not use:
+            return
+        c0 = time.process_time()
+        self.klt.reset()
+        self.klt.step(img)
+        self.cost_s["klt"] += time.process_time() - c0
+        self._pair_first = int(m.t_ns)
+
     def _visual(self, m: ImageFrame) -> list:
+        """Second frame of a pair: track, check quality with the tracked count, estimate v_B."""
         from mapping.image_quality import measure
         from mapping.visual_velocity import estimate_body_velocity
 
-        img = self._decode(m)
+        t_prev, self._pair_first = self._pair_first, None
+        img = self._decode_visual(m)
         self.stats.processed["visual"] += 1
-        t = self._ts(m.t_ns)
-        if self.monitor.fogged:
-            # fogged: no tracking (nothing to track); contrast and sharpness decide when it clears
-            c0 = time.process_time()
-            q = measure(img, None)
-            ok = self.monitor.update(int(m.t_ns), q)
-            self.cost_s["quality"] += time.process_time() - c0
-            self.selector.camera_state(t, ok, self.monitor._cause)
-            if ok:
-                self.klt.reset()
-                self.klt.step(img)
-                self._klt_t_ns = int(m.t_ns)
-            return []
         c0 = time.process_time()
         pair = self.klt.step(img)
-        t_prev = self._klt_t_ns
-        self._klt_t_ns = int(m.t_ns)
         self.cost_s["klt"] += time.process_time() - c0
         c0 = time.process_time()
-        q = measure(img, self.klt.n_tracked if pair is not None else None)
-        ok = self.monitor.update(int(m.t_ns), q)
+        ok = self.monitor.update(int(m.t_ns), measure(img, len(pair.uv0) if pair is not None else 0))
         self.cost_s["quality"] += time.process_time() - c0
-        use = self.selector.camera_state(t, ok, self.monitor.intervals[-1].cause if self.monitor.intervals and not ok else "")
-        if not use or pair is None or t_prev is None:
+        use = self.selector.camera_state(self._ts(m.t_ns), ok, self.monitor._cause)
+        if not use or pair is None:
             return []
         if self.wall_B is None or int(m.t_ns) - self._wall_t_ns > 2_000_000_000:
             self.stats.fail("visual:no_wall_model")
@@ -298,7 +337,8 @@ class FrontEnds:
         dt = (int(m.t_ns) - t_prev) * 1e-9
         T01 = self._motion(t_prev, int(m.t_ns))
         try:
-            vv = estimate_body_velocity(pair.uv0, pair.uv1, dt, self.camera, self.wall_B, self.T_BC, T01[:3, :3], depth_scale_sigma=self._wall_sigma)
+            vv = estimate_body_velocity(pair.uv0, pair.uv1, dt, self.vis_camera, self.wall_B, self.T_BC, T01[:3, :3],
+                                        depth_scale_sigma=self._wall_sigma)
         except Exception as exc:
             log.debug("visual velocity at %d: %s", m.t_ns, exc)
             vv = None

@@ -60,7 +60,7 @@ def parse_sensors(text: str | None) -> set[str]:
 
 
 def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, *, write_bag: bool = True, odometry_rate_hz: float = 50.0,
-            rates=None) -> dict:
+            rates=None, image_filter=None, estimator_options: dict | None = None) -> dict:
     """Replay a log through the estimator (see the module docstring). ``sensors``: text as
     ``--sensors`` or a set of fusion sensor names; perception models whose topics are missing
     from the log are dropped. ``rates``: :class:`pipeodo.frontends.FrontendRates` or its text form."""
@@ -85,7 +85,7 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, 
             fusion_sensors.discard("visual_velocity")
         if robot.topics.lidar not in runlog.topics:
             fusion_sensors -= {"cylinder_axis", "icp"}
-        est = Estimator(robot, sensors=fusion_sensors)
+        est = Estimator(robot, sensors=fusion_sensors, **(estimator_options or {}))
         fe = None
         want_ring = robot.topics.camera_profile in runlog.topics and (sensors is None or "camera" in str(sensors) or "visual_velocity" in fusion_sensors)
         fe_names = [n for n in ("visual_velocity", "cylinder_axis", "icp") if n in fusion_sensors] + (["ring"] if want_ring else [])
@@ -93,7 +93,8 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, 
             from pipeodo.frontends import FrontEnds, FrontendRates
 
             fr = rates if isinstance(rates, FrontendRates) else FrontendRates.parse(rates)
-            fe = FrontEnds(robot, rates=fr, enabled=fe_names, motion=lambda t0, t1: est.relative_motion(t0, t1)[0])
+            fe = FrontEnds(robot, rates=fr, enabled=fe_names, motion=lambda t0, t1: est.relative_motion(t0, t1)[0],
+                           image_filter=image_filter)
         types = [ImuSample]
         if "encoder" in fusion_sensors or "zupt" in fusion_sensors:
             types.append(CanFrame)

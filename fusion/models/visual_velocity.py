@@ -8,9 +8,14 @@ instantaneous one to second order in the acceleration:
 
     h(x) = R_WB^T v_W                        (3,)
 
-R = the front-end's covariance (fit residuals and the wall-model scale), floored at
-``sigma_floor_m_s`` per axis, plus ``(a_max dt)^2 / 12`` for the midpoint approximation and the
-B0-versus-B(mid) frame difference (|w| dt / 2 |v|).
+R = the front-end's covariance (fit residuals and the wall-model scale), plus ``sigma_floor_m_s``
+per axis, plus ``(a_max dt)^2 / 12`` for the midpoint approximation, plus a speed-proportional
+term ``(sigma_scale * z)(sigma_scale * z)^T`` along the measured velocity. The last two are
+measured, not assumed: on simulator frames (elbows-12in, pairs of consecutive visual frames,
+true wall and rotation) the front-end's speed is 5.5 % low on average (pyramidal LK under the
+scale change of a wall seen in forward motion) with a scatter 2-3x its fit covariance, so
+``sigma_scale = 0.06`` and ``sigma_floor = 4 mm/s``. A visual scale state (estimated like the
+encoder scale) would remove the bias instead of covering it; it is not in the state yet.
 """
 
 from __future__ import annotations
@@ -40,8 +45,9 @@ class VisualVelocityModel:
     name = "visual_velocity"
     dim = 3
 
-    def __init__(self, *, sigma_floor_m_s: float = 2e-3, accel_max_m_s2: float = 0.2, max_speed_m_s: float = 3.0):
+    def __init__(self, *, sigma_floor_m_s: float = 4e-3, sigma_scale: float = 0.06, accel_max_m_s2: float = 0.2, max_speed_m_s: float = 3.0):
         self.sigma_floor = sigma_floor_m_s
+        self.sigma_scale = sigma_scale
         self.accel_max = accel_max_m_s2
         self.max_speed = max_speed_m_s
         self.params = np.zeros(1)
@@ -54,4 +60,5 @@ class VisualVelocityModel:
             return None
         dt = max((int(m.t1_ns) - int(m.t0_ns)) * 1e-9, 0.0)
         R = 0.5 * (C + C.T) + np.eye(3) * (self.sigma_floor ** 2 + (self.accel_max * dt) ** 2 / 12.0)
+        R += self.sigma_scale ** 2 * np.outer(z, z)
         return z.copy(), R, self.params
