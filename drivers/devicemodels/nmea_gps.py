@@ -11,18 +11,19 @@ from __future__ import annotations
 
 import datetime as _dt
 import os
-import threading
 from collections import deque
 from collections.abc import Callable
 
 import numpy as np
 
-from drivers.devicemodels.trigger_controller import open_pty
+from drivers.devicemodels.pty import PtyDeviceModel
 from drivers.serial.clock_sync import HostClock
 from drivers.serial.nmea import KNOT_M_S, format_angle, with_checksum
 
 
-class NmeaGpsModel:
+class NmeaGpsModel(PtyDeviceModel):
+    thread_name = "gps-model"
+
     def __init__(
         self,
         position: Callable[[int], tuple[float, float, float]],
@@ -38,7 +39,7 @@ class NmeaGpsModel:
         garbage_probability: float = 0.0,
         seed: int = 0,
     ) -> None:
-        self.master_fd, self._slave_fd, self.port = open_pty()
+        super().__init__()
         self.position = position
         self.rate_hz = rate_hz
         self.clock = clock or HostClock()
@@ -51,8 +52,6 @@ class NmeaGpsModel:
         self.p_garbage = garbage_probability
         self.rng = np.random.default_rng(seed)
         self.sent: deque[tuple[int, float, float, float]] = deque(maxlen=4096)  # recent epochs with a fix
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
 
     def sentences(self, t_ns: int) -> list[str]:
         """The GGA and RMC lines of the epoch at host time ``t_ns``."""
@@ -75,27 +74,6 @@ class NmeaGpsModel:
             gga = f"{self.talker}GGA,{hms},,,,,0,00,99.9,,M,,M,,"
             rmc = f"{self.talker}RMC,{hms},V,,,,,,,{date},,,N"
         return [with_checksum(gga), with_checksum(rmc)]
-
-    def start(self) -> "NmeaGpsModel":
-        self._thread = threading.Thread(target=self._run, name="gps-model", daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-        for fd in (self.master_fd, self._slave_fd):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-
-    def __enter__(self) -> "NmeaGpsModel":
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
 
     def _run(self) -> None:
         t_next = self.clock.now_ns() + 50_000_000

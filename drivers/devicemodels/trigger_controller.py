@@ -15,26 +15,19 @@ from __future__ import annotations
 
 import errno
 import os
-import threading
-import tty
 from collections import deque
 from collections.abc import Callable
 
 import numpy as np
 
+from drivers.devicemodels.pty import PtyDeviceModel, open_pty  # noqa: F401  (open_pty re-exported)
 from drivers.serial import trigger_protocol as tp
 from drivers.serial.clock_sync import HostClock
 
 
-def open_pty() -> tuple[int, int, str]:
-    """A pty pair in raw mode: (master fd, slave fd, slave path for pyserial)."""
-    master, slave = os.openpty()
-    tty.setraw(slave)
-    os.set_blocking(master, False)
-    return master, slave, os.ttyname(slave)
+class TriggerControllerModel(PtyDeviceModel):
+    thread_name = "trigger-model"
 
-
-class TriggerControllerModel:
     def __init__(
         self,
         pair_rate_hz: float = 30.0,
@@ -51,7 +44,7 @@ class TriggerControllerModel:
         start_seq: int = 0,
         history: int = 4096,
     ) -> None:
-        self.master_fd, self._slave_fd, self.port = open_pty()
+        super().__init__()
         self.clock = clock or HostClock()
         self.pair_rate_hz = pair_rate_hz
         self.exposure_us = exposure_us
@@ -66,8 +59,6 @@ class TriggerControllerModel:
         self.fired: deque[tuple[int, str]] = deque(maxlen=history)  # (host ns, kind) of recent triggers
         self.bytes_dropped = 0  # UART overflow: the host did not read fast enough
         self.configs: list[tp.ConfigMessage] = []
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
         self._t0_host: int | None = None
         self._parser = tp.StreamParser()
 
@@ -79,25 +70,7 @@ class TriggerControllerModel:
 
     def start(self) -> "TriggerControllerModel":
         self._t0_host = self.clock.now_ns()
-        self._thread = threading.Thread(target=self._run, name="trigger-model", daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-        for fd in (self.master_fd, self._slave_fd):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-
-    def __enter__(self) -> "TriggerControllerModel":
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
+        return super().start()
 
     def _write(self, data: bytes) -> None:
         try:
