@@ -8,16 +8,14 @@ last RMC (if any) said 'A'.
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Callable, Iterator
 
 from drivers.serial.nmea import GgaSentence, NmeaStream, RmcSentence, gga_to_fix
-from drivers.serial.trigger_source import open_serial
-from pipeodo.errors import DeviceError
+from drivers.serial.port import SerialPortReader
 from pipeodo.types import GpsFix
 
 
-class GpsSource:
+class GpsSource(SerialPortReader):
     name = "gps"
 
     def __init__(
@@ -30,13 +28,8 @@ class GpsSource:
         vertical_sigma_m: float = 1.0,
         label: str = "marker",
     ) -> None:
-        import time
-
-        self._ser = open_serial(port, baudrate, timeout_s=0.1) if isinstance(port, str) else port
-        self.port = port if isinstance(port, str) else getattr(port, "port", "serial")
-        self._clock = clock or time.time_ns
+        super().__init__(port, baudrate, 0.1, clock)
         self._stream = NmeaStream()
-        self._closed = threading.Event()
         self.sigma_h = horizontal_sigma_m
         self.sigma_v = vertical_sigma_m
         self.label = label
@@ -56,25 +49,10 @@ class GpsSource:
             "rmc_valid": self.rmc_valid,
         }
 
-    def close(self) -> None:
-        self._closed.set()
-        try:
-            self._ser.close()
-        except Exception:
-            pass
-
     def poll(self) -> list[GpsFix]:
-        import serial
-
-        try:
-            chunk = self._ser.read(max(1, self._ser.in_waiting))
-        except (serial.SerialException, OSError, TypeError) as exc:
-            if self._closed.is_set():
-                return []
-            raise DeviceError(f"serial port {self.port}: read failed ({exc})") from None
+        chunk, t_rx = self._read_chunk()
         if not chunk:
             return []
-        t_rx = self._clock()
         out = []
         for s in self._stream.feed(chunk):
             if isinstance(s, RmcSentence):

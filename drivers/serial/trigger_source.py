@@ -10,13 +10,12 @@ receive times of its messages. Garbage, CRC errors and sequence gaps are counted
 from __future__ import annotations
 
 import logging
-import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 from drivers.serial import trigger_protocol as tp
 from drivers.serial.clock_sync import PassiveClockSync
-from pipeodo.errors import DeviceError
+from drivers.serial.port import SerialPortReader, open_serial  # noqa: F401  (open_serial re-exported)
 
 log = logging.getLogger(__name__)
 
@@ -36,17 +35,7 @@ class TriggerEvent:
         return self.t_ns + self.exposure_ns // 2
 
 
-def open_serial(port: str, baudrate: int = 921600, timeout_s: float = 0.05):
-    """Open ``port`` with pyserial; a missing port is a DeviceError naming it."""
-    import serial
-
-    try:
-        return serial.Serial(port, baudrate=baudrate, timeout=timeout_s)
-    except (serial.SerialException, OSError) as exc:
-        raise DeviceError(f"serial port {port}: cannot open ({exc})") from None
-
-
-class TriggerSource:
+class TriggerSource(SerialPortReader):
     """Trigger events from the controller on ``port`` (or an already open serial object).
 
     pair_rate_hz / exposure_us: when given, a CONFIG message is sent on start.
@@ -65,14 +54,9 @@ class TriggerSource:
         exposure_us: int = 2000,
         max_skew: float = 200e-6,
     ) -> None:
-        import time
-
-        self._ser = open_serial(port, baudrate) if isinstance(port, str) else port
-        self.port = port if isinstance(port, str) else getattr(port, "port", "serial")
-        self._clock = clock or time.time_ns
+        super().__init__(port, baudrate, 0.05, clock)
         self._parser = tp.StreamParser()
         self._sync = PassiveClockSync(max_skew)
-        self._closed = threading.Event()
         self._pair_rate_hz = pair_rate_hz
         self._exposure_us = exposure_us
         self.status: tp.StatusMessage | None = None
@@ -93,26 +77,11 @@ class TriggerSource:
         self._ser.write(tp.encode_config(0, pair_rate_hz, exposure_us))
         self._ser.flush()
 
-    def close(self) -> None:
-        self._closed.set()
-        try:
-            self._ser.close()
-        except Exception:  # closing a pty whose other end is gone
-            pass
-
     def poll(self) -> list[TriggerEvent]:
         """Read what is available (waits up to the port timeout) and return the new events."""
-        import serial
-
-        try:
-            chunk = self._ser.read(max(1, self._ser.in_waiting))
-        except (serial.SerialException, OSError, TypeError) as exc:
-            if self._closed.is_set():
-                return []
-            raise DeviceError(f"serial port {self.port}: read failed ({exc})") from None
+        chunk, t_rx = self._read_chunk()
         if not chunk:
             return []
-        t_rx = self._clock()
         out = []
         msgs = self._parser.feed(chunk)
         for m in msgs:

@@ -106,3 +106,26 @@ def test_sequence_wrap_over_pty_is_not_a_gap():
     seqs = [e.seq for e in ev]
     assert 65535 in seqs and 0 in seqs
     assert src.stats.seq_gaps == 0 and src.stats.frames_lost == 0
+
+
+class _BrokenPort:
+    """A port whose reads fail, as a USB-serial adapter that was unplugged."""
+
+    port = "/dev/ttyFAKE"
+    in_waiting = 0
+
+    def read(self, n):
+        raise OSError(5, "Input/output error")
+
+    def close(self):
+        raise OSError(9, "Bad file descriptor")
+
+
+@pytest.mark.parametrize("make", [lambda p: GpsSource(p), lambda p: TriggerSource(p)])
+def test_a_failed_read_names_the_port_and_is_quiet_once_closed(make):
+    src = make(_BrokenPort())
+    assert src.port == "/dev/ttyFAKE"
+    with pytest.raises(DeviceError, match=r"^serial port /dev/ttyFAKE: read failed \(\[Errno 5\] Input/output error\)$"):
+        src.poll()
+    src.close()  # a close that fails is swallowed
+    assert src.poll() == [] and list(src) == []
