@@ -35,6 +35,7 @@ import numpy as np
 
 from pipeodo import types as pt
 from pipeodo.config import RobotDescription
+from pipeodo.live import ImuSourceAdapter
 
 log = logging.getLogger(__name__)
 
@@ -143,6 +144,19 @@ class _Paced:
     def health(self) -> dict:
         return {"count": self.count}
 
+    def _bursts(self, burst_s: float):
+        """Yield ``(a, b, t_ns)``: the truth rows ``a:b`` whose time has passed, one burst at a time
+        (``t_ns`` their int64 stamps), until closed or the table ends; counts what was yielded."""
+        k = 0
+        tr = self.truth
+        while not self._closed.is_set() and k < tr.t_s.size:
+            a, b = self._ready_indices(k, burst_s)
+            if b <= a:
+                continue
+            yield a, b, self.t0_ns + np.round(tr.t_s[a:b] * 1e9).astype(np.int64)
+            self.count += b - a
+            k = b
+
     def _ready_indices(self, k_next: int, burst_s: float):
         """Wait one burst, then return the sample indices whose time has passed."""
         self.clock.sleep(burst_s, self._closed)
@@ -165,18 +179,11 @@ class SimImuSource(_Paced):
         self.burst_s = burst_s
 
     def __iter__(self):
-        k = 0
         tr = self.truth
-        while not self._closed.is_set() and k < tr.t_s.size:
-            a, b = self._ready_indices(k, self.burst_s)
-            if b <= a:
-                continue
-            t_ns = self.t0_ns + np.round(tr.t_s[a:b] * 1e9).astype(np.int64)
+        for a, b, t_ns in self._bursts(self.burst_s):
             batch = self.model.measure(t_ns, tr.R_WB[a:b], tr.a_W[a:b], tr.w_B[a:b])
             for i in range(b - a):
                 yield pt.ImuSample(int(t_ns[i]), batch.gyro_B[i], batch.accel_B[i])
-            self.count += b - a
-            k = b
 
 
 class ModelClock:
@@ -202,7 +209,7 @@ class ModelClock:
         return (np.asarray(t_ns, dtype=np.int64) - self.t0_ns) * 1e-9
 
 
-class I2cImuSim:
+class I2cImuSim(ImuSourceAdapter):
     """The real I2C IMU driver (drivers.i2c via drivers.imu_source) reading the register-level
     model of ``robot.imu.model`` on a simulated SMBus. The model's stimulus is what the sensor
     model (noise, bias, scale, misalignment) measures of the true motion, so the samples carry
@@ -243,8 +250,7 @@ class I2cImuSim:
             raise ImportError(f"no register model for imu.model {robot.imu.model!r}")
         bus = I2CBus(self.bus_model, name="sim-i2c", sleep=mclock.sleep)
         self.driver = driver_from_config(robot.imu, bus, now_ns=mclock.now_ns, sleep=mclock.sleep)
-        self.src = ImuSource(self.driver, sleep=mclock.sleep, monotonic=lambda: mclock.now_ns() * 1e-9)
-        self._stop = threading.Event()
+        super().__init__(ImuSource(self.driver, sleep=mclock.sleep, monotonic=lambda: mclock.now_ns() * 1e-9))
 
     def frames(self, stop=None):
         stop = stop or self._stop
@@ -257,17 +263,6 @@ class I2cImuSim:
                 yield s
         finally:
             self.src.close()
-
-    def __iter__(self):
-        return self.frames(self._stop)
-
-    def close(self) -> None:
-        self._stop.set()
-
-    def health(self) -> dict:
-        d = self.src.health.as_dict()
-        d["count"] = d.get("samples", 0)
-        return d
 
 
 class SimTruthSource(_Paced):
@@ -282,18 +277,11 @@ class SimTruthSource(_Paced):
     def __iter__(self):
         from pipeodo.lie import R_to_quat_wxyz
 
-        k = 0
         tr = self.truth
-        while not self._closed.is_set() and k < tr.t_s.size:
-            a, b = self._ready_indices(k, self.burst_s)
-            if b <= a:
-                continue
-            t_ns = self.t0_ns + np.round(tr.t_s[a:b] * 1e9).astype(np.int64)
+        for a, b, t_ns in self._bursts(self.burst_s):
             q = R_to_quat_wxyz(tr.R_WB[a:b])
             for i in range(b - a):
                 yield pt.Pose(int(t_ns[i]), q[i], tr.p_WB[a + i].copy())
-            self.count += b - a
-            k = b
 
 
 class SimLidarSource(_Paced):
