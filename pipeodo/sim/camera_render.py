@@ -122,12 +122,12 @@ def _compose_visual(E, S, PH, surf, H, W, F, tile, spacing, off_s, off_phi, join
                         a0 = 1.0
                         a1 = 1.0
                         a2 = 1.0
-                    x0 = g * a0 + read_noise * noise[k] + 0.5
-                    x1 = g * a1 + read_noise * noise[k + 1] + 0.5
-                    x2 = g * a2 + read_noise * noise[k + 2] + 0.5
-                    out[v, u, 0] = min(max(x0, 0.0), 255.0)
-                    out[v, u, 1] = min(max(x1, 0.0), 255.0)
-                    out[v, u, 2] = min(max(x2, 0.0), 255.0)
+                    c0 = g * a0 + read_noise * noise[k] + 0.5
+                    c1 = g * a1 + read_noise * noise[k + 1] + 0.5
+                    c2 = g * a2 + read_noise * noise[k + 2] + 0.5
+                    out[v, u, 0] = min(max(c0, 0.0), 255.0)
+                    out[v, u, 1] = min(max(c1, 0.0), 255.0)
+                    out[v, u, 2] = min(max(c2, 0.0), 255.0)
                     k += 3
                     if k + 3 > nn:
                         k = 0

@@ -171,3 +171,72 @@ def test_visual_frame_is_lit_by_the_leds(gas):
     assert ring.mean() > 3 * centre + 10
     # beyond 90 deg from the optical axis (image corners) the LEDs light nothing; deep inside no daylight
     assert max(g[:8, :8].mean(), g[-8:, -8:].mean()) < 6
+
+
+def _true_flow_residual(w, robot, cr, T0, T1):
+    """Median |KLT - true flow| (px) of Shi-Tomasi features tracked from frame T0 to frame T1.
+
+    The true flow comes from geometry: each feature's ray is cast onto the true wall at T0 and
+    the wall point is projected with the fisheye model at T1."""
+    a = cr.render(1.0, T0, "visual")
+    b = cr.render(1.0 + 1 / 30, T1, "visual")
+    ga, gb = (cv2.cvtColor(x, cv2.COLOR_BGR2GRAY) for x in (a, b))
+    p0 = cv2.goodFeaturesToTrack(ga, 400, 0.01, 8)
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(ga, gb, p0, None, winSize=(21, 21), maxLevel=3,
+                                         criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-3))
+    cam = FisheyeCamera.from_config(robot.camera)
+    uv0 = p0.reshape(-1, 2).astype(np.float64)
+    T_WC0, T_WC1 = T0 @ robot.camera.T_BC.matrix(), T1 @ robot.camera.T_BC.matrix()
+    D = cam.unproject(uv0) @ T_WC0[:3, :3].T
+    h = w.raycast(T_WC0[:3, 3], D)
+    ok = (st.ravel() == 1) & (h.surface == 1)
+    P = T_WC0[:3, 3] + D[ok] * h.range_m[ok, None]
+    uv1, vis = cam.project((P - T_WC1[:3, 3]) @ T_WC1[:3, :3])
+    res = np.linalg.norm(p1.reshape(-1, 2)[ok][vis] - uv1[vis], axis=1)
+    flow = np.linalg.norm(uv1[vis] - uv0[ok][vis], axis=1)
+    return res, flow
+
+
+@pytest.mark.parametrize("s", [40.0, 120.0])
+def test_texture_stays_on_the_wall_klt_follows_the_true_flow(gas, s):
+    sc, w = gas
+    cr = CameraRenderer(w, sc.robot)
+    T0 = _pose(w, s, dy=0.01)
+    T1 = _pose(w, s + 0.004, dy=0.01, tilt=(0.002, 0.0, 0.0))  # 4 mm forward, 2 mrad roll
+    res, flow = _true_flow_residual(w, sc.robot, cr, T0, T1)
+    assert len(res) > 200
+    assert np.median(flow) > 2.0  # a motion KLT has to follow, not a still image
+    assert np.median(res) < 0.15
+
+
+def test_coarse_wall_coordinates_interpolate_to_sub_005_px(gas):
+    """(s, phi) bilinear from the coarse grid, mapped back to the image: < 0.05 px median, at
+    wall pixels (the texture is sampled there, so this is how far it can slide)."""
+    sc, w = gas
+    cr = CameraRenderer(w, sc.robot)
+    T = _pose(w, 40.0, dy=0.01)
+    T_WC = cr.T_WC(T)
+    hc, wc = cr.coarse_shape
+    h = cr._coarse(T_WC)
+    S = h.s.reshape(hc, wc)
+    PH = np.unwrap(h.phi.reshape(hc, wc), axis=1)
+    ok = (h.surface == 1).reshape(hc, wc)
+    rng = np.random.default_rng(3)
+    F = cr.F
+    u = rng.uniform(F, cr.W - F - 1, 4000)
+    v = rng.uniform(F, cr.H - F - 1, 4000)
+    x = (u + 0.5) / F - 0.5
+    y = (v + 0.5) / F - 0.5
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    good = ok[y0, x0] & ok[y0 + 1, x0] & ok[y0, x0 + 1] & ok[y0 + 1, x0 + 1]
+    ph4 = np.stack([PH[y0, x0], PH[y0, x0 + 1], PH[y0 + 1, x0], PH[y0 + 1, x0 + 1]])
+    good &= np.ptp(ph4, axis=0) < 0.5  # not across the unwrap seam
+    wx, wy = x - x0, y - y0
+    bil = lambda A: (A[y0, x0] * (1 - wx) * (1 - wy) + A[y0, x0 + 1] * wx * (1 - wy)  # noqa: E731
+                     + A[y0 + 1, x0] * (1 - wx) * wy + A[y0 + 1, x0 + 1] * wx * wy)
+    s_i, ph_i = bil(S)[good], bil(PH)[good]
+    P = w.wall_point(s_i, ph_i)
+    uv, vis = cr.camera.project((P - T_WC[:3, 3]) @ T_WC[:3, :3])
+    err = np.linalg.norm(uv[vis] - np.stack([u[good], v[good]], axis=1)[vis], axis=1)
+    assert vis.sum() > 2000
+    assert np.median(err) < 0.05
