@@ -1,7 +1,7 @@
 """Georeferencing: W (local odometry frame, z up) -> ENU at the pipe entry -> WGS84; GeoJSON and CSV.
 
 * WGS84 geodetic <-> ECEF <-> ENU (the local tangent plane at the entry fix,
-  ``x_ECEF = x0_ECEF + R_ECEF_ENU @ p_ENU``) is :mod:`pipeodo.geodesy`, re-exported here.
+  ``x_ECEF = x0_ECEF + R_ECEF_ENU @ p_ENU``) is :mod:`pipeodo.geodesy`; its four conversions are re-exported here.
 * W -> ENU: W's z is up already (gravity), so the transform is a yaw about up and a translation,
   ``p_ENU = Rz(yaw) p_W + t``: two GPS markers (entry and a point along the axis) fix it; more
   are fitted by weighted least squares (2-D Procrustes, weights from the fixes' horizontal
@@ -29,17 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeodo.errors import PipeodoError
-from pipeodo.geodesy import (  # noqa: F401  (re-exported)
-    WGS84_A,
-    WGS84_B,
-    WGS84_E2,
-    WGS84_F,
-    R_ecef_enu,
-    ecef_to_geodetic,
-    enu_to_geodetic,
-    geodetic_to_ecef,
-    geodetic_to_enu,
-)
+from pipeodo.geodesy import ecef_to_geodetic, enu_to_geodetic, geodetic_to_ecef, geodetic_to_enu  # noqa: F401
 from pipeodo.trajectory import Trajectory
 
 logger = logging.getLogger(__name__)

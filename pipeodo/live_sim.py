@@ -501,7 +501,7 @@ class SimRig:
 
     def _gps_position(self, t_ns: int):
         """Antenna position: a fix while the crawler is still at the entry (first metre), then no sky."""
-        from pipeodo.sim.gps_model import enu_to_geodetic
+        from pipeodo.geodesy import enu_to_geodetic
 
         k = self.truth.index((t_ns - self.t0_ns) / 1e9)
         if self.truth.s_m[k] > 1.0 or t_ns < self.t0_ns:

@@ -1,7 +1,7 @@
 """GPS markers: surveyed points at the pipe entry and along its axis, as NavSatFix fixes.
 
 Geodesy (WGS84; the local East-North-Up tangent plane at the entry point (lat0, lon0, h0)) is
-:mod:`pipeodo.geodesy`; its conversions are re-exported here for the simulator's callers.
+:mod:`pipeodo.geodesy`; its four conversions are re-exported here for existing callers.
 
 A fix's noise is drawn in ENU, N(0, diag(h, h, v)^2) with ``robot.gps.horizontal_sigma_m`` and
 ``vertical_sigma_m``, and the fix carries that covariance (ENU, m^2, as NavSatFix does).
@@ -14,16 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeodo.config import GpsConfig
-from pipeodo.geodesy import (  # noqa: F401  (re-exported)
-    WGS84_A,
-    WGS84_E2,
-    WGS84_F,
-    R_ecef_enu,
-    ecef_to_geodetic,
-    enu_to_geodetic,
-    geodetic_to_ecef,
-    geodetic_to_enu,
-)
+from pipeodo.geodesy import ecef_to_geodetic, enu_to_geodetic, geodetic_to_ecef, geodetic_to_enu  # noqa: F401
 from pipeodo.types import GpsFix
 
 
