@@ -166,6 +166,18 @@ class Inbox:
                 self.pending[name] -= 1
             return out
 
+    def drain(self, timeout_s: float = 0.05):
+        """The consumer thread's loop: yield every message in order, in batches of what is
+        queued, until the inbox is closed and empty."""
+        while True:
+            batch = self.get_all(timeout_s)
+            if not batch:
+                if self.closed:
+                    return
+                continue
+            for _, msg in batch:
+                yield msg
+
     def close(self) -> None:
         with self._cond:
             self.closed = True
@@ -483,33 +495,21 @@ class LiveRunner:
 
     def _record_loop(self) -> None:
         rec = self.recorder
-        while True:
-            batch = self.rec_inbox.get_all(0.05)
-            if not batch:
-                if self.rec_inbox.closed:
-                    break
-                continue
-            for _, msg in batch:
-                rec.write(msg)
+        for msg in self.rec_inbox.drain(0.05):
+            rec.write(msg)
 
     def _estimator_loop(self) -> None:
         est = self.estimator
-        while True:
-            batch = self.inbox.get_all(0.05)
-            if not batch:
-                if self.inbox.closed:
-                    break
+        for msg in self.inbox.drain(0.05):
+            try:
+                outs = est.feed(msg)
+            except Exception as exc:
+                self.estimator_errors += 1
+                if self.estimator_errors <= 3:
+                    log.exception("estimator failed on %s at t=%d: %s", type(msg).__name__, msg.t_ns, exc)
                 continue
-            for _, msg in batch:
-                try:
-                    outs = est.feed(msg)
-                except Exception as exc:
-                    self.estimator_errors += 1
-                    if self.estimator_errors <= 3:
-                        log.exception("estimator failed on %s at t=%d: %s", type(msg).__name__, msg.t_ns, exc)
-                    continue
-                for odo in outs or ():
-                    self._publish_odometry(odo)
+            for odo in outs or ():
+                self._publish_odometry(odo)
         fin = getattr(est, "finish", None)
         if fin is not None:
             try:

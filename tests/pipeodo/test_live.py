@@ -215,3 +215,25 @@ def test_speed_needs_simulate(tmp_path, capsys):
 
     assert main(["record", "--speed", "3", "-o", str(tmp_path / "o")]) == 2
     assert "--speed applies to --simulate only" in capsys.readouterr().err
+
+
+def test_inbox_drain_yields_everything_in_order_then_stops_on_close():
+    from pipeodo.live import Inbox
+
+    box = Inbox({"imu": None, "camera": 2})
+
+    def produce():
+        for i in range(500):
+            box.put("imu", i)
+        box.close()
+
+    th = threading.Thread(target=produce)
+    th.start()
+    got = list(box.drain(0.01))
+    th.join()
+    assert got == list(range(500)) and box.pending["imu"] == 0
+    # a capped source drops the newest beyond its cap; what is queued at close is still delivered
+    box = Inbox({"camera": 2})
+    assert [box.put("camera", k) for k in "abc"] == [True, True, False]
+    box.close()
+    assert list(box.drain(0.01)) == ["a", "b"] and box.dropped == {"camera": 1}
