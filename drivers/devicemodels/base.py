@@ -21,6 +21,8 @@ A test wires them like the robot wires the hardware::
 * :class:`ByteFifo` is a FIFO of fixed byte capacity with the overflow behaviours the
   datasheets describe (``overwrite_bytes``: MPU-6050 ring, oldest *bytes* lost;
   ``overwrite_frames``: oldest whole frames lost; ``stop``: new data dropped).
+* :class:`SampledDevice` is a :class:`RegisterDevice` that samples a stimulus on its own
+  oscillator (:class:`SampleClock`) into a :class:`ByteFifo`: the base of the IMU models.
 """
 
 from __future__ import annotations
@@ -262,6 +264,29 @@ def quantise(values: np.ndarray, lsb: float, bits: int = 16) -> np.ndarray:
     """Values in SI over the LSB size, rounded and saturated to a signed ``bits`` integer."""
     lo, hi = -(1 << (bits - 1)), (1 << (bits - 1)) - 1
     return np.clip(np.round(np.asarray(values) / lsb), lo, hi).astype(np.int64)
+
+
+class SampledDevice(RegisterDevice):
+    """A sensor register device sampling a stimulus on its own oscillator into a FIFO: the state
+    the IMU models share (stimulus, :class:`SampleClock` off by ``clock_ppm``, :class:`ByteFifo`,
+    optional :class:`SampleRecorder` truth). Register maps and FIFO formats stay per device."""
+
+    def __init__(self, address: int, clock: SimClock, stimulus: Stimulus, *, clock_ppm: float, fifo_bytes: int,
+                 fifo_policy: str, record: bool) -> None:
+        super().__init__(address, clock)
+        self.stimulus = stimulus
+        self.sampler = SampleClock(clock_ppm)
+        self.fifo = ByteFifo(fifo_bytes, fifo_policy)
+        self.truth = SampleRecorder() if record else None
+
+    def due_samples(self, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The samples the oscillator produced since the last call up to host time ``t_ns``:
+        (t_ns (K,) int64, gyro_B (K, 3), accel_B (K, 3)) of the true stimulus; K may be 0."""
+        t = self.sampler.due(t_ns)
+        if t.size == 0:
+            return t, np.empty((0, 3)), np.empty((0, 3))
+        gyro, accel = self.stimulus(self.clock.seconds(t))
+        return t, gyro, accel
 
 
 class SampleRecorder:

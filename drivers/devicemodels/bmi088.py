@@ -53,7 +53,7 @@ import math
 
 import numpy as np
 
-from drivers.devicemodels.base import ByteFifo, RegisterDevice, SampleClock, SampleRecorder, SimClock, Stimulus, quantise
+from drivers.devicemodels.base import SampledDevice, SimClock, Stimulus, quantise
 
 G = 9.80665
 
@@ -97,15 +97,12 @@ SENSORTIME_HEADER = 0x44
 EMPTY_HEADER = 0x80
 
 
-class Bmi088AccelModel(RegisterDevice):
+class Bmi088AccelModel(SampledDevice):
     def __init__(self, stimulus: Stimulus, clock: SimClock, *, address: int = 0x18, clock_ppm: float = 0.0,
                  chip_id: int = 0x1E, record: bool = True) -> None:
-        super().__init__(address, clock)
-        self.stimulus = stimulus
+        super().__init__(address, clock, stimulus, clock_ppm=clock_ppm, fifo_bytes=1024,
+                         fifo_policy="overwrite_frames", record=record)
         self.chip_id = chip_id
-        self.sampler = SampleClock(clock_ppm)
-        self.fifo = ByteFifo(1024, "overwrite_frames")
-        self.truth = SampleRecorder() if record else None
         self._skipped = 0
         self._reset()
 
@@ -143,10 +140,9 @@ class Bmi088AccelModel(RegisterDevice):
             self.sampler.stop()
 
     def catch_up(self, t_ns: int) -> None:
-        t = self.sampler.due(t_ns)
+        t, _, accel = self.due_samples(t_ns)
         if t.size == 0:
             return
-        _, accel = self.stimulus(self.clock.seconds(t))
         raw = quantise(accel, self.lsb_m_s2)
         self.regs[ACC_X_LSB : ACC_X_LSB + 6] = raw[-1].astype("<i2").tobytes()
         self.regs[ACC_STATUS] = 0x80
@@ -216,15 +212,12 @@ class Bmi088AccelModel(RegisterDevice):
             self._restart()
 
 
-class Bmi088GyroModel(RegisterDevice):
+class Bmi088GyroModel(SampledDevice):
     def __init__(self, stimulus: Stimulus, clock: SimClock, *, address: int = 0x68, clock_ppm: float = 0.0,
                  chip_id: int = 0x0F, record: bool = True) -> None:
-        super().__init__(address, clock)
-        self.stimulus = stimulus
+        super().__init__(address, clock, stimulus, clock_ppm=clock_ppm, fifo_bytes=600,
+                         fifo_policy="overwrite_frames", record=record)
         self.chip_id = chip_id
-        self.sampler = SampleClock(clock_ppm)
-        self.fifo = ByteFifo(600, "overwrite_frames")
-        self.truth = SampleRecorder() if record else None
         self._reset()
 
     def _reset(self) -> None:
@@ -246,10 +239,9 @@ class Bmi088GyroModel(RegisterDevice):
         return math.radians(GYRO_RANGE_DPS.get(self.regs[GYRO_RANGE] & 0x07, 2000.0) / 32768.0)
 
     def catch_up(self, t_ns: int) -> None:
-        t = self.sampler.due(t_ns)
+        t, gyro, _ = self.due_samples(t_ns)
         if t.size == 0:
             return
-        gyro, _ = self.stimulus(self.clock.seconds(t))
         raw = quantise(gyro, self.lsb_rad_s)
         self.regs[RATE_X_LSB : RATE_X_LSB + 6] = raw[-1].astype("<i2").tobytes()
         mode = self.regs[GYRO_FIFO_CONFIG_1] >> 6

@@ -35,7 +35,7 @@ import math
 
 import numpy as np
 
-from drivers.devicemodels.base import ByteFifo, RegisterDevice, SampleClock, SampleRecorder, SimClock, Stimulus, quantise
+from drivers.devicemodels.base import SampledDevice, SimClock, Stimulus, quantise
 
 G = 9.80665
 FIFO_CTRL1, FIFO_CTRL2, FIFO_CTRL3, FIFO_CTRL4 = 0x07, 0x08, 0x09, 0x0A
@@ -61,15 +61,12 @@ def tag_byte(sensor: int, cnt: np.ndarray) -> np.ndarray:
     return b | (bits & 1)
 
 
-class Lsm6dsoxModel(RegisterDevice):
+class Lsm6dsoxModel(SampledDevice):
     def __init__(self, stimulus: Stimulus, clock: SimClock, *, address: int = 0x6A, clock_ppm: float = 0.0,
                  who_am_i: int = 0x6C, fifo_words: int = 512, record: bool = True) -> None:
-        super().__init__(address, clock)
-        self.stimulus = stimulus
+        super().__init__(address, clock, stimulus, clock_ppm=clock_ppm, fifo_bytes=7 * fifo_words,
+                         fifo_policy="overwrite_frames", record=record)
         self.who_am_i = who_am_i
-        self.sampler = SampleClock(clock_ppm)
-        self.fifo = ByteFifo(7 * fifo_words, "overwrite_frames")
-        self.truth = SampleRecorder() if record else None
         self._reset()
 
     def _reset(self) -> None:
@@ -118,10 +115,9 @@ class Lsm6dsoxModel(RegisterDevice):
 
     # -- sampling -----------------------------------------------------------------------
     def catch_up(self, t_ns: int) -> None:
-        t = self.sampler.due(t_ns)
+        t, gyro, accel = self.due_samples(t_ns)
         if t.size == 0:
             return
-        gyro, accel = self.stimulus(self.clock.seconds(t))
         graw = quantise(gyro, self.gyro_lsb_rad_s)
         araw = quantise(accel, self.accel_lsb_m_s2)
         if self._odr(CTRL2_G):

@@ -33,7 +33,7 @@ import math
 
 import numpy as np
 
-from drivers.devicemodels.base import ByteFifo, RegisterDevice, SampleClock, SampleRecorder, SimClock, Stimulus, quantise
+from drivers.devicemodels.base import SampledDevice, SimClock, Stimulus, quantise
 
 SMPLRT_DIV = 0x19
 CONFIG = 0x1A
@@ -58,7 +58,7 @@ GYRO_LSB_PER_DPS = (131.0, 65.5, 32.8, 16.4)
 ACCEL_LSB_PER_G = (16384.0, 8192.0, 4096.0, 2048.0)
 
 
-class Mpu6050Model(RegisterDevice):
+class Mpu6050Model(SampledDevice):
     def __init__(
         self,
         stimulus: Stimulus,
@@ -70,15 +70,12 @@ class Mpu6050Model(RegisterDevice):
         who_am_i: int | None = None,
         record: bool = True,
     ) -> None:
-        super().__init__(address, clock)
         if variant not in VARIANTS:
             raise ValueError(f"unknown variant {variant!r}; one of {sorted(VARIANTS)}")
+        super().__init__(address, clock, stimulus, clock_ppm=clock_ppm, fifo_bytes=VARIANTS[variant][1],
+                         fifo_policy="overwrite_bytes", record=record)
         self.variant = variant
         self.who_am_i = VARIANTS[variant][0] if who_am_i is None else who_am_i
-        self.stimulus = stimulus
-        self.sampler = SampleClock(clock_ppm)
-        self.fifo = ByteFifo(VARIANTS[variant][1], "overwrite_bytes")
-        self.truth = SampleRecorder() if record else None
         self._count_latch = 0
         self._last_fifo_byte = 0
         self._power_on_reset()
@@ -123,10 +120,9 @@ class Mpu6050Model(RegisterDevice):
 
     # -- time ---------------------------------------------------------------------------
     def catch_up(self, t_ns: int) -> None:
-        t = self.sampler.due(t_ns)
+        t, gyro, accel = self.due_samples(t_ns)
         if t.size == 0:
             return
-        gyro, accel = self.stimulus(self.clock.seconds(t))
         graw = quantise(gyro, self.gyro_lsb_rad_s)
         araw = quantise(accel, self.accel_lsb_m_s2)
         traw = np.full((t.size, 1), int(round((25.0 - 36.53) * 340.0)) if self.variant == "mpu6050" else int(round((25.0 - 21.0) * 333.87)))

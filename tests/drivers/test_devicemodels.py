@@ -177,3 +177,23 @@ def test_from_arrays_is_exact_on_a_linear_signal_and_rejects_bad_tables():
     np.testing.assert_array_equal(g1, np.zeros((2, 3)))
     with pytest.raises(ValueError, match=r"from_arrays needs t \(N,\), gyro \(N, 3\), accel \(N, 3\); got \(11,\), \(11, 2\), \(11, 3\)"):
         stimulus.from_arrays(t, g_tab[:, :2], np.ones((11, 3)))
+
+
+def test_sampled_device_samples_the_stimulus_on_its_own_oscillator():
+    from drivers.devicemodels.base import SampledDevice
+
+    clock = SimClock()
+    dev = SampledDevice(0x10, clock, stimulus.sinusoid(), clock_ppm=100.0, fifo_bytes=64, fifo_policy="stop", record=True)
+    t, g, a = dev.due_samples(clock.now_ns() + 10**9)  # not started: nothing due
+    assert t.size == 0 and g.shape == a.shape == (0, 3)
+    t_start = clock.now_ns()
+    dev.sampler.start(t_start, 100.0)
+    t1, g1, a1 = dev.due_samples(t_start + 50_000_000)
+    t2, _, _ = dev.due_samples(t_start + 50_000_000)  # each sample is produced once
+    period = 1e9 / (100.0 * (1 + 100e-6))
+    np.testing.assert_array_equal(t1, t_start + np.round(np.arange(1, 6) * period).astype(np.int64))
+    assert t2.size == 0
+    g_ref, a_ref = stimulus.sinusoid()(clock.seconds(t1))
+    np.testing.assert_array_equal(g1, g_ref)
+    np.testing.assert_array_equal(a1, a_ref)
+    assert dev.fifo.policy == "stop" and dev.truth is not None
