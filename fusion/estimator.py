@@ -68,7 +68,8 @@ class Estimator:
     estimate_accel_scale: carry the accelerometer scale errors k_a (3 states) in the filter.
     """
 
-    def __init__(self, robot, *, sensors=None, init_pose: PoseWithCovariance | None = None, init_velocity_W=None, record: bool = True, chunk: int = 64, estimate_accel_scale: bool = False):
+    def __init__(self, robot, *, sensors=None, init_pose: PoseWithCovariance | None = None, init_velocity_W=None, record: bool = True, chunk: int = 64, estimate_accel_scale: bool = False,
+                 refine_window: bool = False, refine_budget_fraction: float = 0.3):
         self.robot = robot
         fc = robot.filter
         self.sensors = set(sensors) if sensors is not None else set(BASE_SENSORS)
@@ -104,7 +105,16 @@ class Estimator:
         self.cylinder = CylinderAxisModel(self.layout, slots.index("cylinder_axis")) if "cylinder_axis" in self.sensors else None
         self.icp = IcpIncrementModel(self.layout, slots.index("icp")) if "icp" in self.sensors else None
         self.rings: list[RingProfile] = []
-        self.refinement = None  # optional fusion.window refinement hook (see attach_refinement)
+        self.window = None
+        self.scheduler = None
+        self.refinements_applied = 0
+        self._win_last = {}
+        if refine_window:
+            from fusion.window import KeyframeWindow, RefinementScheduler
+
+            self.window = KeyframeWindow(robot, keyframe_every_s=0.5, max_keyframes=10, max_iterations=5)
+            self.scheduler = RefinementScheduler(budget_fraction=refine_budget_fraction, every_s=fc.refine_every_s, max_lag_s=max(fc.max_lag_s, 0.5),
+                                                 min_realtime_factor=0.0)
         self.scale_sigmas = [e.scale_prior_sigma for e in robot.encoders]
         # propagation ticks on a fixed absolute time grid (deterministic under reordering)
         self.tick_ns = int(round(chunk / imu.rate_hz * 1e9))
@@ -283,6 +293,8 @@ class Estimator:
         self.imu_a[n] = (a0, a1, a2)
         self.n_imu = n + 1
         self._last_imu_ns = t_ns
+        if self.window is not None:
+            self.window.add_imu(t_ns, (g0, g1, g2), (a0, a1, a2))
         if not self.initialised:
             self._try_init()
             return
@@ -558,6 +570,10 @@ class Estimator:
                                 self._zaru_t = self.imu_t[i1 - 1]
             if self.straight is not None and m.source == self.robot.encoders[0].name:
                 self._straight_pipe(t)
+            if self.window is not None:
+                self._window_add("enc:" + m.source, t, lambda tn: self.window.add_encoder(tn, m.source, model.total_distance_nominal_m))
+                if m.source == self.robot.encoders[0].name:
+                    self._window_step(t)
             self._odometry_row(t)
         elif isinstance(m, BodyVelocity):
             out = self.visual.measurement(m)
@@ -566,6 +582,8 @@ class Estimator:
                 return
             z, R, params = out
             self._update("visual_velocity", 3, visual_velocity.residual, z, R, params)
+            if self.window is not None:
+                self._window_add("vel", t, lambda tn: self.window.add_body_velocity(tn, z, R))
             self._odometry_row(t)
         elif isinstance(m, CylinderAxisObservation):
             self._cylinder(t, m)
@@ -599,6 +617,8 @@ class Estimator:
         res = self._update(cm.name, 4, cylinder_axis.residual, z, R, params)
         if res.accepted:
             cm.accepted(t)
+            if self.window is not None:
+                self._window_add("cyl", t, lambda tn: self._window_cylinder(tn, m, cm.references))
 
     def _icp(self, t: float, m) -> None:
         im = self.icp
@@ -610,10 +630,57 @@ class Estimator:
             else:
                 z, R, params, k = out
                 self._update(im.name, k, icp_increment.residual, z, R, params)
+                if self.window is not None:
+                    T = np.asarray(m.T_B0B1)
+                    self._window_add("icp", t, lambda tn: self.window.add_relative_pose(int(m.t0_ns), tn, T[:3, :3], T[:3, 3], m.covariance))
         else:
             self.health.reject(im.name, "switched_off")
         # the next increment starts at this scan
         im.clone(m.t_ns, self.x, self.P)
+
+    # ------------------------------------------------------------------ keyframe window
+    def _window_add(self, stream: str, t: float, add) -> None:
+        """Hand a fused measurement to the window once: a replay after a rewind does not repeat it."""
+        t_ns = self._ns(t)
+        if t_ns <= self._win_last.get(stream, -(1 << 62)):
+            return
+        self._win_last[stream] = t_ns
+        try:
+            add(t_ns)
+        except PipeodoError as exc:
+            log.debug("window: %s at %d not taken: %s", stream, t_ns, exc)
+
+    def _window_cylinder(self, t_ns: int, m, axis_id: int) -> None:
+        from fusion.window.factors import perpendicular_basis
+
+        a = np.asarray(m.axis_B, dtype=float)
+        Bm = perpendicular_basis(a)
+        M = Bm.T @ np.asarray(m.basis_B)
+        J = np.zeros((4, 4))
+        J[:2, :2] = M
+        J[2:, 2:] = M
+        self.window.add_cylinder(t_ns, a, np.asarray(m.offset_B), J @ np.asarray(m.covariance) @ J.T + np.diag([1e-6, 1e-6, 4e-6, 4e-6]), axis_id=axis_id)
+
+    def _window_step(self, t: float) -> None:
+        """Offer a keyframe at the filter's time; when the scheduler allows, refine and hand back."""
+        from fusion.window import apply_to_filter
+
+        t_ns = self._ns(self.t_s)
+        if not self.window.offer_keyframe(t_ns, self.x, self.P):
+            return
+        if len(self.window.keyframes) < self.window.max_keyframes:
+            return
+        lag = (self._latest_ns - t_ns) * 1e-9 if self._latest_ns is not None else None
+        ref = self.scheduler.run(self.t_s, self.window.refine, lag_s=lag)
+        if ref is None or ref.t_ns != t_ns or not ref.converged:
+            return
+        x_new, P_new = apply_to_filter(self.x, self.P, ref, self.layout)
+        if not (np.isfinite(x_new).all() and np.isfinite(P_new).all()):
+            return
+        self.x[:] = x_new
+        self.P[:] = P_new
+        self.refinements_applied += 1
+        self._save()
 
     def _straight_pipe(self, t: float) -> None:
         sp = self.straight
@@ -815,6 +882,8 @@ class Estimator:
     def stats(self) -> dict:
         s = self.health.summary()
         s["rewinds"] = getattr(self, "rewinds", 0)
+        if self.scheduler is not None:
+            s["refinement"] = {**self.scheduler.stats(), "applied": self.refinements_applied, "unassociated": self.window.unassociated}
         s["initialised"] = self.initialised
         if self.initialised:
             s["state"] = {

@@ -85,7 +85,12 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, 
             fusion_sensors.discard("visual_velocity")
         if robot.topics.lidar not in runlog.topics:
             fusion_sensors -= {"cylinder_axis", "icp"}
-        est = Estimator(robot, sensors=fusion_sensors, **(estimator_options or {}))
+        opts = dict(estimator_options or {})
+        if fusion_sensors & {"visual_velocity", "cylinder_axis", "icp"}:
+            # keyframe window refinement with perception, on a small budget (>= 10x real time overall)
+            opts.setdefault("refine_window", True)
+            opts.setdefault("refine_budget_fraction", 0.05)
+        est = Estimator(robot, sensors=fusion_sensors, **opts)
         fe = None
         want_ring = robot.topics.camera_profile in runlog.topics and (sensors is None or "camera" in str(sensors) or "visual_velocity" in fusion_sensors)
         fe_names = [n for n in ("visual_velocity", "cylinder_axis", "icp") if n in fusion_sensors] + (["ring"] if want_ring else [])
@@ -178,6 +183,7 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, 
             "covariance_repairs": stats["covariance_repairs"],
             "can_decoders": {d.cfg.name: d.stats.as_dict() for d in decoders},
             "state": stats.get("state"),
+            "refinement": stats.get("refinement"),
             "frontends": fe.summary(duration) if fe is not None else None,
             "ring_diameter": _ring_report(est, traj, robot) if fe is not None else None,
             "outputs": {"trajectory": str(out / "trajectory.tum"), "odometry_bag": str(bag_path) if bag_path else None},

@@ -358,6 +358,8 @@ class KeyframeWindow:
         for t, aB, oB, _, aW, _, ia in self._cyl:
             if aW is None and ia in ids and ia not in seen:
                 k = self._nearest(t, self.cyl_tol_ns)
+                if k is None:  # this fit is not at a keyframe; a later one of the same axis is
+                    continue
                 x = self.keyframes[k].x_lin
                 R = x[0:9].reshape(3, 3)
                 v = R @ np.asarray(aB, dtype=float)
