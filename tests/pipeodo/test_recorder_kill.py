@@ -12,6 +12,12 @@ from pipeodo import types as pt
 from pipeodo.io import open_log
 
 
+def _record_cmd(out):
+    """``pipeodo record`` of a simulated 60 s run into ``out``, small images, no status stream."""
+    return [sys.executable, "-m", "pipeodo.cli", "record", "--simulate", "straight-12in", "-o", str(out),
+            "--duration", "60", "--udp", "none", "--image-scale", "0.25"]
+
+
 def _wait_for_imu(log_dir, proc, n, deadline_s):
     """True once a copy of the growing log holds at least n IMU samples."""
     import logging
@@ -41,8 +47,7 @@ def _wait_for_imu(log_dir, proc, n, deadline_s):
 
 def test_sigkill_loses_at_most_one_second(tmp_path):
     out = tmp_path / "rec"
-    cmd = [sys.executable, "-m", "pipeodo.cli", "record", "--simulate", "straight-12in", "-o", str(out),
-           "--duration", "60", "--udp", "none", "--image-scale", "0.25"]
+    cmd = _record_cmd(out)
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     try:
         # wait until the recorder has flushed 3 s of IMU data (a loaded machine may take a
@@ -77,8 +82,7 @@ def test_sigkill_loses_at_most_one_second(tmp_path):
 def test_sigterm_stops_cleanly(tmp_path):
     """systemd stops the service with SIGTERM: the queues drain and the log is closed."""
     out = tmp_path / "rec"
-    cmd = [sys.executable, "-m", "pipeodo.cli", "record", "--simulate", "straight-12in", "-o", str(out),
-           "--duration", "60", "--udp", "none", "--image-scale", "0.25"]
+    cmd = _record_cmd(out)
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:
         mcap = out / "log" / "log.mcap"
