@@ -50,8 +50,8 @@ class FrontendRates:
     """Processing rates (Hz) of the front-ends; 0 switches one off. Defaults meet >= 10x real time
     on one core here with the reference sensor rates (tools/bench_pipeline.py)."""
 
-    ring_hz: float = 2.0
-    visual_hz: float = 3.0  # frame *pairs* per second (two consecutive visual frames each)
+    ring_hz: float = 1.0
+    visual_hz: float = 2.0  # frame *pairs* per second (two consecutive visual frames each)
     lidar_hz: float = 2.0
     visual_scale: float = 0.5  # visual frames decoded at this scale (JPEG DCT scaling: 1, 0.5, 0.25)
 
@@ -176,7 +176,7 @@ class FrontEnds:
         self.monitor = ImageQualityMonitor()
         from mapping.klt import KltParams
 
-        self.klt = KltTracker(KltParams(max_corners=150, min_tracks=10 ** 6))
+        self.klt = KltTracker(KltParams(max_corners=120, min_tracks=10 ** 6))
         self._pair_first: int | None = None
         self._set_visual_camera(self.camera)
         self.wall_B = None

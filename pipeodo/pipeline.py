@@ -89,7 +89,7 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, 
         if fusion_sensors & {"visual_velocity", "cylinder_axis", "icp"}:
             # keyframe window refinement with perception, on a small budget (>= 10x real time overall)
             opts.setdefault("refine_window", True)
-            opts.setdefault("refine_budget_fraction", 0.05)
+            opts.setdefault("refine_budget_fraction", 0.02)
         est = Estimator(robot, sensors=fusion_sensors, **opts)
         fe = None
         want_ring = robot.topics.camera_profile in runlog.topics and (sensors is None or "camera" in str(sensors) or "visual_velocity" in fusion_sensors)

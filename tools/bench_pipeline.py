@@ -1,0 +1,66 @@
+"""Per-stage costs and the full pipeline's real-time factor on one core (rows for BENCHMARKS.md).
+
+    python tools/bench_pipeline.py LOG [--sensors imu,can,camera,lidar] [--rates ring=2,visual=3,lidar=2] [--seconds S]
+
+Replays LOG (or its first S seconds, copied by time range into a temporary log) through
+``pipeodo.pipeline.run_log`` with OpenCV and numba on one thread, and prints: the CPU time per
+log second of each front-end stage (decode, ring, KLT, image quality, visual velocity, cylinder
+fit, ICP: process time accumulated by pipeodo.frontends), of the keyframe window refinements, of
+the rest (log reading, CAN decoding, the filter), and the real-time factors (log seconds per CPU
+second, and per wall second on this shared machine).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import tempfile
+
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("log")
+    ap.add_argument("--sensors", default="imu,can,camera,lidar")
+    ap.add_argument("--rates", default=None)
+    ap.add_argument("--no-window", action="store_true", help="without keyframe window refinement")
+    a = ap.parse_args(argv)
+
+    import cv2
+
+    cv2.setNumThreads(1)
+    from pipeodo.frontends import FrontendRates
+    from pipeodo.pipeline import run_log
+
+    rates = FrontendRates.parse(a.rates)
+    out = tempfile.mkdtemp(prefix="pipeodo_bench_")
+    opts = {"refine_window": False} if a.no_window else None
+    s = run_log(a.log, out, sensors=a.sensors, progress=False, write_bag=False, rates=rates, estimator_options=opts)
+    dur = s["duration_s"]
+    fe = s.get("frontends") or {"cpu_s": {}}
+    ref = s.get("refinement") or {}
+    machine = f"{platform.machine()} {platform.system()} (shared, 2 cores, load {os.getloadavg()[0]:.1f})"
+    date = datetime.date.today().isoformat()
+    name = os.path.basename(os.path.normpath(a.log))
+    print("| machine | date | benchmark | figure |")
+    print("|---|---|---|---|")
+    fe_total = 0.0
+    for k, v in fe["cpu_s"].items():
+        fe_total += v
+        print(f"| {machine} | {date} | pipeline stage: {k} ({name}, {dur:.0f} s) | {v / dur * 1e3:.1f} ms CPU per log second ({100 * v / max(s['cpu_s'], 1e-9):.0f} % of the run) |")
+    refine_s = ref.get("refine_wall_s_mean", 0.0) * ref.get("refinements_done", 0)
+    print(f"| {machine} | {date} | pipeline stage: keyframe window refinement ({ref.get('refinements_done', 0)} done, {ref.get('refinements_skipped', 0)} skipped) | "
+          f"{refine_s / dur * 1e3:.1f} ms wall per log second |")
+    rest = s["cpu_s"] - fe_total - refine_s
+    print(f"| {machine} | {date} | pipeline stage: log reading, CAN decoding, filter ({name}) | {rest / dur * 1e3:.1f} ms CPU per log second |")
+    print(f"| {machine} | {date} | full pipeline {a.sensors}, rates ring {rates.ring_hz:g} Hz / visual pairs {rates.visual_hz:g} Hz / LiDAR {rates.lidar_hz:g} Hz, {name} | "
+          f"{s['cpu_realtime_factor']:.1f}x real time per CPU second (one core), {s['realtime_factor']:.1f}x wall |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
