@@ -29,7 +29,7 @@ from numba import njit
 from pipeodo.camera import FisheyeCamera
 from pipeodo.config import RobotDescription
 from pipeodo.errors import ConfigError
-from pipeodo.sim.texture import tex_sample
+from pipeodo.sim.texture import albedo_plain, crack_darken
 from pipeodo.sim.world import RayHits
 
 R_REF_M = 0.15
@@ -47,17 +47,19 @@ def _wrap(d):
 
 
 @njit(cache=True, fastmath=True)
-def _compose_visual(E, S, PH, surf, H, W, F, tile, spacing, off_s, off_phi, joint_w, dfx,
-                    vign, noise, noise_off, read_noise, water_bgr, out):
-    """Full-resolution visual frame from the coarse grids (E irradiance, S chainage, PH pipe angle).
+def _interp_visual(E, S, PH, surf, H, W, F, vign, G, Sf, PHf, code):
+    """Per full-resolution pixel, from the coarse grids (E irradiance, S chainage, PH pipe angle):
+    G = 255 irradiance x vignetting, (Sf, PHf) the wall coordinates of the pixel's hit (bilinear in
+    (s, phi), the texture is then sampled at them), code 0 black, 1 textured wall, 2 water,
+    3 white (daylight through an open end). Arrays are flat (H*W,).
 
     The coarse samples sit at full-resolution pixel coordinates (i + 0.5) F - 0.5; pixels are
     visited cell by cell (the F x F pixels between four coarse samples share their corners).
     """
     hc = E.shape[0]
     wc = E.shape[1]
-    nn = noise.shape[0]
     half = F // 2
+    invF = 1.0 / F
     for cy in range(-1, hc):
         y0 = min(max(cy, 0), hc - 2)
         y1 = y0 + 1
@@ -91,46 +93,69 @@ def _compose_visual(E, S, PH, surf, H, W, F, tile, spacing, off_s, off_phi, join
             p10 = _wrap(PH[y1, x0] - pr)
             p11 = _wrap(PH[y1, x1] - pr)
             for v in range(v_lo, v_hi):
-                wy = min(max((v + 0.5) / F - 0.5 - y0, 0.0), 1.0)
-                k = (noise_off + 3 * (v * W + u_lo)) % (nn - 3)
+                wy = min(max((v + 0.5) * invF - 0.5 - y0, 0.0), 1.0)
                 for u in range(u_lo, u_hi):
-                    wx = min(max((u + 0.5) / F - 0.5 - x0, 0.0), 1.0)
+                    wx = min(max((u + 0.5) * invF - 0.5 - x0, 0.0), 1.0)
                     w00 = (1 - wx) * (1 - wy)
                     w01 = wx * (1 - wy)
                     w10 = (1 - wx) * wy
                     w11 = wx * wy
+                    i = v * W + u
                     g = 255.0 * (e00 * w00 + e01 * w01 + e10 * w10 + e11 * w11) * vign[v, u]
+                    G[i] = g
                     q00 = w00 * m00
                     q01 = w01 * m01
                     q10 = w10 * m10
                     q11 = w11 * m11
                     sw = q00 + q01 + q10 + q11
+                    Sf[i] = 0.0
+                    PHf[i] = 0.0
                     if g < 0.25:  # black: the texture would not show
-                        a0 = 0.0
-                        a1 = 0.0
-                        a2 = 0.0
+                        code[i] = 0
                     elif sw > 0.5:
                         inv = 1.0 / sw
-                        s = (s00 * q00 + s01 * q01 + s10 * q10 + s11 * q11) * inv
-                        ph = (p00 * q00 + p01 * q01 + p10 * q10 + p11 * q11) * inv + pr
-                        a0, a1, a2 = tex_sample(tile, spacing, off_s, off_phi, joint_w, dfx, s, ph)
+                        Sf[i] = (s00 * q00 + s01 * q01 + s10 * q10 + s11 * q11) * inv
+                        PHf[i] = (p00 * q00 + p01 * q01 + p10 * q10 + p11 * q11) * inv + pr
+                        code[i] = 1
                     elif wet:
-                        a0 = water_bgr[0]
-                        a1 = water_bgr[1]
-                        a2 = water_bgr[2]
+                        code[i] = 2
                     else:
-                        a0 = 1.0
-                        a1 = 1.0
-                        a2 = 1.0
-                    c0 = g * a0 + read_noise * noise[k] + 0.5
-                    c1 = g * a1 + read_noise * noise[k + 1] + 0.5
-                    c2 = g * a2 + read_noise * noise[k + 2] + 0.5
-                    out[v, u, 0] = min(max(c0, 0.0), 255.0)
-                    out[v, u, 1] = min(max(c1, 0.0), 255.0)
-                    out[v, u, 2] = min(max(c2, 0.0), 255.0)
-                    k += 3
-                    if k + 3 > nn:
-                        k = 0
+                        code[i] = 3
+
+
+@njit(cache=True, fastmath=True)
+def _finish_visual(G, code, alb, noise, noise_off, read_noise, water_bgr, out):
+    """uint8 BGR out (flat (H*W, 3)) = G x albedo (texture, water, white or black) + read noise."""
+    nn = noise.shape[0]
+    k = noise_off % (nn - 3)
+    for i in range(G.shape[0]):
+        c = code[i]
+        g = G[i]
+        if c == 1:
+            a0 = alb[i, 0]
+            a1 = alb[i, 1]
+            a2 = alb[i, 2]
+        elif c == 2:
+            a0 = water_bgr[0]
+            a1 = water_bgr[1]
+            a2 = water_bgr[2]
+        elif c == 3:
+            a0 = 1.0
+            a1 = 1.0
+            a2 = 1.0
+        else:
+            a0 = 0.0
+            a1 = 0.0
+            a2 = 0.0
+        c0 = g * a0 + read_noise * noise[k] + 0.5
+        c1 = g * a1 + read_noise * noise[k + 1] + 0.5
+        c2 = g * a2 + read_noise * noise[k + 2] + 0.5
+        out[i, 0] = min(max(c0, 0.0), 255.0)
+        out[i, 1] = min(max(c1, 0.0), 255.0)
+        out[i, 2] = min(max(c2, 0.0), 255.0)
+        k += 3
+        if k + 3 > nn:
+            k = 0
 
 
 @njit(cache=True, fastmath=True)
@@ -248,6 +273,12 @@ class CameraRenderer:
         # bright end of the material (95th percentile of the brightest channel), for auto exposure
         self._tex_hi = float(np.quantile(self._tex.tile[::4, ::4].max(axis=-1), 0.95)) / 255.0
         self._water_bgr = np.array([0.10, 0.12, 0.12])
+        n = self.H * self.W  # per-frame work buffers of the visual compose (reused, overwritten)
+        self._buf_G = np.empty(n, dtype=np.float32)
+        self._buf_S = np.empty(n)
+        self._buf_PH = np.empty(n)
+        self._buf_code = np.empty(n, dtype=np.int8)
+        self._buf_alb = np.empty((n, 3), dtype=np.float32)
         self._seed = seed
 
     # ------------------------------------------------------------------ helpers
@@ -309,12 +340,16 @@ class CameraRenderer:
         surf = h.surface.reshape(hc, wc)
         S = np.nan_to_num(h.s, nan=0.0).reshape(hc, wc)
         PH = np.nan_to_num(h.phi).reshape(hc, wc)
-        out = np.empty((self.H, self.W, 3), dtype=np.uint8)
         tex = self._tex
-        _compose_visual(E.reshape(hc, wc), S, PH, surf, self.H, self.W, self.F, tex.tile, tex.spacing,
-                        tex.off_s, tex.off_phi, tex.joint_w, tex._dfx if tex._dfx is not None else np.zeros((0, 8)),
-                        self.vignetting, self._noise, int(rng.integers(0, self._noise.size)),
-                        float(self.robot.camera.sim.read_noise_dn), self._water_bgr, out)
+        n = self.H * self.W
+        G, Sf, PHf, code, alb = self._buf_G, self._buf_S, self._buf_PH, self._buf_code, self._buf_alb
+        _interp_visual(E.reshape(hc, wc), S, PH, surf, self.H, self.W, self.F, self.vignetting, G, Sf, PHf, code)
+        albedo_plain(Sf, PHf, tex.tile_pad, tex.spacing, tex.off_s, tex.off_phi, tex.joint_w, alb)
+        if tex._dfx is not None and tex._dfx.shape[0]:
+            crack_darken(Sf, PHf, tex._dfx, alb)
+        out = np.empty((self.H, self.W, 3), dtype=np.uint8)
+        _finish_visual(G, code, alb, self._noise, int(rng.integers(0, self._noise.size)),
+                       float(self.robot.camera.sim.read_noise_dn), self._water_bgr, out.reshape(n, 3))
         loss, blur = self.world.fog(t_s, s_cam)
         if loss > 0 or blur > 0:
             out = np.clip(self._fog(out.astype(np.float32), loss, blur) + 0.5, 0, 255).astype(np.uint8)

@@ -97,42 +97,9 @@ def make_tile(material: str, rng: np.random.Generator, contrast: float = 1.0) ->
     return np.clip(img * 255.0 + 0.5, 0.0, 255.0).astype(np.uint8)
 
 
-@njit(cache=True, inline="always", fastmath=True)
-def tex_sample(tile, spacing, off_s, off_phi, joint_w, dfx, s, phi):
-    """Bilinear, wrapped tile lookup at (s, phi) with per-section offsets; dark joints, cracks.
-    Returns (b, g, r)."""
-    ns = tile.shape[0]
-    nphi = tile.shape[1]
-    nsec = off_s.shape[0]
-    j = int(math.floor(s / spacing))
-    u = s - j * spacing
-    jj = j & (nsec - 1)  # nsec is a power of two
-    fs = (u + off_s[jj]) * (ns / TILE_S_M)
-    fp = (phi + off_phi[jj]) * (nphi / (2.0 * math.pi))
-    i0 = math.floor(fs)
-    p0 = math.floor(fp)
-    ws = fs - i0
-    wp = fp - p0
-    a0 = int(i0)
-    while a0 >= ns:
-        a0 -= ns
-    while a0 < 0:
-        a0 += ns
-    a1 = a0 + 1
-    if a1 == ns:
-        a1 = 0
-    b0 = int(p0)
-    while b0 >= nphi:
-        b0 -= nphi
-    while b0 < 0:
-        b0 += nphi
-    b1 = b0 + 1
-    if b1 == nphi:
-        b1 = 0
+@njit(cache=True, inline="always")
+def _crack_dark(dfx, s, phi):
     dark = 1.0
-    dj = min(u, spacing - u)
-    if dj < joint_w:
-        dark = 0.35 + 0.65 * (dj / joint_w) ** 2
     for d in range(dfx.shape[0]):
         kind = dfx[d, 0]
         if kind == 2.0:
@@ -145,15 +112,88 @@ def tex_sample(tile, spacing, off_s, off_phi, joint_w, dfx, s, phi):
                 a = abs((phi - dfx[d, 5] + math.pi) % (2.0 * math.pi) - math.pi)
                 if a * dfx[d, 7] < dfx[d, 6]:  # arc distance (nominal radius in column 7) < half width
                     dark *= 0.25
-    dark *= 1.0 / 255.0
+    return dark
+
+
+@njit(cache=True, inline="always", fastmath=True)
+def tex_sample(tile, spacing, off_s, off_phi, joint_w, dfx, s, phi):
+    """Bilinear, wrapped tile lookup at (s, phi) with per-section offsets; dark joints, cracks.
+
+    ``tile`` is the padded tile (:attr:`WallTexture.tile_pad`: one wrapped extra row and
+    column, so the four texels never need a wrap test). Returns (b, g, r) in [0, 1]."""
+    vb, vg, vr = tex_plain(tile, spacing, off_s, off_phi, joint_w, s, phi)
+    if dfx.shape[0] > 0:
+        dk = _crack_dark(dfx, s, phi)
+        vb *= dk
+        vg *= dk
+        vr *= dk
+    return vb, vg, vr
+
+
+@njit(cache=True, inline="always", fastmath=True)
+def tex_plain(tile, spacing, off_s, off_phi, joint_w, s, phi):
+    """:func:`tex_sample` without cracks (branch- and loop-free, so loops over it vectorise)."""
+    ns = tile.shape[0] - 1
+    nphi = tile.shape[1] - 1
+    nsec = off_s.shape[0]
+    jf = np.floor(s / spacing)  # float floor (math.floor returns int64: 2x slower here)
+    u = s - jf * spacing
+    jj = int(jf) & (nsec - 1)  # nsec is a power of two
+    fs = (u + off_s[jj]) * (ns / TILE_S_M)
+    fs -= ns * np.floor(fs * (1.0 / ns))
+    fp = (phi + off_phi[jj]) * (nphi / (2.0 * math.pi))
+    fp -= nphi * np.floor(fp * (1.0 / nphi))
+    a0 = min(max(int(fs), 0), ns - 1)
+    b0 = min(max(int(fp), 0), nphi - 1)
+    ws = min(max(fs - a0, 0.0), 1.0)
+    wp = min(max(fp - b0, 0.0), 1.0)
+    xj = min(min(u, spacing - u) * (1.0 / joint_w), 1.0)  # dark joint ring (branch-free)
+    dark = (0.35 + 0.65 * xj * xj) * (1.0 / 255.0)
     w00 = (1 - ws) * (1 - wp) * dark
     w10 = ws * (1 - wp) * dark
     w01 = (1 - ws) * wp * dark
     w11 = ws * wp * dark
-    vb = tile[a0, b0, 0] * w00 + tile[a1, b0, 0] * w10 + tile[a0, b1, 0] * w01 + tile[a1, b1, 0] * w11
-    vg = tile[a0, b0, 1] * w00 + tile[a1, b0, 1] * w10 + tile[a0, b1, 1] * w01 + tile[a1, b1, 1] * w11
-    vr = tile[a0, b0, 2] * w00 + tile[a1, b0, 2] * w10 + tile[a0, b1, 2] * w01 + tile[a1, b1, 2] * w11
+    vb = tile[a0, b0, 0] * w00 + tile[a0 + 1, b0, 0] * w10 + tile[a0, b0 + 1, 0] * w01 + tile[a0 + 1, b0 + 1, 0] * w11
+    vg = tile[a0, b0, 1] * w00 + tile[a0 + 1, b0, 1] * w10 + tile[a0, b0 + 1, 1] * w01 + tile[a0 + 1, b0 + 1, 1] * w11
+    vr = tile[a0, b0, 2] * w00 + tile[a0 + 1, b0, 2] * w10 + tile[a0, b0 + 1, 2] * w01 + tile[a0 + 1, b0 + 1, 2] * w11
     return vb, vg, vr
+
+
+@njit(cache=True, fastmath=True)
+def albedo_plain(S, PHI, tile, spacing, off_s, off_phi, joint_w, out):
+    """out[i] = tex_sample(S[i], PHI[i]) without cracks (no inner loop: the gathers vectorise).
+    S, PHI finite (H*W,), out (H*W, 3) float32."""
+    for i in range(S.shape[0]):
+        vb, vg, vr = tex_plain(tile, spacing, off_s, off_phi, joint_w, S[i], PHI[i])
+        out[i, 0] = vb
+        out[i, 1] = vg
+        out[i, 2] = vr
+
+
+@njit(cache=True)
+def crack_darken(S, PHI, dfx, out):
+    """Multiply out[i] by the crack darkening at (S[i], PHI[i]); pixels outside every crack's
+    chainage interval are skipped by one range test."""
+    if dfx.shape[0] == 0:
+        return
+    lo = 1e300
+    hi = -1e300
+    for d in range(dfx.shape[0]):
+        if dfx[d, 0] == 2.0:
+            lo = min(lo, dfx[d, 1] - dfx[d, 2])
+            hi = max(hi, dfx[d, 1] + dfx[d, 2])
+        else:
+            lo = min(lo, dfx[d, 1])
+            hi = max(hi, dfx[d, 1] + dfx[d, 2])
+    for i in range(S.shape[0]):
+        s = S[i]
+        if s < lo or s > hi:
+            continue
+        dk = _crack_dark(dfx, s, PHI[i])
+        if dk != 1.0:
+            out[i, 0] *= dk
+            out[i, 1] *= dk
+            out[i, 2] *= dk
 
 
 @njit(cache=True)
@@ -177,6 +217,8 @@ class WallTexture:
     def __init__(self, env, seed: int = 0):
         rng = np.random.default_rng([int(seed), 0x7E47])
         self.tile = make_tile(env.material, rng, env.texture_contrast)
+        # one wrapped extra row (chainage) and column (angle) for wrap-free bilinear lookups
+        self.tile_pad = np.ascontiguousarray(np.pad(self.tile, ((0, 1), (0, 1), (0, 0)), mode="wrap"))
         self.spacing = float(env.joint_spacing_m)
         nsec = 64  # a power of two (the kernel masks the section index)
         self.off_s = rng.uniform(0.0, TILE_S_M, nsec)
@@ -193,6 +235,6 @@ class WallTexture:
         S, PHI = np.broadcast_arrays(np.asarray(s, dtype=np.float64), np.asarray(phi, dtype=np.float64))
         out = np.empty((S.size, 3), dtype=np.float32)
         dfx = self._dfx if self._dfx is not None else np.zeros((0, 8))
-        albedo_kernel(np.ascontiguousarray(S.ravel()), np.ascontiguousarray(PHI.ravel()), self.tile, self.spacing,
+        albedo_kernel(np.ascontiguousarray(S.ravel()), np.ascontiguousarray(PHI.ravel()), self.tile_pad, self.spacing,
                       self.off_s, self.off_phi, self.joint_w, dfx, out)
         return out.reshape(S.shape + (3,))
