@@ -458,3 +458,56 @@ def fit_ring(
         tilt_sigma_rad=sig_alpha,
         tilt_axis_angle=ell.angle,
     )
+
+
+def fit_ring_fast(
+    xy,
+    sigma_m: float = 2e-4,
+    ransac_threshold_m: float = 6e-3,
+    ransac_iterations: int = 200,
+    min_points: int = 20,
+    rng: np.random.Generator | None = None,
+) -> RingFit | None:
+    """Algebraic-only ring fit for the fast path of ``pipeodo check`` (no Gauss-Newton).
+
+    RANSAC circle, then the Taubin circle and the direct (Fitzgibbon) ellipse on the inliers,
+    inliers re-classified once on the circle (3 robust sigma, at least ``3 sigma_m``) and
+    both refitted. The centre and axes agree with :func:`fit_ring` to a fraction of the point
+    noise on well-sampled rings (the algebraic fits are unbiased to first order for
+    near-circles); covariances are NaN (not computed)."""
+    xy = _check_xy(xy, 0)
+    if len(xy) < max(min_points, 6):
+        return None
+    inl = ransac_circle(xy, ransac_threshold_m, ransac_iterations, rng)
+    if inl.sum() < min_points:
+        return None
+    try:
+        c, r = fit_circle_taubin(xy[inl])
+        d = np.abs(np.hypot(xy[:, 0] - c[0], xy[:, 1] - c[1]) - r)
+        mad = 1.4826 * np.median(d[inl])
+        new = d < max(3.0 * mad, 3.0 * sigma_m, 0.5 * ransac_threshold_m)
+        if new.sum() >= min_points:
+            inl = new
+            c, r = fit_circle_taubin(xy[inl])
+        centre, a, b, t = conic_to_ellipse(fit_ellipse_direct(xy[inl]))
+    except FitError as exc:
+        log.debug("fast ring fit failed: %s", exc)
+        return None
+    nan5 = np.full((5, 5), np.nan)
+    res = np.hypot(xy[inl, 0] - c[0], xy[inl, 1] - c[1]) - r
+    circ = CircleFit(np.asarray(c, float), float(r), np.full((3, 3), np.nan), float(np.sqrt(np.mean(res**2))))
+    ell = EllipseFit(np.asarray(centre, float), a, b, t, nan5, float("nan"))
+    return RingFit(
+        circle=circ,
+        ellipse=ell,
+        inliers=inl,
+        diameter_m=a + b,
+        diameter_sigma_m=float("nan"),
+        min_diameter_m=2 * b,
+        max_diameter_m=2 * a,
+        centre_xy=np.asarray(centre, float).copy(),
+        centre_cov=np.full((2, 2), np.nan),
+        tilt_rad=float(np.arccos(min(b / a, 1.0))),
+        tilt_sigma_rad=float("nan"),
+        tilt_axis_angle=t,
+    )

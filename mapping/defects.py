@@ -366,3 +366,62 @@ def detect_defects(profile: Profile, params: DefectParams = DefectParams()) -> l
     out.sort(key=lambda d: d.chainage_m)
     logger.info("defects: %d found (%s)", len(out), ", ".join(f"{d.kind}@{d.chainage_m:.2f}m" for d in out))
     return out
+
+
+# ------------------------------------------------------------------------------ coarse-to-fine
+def refinement_windows(profile: Profile, defects: list[Defect], params: DefectParams = DefectParams(), pad_s: float = 0.2) -> list[tuple[int, int]]:
+    """Time windows (t0_ns, t1_ns), merged, around each defect found on a coarse (decimated)
+    profile: every ring within the change-point scan's reach (``max(scan_window_D D, 0.2 m)``
+    plus half a diameter) of the defect, padded by ``pad_s`` seconds. A full-rate pass over
+    these windows gives :func:`refine_defects` the rings it needs to size short defects."""
+    if not defects or len(profile) == 0:
+        return []
+    D = profile.nominal_diameter_m
+    reach = max(params.scan_window_D * D, 0.2) + 0.5 * D
+    s, t = profile.chainage_m, profile.t_ns
+    wins = []
+    for d in defects:
+        near = np.abs(s - d.chainage_m) <= reach
+        if near.any():
+            wins.append((int(t[near].min() - pad_s * 1e9), int(t[near].max() + pad_s * 1e9)))
+    wins.sort()
+    merged: list[list[int]] = []
+    for a, b in wins:
+        if merged and a <= merged[-1][1]:
+            merged[-1][1] = max(merged[-1][1], b)
+        else:
+            merged.append([a, b])
+    return [(a, b) for a, b in merged]
+
+
+def refine_defects(profile: Profile, coarse: list[Defect], windows: list[tuple[int, int]], params: DefectParams = DefectParams()) -> list[Defect]:
+    """Coarse-to-fine: re-measure each coarse defect on the full-rate rings of its window.
+
+    ``profile`` holds the coarse rings plus the full-rate rings of ``windows`` (from
+    :func:`refinement_windows`). Detection stays the coarse pass's (its false-alarm rate over
+    the whole run): a coarse defect is replaced by the same-kind defect found on its window's
+    sub-profile nearest to it within half a diameter (0.1 m at least; for dents and bumps the
+    highest such piece: a 3x3-median region can split in two at full rate); without a match it
+    is kept as it was."""
+    from mapping.profile import profile_subset
+
+    D = profile.nominal_diameter_m
+    tol = max(0.5 * D, 0.1)
+    out = list(coarse)
+    for a, b in windows:
+        sel = (profile.t_ns >= a) & (profile.t_ns <= b)
+        if sel.sum() < 10:
+            continue
+        sub = profile_subset(profile, sel)
+        s_lo, s_hi = float(sub.chainage_m.min()), float(sub.chainage_m.max())
+        fine = detect_defects(sub, params)
+        for i, c in enumerate(out):
+            if not (s_lo <= c.chainage_m <= s_hi):
+                continue
+            cand = [f for f in fine if f.kind == c.kind and abs(f.chainage_m - c.chainage_m) <= tol]
+            if cand and c.kind == "dislocation":
+                out[i] = min(cand, key=lambda f: abs(f.chainage_m - c.chainage_m))
+            elif cand:  # a dent or bump seen as pieces at full rate: one object, its height the largest
+                out[i] = max(cand, key=lambda f: f.size_mm)
+    out.sort(key=lambda d: d.chainage_m)
+    return out

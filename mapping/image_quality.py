@@ -116,3 +116,24 @@ class ImageQualityMonitor:
             self.fogged = False
             self.intervals[-1].end_ns = t_ns
         return not self.fogged
+
+
+# Thresholds for :func:`measure` on a half-size decode (JPEG DCT scaling, 320x240 from 640x480:
+# :func:`measure_jpeg_half`), the fast path of ``pipeodo check``. Calibrated on simulator frames
+# of five scenarios (gas-main-500ft, elbows-12in, stormwater-18in, duct-90, straight-12in; two
+# places each, JPEG at the robot's quality) with the renderer's fog model: sharpness reads
+# 23-120 clear (23 on the bare duct), 8-38 at half fog (loss 0.35, blur 2 px), 4-18 at
+# (0.5, 3 px) and 1.3-5.0 in full fog (0.7, 4 px); contrast varies more between pipes
+# (0.10-0.20 clear, 0.03-0.06 in full fog) than with fog, so it keeps the low defaults. KLT
+# counts did not separate fog at these rates (70-116 tracks in full fog against 100-130 clear
+# between frames 1/15 s apart at half size; ~20 even clear 0.2 s apart), so they are not used.
+HALF_SIZE_THRESHOLDS = QualityThresholds(sharpness_low=6.0, sharpness_high=10.0)
+
+
+def measure_jpeg_half(data: bytes) -> QualityMetrics | None:
+    """:func:`measure` of a JPEG visual frame decoded at half size in grey (~3x cheaper than a
+    full colour decode); None if the bytes do not decode. Use with :data:`HALF_SIZE_THRESHOLDS`."""
+    import cv2
+
+    g = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_2)
+    return None if g is None else measure(g)

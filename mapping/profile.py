@@ -275,12 +275,15 @@ class ProfileBuilder:
             raise ProfileError("profile: no laser rings were given (expected at least one RingObservation)")
         K = self.n_bins
         theta = (np.arange(K) + 0.5) * (2.0 * np.pi / K)
-        grid = np.vstack(self._rows)
+        # rings may be added out of time order (a refinement pass fills in frames): sort by time
         t_ns = np.array([s[0] for s in self._scalars], dtype=np.int64)
-        chain = np.array([s[1] for s in self._scalars])
-        fitted_d = np.array([s[2] for s in self._scalars])
-        quality = np.array([s[3] for s in self._scalars])
-        vecs = np.vstack(self._vecs)
+        order = np.argsort(t_ns, kind="stable")
+        t_ns = t_ns[order]
+        grid = np.vstack(self._rows)[order]
+        chain = np.array([s[1] for s in self._scalars])[order]
+        fitted_d = np.array([s[2] for s in self._scalars])[order]
+        quality = np.array([s[3] for s in self._scalars])[order]
+        vecs = np.vstack(self._vecs)[order]
         centre, p_WB, axis, up, right = (vecs[:, 3 * i : 3 * i + 3] for i in range(5))
         coef, scale = robust_harmonic_fit(theta, grid, order=self.harmonics)
         fit = coef @ harmonic_design(theta, self.harmonics).T
@@ -312,6 +315,17 @@ class ProfileBuilder:
             fit_scale_m=scale,
             nominal_diameter_m=self.nominal_diameter_m,
         )
+
+
+def profile_subset(profile: Profile, mask) -> Profile:
+    """The rings of ``profile`` selected by the (M,) bool mask or index array (same sectors)."""
+    idx = np.arange(len(profile))[np.asarray(mask)]
+    per_ring = {
+        f: getattr(profile, f)[idx]
+        for f in profile.__dataclass_fields__
+        if isinstance(getattr(profile, f), np.ndarray) and f != "sector_angle_rad"
+    }
+    return replace(profile, **per_ring)
 
 
 def chainage_at(traj: Trajectory, t_s, start_chainage_m: float = 0.0, min_step_m: float = 0.0) -> np.ndarray:

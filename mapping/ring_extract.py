@@ -66,11 +66,16 @@ def extract_ring(
     stripe_width_px: float = 2.5,
     min_dominance: float = 25.0,
     k_mad: float = 8.0,
+    coarse_bin_step: int = 2,
+    coarse_step_px: float = 1.0,
 ) -> RingPixels:
     """Sub-pixel ring pixels of one profiling frame (see module docstring).
 
     Two passes: a coarse scan every pixel finds the peak of each bin and the noise gate, a
     fine scan every ``step_px`` within +- 2 stripe widths of it gives the centre of mass.
+    ``coarse_bin_step`` / ``coarse_step_px``: the coarse scan's bin and radius steps (the fast
+    path of ``pipeodo check`` uses 4 and 2 px: a quarter of the samples; the fine window, +- 2
+    stripe widths + 1 px, still contains the peak, so the fine result is unchanged).
     """
     D = red_dominance(img_bgr).astype(np.float32)
     h, w = D.shape
@@ -79,16 +84,17 @@ def extract_ring(
         r_max_px = float(np.hypot(max(cx, w - 1 - cx), max(cy, h - 1 - cy)))
     ang = np.arange(n_bins) * (2 * np.pi / n_bins)
     ca, sa = np.cos(ang), np.sin(ang)
-    coarse_r = np.arange(r_min_px, r_max_px, 1.0)
+    coarse_r = np.arange(r_min_px, r_max_px, float(coarse_step_px))
     # coarse pass on every other bin: the ring radius changes little over two bins and the
     # fine window (+- 2 stripe widths + 1 px) absorbs it
-    coarse = _sample(D, cx, cy, ca[::2], sa[::2], coarse_r)
+    cb = max(1, int(coarse_bin_step))
+    coarse = _sample(D, cx, cy, ca[::cb], sa[::cb], coarse_r)
     flat = coarse.ravel()
     sub = flat[:: max(1, flat.size // 20000)]
     med = float(np.median(sub))
     gate = max(min_dominance, med + k_mad * 1.4826 * float(np.median(np.abs(sub - med))))
     kc = np.argmax(coarse, axis=1)
-    k = np.repeat(kc, 2)[:n_bins]
+    k = np.repeat(kc, cb)[:n_bins]
     half = 2.0 * stripe_width_px + 1.0
     offs = np.arange(-half, half + 1e-9, step_px)
     radii = coarse_r[k][:, None] + offs[None, :]

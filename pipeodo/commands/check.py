@@ -36,7 +36,8 @@ def command(
     robot_path: Path = typer.Option(None, "--robot", "-c", help="Robot TOML for a foreign bag (topics, extrinsics, nominal diameter)."),
     trajectory: Path = typer.Option(None, "--trajectory", help="Use this TUM trajectory instead of running the estimator."),
     ground_truth: bool = typer.Option(False, "--ground-truth", help="Simulated logs: use /ground_truth/pose as the trajectory."),
-    ring_stride: int = typer.Option(2, min=1, help="Use every N-th profiling frame (fast path; 2 = a ring every ~1.3 cm at 0.2 m/s)."),
+    ring_stride: int = typer.Option(4, min=1, help="Coarse pass: every N-th profiling frame (4 = a ring every ~2.7 cm at 0.2 m/s and 30 Hz)."),
+    refine: bool = typer.Option(True, help="Full-rate second pass around the defects found by the coarse pass (coarse-to-fine)."),
     voxel_mm: float = typer.Option(5.0, help="Ring-map voxel edge, mm."),
     start_chainage_m: float = typer.Option(None, help="Chainage of the start of the run, m (default: the simulated scenario's, else 0)."),
     progress: bool = typer.Option(True, help="Show progress bars."),
@@ -47,18 +48,22 @@ def command(
     from pipeodo.config import load_robot
 
     robot = load_robot(robot_path) if robot_path is not None else None
-    summary = run_check(log_path, out, robot, trajectory, ground_truth, ring_stride, voxel_mm * 1e-3, start_chainage_m, progress)
+    summary = run_check(log_path, out, robot, trajectory, ground_truth, ring_stride, voxel_mm * 1e-3, start_chainage_m, progress, refine)
     _print_summary(Console(), summary)
 
 
 # ------------------------------------------------------------------------------ the check
-def run_check(log_path, out_dir, robot=None, trajectory=None, ground_truth=False, ring_stride=2, voxel_m=0.005, start_chainage_m=None, progress=True) -> dict:
+def run_check(log_path, out_dir, robot=None, trajectory=None, ground_truth=False, ring_stride=4, voxel_m=0.005, start_chainage_m=None, progress=True, refine=True) -> dict:
     """Run the check and write REPORT/ (see the module docstring); returns the summary dict.
 
     ``start_chainage_m`` None: the ``[mission] start_chainage_m`` of a simulated log's scenario
     (``/sim/scenario``), else 0 (a real run starts at the entry)."""
+    import time
+
     from pipeodo.io import open_log
 
+    cpu = {}
+    t0 = time.process_time()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     notes: list[str] = []
@@ -69,22 +74,22 @@ def run_check(log_path, out_dir, robot=None, trajectory=None, ground_truth=False
         has_gt = robot.topics.ground_truth in log.topics
         if start_chainage_m is None:
             start_chainage_m = _scenario_start_chainage(log, notes)
+    cpu["sensor_health"] = time.process_time() - t0
+    t0 = time.process_time()
     traj, est_summary, traj_source = _trajectory(log_path, out, robot, trajectory, ground_truth, has_gt, progress, notes)
+    cpu["trajectory"] = time.process_time() - t0
+    t0 = time.process_time()
     if est_summary:
         _merge_estimator_health(sensors, est_summary)
-    rings = _log_pass(log_path, robot, traj, out, ring_stride, voxel_m, start_chainage_m, progress, notes, missing)
+    rings = _log_pass(log_path, robot, traj, out, ring_stride, voxel_m, start_chainage_m, progress, notes, missing, refine)
+    cpu["log_pass"] = time.process_time() - t0
+    t0 = time.process_time()
     enc = rings["encoder_m"]
     summary = _analyse(log_path, robot, traj, rings, out, start_chainage_m, notes)
-    fog = rings.get("fogged", []) + rings.get("ring_lost", [])
-    if rings.get("ring_lost_fraction", 0.0) > 0.05 and "camera" in sensors:
-        sensors["camera"]["verdict"] = "degraded" if sensors["camera"]["verdict"] == "ok" else sensors["camera"]["verdict"]
-        sensors["camera"].setdefault("notes", []).append(f"laser ring lost in {100 * rings['ring_lost_fraction']:.0f} % of profiling frames")
-    if rings.get("fogged"):
-        cam = sensors.setdefault("camera", {"verdict": "ok", "notes": []})
-        cam["verdict"] = "degraded" if cam["verdict"] == "ok" else cam["verdict"]
-        cam.setdefault("notes", []).append(
-            "fogged " + ", ".join(f"{iv['start_s']:.1f}-{iv['end_s']:.1f} s" for iv in rings["fogged"])
-        )
+    cpu["analysis"] = time.process_time() - t0
+    fog = rings.get("fogged", []) + rings.get("ring_lost", []) + (rings.get("imu_health") or {}).get("saturated_intervals", [])
+    _add_chainage(fog, traj, start_chainage_m, duration, log_path, robot)
+    _pass_health(sensors, rings)
     summary.update(
         {
             "log": str(log_path),
@@ -100,9 +105,79 @@ def run_check(log_path, out_dir, robot=None, trajectory=None, ground_truth=False
             "notes": notes + summary.get("notes", []),
         }
     )
+    t0 = time.process_time()
     _report(summary, out)
+    cpu["report"] = time.process_time() - t0
+    summary["cpu_s"] = cpu
+    summary["ring_passes"] = {"coarse_rings": rings.get("n_rings", 0), "refined_rings": rings.get("n_refined", 0), "stride": ring_stride,
+                              "profiling_frames": rings.get("n_profile", 0), "refine_windows_s": rings.get("refine_windows_s", [])}
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
     return summary
+
+
+def _degrade(sensor: dict, note: str) -> None:
+    if sensor["verdict"] == "ok":
+        sensor["verdict"] = "degraded"
+    sensor.setdefault("notes", []).append(note)
+
+
+def _add_chainage(intervals: list, traj, start_chainage_m: float, duration_s: float, log_path, robot) -> None:
+    """Give each health interval (log seconds) the chainage of its start and end (m)."""
+    import numpy as np
+
+    from mapping.profile import chainage_at
+    from pipeodo.io import open_log
+
+    if traj is None or not intervals:
+        return
+    with open_log(log_path, robot) as log:
+        t0 = log.start_ns * 1e-9
+    for iv in intervals:
+        for key, ck in (("start_s", "start_chainage_m"), ("end_s", "end_chainage_m")):
+            t = float(np.clip(t0 + iv[key], traj.t_s[0], traj.t_s[-1]))
+            iv[ck] = float(chainage_at(traj, [t], start_chainage_m, 0.1)[0])
+
+
+def _pass_health(sensors: dict, rings: dict) -> None:
+    """Verdicts from the log pass: camera (fogged intervals, laser ring lost), encoders (lost,
+    garbled and error frames), IMU (saturation, NaN/inf)."""
+    cam = sensors.get("camera")
+    if cam is not None and cam["verdict"] != "missing":
+        if rings.get("ring_lost_fraction", 0.0) > 0.05:
+            _degrade(cam, f"laser ring lost in {100 * rings['ring_lost_fraction']:.0f} % of profiling frames")
+        if rings.get("fogged"):
+            _degrade(cam, "fogged " + ", ".join(
+                f"{iv['start_s']:.1f}-{iv['end_s']:.1f} s" + (f" ({iv['start_chainage_m']:.1f}-{iv['end_chainage_m']:.1f} m)" if "start_chainage_m" in iv else "")
+                for iv in rings["fogged"]))
+        cam["fogged_intervals"] = rings.get("fogged", [])
+    enc, can = sensors.get("encoders"), rings.get("can_health")
+    if enc is not None and can is not None:
+        enc["decoders"] = can["decoders"]
+        enc["error_frames"] = can["error_frames"]
+        total = 0
+        for name, st in can["decoders"].items():
+            n_exp = int(st.get("decoded", 0)) + int(st.get("missing", 0)) + int(st.get("garbage", 0))
+            total += n_exp
+            lost, garb = int(st.get("missing", 0)), int(st.get("garbage", 0))
+            frac = lost / max(n_exp, 1)
+            note = f"{name}: {lost} of {n_exp} frames lost ({100 * frac:.1f} %), {garb} garbled"
+            if frac > 0.05 or garb > 0.01 * max(n_exp, 1):
+                _degrade(enc, note)
+            else:
+                enc.setdefault("notes", []).append(note)
+        if can["error_frames"]:
+            note = f"{can['error_frames']} CAN error frame(s)"
+            if can["error_frames"] > 0.01 * max(total, 1):
+                _degrade(enc, note)
+            else:
+                enc.setdefault("notes", []).append(note)
+    imu, ih = sensors.get("imu"), rings.get("imu_health")
+    if imu is not None and ih is not None:
+        imu["saturated_samples"], imu["nonfinite_samples"] = ih["saturated"], ih["nonfinite"]
+        if ih["saturated"]:
+            _degrade(imu, f"{ih['saturated']} saturated sample(s) in {len(ih['saturated_intervals'])} interval(s)")
+        if ih["nonfinite"]:
+            _degrade(imu, f"{ih['nonfinite']} NaN/inf sample(s)")
 
 
 def _scenario_start_chainage(log, notes: list) -> float:
@@ -173,8 +248,9 @@ def _sensor_health(log, robot) -> tuple[dict, list[str]]:
             notes.append(f"rate {tm.rate_hz:.1f} Hz, expected {expected:.1f} Hz")
         for tp in have:
             ti = timing[tp]
-            if ti.n_gaps:
-                verdict = "degraded"
+            if ti.n_gaps:  # a few lost frames are normal: degraded only when the data stop for 0.5 s
+                if ti.max_gap_s is not None and ti.max_gap_s > 0.5:
+                    verdict = "degraded"
                 notes.append(f"{ti.n_gaps} gap(s) on {tp}, longest {ti.max_gap_s:.2f} s")
             if ti.n_backwards:
                 verdict = "degraded"
@@ -199,12 +275,7 @@ def _merge_estimator_health(sensors: dict, est: dict) -> None:
         if name and name in sensors:
             causes = sorted({str(i.get("cause")) for i in items})
             sensors[name].setdefault("notes", []).append(f"{len(items)} estimator interval(s): {', '.join(causes)}")
-    for dec, st in (est.get("can_decoders") or {}).items():
-        bad = int(st.get("garbage", 0)) + int(st.get("missing", 0))
-        if bad and "encoders" in sensors:
-            sensors["encoders"].setdefault("notes", []).append(f"{dec}: {st.get('garbage', 0)} garbled, {st.get('missing', 0)} missing frames")
-            if sensors["encoders"]["verdict"] == "ok":
-                sensors["encoders"]["verdict"] = "degraded"
+    # CAN decoder losses come from the check's own pass over the log (_pass_health)
 
 
 # ------------------------------------------------------------------------------ trajectory
@@ -244,8 +315,12 @@ class _EncoderDistance:
         self.decs = [EncoderDecoder(e) for e in robot.encoders]
         self.first: dict[str, int] = {}
         self.last: dict[str, int] = {}
+        self.error_frames = 0
 
     def feed(self, frame) -> None:
+        if frame.is_error:
+            self.error_frames += 1
+            return
         for d in self.decs:
             r = d.decode(frame)
             if r is None:
@@ -253,6 +328,12 @@ class _EncoderDistance:
             name = d.cfg.name
             self.last[name] = self._unwrap(self.last.get(name), int(r.ticks), int(r.bits))
             self.first.setdefault(name, self.last[name])
+
+    def health(self) -> dict:
+        """Per encoder: frames seen, decoded, garbled, estimated lost (gaps in the expected rate);
+        and the bus's error frames."""
+        per = {d.cfg.name: d.stats.as_dict() if hasattr(d.stats, "as_dict") else dict(vars(d.stats)) for d in self.decs}
+        return {"decoders": per, "error_frames": self.error_frames}
 
     def result(self) -> float | None:
         dist = {d.cfg.name: abs(self.last[d.cfg.name] - self.first[d.cfg.name]) * d.cfg.metres_per_tick for d in self.decs if d.cfg.name in self.last}
@@ -263,35 +344,112 @@ class _EncoderDistance:
         return float(sum(vals) / len(vals))
 
 
-# ------------------------------------------------------------------------------ camera pass
-def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, start_chainage_m: float, progress: bool, notes: list, missing: list) -> dict:
-    """One pass over the log: CAN frames -> encoder distance; GPS fixes; visual frames -> fog
-    monitor and ring-map colours; every ``stride``-th profiling frame -> laser ring -> profile + PLY.
+class _ImuWatch:
+    """IMU samples fed one at a time, checked in vectorised blocks: samples with an axis at
+    its range (saturated: ``>= 0.999`` of ``gyro_range_rad_s`` / ``accel_range_m_s2``) and
+    non-finite samples, with the log seconds of the saturated ones."""
 
-    A visual frame is decoded only when a ring needs its colours (the latest one before the ring)
-    or every third frame for the fog monitor (10 Hz at 30 Hz pairs), whichever comes first."""
+    def __init__(self, cfg, start_ns: int, block: int = 4096):
+        self.g_rng, self.a_rng = 0.999 * float(cfg.gyro_range_rad_s), 0.999 * float(cfg.accel_range_m_s2)
+        self.start_ns, self.block = start_ns, block
+        self._t: list[int] = []
+        self._v: list = []
+        self.n = self.n_saturated = self.n_nonfinite = 0
+        self.saturated_t: list[float] = []
+
+    def feed(self, m) -> None:
+        self._t.append(m.t_ns)
+        self._v.append((m.gyro_B, m.accel_B))
+        if len(self._t) >= self.block:
+            self.flush()
+
+    def flush(self) -> None:
+        import numpy as np
+
+        if not self._t:
+            return
+        g = np.array([v[0] for v in self._v], dtype=np.float64)
+        a = np.array([v[1] for v in self._v], dtype=np.float64)
+        t = np.array(self._t, dtype=np.int64)
+        bad = ~(np.isfinite(g).all(axis=1) & np.isfinite(a).all(axis=1))
+        with np.errstate(invalid="ignore"):
+            sat = (np.abs(g) >= self.g_rng).any(axis=1) | (np.abs(a) >= self.a_rng).any(axis=1)
+        self.n += t.size
+        self.n_nonfinite += int(bad.sum())
+        self.n_saturated += int(sat.sum())
+        self.saturated_t.extend(((t[sat] - self.start_ns) * 1e-9).tolist())
+        self._t, self._v = [], []
+
+
+# ------------------------------------------------------------------------------ camera pass
+class _RingMaker:
+    """One profiling frame -> laser ring (fast path: coarse scan at 2 px / 4 bins, algebraic
+    fit; the ring pixels and the fit agree with the full path to ~0.02 mm on simulator frames)."""
+
+    def __init__(self, robot, cam):
+        import numpy as np
+
+        from mapping.ring_triangulate import LaserPlane
+
+        self.robot, self.cam = robot, cam
+        self.plane = LaserPlane.from_config(robot.laser)
+        self.T_BC = robot.camera.T_BC.matrix()
+        self.rng = np.random.default_rng(0)
+
+    def __call__(self, m):
+        """(RingObservation, triangulated ring) or None when the frame has no usable ring."""
+        from mapping.circle_fit import fit_ring_fast
+        from mapping.profile_types import RingObservation
+        from mapping.ring_extract import extract_ring
+        from mapping.ring_triangulate import triangulate_ring
+        from pipeodo.errors import PipeodoError
+
+        try:
+            px = extract_ring(m.decode(), (self.robot.camera.cx, self.robot.camera.cy), coarse_bin_step=4, coarse_step_px=2.0)
+            if px.uv.shape[0] < 30:
+                return None
+            rp = triangulate_ring(px.uv, self.cam, self.plane, self.T_BC)
+            fit = fit_ring_fast(rp.plane_xy, rng=self.rng)
+        except PipeodoError:
+            return None
+        if fit is None:
+            return None
+        T = self.T_BC
+        c_B = T[:3, :3] @ self.plane.from_plane(fit.centre_xy) + T[:3, 3]
+        ring = RingObservation(m.t_ns, rp.points_B, c_B, fit.diameter_m, fit.ellipse.semi_major, fit.ellipse.semi_minor, fit.inlier_fraction)
+        return ring, rp
+
+
+def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, start_chainage_m: float, progress: bool, notes: list, missing: list, refine: bool = True) -> dict:
+    """Pass over the log: CAN frames -> encoder distance; GPS fixes; visual frames -> fog
+    monitor (every third, half-size grey decode) and ring-map colours; every ``stride``-th
+    profiling frame -> laser ring -> profile + PLY (the coarse pass). Then, with ``refine``,
+    defects are detected on the coarse profile and a second, full-rate pass reads only the
+    time windows around them (:func:`mapping.defects.refinement_windows`) to size them
+    (:func:`mapping.defects.refine_defects`): coarse-to-fine, so a short bump keeps its height.
+
+    A visual frame is decoded in colour only when a ring needs its colours (half size)."""
     import numpy as np
 
-    from mapping.circle_fit import fit_ring
-    from mapping.image_quality import ImageQualityMonitor, measure
+    from mapping.defects import detect_defects, refine_defects, refinement_windows
+    from mapping.image_quality import HALF_SIZE_THRESHOLDS, ImageQualityMonitor, measure_jpeg_half
     from mapping.profile import ProfileBuilder, chainage_at, poses_at
-    from mapping.profile_types import RingObservation
-    from mapping.ring_extract import extract_ring
     from mapping.ring_map import RingMapWriter
-    from mapping.ring_triangulate import LaserPlane, triangulate_ring
     from pipeodo import lie
     from pipeodo.camera import FisheyeCamera
-    from pipeodo.errors import PipeodoError
     from pipeodo.io import open_log
-    from pipeodo.types import CanFrame, GpsFix, ImageFrame
+    from pipeodo.types import CanFrame, GpsFix, ImageFrame, ImuSample
 
-    res: dict = {"builder": None, "fogged": [], "n_profile": 0, "n_rings": 0, "fixes": [], "encoder_m": None}
+    res: dict = {"builder": None, "profile": None, "defects": None, "fogged": [], "n_profile": 0, "n_rings": 0, "n_refined": 0, "fixes": [], "encoder_m": None}
     enc = _EncoderDistance(robot) if "encoders" not in missing and robot.encoders else None
     types = set()
     if enc is not None:
         types.add(CanFrame)
     if "gps" not in missing:
         types.add(GpsFix)
+    if "imu" not in missing:
+        types.add(ImuSample)
+    imu = None
     camera = "camera" not in missing
     if camera:
         types.add(ImageFrame)
@@ -300,25 +458,36 @@ def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, sta
     if not types:
         return res
     cam = FisheyeCamera.from_config(robot.camera) if camera else None
-    plane = LaserPlane.from_config(robot.laser)
+    make = _RingMaker(robot, cam) if camera else None
     T_BC = robot.camera.T_BC.matrix()
     R_CB, t_CB = T_BC[:3, :3].T, -T_BC[:3, :3].T @ T_BC[:3, 3]
     builder = ProfileBuilder(robot.pipe.nominal_diameter_m)
-    monitor = ImageQualityMonitor()
-    rng = np.random.default_rng(0)
-    last_visual = None  # (frame, decoded image or None)
+    monitor = ImageQualityMonitor(HALF_SIZE_THRESHOLDS)
+    last_visual = None  # [frame, decoded image or None, scale]
     n_visual = 0
     n_fail = 0
     fail_t: list[float] = []  # log seconds of profiling frames without a usable ring
     n_tried = 0
+    done: set[int] = set()
     writer = RingMapWriter(out / "ring_map.ply", voxel_m=voxel_m) if (traj is not None and camera) else None
     t_lo, t_hi = (traj.t_s[0], traj.t_s[-1]) if traj is not None else (0.0, -1.0)
     chain_pose = chainage_at(traj, traj.t_s, start_chainage_m, 0.1) if traj is not None else None
+
+    def place(ring):
+        t_s = ring.t_ns * 1e-9
+        R, p = poses_at(traj, [t_s])
+        return lie.se3_from_Rp(R[0], p[0]), float(np.interp(t_s, traj.t_s, chain_pose))
+
     bar = _bar(progress, "camera, CAN and GPS")
     k = 0
     with open_log(log_path, robot) as log:
         start_ns, end_ns, dur = log.start_ns, log.end_ns, max(log.duration_s, 1e-9)
+        if ImuSample in types:
+            imu = _ImuWatch(robot.imu, start_ns)
         for m in log.messages(types=types):
+            if isinstance(m, ImuSample):
+                imu.feed(m)
+                continue
             if isinstance(m, CanFrame):
                 enc.feed(m)
                 continue
@@ -328,12 +497,12 @@ def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, sta
             if not isinstance(m, ImageFrame):
                 continue
             if m.kind == "visual":
-                img = None
                 if n_visual % 3 == 0:
-                    img = m.decode()
-                    monitor.update(m.t_ns, measure(img))
+                    q = measure_jpeg_half(m.data)
+                    if q is not None:
+                        monitor.update(m.t_ns, q)
                 n_visual += 1
-                last_visual = [m, img, 1.0]
+                last_visual = [m, None, 1.0]
                 continue
             res["n_profile"] += 1
             k += 1
@@ -341,28 +510,17 @@ def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, sta
                 continue
             if bar is not None:
                 bar[0].update(bar[1], completed=100.0 * (m.t_ns - start_ns) * 1e-9 / dur)
-            t_s = m.t_ns * 1e-9
-            if traj is None or not (t_lo <= t_s <= t_hi):
+            if traj is None or not (t_lo <= m.t_ns * 1e-9 <= t_hi):
                 continue
-            try:
-                img = m.decode()
-                px = extract_ring(img, (robot.camera.cx, robot.camera.cy))
-                n_tried += 1
-                if px.uv.shape[0] < 30:
-                    n_fail += 1
-                    fail_t.append((m.t_ns - start_ns) * 1e-9)
-                    continue
-                rp = triangulate_ring(px.uv, cam, plane, T_BC)
-                fit = fit_ring(rp.plane_xy, rng=rng)
-            except PipeodoError:
+            n_tried += 1
+            done.add(m.t_ns)
+            got = make(m)
+            if got is None:
                 n_fail += 1
                 fail_t.append((m.t_ns - start_ns) * 1e-9)
                 continue
-            c_B = T_BC[:3, :3] @ plane.from_plane(fit.centre_xy) + T_BC[:3, 3]
-            ring = RingObservation(m.t_ns, rp.points_B, c_B, fit.diameter_m, fit.ellipse.semi_major, fit.ellipse.semi_minor, fit.inlier_fraction)
-            R, p = poses_at(traj, [t_s])
-            T = lie.se3_from_Rp(R[0], p[0])
-            s_body = float(np.interp(t_s, traj.t_s, chain_pose))
+            ring, rp = got
+            T, s_body = place(ring)
             pts = builder.add(ring, T, s_body)
             res["n_rings"] += 1
             if writer is not None:
@@ -372,6 +530,22 @@ def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, sta
                         last_visual[1], last_visual[2] = _decode_half(last_visual[0]), 0.5
                     rgb = _colours(last_visual[1], cam, rp.points_B @ R_CB.T + t_CB, last_visual[2])
                 writer.add(pts.points_W, pts.chainage_m, rgb, pts.deviation_m)
+        if res["n_rings"] >= 3:
+            coarse = builder.finish()
+            defects = detect_defects(coarse)
+            windows = refinement_windows(coarse, defects) if (refine and stride > 1) else []
+            for a, b in windows:  # the fine pass: every profiling frame in the windows
+                for m in log.messages(types={ImageFrame}, start_ns=a, end_ns=b):
+                    if m.kind != "profile" or m.t_ns in done or not (t_lo <= m.t_ns * 1e-9 <= t_hi):
+                        continue
+                    got = make(m)
+                    if got is not None:
+                        T, s_body = place(got[0])
+                        builder.add(got[0], T, s_body)
+                        res["n_refined"] += 1
+            res["profile"] = builder.finish() if res["n_refined"] else coarse
+            res["defects"] = refine_defects(res["profile"], defects, windows) if windows else defects
+            res["refine_windows_s"] = [((a - start_ns) * 1e-9, (b - start_ns) * 1e-9) for a, b in windows]
     if writer is not None:
         res["ply_vertices"] = writer.close()
         res["ply"] = str(out / "ring_map.ply")
@@ -385,6 +559,11 @@ def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, sta
         res["fogged"].append({"source": "camera", "start_s": a, "end_s": min(b, end_s), "cause": f"fogged ({iv.cause})"})
     if enc is not None:
         res["encoder_m"] = enc.result()
+        res["can_health"] = enc.health()
+    if imu is not None:
+        imu.flush()
+        res["imu_health"] = {"samples": imu.n, "saturated": imu.n_saturated, "nonfinite": imu.n_nonfinite,
+                             "saturated_intervals": [dict(iv, source="imu", cause="IMU saturated") for iv in _runs(imu.saturated_t, gap_s=0.5, min_len=1)]}
     if n_fail:
         notes.append(f"{n_fail} of {n_tried} profiling frame(s) without a usable laser ring")
         res["ring_lost"] = _runs(fail_t, gap_s=max(0.5, 3.0 * stride / robot.camera.rate_hz))
@@ -473,9 +652,13 @@ def _analyse(log_path, robot, traj, rings: dict, out: Path, start_chainage_m: fl
         elbows = detect_elbows(traj, start_chainage_m, ElbowParams(diameter_m=D))
         s["elbows"] = [e.to_dict() for e in elbows]
         path_s, path_p = path_on_chainage(traj, start_chainage_m, 0.05)
-    prof = rings["builder"].finish() if rings.get("builder") is not None else None
+    prof = rings.get("profile")
+    if prof is None and rings.get("builder") is not None:
+        prof = rings["builder"].finish()
     if prof is not None:
-        defects = detect_defects(prof)
+        defects = rings.get("defects")
+        if defects is None:
+            defects = detect_defects(prof)
         s["defects"] = [d.to_dict() for d in defects]
         s["diameter_mm"] = prof.median_diameter_m() * 1e3
         s["ovality_pct"] = float(np.nanmedian(prof.ovality_pct))

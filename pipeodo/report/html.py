@@ -19,7 +19,7 @@ without camera, LiDAR or GPS still renders and says what is missing::
     ovality_pct, oor_max_pct,
     elbows: [{chainage_m, angle_deg, confidence, turn}],
     defects: [{kind, chainage_m, size_mm, angle_deg, confidence, ...}],
-    intervals: [{source, start_s, end_s, cause}],
+    intervals: [{source, start_s, end_s, cause, start_chainage_m, end_chainage_m}] (chainage optional),
     georef: {...} | None, outputs: {name: path}, notes: [str]
 """
 
@@ -216,10 +216,14 @@ def _intervals(summary: dict) -> str:
     iv = summary.get("intervals") or []
     if not iv:
         return ""
-    out = ["<h2>Health intervals</h2><table><tr><th>source</th><th>from [s]</th><th>to [s]</th><th>cause</th></tr>"]
+    out = ["<h2>Health intervals</h2><table><tr><th>source</th><th>from [s]</th><th>to [s]</th>"
+           "<th>from [m]</th><th>to [m]</th><th>from [ft]</th><th>to [ft]</th><th>cause</th></tr>"]
     for r in iv:
+        a, b = r.get("start_chainage_m"), r.get("end_chainage_m")
+        ft = (lambda x: None if x is None else x / 0.3048)
         out.append(f"<tr><td>{_e(r.get('source', ''))}</td><td class='num'>{_num(r.get('start_s'), 1)}</td>"
-                   f"<td class='num'>{_num(r.get('end_s'), 1)}</td><td>{_e(r.get('cause', ''))}</td></tr>")
+                   f"<td class='num'>{_num(r.get('end_s'), 1)}</td><td class='num'>{_num(a, 2)}</td><td class='num'>{_num(b, 2)}</td>"
+                   f"<td class='num'>{_num(ft(a), 1)}</td><td class='num'>{_num(ft(b), 1)}</td><td>{_e(r.get('cause', ''))}</td></tr>")
     out.append("</table>")
     return "\n".join(out)
 
