@@ -176,7 +176,7 @@ class FrontEnds:
         self.monitor = ImageQualityMonitor()
         from mapping.klt import KltParams
 
-        self.klt = KltTracker(KltParams(max_corners=120, min_tracks=10 ** 6))
+        self.klt = KltTracker(KltParams(max_corners=200, min_tracks=10 ** 6))
         self._pair_first: int | None = None
         self._set_visual_camera(self.camera)
         self.wall_B = None

@@ -11,11 +11,11 @@ instantaneous one to second order in the acceleration:
 R = the front-end's covariance (fit residuals and the wall-model scale), plus ``sigma_floor_m_s``
 per axis, plus ``(a_max dt)^2 / 12`` for the midpoint approximation, plus a speed-proportional
 term ``(sigma_scale * z)(sigma_scale * z)^T`` along the measured velocity. The last two are
-measured, not assumed: on simulator frames (elbows-12in, pairs of consecutive visual frames,
-true wall and rotation) the front-end's speed is 5.5 % low on average (pyramidal LK under the
-scale change of a wall seen in forward motion) with a scatter 2-3x its fit covariance, so
-``sigma_scale = 0.06`` and ``sigma_floor = 4 mm/s``. A visual scale state (estimated like the
-encoder scale) would remove the bias instead of covering it; it is not in the state yet.
+measured, not assumed: on the simulated elbows-12in log (pairs of consecutive visual frames at
+half resolution, the pipeline's KLT settings, truth interpolated to the frame times) the
+front-end's speed is 1.1 % low on average with a scatter of 2-3 mm/s, about 1.5x its fit
+covariance; so ``sigma_scale = 0.015`` and ``sigma_floor = 2 mm/s``. (A visual scale state,
+estimated like the encoder scale, would remove such a bias instead of covering it.)
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ class VisualVelocityModel:
     name = "visual_velocity"
     dim = 3
 
-    def __init__(self, *, sigma_floor_m_s: float = 4e-3, sigma_scale: float = 0.06, accel_max_m_s2: float = 0.2, max_speed_m_s: float = 3.0):
+    def __init__(self, *, sigma_floor_m_s: float = 2e-3, sigma_scale: float = 0.015, accel_max_m_s2: float = 0.2, max_speed_m_s: float = 3.0):
         self.sigma_floor = sigma_floor_m_s
         self.sigma_scale = sigma_scale
         self.accel_max = accel_max_m_s2
