@@ -163,3 +163,21 @@ def test_ring_report_says_18_inches_against_24_in_records():
     assert rep["nominal_size_in"] == 18 and round(rep["records_in"]) == 24
     assert abs(rep["median_m"] - 0.4572) < 2e-4 and rep["mismatch_m"] < -0.15
     assert sum(r["n"] for r in rep["per_chainage"]) == 50 and rep["per_chainage"][0]["from_m"] == 0.0
+
+
+def test_pipeline_with_all_sensors_reports_frontends(tmp_path):
+    import json
+
+    from pipeodo.pipeline import parse_sensors, run_log
+    from pipeodo.sim.simulate import simulate
+
+    assert parse_sensors("imu,can,camera,lidar,-icp") == {"imu", "encoder", "zupt", "nonholonomic", "straight_pipe", "visual_velocity", "cylinder_axis"}
+    simulate("straight-12in", tmp_path / "log", duration_s=3.5, sensors="imu,can,camera,lidar", progress=False)
+    s = run_log(tmp_path / "log", tmp_path / "out", sensors="imu,can,camera,lidar", progress=False, write_bag=False, rates="ring=2,visual=2,lidar=2")
+    assert {"visual_velocity", "cylinder_axis", "icp"} <= set(s["sensors"])
+    fe = s["frontends"]
+    assert fe["outputs"]["ring"] >= 3 and fe["outputs"]["cylinder_axis"] >= 3
+    assert s["fused"].get("cylinder_axis", 0) >= 1
+    assert abs(s["ring_diameter"]["median_m"] - 0.3048) < 1e-3 and s["ring_diameter"]["nominal_size_in"] == 12
+    assert "refinements_done" in s["refinement"] and "refinements_skipped" in s["refinement"]
+    assert json.loads((tmp_path / "out" / "summary.json").read_text())["frontends"]["selection"]["switches"] >= 1
