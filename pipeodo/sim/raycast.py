@@ -286,7 +286,7 @@ def _g(seg, ov, dfx, wat, wramp, ox, oy, oz, dx, dy, dz, t, use_water, fr):
 
 
 @njit(cache=True)
-def cast_rays(O, D, seg, ov, dfx, wat, wramp, zone_s, zone_cap, zone_drin, length, t_max,
+def cast_rays(O, D, seg, ov, dfx, wat, wramp, zone_s, zone_cap, zone_drin, zone_prism, kappa, length, t_max,
               out_t, out_s, out_phi, out_surf, out_cos, out_iter):
     """Cast rays O + t D (D unit, shape (N, 3)); first wall (1) or water (2) hit, 0 miss.
 
@@ -295,6 +295,14 @@ def cast_rays(O, D, seg, ov, dfx, wat, wramp, zone_s, zone_cap, zone_drin, lengt
     zones) and to 0.15 r on bends; inside defect zones first jump to a cylinder that lies
     below every defect, then step at most the zone's cap. When the wall (or water)
     function changes sign, an Illinois regula falsi refines the hit to < 1e-7 m in t.
+
+    Prismatic zones (``zone_prism`` finite, see PipeWorld: the wall there is r0 (1 + A cos
+    2(phi - theta)), nothing else): on a straight the hit is solved in the cross-section (the
+    cylinder jump, then Newton on r(phi) - rho, exact for A = 0) and confirmed by one
+    evaluation; on a bend the step is at least the distance to the wall r0 (1 - |A|) - rho
+    (sphere tracing: the wall keeps that distance from the centreline) while the sphere stays
+    inside the prismatic run (kappa = min (rb - r) / rb bounds the chainage a step can move);
+    the hit's normal is analytic (no finite differences).
     """
     fr = np.empty(12)
     fr_o = np.empty(12)
@@ -374,12 +382,52 @@ def cast_rays(O, D, seg, ov, dfx, wat, wramp, zone_s, zone_cap, zone_drin, lengt
                 close = tau <= 1e-4
                 if not close:
                     tau = tau - 2e-5
+            prism = zone_prism[z, 0] == zone_prism[z, 0]  # not nan
+            exact = False
+            if prism and seg[k, 2] == 0.0 and not close and a >= 1e-14:
+                # straight prismatic wall: solve r0 (1 + A cos 2(phi - theta)) = rho in the cross-section
+                A = zone_prism[z, 2]
+                r0 = nominal_radius(seg, k, s)
+                e1x, e1y, e1z = fr[4], fr[7], fr[10]
+                e2x, e2y, e2z = fr[5], fr[8], fr[11]
+                cy = wx * e1x + wy * e1y + wz * e1z
+                cz = wx * e2x + wy * e2y + wz * e2z
+                qy = px * e1x + py * e1y + pz * e1z
+                qz = px * e2x + py * e2y + pz * e2z
+                tn = tau + 2e-5
+                if A != 0.0:
+                    for _nw in range(12):
+                        yy = cy + tn * qy
+                        zz = cz + tn * qz
+                        rr2 = yy * yy + zz * zz
+                        rr = math.sqrt(rr2)
+                        ph = math.atan2(zz, yy)
+                        c2 = 2.0 * (ph - ov[1])
+                        h = r0 * (1.0 + A * math.cos(c2)) - rr
+                        dh = -2.0 * r0 * A * math.sin(c2) * (yy * qz - zz * qy) / rr2 - (yy * qy + zz * qz) / rr
+                        if dh > -1e-9:
+                            break
+                        step = h / dh
+                        tn -= step
+                        if abs(step) < 1e-12:
+                            break
+                if tn > 0.0:
+                    tau = tn
+                    exact = True
+            tau_free = tau
             if seg[k, 2] != 0.0:
                 tau = min(tau, 0.15 * r_here)
+                if prism:
+                    r_min = nominal_radius(seg, k, s) * (1.0 - abs(zone_prism[z, 2]))
+                    sph = min(r_min - rho, kappa * min(zone_prism[z, 1] - s, s - zone_prism[z, 0])) - 2e-5
+                    tau = max(tau, sph)
             if dt_ax > 1e-9:
                 tau = min(tau, (zone_s[z + 1] - s) / dt_ax + 1e-5)
             elif dt_ax < -1e-9:
                 tau = min(tau, (zone_s[z] - s) / dt_ax + 1e-5)
+            if tau < tau_free:
+                exact = False
+            close = close or exact
             tau = max(tau, 1e-9 if close else 1e-6)
             t_new = t + tau
             if t_new > t_max:
@@ -411,10 +459,12 @@ def cast_rays(O, D, seg, ov, dfx, wat, wramp, zone_s, zone_cap, zone_drin, lengt
         gb = g
         side = 0
         n_ref = 0
+        fresh = True  # s, k, rho, phi, f1, f2 and fr still hold the evaluation at t
         for it in range(60):
             n_ref += 1
             if tb - ta < 1e-7:
                 break
+            fresh = False
             tm = tb - gb * (tb - ta) / (gb - ga)
             if not (tm > ta and tm < tb):
                 tm = 0.5 * (ta + tb)
@@ -438,10 +488,8 @@ def cast_rays(O, D, seg, ov, dfx, wat, wramp, zone_s, zone_cap, zone_drin, lengt
                     ga *= 0.5
                 side = -1
         th = ta if abs(ga) < abs(gb) else tb
-        hx = ox + th * dx
-        hy = oy + th * dy
-        hz = oz + th * dz
-        s, k, rho, phi, f1, f2 = _eval(seg, ov, dfx, wat, wramp, hx, hy, hz, fr)
+        if not (fresh and th == t):
+            s, k, rho, phi, f1, f2 = _eval(seg, ov, dfx, wat, wramp, ox + th * dx, oy + th * dy, oz + th * dz, fr)
         surf = 2 if (use_water and f2 < f1) else 1
         # inward surface normal. wall: grad(r(s, phi) - rho) = dr/ds t + dr/dphi e_phi / rho - e_rho
         # (r's derivatives by central differences; chainage gradient taken as the tangent);
@@ -459,10 +507,16 @@ def cast_rays(O, D, seg, ov, dfx, wat, wramp, zone_s, zone_cap, zone_drin, lengt
             gr1 = -(gy * fr[7] + gz * fr[8]) / gn
             gr2 = -(gy * fr[10] + gz * fr[11]) / gn
         else:
-            hs = 1e-4
-            hp = 1e-3
-            drs = (radius_at(seg, k, s + hs, phi, ov, dfx) - radius_at(seg, k, s - hs, phi, ov, dfx)) / (2 * hs)
-            drp = (radius_at(seg, k, s, phi + hp, ov, dfx) - radius_at(seg, k, s, phi - hp, ov, dfx)) / (2 * hp)
+            z = np.searchsorted(zone_s, s, side="right") - 1
+            z = min(max(z, 0), nz - 2)
+            if zone_prism[z, 0] == zone_prism[z, 0] and s - 1e-4 > zone_s[z] and s + 1e-4 < zone_s[z + 1]:
+                drs = 0.0  # prismatic: r = r0 (1 + A cos 2(phi - theta)) with r0, A constant
+                drp = -2.0 * nominal_radius(seg, k, s) * zone_prism[z, 2] * math.sin(2.0 * (phi - ov[1]))
+            else:
+                hs = 1e-4
+                hp = 1e-3
+                drs = (radius_at(seg, k, s + hs, phi, ov, dfx) - radius_at(seg, k, s - hs, phi, ov, dfx)) / (2 * hs)
+                drp = (radius_at(seg, k, s, phi + hp, ov, dfx) - radius_at(seg, k, s, phi - hp, ov, dfx)) / (2 * hp)
             epx = -sph * fr[4] + cph * fr[5]
             epy = -sph * fr[7] + cph * fr[8]
             epz = -sph * fr[10] + cph * fr[11]

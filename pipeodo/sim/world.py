@@ -186,6 +186,11 @@ class PipeWorld:
         b.update(float(x) for x in self.seg[:, 0])
         for lo, hi, _, _ in self._defect_zones:
             b.update((lo, hi))
+        # where the ovality window and the water intervals switch on and off (prismatic zones below)
+        if self.ov[0] != 0.0:
+            b.update((self.ov[2] - 0.05, self.ov[2] + 0.05, self.ov[3] - 0.05, self.ov[3] + 0.05))
+        for w0, w1, _ in self.wat:
+            b.update((w0 - self.wramp, w1 + self.wramp))
         zs = np.array(sorted(x for x in b if 0.0 <= x <= self.length_m))
         cap = np.full(len(zs) - 1, 1e9)
         drin = np.zeros(len(zs) - 1)
@@ -195,6 +200,55 @@ class PipeWorld:
             cap[m] = np.minimum(cap[m], c)
             drin[m] = np.maximum(drin[m], dr)
         self.zone_s, self.zone_cap, self.zone_drin = zs, cap, drin
+        # "prismatic" zones: the wall there is exactly r0 (1 + A cos 2(phi - theta)) with constant
+        # r0 and A (no defect, water or reducer reaches into the zone and the ovality window is
+        # either fully on or off), so the ray caster may solve a straight's hit in the
+        # cross-section (closed form / 2-D Newton), sphere-trace bends (the wall is at least
+        # r0 (1 - |A|) from the centreline) and take the normal analytically.
+        # zone_prism[z] = (start, end of the run of such zones with equal r0 and A around z, A),
+        # nan where the zone is not prismatic.
+        reach = [(lo, hi) for lo, hi, _, _ in self._defect_zones]
+        for df in self.env.defects:  # whole influence intervals (zones hold only the edges)
+            if df.kind == "dislocation":
+                reach.append((df.at_m - df.edge_m, df.at_m + df.length_m + df.edge_m))
+            elif df.kind in ("bump", "dent"):
+                reach.append((df.at_m - df.length_m / 2.0, df.at_m + df.length_m / 2.0))
+            elif df.kind == "crack" and df.orientation == "circumferential":
+                reach.append((df.at_m - 1.5 * df.width_m, df.at_m + 1.5 * df.width_m))
+            elif df.kind == "crack":
+                reach.append((df.at_m, df.at_m + df.length_m))
+        for w0, w1, _ in self.wat:
+            reach.append((w0 - self.wramp, w1 + self.wramp))
+        for row in self.seg:
+            if row[4] != row[5]:
+                reach.append((row[0], row[0] + row[1]))
+        lo_z, hi_z = zs[:-1], zs[1:]
+        prism = np.ones(len(zs) - 1, dtype=bool)
+        for lo, hi in reach:
+            prism &= ~((lo_z < hi) & (hi_z > lo))
+        A = np.zeros(len(zs) - 1)
+        if self.ov[0] != 0.0:  # the window is exactly 1 beyond 0.025 m inside its ends, 0 beyond 0.025 m outside
+            inside = (lo_z >= self.ov[2] + 0.05) & (hi_z <= self.ov[3] - 0.05)
+            outside = (hi_z <= self.ov[2] - 0.05) | (lo_z >= self.ov[3] + 0.05)
+            prism &= inside | outside
+            A[inside] = self.ov[0]
+        kz = np.clip(np.searchsorted(self.seg[:, 0], mid, side="right") - 1, 0, len(self.seg) - 1)
+        dz = self.seg[kz, 4]
+        zp = np.full((len(zs) - 1, 3), np.nan)
+        i = 0
+        while i < len(prism):
+            if not prism[i]:
+                i += 1
+                continue
+            j = i
+            while j + 1 < len(prism) and prism[j + 1] and dz[j + 1] == dz[i] and A[j + 1] == A[i]:
+                j += 1
+            zp[i: j + 1] = (zs[i], zs[j + 1], A[i])
+            i = j + 1
+        self.zone_prism = np.ascontiguousarray(zp)
+        # a displacement dq moves the nearest centreline chainage by at most |dq| rb / (rb - r)
+        arcs = self.seg[self.seg[:, 2] != 0.0]
+        self.sphere_kappa = float(np.min((arcs[:, 3] - 0.5 * arcs[:, 4]) / arcs[:, 3])) if len(arcs) else 1.0
 
     def _nominal_diameter(self, s: float) -> float:
         k = int(rc.seg_index(self.seg, float(s)))
@@ -282,7 +336,8 @@ class PipeWorld:
         cos = np.empty(n)
         self._last_iter = it = np.zeros(n, dtype=np.int32)
         rc.cast_rays(O, D, self.seg, self.ov, self.dfx, self.wat, self.wramp, self.zone_s, self.zone_cap,
-                     self.zone_drin, self.length_m, float(t_max), t, s, phi, surf, cos, it)
+                     self.zone_drin, self.zone_prism, self.sphere_kappa, self.length_m, float(t_max),
+                     t, s, phi, surf, cos, it)
         return RayHits(t, s, phi, surf, cos)
 
     # ------------------------------------------------------------------ appearance

@@ -271,3 +271,41 @@ def test_cracks_are_grooves_with_lips_and_dark_in_the_texture():
     assert w.radius(16.5, lip) - w.radius(17.5, lip) == pytest.approx(0.004, abs=1e-5)
     a = w.albedo(np.array([17.5, 17.5]), np.array([phi, phi + 0.2])).mean(axis=1)
     assert a[0] < 0.4 * a[1]
+
+
+@pytest.mark.parametrize("name, s_list", [("gas-main-500ft", (40.0, 102.2, 116.5, 117.1, 130.0)),
+                                          ("stormwater-18in", (5.0, 13.0, 25.0)), ("elbows-12in", (9.0, 20.2))])
+def test_prismatic_shortcuts_agree_with_the_general_marcher(name, s_list):
+    """Closed-form straight hits, sphere-traced bends and analytic normals (prismatic zones)
+    give the same hits as the general marcher with every zone marked non-prismatic."""
+    from pipeodo.sim import raycast as rc
+    from pipeodo.sim.scenario import load_scenario
+
+    w = PipeWorld.from_scenario(load_scenario(name))
+    assert np.isfinite(w.zone_prism[:, 0]).any()
+    rng = np.random.default_rng(5)
+    d = rng.standard_normal((3000, 3))
+    d[:, 0] = np.abs(d[:, 0]) * 3.0  # mostly forward, as the camera and LiDAR look
+    for s0 in s_list:
+        c, R = w.centreline(np.array([s0]))
+        o = c[0] + R[0] @ np.array([0.0, 0.01, -0.02])
+        D = np.ascontiguousarray((d / np.linalg.norm(d, axis=1, keepdims=True)) @ R[0].T)
+        O = np.ascontiguousarray(np.broadcast_to(o, D.shape))
+        out = []
+        for zp in (w.zone_prism, np.full_like(w.zone_prism, np.nan)):
+            n = len(D)
+            res = [np.empty(n), np.empty(n), np.empty(n), np.empty(n, np.int8), np.empty(n), np.zeros(n, np.int32)]
+            rc.cast_rays(O, D, w.seg, w.ov, w.dfx, w.wat, w.wramp, w.zone_s, w.zone_cap, w.zone_drin, zp,
+                         w.sphere_kappa, w.length_m, 30.0, *res)
+            out.append(res)
+        (t1, s1, p1, f1, c1, _), (t2, s2, p2, f2, c2, _) = out
+        assert np.array_equal(f1, f2)
+        hit = f1 > 0
+        assert hit.mean() > 0.9
+        assert np.max(np.abs(t1[hit] - t2[hit])) < 1e-6
+        assert np.max(np.abs(s1[hit] - s2[hit])) < 1e-6
+        assert np.max(np.abs(c1[hit] - c2[hit])) < 1e-4
+        wall = f1 == 1
+        P = o + D[wall] * t1[wall, None]
+        sh, rho, phi = w.pipe_coords(P)
+        assert np.max(np.abs(rho - w.radius(sh, phi))) < 1e-6
