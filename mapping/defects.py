@@ -423,5 +423,25 @@ def refine_defects(profile: Profile, coarse: list[Defect], windows: list[tuple[i
                 out[i] = min(cand, key=lambda f: abs(f.chainage_m - c.chainage_m))
             elif cand:  # a dent or bump seen as pieces at full rate: one object, its height the largest
                 out[i] = max(cand, key=lambda f: f.size_mm)
-    out.sort(key=lambda d: d.chainage_m)
-    return out
+    uniq: list[Defect] = []
+    for d in sorted(out, key=lambda d: d.chainage_m):  # coarse pieces refined onto one object
+        if not any(u.kind == d.kind and u.chainage_m == d.chainage_m and u.size_mm == d.size_mm for u in uniq):
+            uniq.append(d)
+    return uniq
+
+
+def outside_elbows(defects: list[Defect], elbows, diameter_m: float) -> tuple[list[Defect], list[Defect]]:
+    """Split defects into (kept, in_elbows): inside a bend, from its start to its end
+    chainage widened by one diameter either side, the laser plane cuts the pipe obliquely and
+    its axis curves, so the rings are not cross-sections and their diameter and residuals are
+    not measurements of the wall (the simulator's 45-degree elbow reads as 20-25 mm
+    'dislocations' and 9 mm 'dents'). ``elbows``: :class:`Elbow` or dicts with start_m/end_m."""
+    spans = []
+    for e in elbows or []:
+        a = e["start_m"] if isinstance(e, dict) else e.start_m
+        b = e["end_m"] if isinstance(e, dict) else e.end_m
+        spans.append((min(a, b) - diameter_m, max(a, b) + diameter_m))
+    keep, drop = [], []
+    for d in defects:
+        (drop if any(a <= d.chainage_m <= b for a, b in spans) else keep).append(d)
+    return keep, drop

@@ -75,6 +75,7 @@ class RingMapWriter:
         voxel_m: float = 0.005,
         flush_distance_m: float = 0.5,
         max_active: int = 500_000,
+        batch_points: int = 8192,
         comment: str = "pipeodo ring map; W frame, metres; chainage m; deviation_mm = radius - nominal radius",
     ):
         if not voxel_m > 0:
@@ -83,6 +84,9 @@ class RingMapWriter:
         self.voxel_m = float(voxel_m)
         self.flush_distance_m = float(flush_distance_m)
         self.max_active = int(max_active)
+        self.batch_points = max(1, int(batch_points))
+        self._pending: list[tuple] = []  # rings waiting to be merged into the voxels
+        self._n_pending = 0
         try:
             self._f = open(self.path, "wb")
         except OSError as exc:
@@ -133,8 +137,23 @@ class RingMapWriter:
             if n == 0:
                 return
         self.points_in += n
-        keys = self._voxel_keys(p)
-        vals = np.column_stack([p, col, ch, dev])
+        keys = self._voxel_keys(p)  # validates now, so the error names the ring that is off
+        self._pending.append((keys, np.column_stack([p, col, ch, dev]), ch))
+        self._n_pending += n
+        if self._n_pending >= self.batch_points:
+            self._merge()
+
+    def _merge(self) -> None:
+        """Merge the pending rings into the active voxels (one sort per batch of rings, not per
+        ring: a ring map of 720-point rings merges ~11 rings at once), then write the voxels the
+        crawler has left ``flush_distance_m`` behind."""
+        if not self._pending:
+            return
+        keys = np.concatenate([k for k, _, _ in self._pending])
+        vals = np.concatenate([v for _, v, _ in self._pending])
+        ch = np.concatenate([c for _, _, c in self._pending])
+        n = keys.size
+        self._pending, self._n_pending = [], 0
         allk = np.concatenate([self._keys, keys])
         uk, inv = np.unique(allk, return_inverse=True)
         U = uk.size
@@ -181,6 +200,7 @@ class RingMapWriter:
         """Flush every voxel, patch the vertex count, close; returns the number of vertices."""
         if self._f.closed:
             return self.count
+        self._merge()
         self._flush(np.ones(self._keys.size, dtype=bool))
         self._f.seek(self._count_offset)
         self._f.write(f"{self.count:0{_COUNT_WIDTH}d}".encode("ascii"))

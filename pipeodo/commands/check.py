@@ -81,14 +81,20 @@ def run_check(log_path, out_dir, robot=None, trajectory=None, ground_truth=False
     t0 = time.process_time()
     if est_summary:
         _merge_estimator_health(sensors, est_summary)
-    rings = _log_pass(log_path, robot, traj, out, ring_stride, voxel_m, start_chainage_m, progress, notes, missing, refine)
+    elbows = None
+    if traj is not None:
+        from mapping.elbows import ElbowParams, detect_elbows
+
+        elbows = detect_elbows(traj, start_chainage_m, ElbowParams(diameter_m=robot.pipe.nominal_diameter_m))
+    rings = _log_pass(log_path, robot, traj, out, ring_stride, voxel_m, start_chainage_m, progress, notes, missing, refine, elbows)
     cpu["log_pass"] = time.process_time() - t0
     t0 = time.process_time()
     enc = rings["encoder_m"]
-    summary = _analyse(log_path, robot, traj, rings, out, start_chainage_m, notes)
-    cpu["analysis"] = time.process_time() - t0
     fog = rings.get("fogged", []) + rings.get("ring_lost", []) + (rings.get("imu_health") or {}).get("saturated_intervals", [])
     _add_chainage(fog, traj, start_chainage_m, duration, log_path, robot)
+    blind = [{"start_m": iv["start_chainage_m"], "end_m": iv["end_chainage_m"]} for iv in fog if iv.get("source") == "camera" and "start_chainage_m" in iv]
+    summary = _analyse(log_path, robot, traj, rings, out, start_chainage_m, notes, blind)
+    cpu["analysis"] = time.process_time() - t0
     _pass_health(sensors, rings)
     summary.update(
         {
@@ -420,7 +426,7 @@ class _RingMaker:
         return ring, rp
 
 
-def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, start_chainage_m: float, progress: bool, notes: list, missing: list, refine: bool = True) -> dict:
+def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, start_chainage_m: float, progress: bool, notes: list, missing: list, refine: bool = True, elbows=None) -> dict:
     """Pass over the log: CAN frames -> encoder distance; GPS fixes; visual frames -> fog
     monitor (every third, half-size grey decode) and ring-map colours; every ``stride``-th
     profiling frame -> laser ring -> profile + PLY (the coarse pass). Then, with ``refine``,
@@ -431,7 +437,7 @@ def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, sta
     A visual frame is decoded in colour only when a ring needs its colours (half size)."""
     import numpy as np
 
-    from mapping.defects import detect_defects, refine_defects, refinement_windows
+    from mapping.defects import detect_defects, outside_elbows, refine_defects, refinement_windows
     from mapping.image_quality import HALF_SIZE_THRESHOLDS, ImageQualityMonitor, measure_jpeg_half
     from mapping.profile import ProfileBuilder, chainage_at, poses_at
     from mapping.ring_map import RingMapWriter
@@ -533,6 +539,8 @@ def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, sta
         if res["n_rings"] >= 3:
             coarse = builder.finish()
             defects = detect_defects(coarse)
+            if elbows:  # not refined: dropped from the report (mapping.defects.outside_elbows)
+                defects = outside_elbows(defects, elbows, robot.pipe.nominal_diameter_m)[0]
             windows = refinement_windows(coarse, defects) if (refine and stride > 1) else []
             for a, b in windows:  # the fine pass: every profiling frame in the windows
                 for m in log.messages(types={ImageFrame}, start_ns=a, end_ns=b):
@@ -625,10 +633,10 @@ def _bar(enabled: bool, label: str):
 
 
 # ------------------------------------------------------------------------------ analysis and exports
-def _analyse(log_path, robot, traj, rings: dict, out: Path, start_chainage_m: float, notes: list) -> dict:
+def _analyse(log_path, robot, traj, rings: dict, out: Path, start_chainage_m: float, notes: list, blind=()) -> dict:
     import numpy as np
 
-    from mapping.defects import detect_defects
+    from mapping.defects import detect_defects, outside_elbows
     from mapping.elbows import ElbowParams, detect_elbows, path_on_chainage
     from mapping.georef import GeorefError, georef_from_trajectory, to_geojson, write_frames_csv, write_geojson
 
@@ -659,6 +667,13 @@ def _analyse(log_path, robot, traj, rings: dict, out: Path, start_chainage_m: fl
         defects = rings.get("defects")
         if defects is None:
             defects = detect_defects(prof)
+        defects, in_bends = outside_elbows(defects, s["elbows"] or [], D)
+        if in_bends:
+            notes.append(f"{len(in_bends)} ring anomal{'y' if len(in_bends) == 1 else 'ies'} inside elbows not assessed (the rings are not cross-sections there)")
+        defects, in_fog = outside_elbows(defects, list(blind), D)  # same test: chainage spans widened by D
+        if in_fog:
+            notes.append(f"{len(in_fog)} ring anomal{'y' if len(in_fog) == 1 else 'ies'} in fogged / laser-lost stretches not assessed: "
+                         + ", ".join(f"{d.kind} {d.size_mm:.1f} mm at {d.chainage_m:.2f} m" for d in in_fog))
         s["defects"] = [d.to_dict() for d in defects]
         s["diameter_mm"] = prof.median_diameter_m() * 1e3
         s["ovality_pct"] = float(np.nanmedian(prof.ovality_pct))
