@@ -105,8 +105,8 @@ def detect_elbows_on_path(s: np.ndarray, p_W: np.ndarray, params: ElbowParams = 
     for k, (a, b) in enumerate(runs):
         lo = max(0, a - flank, (runs[k - 1][1] if k > 0 else 0))
         hi = min(n - 1, b + flank, (runs[k + 1][0] if k + 1 < len(runs) else n - 1))
-        if a - lo < 2 or hi - b < 2:
-            continue  # no straight to measure against (elbow at an end of the run)
+        if a - lo < max(2, flank // 2) or hi - b < max(2, flank // 2):
+            continue  # under half the flank of straight to measure against (a turn at an end of the run)
         t_in = _unit(p_W[a] - p_W[lo])
         t_out = _unit(p_W[hi] - p_W[b])
         angle = float(np.degrees(np.arccos(np.clip(t_in @ t_out, -1.0, 1.0))))
