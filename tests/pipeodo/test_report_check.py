@@ -11,14 +11,21 @@ import pytest
 SCENARIOS = Path(__file__).resolve().parents[2] / "pipeodo" / "sim" / "scenarios"
 
 
-def _scenario(tmp: Path, start_m: float, distance_m: float) -> Path:
-    text = (SCENARIOS / "gas-main-500ft.toml").read_text()
+def _scenario(tmp: Path, start_m: float, distance_m: float, fog: tuple[float, float] | None = None, name: str = "gas-main-500ft") -> Path:
+    text = (SCENARIOS / f"{name}.toml").read_text()
     text = re.sub(r"(?m)^start_chainage_m = .*$", f"start_chainage_m = {start_m}", text)
     text = re.sub(r"(?m)^distance_m = .*$", f"distance_m = {distance_m}", text)
     text = re.sub(r"(?m)^stops = .*$", "stops = []", text)
-    p = tmp / "scenario.toml"
+    if fog is not None:  # move the scenario's fog (full fog: contrast loss 0.7, blur 4 px) to a short stretch
+        text = re.sub(r"(?m)^start_m = 60.0$", f"start_m = {fog[0]}", text)
+        text = re.sub(r"(?m)^end_m = 72.0$", f"end_m = {fog[1]}", text)
+        text = re.sub(r"(?m)^ramp_m = 1.0$", "ramp_m = 0.05", text)
+    p = tmp / f"{name}.toml"
     p.write_text(text)
     return p
+
+
+FOG = (103.0, 103.3)  # camera chainage of the moved fog: after the joint, so the joint's rings are clear
 
 
 @pytest.fixture(scope="module")
@@ -27,8 +34,9 @@ def joint_log(tmp_path_factory):
 
     tmp = tmp_path_factory.mktemp("check")
     log = tmp / "joint"
-    # the crawler rests, then drives from 101.8 m: the rings (0.25 m ahead) cross the joint at 102.41 m
-    simulate(_scenario(tmp, 101.8, 1.2), log, duration_s=8.5, sensors="imu,can,camera,gps", progress=False)
+    # the crawler rests, then drives from 101.8 m: the rings (0.25 m ahead) cross the joint at 102.41 m,
+    # then the camera goes through a fogged stretch and out of it
+    simulate(_scenario(tmp, 101.8, 1.9, FOG), log, duration_s=12.5, sensors="imu,can,camera,gps", progress=False)
     return tmp, log
 
 
@@ -37,7 +45,7 @@ def joint_report(joint_log):
     from pipeodo.commands.check import run_check
 
     tmp, log = joint_log
-    summary = run_check(log, tmp / "report", ground_truth=True, start_chainage_m=101.8, ring_stride=1, progress=False)
+    summary = run_check(log, tmp / "report", ground_truth=True, start_chainage_m=101.8, progress=False)  # fast path: stride 4 + refinement
     return tmp / "report", summary
 
 
@@ -52,6 +60,10 @@ def test_check_finds_the_dislocation_and_the_diameter(joint_report):
     assert abs(dis[0]["diameter_step_mm"] - 18.0) < 2.0
     assert abs(dis[0]["chainage_ft"] - 336.0) < 1.0
     assert {d["kind"] for d in s["defects"]} <= {"dislocation", "bump"}
+    # coarse-to-fine: the 19 mm bump 8 cm long is sized on the full-rate rings around it
+    bump = [d for d in s["defects"] if d["kind"] == "bump"]
+    assert len(bump) == 1 and abs(bump[0]["size_mm"] - 19.0) < 3.0 and abs(bump[0]["chainage_m"] - 102.47) < 0.05
+    assert s["ring_passes"]["stride"] == 4 and s["ring_passes"]["refined_rings"] > 0
     assert s["sensors"]["imu"]["verdict"] == "ok" and s["sensors"]["lidar"]["verdict"] == "missing"
     assert s["elbows"] == []
 
@@ -103,3 +115,34 @@ def test_check_cli_without_camera_says_what_is_missing(joint_log, tmp_path):
     assert s["diameter_mm"] is None and s["defects"] is None
     html = (tmp_path / "rep" / "report.html").read_text()
     assert "Missing in this log: camera, lidar, gps" in html and "No diameter measured" in html
+
+
+def test_check_reports_the_fogged_stretch_with_chainage(joint_report):
+    out, summary = joint_report
+    s = json.loads((out / "summary.json").read_text())
+    cam = s["sensors"]["camera"]
+    assert cam["verdict"] == "degraded"
+    fog = [iv for iv in s["intervals"] if iv["cause"].startswith("fogged")]
+    assert len(fog) == 1 and fog == cam["fogged_intervals"]
+    iv = fog[0]
+    assert iv["start_s"] < iv["end_s"] < s["duration_s"]  # it entered and left the fog
+    # body chainage: the camera sees the fog from a little behind it to a little past it
+    assert FOG[0] - 0.5 < iv["start_chainage_m"] < FOG[0] + 0.1 and FOG[1] - 0.3 < iv["end_chainage_m"] < FOG[1] + 0.3
+    assert any("fogged" in n for n in cam["notes"])
+    assert "Health intervals" in (out / "report.html").read_text()
+    enc = s["sensors"]["encoders"]
+    wheel = enc["decoders"]["wheel"]
+    assert wheel["missing"] < 0.05 * wheel["decoded"] and enc["verdict"] == "ok"  # 1 % dropped frames is normal
+    assert s["sensors"]["imu"]["saturated_samples"] == 0
+
+
+def test_check_flags_the_stormwater_diameter_mismatch(tmp_path):
+    from pipeodo.commands.check import run_check
+    from pipeodo.sim.simulate import simulate
+
+    log = tmp_path / "storm"
+    simulate(_scenario(tmp_path, 0.6, 0.5, name="stormwater-18in"), log, duration_s=4.0, sensors="imu,can,camera", progress=False)
+    s = run_check(log, tmp_path / "rep", ground_truth=True, progress=False)
+    assert abs(s["diameter_mm"] - 457.2) < 2.0 and s["nominal_diameter_mm"] == pytest.approx(609.6)
+    assert s["diameter_mismatch"] is True
+    assert "DIAMETER MISMATCH" in (tmp_path / "rep" / "report.html").read_text()
