@@ -20,6 +20,8 @@ Conventions at the ROS boundary:
 
 from __future__ import annotations
 
+import struct
+
 import numpy as np
 
 from pipeodo import types as pt
@@ -393,3 +395,76 @@ def nonfinite(obj) -> bool:
             if not np.isfinite(np.asarray(v)).all():
                 return True
     return False
+
+
+# ---------------------------------------------------------------- fast CDR of the high-rate messages
+class CdrTemplates:
+    """Byte-exact CDR encodings of sensor_msgs/Imu, geometry_msgs/PoseStamped and can_msgs/Frame
+    without building message objects: each is a template serialised once by the typestore, with
+    the stamp (bytes 4..12 after the encapsulation header) and the varying fields (a fixed tail,
+    as no variable-length field follows them) patched in with struct. :meth:`self_check` compares
+    them with the typestore on sample values; the writer uses them only if it passes."""
+
+    _STAMP = struct.Struct("<iI")
+    _VEC3 = struct.Struct("<3d")
+    _POSE = struct.Struct("<7d")
+    _CAN = struct.Struct("<I4B8s")
+
+    def __init__(self, store) -> None:
+        self.store = store
+        self.imu = bytes(store.serialize_cdr(imu_to_ros(pt.ImuSample(0, np.zeros(3), np.zeros(3))), "sensor_msgs/msg/Imu"))
+        self.pose = bytes(store.serialize_cdr(pose_to_ros(pt.Pose(0, np.array([1.0, 0, 0, 0]), np.zeros(3))),
+                                              "geometry_msgs/msg/PoseStamped"))
+        self.can = bytes(store.serialize_cdr(can_to_ros(pt.CanFrame(0, 0, b"")), "can_msgs/msg/Frame"))
+        n = len(self.imu)
+        self._imu_gyro = n - 8 * (3 + 9 + 3 + 9)  # angular_velocity, its covariance, linear_acceleration, its covariance
+        self._imu_acc = n - 8 * (3 + 9)
+        self._pose_off = len(self.pose) - 8 * 7
+        self._can_off = len(self.can) - 16
+
+    def _stamp(self, buf: bytearray, t_ns: int) -> None:
+        sec, nsec = divmod(int(t_ns), _NS)
+        self._STAMP.pack_into(buf, 4, sec, nsec)
+
+    def imu_cdr(self, t_ns: int, gyro_B, accel_B) -> bytearray:
+        buf = bytearray(self.imu)
+        self._stamp(buf, t_ns)
+        self._VEC3.pack_into(buf, self._imu_gyro, float(gyro_B[0]), float(gyro_B[1]), float(gyro_B[2]))
+        self._VEC3.pack_into(buf, self._imu_acc, float(accel_B[0]), float(accel_B[1]), float(accel_B[2]))
+        return buf
+
+    def pose_cdr(self, t_ns: int, quat_wxyz, p_WB) -> bytearray:
+        buf = bytearray(self.pose)
+        self._stamp(buf, t_ns)
+        self._POSE.pack_into(buf, self._pose_off, float(p_WB[0]), float(p_WB[1]), float(p_WB[2]),
+                             float(quat_wxyz[1]), float(quat_wxyz[2]), float(quat_wxyz[3]), float(quat_wxyz[0]))
+        return buf
+
+    def can_cdr(self, m: pt.CanFrame) -> bytearray:
+        payload = bytes(m.data)
+        if len(payload) > 8:
+            raise LogError(f"CAN frame at t={m.t_ns} ns id=0x{m.arbitration_id:X}: {len(payload)} data bytes, expected at most 8")
+        buf = bytearray(self.can)
+        self._stamp(buf, m.t_ns)
+        self._CAN.pack_into(buf, self._can_off, int(m.arbitration_id), bool(m.is_remote), bool(m.is_extended),
+                            bool(m.is_error), len(payload), payload.ljust(8, b"\0"))
+        return buf
+
+    def self_check(self) -> bool:
+        """True if the templates reproduce the typestore's bytes on sample values."""
+        rng = np.random.default_rng(0)
+        ser = self.store.serialize_cdr
+        try:
+            for t in (0, 1_700_000_000_123_456_789, 2**31 * _NS - 1):
+                g, a, q, p = rng.standard_normal(3), rng.standard_normal(3), rng.standard_normal(4), rng.standard_normal(3)
+                if bytes(self.imu_cdr(t, g, a)) != bytes(ser(imu_to_ros(pt.ImuSample(t, g, a)), "sensor_msgs/msg/Imu")):
+                    return False
+                if bytes(self.pose_cdr(t, q, p)) != bytes(ser(pose_to_ros(pt.Pose(t, q, p)), "geometry_msgs/msg/PoseStamped")):
+                    return False
+                for f in (pt.CanFrame(t, 0x1A5, b"\x01\x02\x03"), pt.CanFrame(t, 0x1ABCDEF, bytes(range(8)), True, False, True),
+                          pt.CanFrame(t, 0x80, b"")):
+                    if bytes(self.can_cdr(f)) != bytes(ser(can_to_ros(f), "can_msgs/msg/Frame")):
+                        return False
+        except (struct.error, ValueError, OverflowError):
+            return False
+        return True

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import os
+import struct
 from pathlib import Path
 
 from pipeodo import types as pt
@@ -32,6 +33,10 @@ from pipeodo.io import convert as cv
 from pipeodo.io import ros_types as rt
 
 log = logging.getLogger(__name__)
+
+# MCAP message record: opcode 0x05, record length, channel id, sequence, log time, publish time
+_MCAP_MSG = struct.Struct("<BQHIQQ")
+_MCAP_MSG_FIXED = 2 + 4 + 8 + 8
 
 
 def robot_static_transforms(robot: RobotDescription, t_ns: int) -> list[pt.StaticTransform]:
@@ -105,6 +110,23 @@ class LogWriter:
         if not (hasattr(storage, "close_chunk") and hasattr(storage, "chunk") and hasattr(storage, "bio")):
             raise LogError("rosbags' MCAP writer lacks close_chunk(); pipeodo needs rosbags 0.10-0.11 for crash-safe logs")
         self._storage = storage
+        # fast path (IMU, ground-truth poses, CAN: ~90 % of the messages): CDR from byte templates
+        # and the MCAP message record written as rosbags' McapWriter.write does, without its
+        # per-message BytesIO; used only if the templates reproduce the typestore's bytes and the
+        # storage has the attributes McapWriter.write updates (rosbags 0.10-0.11).
+        from rosbags.rosbag2.writer import CompressionMode
+
+        self._cdr = cv.CdrTemplates(self._store)
+        self._fast = (
+            self._cdr.self_check()
+            and getattr(self._writer, "compression_mode", None) != CompressionMode.MESSAGE
+            and all(hasattr(storage, a) for a in ("message_start_time", "message_end_time", "channel_stats"))
+            and all(hasattr(storage.chunk, a) for a in ("message_start_time", "message_end_time", "msgs", "bio"))
+            and isinstance(getattr(self._writer, "counts", None), dict)
+            and all(hasattr(self._writer, a) for a in ("min_timestamp", "max_timestamp"))
+        )
+        if not self._fast:
+            log.info("%s: rosbags internals differ from 0.10-0.11; writing every message through rosbags", self.path)
         self._conns: dict[str, object] = {}
         self._topics = robot.topics
         self._started = False
@@ -153,7 +175,85 @@ class LogWriter:
         if self._max_ns - self._last_flush_ns >= self.flush_interval_ns:
             self.flush()
 
+    def _put_cdr(self, topic: str, msgtype: str, t_ns: int, data) -> None:
+        """As :meth:`_put` for an already serialised message (fast path only)."""
+        if self._closed:
+            raise LogError(f"{self.path}: run log is closed")
+        t_ns = int(t_ns)
+        if t_ns < 0:
+            raise LogError(f"{self.path}: {topic}: negative stamp {t_ns} ns")
+        if not self._started:
+            self._start(t_ns if self._t0_ns is None else int(self._t0_ns))
+        conn = self._conns.get(topic)
+        if conn is None or conn.msgtype != msgtype:
+            conn = self._conn(topic, msgtype)
+        st = self._storage
+        cid = conn.id
+        if t_ns < st.message_start_time:
+            st.message_start_time = t_ns
+        if t_ns > st.message_end_time:
+            st.message_end_time = t_ns
+        st.channel_stats[cid] += 1
+        ch = st.chunk
+        if t_ns < ch.message_start_time:
+            ch.message_start_time = t_ns
+        if t_ns > ch.message_end_time:
+            ch.message_end_time = t_ns
+        bio = ch.bio
+        ch.msgs[cid].append((t_ns, bio.tell()))
+        bio.write(_MCAP_MSG.pack(0x05, _MCAP_MSG_FIXED + len(data), cid, 0, t_ns, t_ns))
+        bio.write(data)
+        if bio.tell() > 2**20:
+            st.close_chunk()
+        wr = self._writer
+        wr.counts[cid] += 1
+        if t_ns < wr.min_timestamp:
+            wr.min_timestamp = t_ns
+        if t_ns > wr.max_timestamp:
+            wr.max_timestamp = t_ns
+        self.counts[topic] = self.counts.get(topic, 0) + 1
+        if t_ns > self._max_ns:
+            self._max_ns = t_ns
+        if self._max_ns - self._last_flush_ns >= self.flush_interval_ns:
+            self.flush()
+
     # ------------------------------------------------------------ public
+    def write_imu_batch(self, t_ns, gyro_B, accel_B) -> None:
+        """N IMU samples at once: (N,) int64 stamps, (N, 3) rad/s, (N, 3) m/s^2 (same log as N
+        :meth:`write` calls with :class:`~pipeodo.types.ImuSample`)."""
+        t_ns, gyro_B, accel_B = self._batch("write_imu_batch", t_ns, gyro_B, accel_B)
+        if not self._fast:
+            for k in range(t_ns.size):
+                self.write(pt.ImuSample(int(t_ns[k]), gyro_B[k], accel_B[k]))
+            return
+        topic, cdr = self._topics.imu, self._cdr
+        for t, g, a in zip(t_ns.tolist(), gyro_B.tolist(), accel_B.tolist()):
+            self._put_cdr(topic, "sensor_msgs/msg/Imu", t, cdr.imu_cdr(t, g, a))
+
+    def write_pose_batch(self, t_ns, quat_wxyz, p_WB) -> None:
+        """N ground-truth poses at once: (N,) int64 stamps, (N, 4) quat_wxyz of R_WB, (N, 3) p_WB."""
+        t_ns, quat_wxyz, p_WB = self._batch("write_pose_batch", t_ns, quat_wxyz, p_WB, 4)
+        if not self._fast:
+            for k in range(t_ns.size):
+                self.write(pt.Pose(int(t_ns[k]), quat_wxyz[k], p_WB[k]))
+            return
+        topic, cdr = self._topics.ground_truth, self._cdr
+        for t, q, p in zip(t_ns.tolist(), quat_wxyz.tolist(), p_WB.tolist()):
+            self._put_cdr(topic, "geometry_msgs/msg/PoseStamped", t, cdr.pose_cdr(t, q, p))
+
+    def _batch(self, name, t_ns, a, b, na=3):
+        import numpy as np
+
+        t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
+        A = np.asarray(a, dtype=np.float64)
+        B = np.asarray(b, dtype=np.float64)
+        if A.shape != (t.size, na) or B.shape != (t.size, 3):
+            raise LogError(f"{self.path}: {name}: expected ({t.size},) stamps with ({t.size}, {na}) and ({t.size}, 3) "
+                           f"arrays, got {A.shape} and {B.shape}")
+        if t.size > 1 and np.any(np.diff(t) < 0):
+            raise LogError(f"{self.path}: {name}: stamps must be non-decreasing")
+        return t, A, B
+
     def flush(self) -> None:
         """Close the pending MCAP chunk and force it to disk (fsync)."""
         if self._storage.chunk.msgs:
@@ -168,6 +268,17 @@ class LogWriter:
     def write(self, msg: pt.Measurement) -> None:
         """Write one measurement on its topic (dispatch on type, see docs/architecture.md)."""
         T = self._topics
+        if self._fast:
+            if isinstance(msg, pt.ImuSample):
+                self._put_cdr(T.imu, "sensor_msgs/msg/Imu", msg.t_ns, self._cdr.imu_cdr(msg.t_ns, msg.gyro_B, msg.accel_B))
+                return
+            if isinstance(msg, pt.Pose):
+                self._put_cdr(T.ground_truth, "geometry_msgs/msg/PoseStamped", msg.t_ns,
+                              self._cdr.pose_cdr(msg.t_ns, msg.quat_wxyz, msg.p_WB))
+                return
+            if isinstance(msg, pt.CanFrame):
+                self._put_cdr(T.can, "can_msgs/msg/Frame", msg.t_ns, self._cdr.can_cdr(msg))
+                return
         if isinstance(msg, pt.ImuSample):
             self._put(T.imu, "sensor_msgs/msg/Imu", msg.t_ns, cv.imu_to_ros(msg))
         elif isinstance(msg, pt.ImageFrame):
