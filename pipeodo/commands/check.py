@@ -731,6 +731,8 @@ def _report(summary: dict, out: Path) -> None:
         plots["Diameter and out-of-roundness along the pipe"] = plot_diameter_oor(
             out / "diameter.png", prof.chainage_m, prof.diameter_m * 1e3, summary["nominal_diameter_mm"], prof.ovality_pct, prof.oor_max_pct,
             summary.get("defects") or [], summary.get("diameter_tolerance_mm", 25.4),
+            [(iv["start_chainage_m"], iv["end_chainage_m"], "camera fogged" if iv["cause"].startswith("fogged") else "laser ring lost")
+             for iv in summary.get("intervals") or [] if iv.get("source") == "camera" and "start_chainage_m" in iv],
         )
         plots["Unrolled pipe: out-of-roundness map"] = plot_oor_heatmap(
             out / "oor_map.png", prof.chainage_m, np.degrees(prof.sector_angle_rad), prof.oor_grid_pct, summary.get("defects") or []

@@ -89,9 +89,11 @@ def plot_plan_elevation(path, chainage_m, p_xyz, elbows=(), defects=(), frame: s
 
 
 def plot_diameter_oor(
-    path, chainage_m, diameter_mm, nominal_diameter_mm: float | None, ovality_pct=None, oor_max_pct=None, defects=(), tolerance_mm: float = 25.4
+    path, chainage_m, diameter_mm, nominal_diameter_mm: float | None, ovality_pct=None, oor_max_pct=None, defects=(), tolerance_mm: float = 25.4,
+    blind_spans=(),
 ) -> Path | None:
-    """Mean diameter against chainage with the nominal and its tolerance band; ovality and OOR below."""
+    """Mean diameter against chainage with the nominal and its tolerance band; ovality and OOR below.
+    ``blind_spans``: (start_m, end_m, label) stretches without measurement (fog, lost laser), shaded."""
     s = np.asarray(chainage_m, dtype=np.float64)
     if s.size == 0:
         return None
@@ -111,6 +113,12 @@ def plot_diameter_oor(
         ax1.set_ylim(lo - pad, hi + pad)
     for k, df in enumerate(defects):
         ax1.axvline(float(df["chainage_m"]), color="tab:orange", ls=":", lw=1.2, label="defect" if k == 0 else None)
+    seen = set()
+    for a, b, label in blind_spans:
+        for ax in (ax1, ax2):
+            colour = "tab:olive" if "fog" in label else "tab:purple"
+            ax.axvspan(float(a), float(b), color=colour, alpha=0.15, lw=0, zorder=0, label=label if (ax is ax1 and label not in seen) else None)
+        seen.add(label)
     ax1.set_ylabel("diameter [mm]")
     ax1.set_title("Diameter along the pipe")
     ax1.grid(True, alpha=0.3)
@@ -133,7 +141,7 @@ def plot_diameter_oor(
     return Path(path)
 
 
-def plot_oor_heatmap(path, chainage_m, angle_deg, oor_grid_pct, defects=(), max_columns: int = 1500) -> Path | None:
+def plot_oor_heatmap(path, chainage_m, angle_deg, oor_grid_pct, defects=(), max_columns: int = 1500, fill_m: float = 0.06) -> Path | None:
     """Unrolled pipe: OOR (percent of nominal radius) over chainage (x) and clock position (y).
 
     The rings are binned on a uniform chainage grid (at most ``max_columns`` columns) keeping, per
@@ -161,6 +169,16 @@ def plot_oor_heatmap(path, chainage_m, angle_deg, oor_grid_pct, defects=(), max_
         last = np.r_[idx[o][1:] != idx[o][:-1], True]
         out[idx[o][last], k] = g[o[last], k]
     s, g = 0.5 * (edges[:-1] + edges[1:]), out
+    # rings are denser where the check refined (full rate around defects) than elsewhere (every
+    # 4th frame): an empty bin shorter than ``fill_m`` of chainage takes the ring before it, so the
+    # coarse stretches do not show as stripes; longer gaps (fog, lost laser) stay blank
+    have = np.isfinite(g).any(axis=1)
+    if have.any():
+        col = np.where(have, np.arange(n_cols), -1)
+        prev = np.maximum.accumulate(col)
+        gap_m = (np.arange(n_cols) - prev) * (edges[1] - edges[0])
+        fill = ~have & (prev >= 0) & (gap_m <= fill_m)
+        g[fill] = g[prev[fill]]
     finite = g[np.isfinite(g)]
     # colour range: the bulk of the wall (99.9th percentile) unless local extremes are far beyond
     # it, then up to 5x that, so a dent stands out darker than the ovality
