@@ -13,33 +13,21 @@ COMMANDS: list[tuple[str, Callable]] = []
 
 
 def _register() -> None:
-    # one import and one tuple per verb, e.g.:
-    #   from pipeodo.commands import info
-    #   COMMANDS.append(("info", info.command))
-    from pipeodo.commands import simulate
+    # the order of a field day: try it, simulate, estimate, evaluate, check, inspect, on the crawler
+    from pipeodo.commands import check, demo, eval_cmd, info, live, record, run, simulate
 
-    COMMANDS.append(("simulate", simulate.command))
-    from pipeodo.commands import eval_cmd
-
-    COMMANDS.append(("eval", eval_cmd.command))
-    from pipeodo.commands import info
-
-    COMMANDS.append(("info", info.command))
-    from pipeodo.commands import check
-
-    COMMANDS.append(("check", check.command))
-    from pipeodo.commands import live
-
-    COMMANDS.append(("live", live.command))
-    from pipeodo.commands import record
-
-    COMMANDS.append(("record", record.command))
-    from pipeodo.commands import run
-
-    COMMANDS.append(("run", run.command))
-    from pipeodo.commands import demo
-
-    COMMANDS.append(("demo", demo.command))
+    COMMANDS.extend(
+        [
+            ("demo", demo.command),
+            ("simulate", simulate.command),
+            ("run", run.command),
+            ("eval", eval_cmd.command),
+            ("check", check.command),
+            ("info", info.command),
+            ("live", live.command),
+            ("record", record.command),
+        ]
+    )
 
 
 _register()
