@@ -571,7 +571,7 @@ def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, sta
     if imu is not None:
         imu.flush()
         res["imu_health"] = {"samples": imu.n, "saturated": imu.n_saturated, "nonfinite": imu.n_nonfinite,
-                             "saturated_intervals": [dict(iv, source="imu", cause="IMU saturated") for iv in _runs(imu.saturated_t, gap_s=0.5, min_len=1)]}
+                             "saturated_intervals": _runs(imu.saturated_t, gap_s=0.5, min_len=1, source="imu", cause="IMU saturated")}
     if n_fail:
         notes.append(f"{n_fail} of {n_tried} profiling frame(s) without a usable laser ring")
         res["ring_lost"] = _runs(fail_t, gap_s=max(0.5, 3.0 * stride / robot.camera.rate_hz))
@@ -583,17 +583,17 @@ def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, sta
     return res
 
 
-def _runs(t: list, gap_s: float, min_len: int = 3) -> list[dict]:
+def _runs(t: list, gap_s: float, min_len: int = 3, source: str = "camera", cause: str = "laser ring lost") -> list[dict]:
     """Intervals of at least ``min_len`` times closer than ``gap_s`` to each other."""
     out, start, prev, n = [], None, None, 0
     for x in t:
         if prev is None or x - prev > gap_s:
             if start is not None and n >= min_len:
-                out.append({"source": "camera", "start_s": start, "end_s": prev, "cause": "laser ring lost"})
+                out.append({"source": source, "start_s": start, "end_s": prev, "cause": cause})
             start, n = x, 0
         prev, n = x, n + 1
     if start is not None and n >= min_len:
-        out.append({"source": "camera", "start_s": start, "end_s": prev, "cause": "laser ring lost"})
+        out.append({"source": source, "start_s": start, "end_s": prev, "cause": cause})
     return out
 
 
