@@ -77,13 +77,19 @@ def true_diameter(log_path: str) -> float | None:
         os.unlink(path)
 
 
-def run_one(log_path: str, cfg: str, out_root: str) -> dict:
+def run_one(log_path: str, cfg: str, out_root: str, overrides: tuple = ()) -> dict:
+    from pipeodo.config import apply_overrides
     from pipeodo.eval import evaluate
+    from pipeodo.io import open_log
     from pipeodo.pipeline import run_log
     from pipeodo.trajectory import ground_truth_from_log, read_tum
 
     out = Path(out_root) / (Path(log_path).name + "_" + cfg.replace("+", "p").replace("-", "no_"))
-    s = run_log(log_path, out, sensors=CONFIGS[cfg], progress=False, write_bag=False, image_filter=fog if cfg == "fog" else None)
+    robot = None
+    if overrides:
+        with open_log(log_path) as lg:
+            robot = apply_overrides(lg.robot, list(overrides))
+    s = run_log(log_path, out, robot=robot, sensors=CONFIGS[cfg], progress=False, write_bag=False, image_filter=fog if cfg == "fog" else None)
     gt = ground_truth_from_log(log_path)
     est = read_tum(out / "trajectory.tum")
     try:
@@ -105,6 +111,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None)
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--json", default=None, help="also write all rows to this JSON file")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], help="robot override for every run, e.g. encoders.0.distance_noise_m=6e-5")
     a = ap.parse_args(argv)
     cfgs = [c for c in a.configs.split(",") if c]
     bad = [c for c in cfgs if c not in CONFIGS]
@@ -115,11 +122,13 @@ def main(argv=None) -> int:
     jobs = [(lg, c) for lg in a.logs for c in cfgs]
     if a.jobs > 1:
         with ProcessPoolExecutor(a.jobs) as ex:
-            rows = list(ex.map(run_one, [j[0] for j in jobs], [j[1] for j in jobs], [out_root] * len(jobs)))
+            rows = list(ex.map(run_one, [j[0] for j in jobs], [j[1] for j in jobs], [out_root] * len(jobs), [tuple(a.overrides)] * len(jobs)))
     else:
-        rows = [run_one(lg, c, out_root) for lg, c in jobs]
+        rows = [run_one(lg, c, out_root, tuple(a.overrides)) for lg, c in jobs]
     machine = f"{platform.machine()} {platform.system()} (shared, 2 cores)"
     date = datetime.date.today().isoformat()
+    if a.overrides:
+        print(f"robot overrides: {', '.join(a.overrides)}")
     print("| machine | date | log | configuration | drift_pct | ATE rmse m | path m | CPU real-time factor | front-end outputs | off (s) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
