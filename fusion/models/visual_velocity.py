@@ -14,7 +14,11 @@ term ``(sigma_scale * z)(sigma_scale * z)^T`` along the measured velocity. The l
 measured, not assumed: on the simulated elbows-12in log (pairs of consecutive visual frames at
 half resolution, the pipeline's KLT settings, truth interpolated to the frame times) the
 front-end's speed is 1.1 % low on average with a scatter of 2-3 mm/s, about 1.5x its fit
-covariance; so ``sigma_scale = 0.015`` and ``sigma_floor = 2 mm/s``. (A visual scale state,
+covariance; so ``sigma_floor = 2 mm/s``. The speed term is ``sigma_scale = 0.05``, not the
+1.5 % the scatter alone would give: the bias is common to all frames, and treated as white
+noise at 2 pairs/s the visual speed would set the along-track scale (elbows-12in, 217 s: drift
+0.85 % with it against 0.58 % IMU + CAN). At 5 % the visual model keeps the direction of travel
+and bridges encoder slip, and leaves the distance scale to the encoder. (A visual scale state,
 estimated like the encoder scale, would remove such a bias instead of covering it.)
 """
 
