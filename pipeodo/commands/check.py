@@ -762,6 +762,13 @@ def _print_summary(console, s: dict) -> None:
         console.print(f"  elbow {e['angle_deg']:.1f} deg at {e['chainage_m']:.2f} m ({e['chainage_m'] / M_PER_FT:.1f} ft)")
     for df in s.get("defects") or []:
         console.print(f"  {df['kind']} {df['size_mm']:.1f} mm at {df['chainage_m']:.2f} m ({df['chainage_m'] / M_PER_FT:.1f} ft)")
+    for iv in s.get("intervals") or []:
+        where = ""
+        if iv.get("start_chainage_m") is not None:
+            a, b = iv["start_chainage_m"], iv["end_chainage_m"]
+            where = f", {a:.2f}-{b:.2f} m ({a / M_PER_FT:.1f}-{b / M_PER_FT:.1f} ft)"
+        t = "-".join(f"{x:.1f}" if isinstance(x, (int, float)) else "?" for x in (iv.get("start_s"), iv.get("end_s")))
+        console.print(f"  [yellow]{iv.get('source', '')}[/] {iv.get('cause', '')}: {t} s{where}")
     for n in s.get("notes") or []:
         console.print(f"  [bright_black]{n}[/]")
     console.print(f"  report: {s['outputs'].get('report')}")
