@@ -6,18 +6,28 @@ Construction (every number from the scenario's [mission] and [crawler] tables):
    acceleration ramp (peak acceleration pi/4 * accel_limit), cruise and a mirrored ramp;
    speed ripple and short jerks (surges/stalls) multiply/add while moving. Chainage
    s(t) = start +- u(t).
-2. Pose: the body B rides at ``axis_offset_m`` from the axis toward the pipe angle
+2. Path: a rigid crawler does not follow the centreline's curvature steps at elbow ends; its
+   body spans its wheelbase L (``crawler.wheelbase_m`` if the scenario has it, else 0.2 m), so
+   the reference pose is the centreline averaged over the wheelbase with a Hann kernel
+   (support [-L/2, L/2]): c~(s) = int c(s + x) k(x) dx, and the frame R~(s) with column 0 along
+   c~'(s) (the averaged tangent) and column 2 the averaged column 2 made orthogonal. The
+   curvature then ramps smoothly (C1) over L around each elbow end instead of jumping; on
+   straights c~ = c, inside a bend the path cuts the corner by sigma^2 / (2 rb) (1.4 mm for
+   L = 0.2 m, rb = 0.457 m), and by symmetry an elbow's midpoint keeps its chainage and
+   frame. The average is exact to rounding: Gauss-Legendre on each segment's part of the
+   window (the centreline is analytic within a segment).
+3. Pose: the body B rides at ``axis_offset_m`` from the axis toward the pipe angle
    phi_b(t) = invert angle(s) + slow wander(u); its z axis points from the wall to the axis
    (so it rolls with phi_b), plus roll wobble, pitch/yaw and vertical vibration that scale
    with speed (a parked crawler is exactly still):
-   R_WB = R_WP(s) Rx(phi_b + pi/2 + wobble) Ry(pitch) Rz(yaw) [Rz(pi) when reversing],
-   p_WB = c(s) + R_WP(s) (0, e cos phi_b, e sin phi_b) + R_WB (0, 0, z_vib).
-3. p_WB(t) and the (sign-continuous) quaternion of R_WB(t), sampled at the IMU rate, are
+   R_WB = R~(s) Rx(phi_b + pi/2 + wobble) Ry(pitch) Rz(yaw) [Rz(pi) when reversing],
+   p_WB = c~(s) + R~(s) (0, e cos phi_b, e sin phi_b) + R_WB (0, 0, z_vib).
+4. p_WB(t) and the (sign-continuous) quaternion of R_WB(t), sampled at the IMU rate, are
    interpolated by quintic splines; v_W, a_W are the position spline's derivatives and
    w_B = 2 vec(q* dq/dt) of the normalised quaternion spline, so pose, velocity,
    acceleration and rate are exact derivatives of one another (and ``pose_at`` evaluates
    the same splines at any time, e.g. camera frames).
-4. ``wheel_distance_m`` integrates the body's forward speed times (1 + slip_fraction) during
+5. ``wheel_distance_m`` integrates the body's forward speed times (1 + slip_fraction) during
    slip bursts of robot.encoders[0].sim (Poisson in distance); the encoder scale error is
    applied by the encoder model, not here.
 """
@@ -29,10 +39,12 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 from scipy.interpolate import make_interp_spline
 
 from pipeodo.errors import ConfigError
 from pipeodo.lie import R_to_quat_wxyz, quat_wxyz_to_R, se3_from_Rp
+from pipeodo.sim import raycast as rc
 from pipeodo.sim.scenario import Scenario
 
 log = logging.getLogger(__name__)
@@ -85,6 +97,66 @@ class CrawlerTruth:
         t = self._clip(t_s)
         R, w = _rotation_and_rate(self._q_spline, t)
         return R, self._p_spline(t), self._p_spline(t, 1), self._p_spline(t, 2), w
+
+
+# --------------------------------------------------------------------------------------
+# the wheelbase-averaged centreline
+# --------------------------------------------------------------------------------------
+WHEELBASE_DEFAULT_M = 0.2
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(8)
+
+
+@njit(cache=True)
+def _wheelbase_average(S, seg, L, xg, wg, out_c, out_M):
+    """Hann-weighted averages over [s - L/2, s + L/2] of the centre c and of R_WP (row-major 9)."""
+    fr = np.empty(12)
+    n = seg.shape[0]
+    for i in range(S.shape[0]):
+        s = S[i]
+        a = s - 0.5 * L
+        b = s + 0.5 * L
+        for j in range(3):
+            out_c[i, j] = 0.0
+        for j in range(9):
+            out_M[i, j] = 0.0
+        k = rc.seg_index(seg, a)
+        lo = a
+        while True:
+            hi = b
+            if k < n - 1 and seg[k + 1, 0] < b:
+                hi = seg[k + 1, 0]
+            if hi > lo:
+                half = 0.5 * (hi - lo)
+                mid = 0.5 * (hi + lo)
+                for q in range(xg.shape[0]):
+                    x = mid + half * xg[q]
+                    wk = half * wg[q] * (1.0 + math.cos(2.0 * math.pi * (x - s) / L)) / L
+                    rc.frame_at(seg, k, x, fr)
+                    for j in range(3):
+                        out_c[i, j] += wk * fr[j]
+                    for j in range(9):
+                        out_M[i, j] += wk * fr[3 + j]
+            if hi >= b or k >= n - 1:
+                break
+            lo = hi
+            k += 1
+
+
+def wheelbase_centreline(world, s, wheelbase_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) chainage -> ((N, 3) c~, (N, 3, 3) R~): the centreline and pipe frame averaged over
+    the wheelbase (module docstring, step 2); ``wheelbase_m`` 0 gives the centreline itself."""
+    S = np.ascontiguousarray(np.asarray(s, dtype=np.float64).ravel())
+    if wheelbase_m <= 0.0:
+        return world.centreline(S)
+    c = np.empty((S.size, 3))
+    M = np.empty((S.size, 9))
+    _wheelbase_average(S, world.seg, float(wheelbase_m), _GL_X, _GL_W, c, M)
+    M = M.reshape(-1, 3, 3)
+    t = M[:, :, 0] / np.linalg.norm(M[:, :, 0], axis=1, keepdims=True)
+    z = M[:, :, 2] - np.einsum("ni,ni->n", M[:, :, 2], t)[:, None] * t
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    R = np.stack([t, np.cross(z, t), z], axis=-1)
+    return c, R
 
 
 # --------------------------------------------------------------------------------------
@@ -246,8 +318,10 @@ def simulate_motion(
     u = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) / rate)])
     s = s0 + sign * u
 
-    c, R_WP = world.centreline(s)
-    phi_inv = np.unwrap(world.invert_angle(s))
+    wheelbase = float(getattr(cr, "wheelbase_m", WHEELBASE_DEFAULT_M))
+    c, R_WP = wheelbase_centreline(world, s, wheelbase)
+    g_P = -R_WP[:, 2, :]  # gravity direction in the (averaged) pipe frame, as PipeWorld.invert_angle
+    phi_inv = np.unwrap(np.arctan2(g_P[:, 2], g_P[:, 1]))
     cruise_dist = m.cruise_speed_m_s * cr.roll_wander_period_s
     wander = math.radians(cr.roll_wander_deg) * _multisine(u / cruise_dist, 1.0, rng, 2)
     phi_b = phi_inv + wander

@@ -148,3 +148,59 @@ def test_same_seed_same_truth():
     c = simulate_motion(sc, w, rng=np.random.default_rng(6), duration_s=20)
     assert np.array_equal(a.p_WB, b.p_WB) and np.array_equal(a.w_B, b.w_B)
     assert not np.array_equal(a.p_WB, c.p_WB)
+
+
+def _hann_cdf(y, L):
+    y = np.clip(y, -L / 2, L / 2)
+    return (y + L / 2) / L + np.sin(2 * np.pi * y / L) / (2 * np.pi)
+
+
+def test_turn_rate_ramps_smoothly_over_the_wheelbase_at_elbow_ends():
+    """The rate about the bend axis is v kappa W(s), W the Hann-smoothed elbow indicator (no jump
+    at the elbow ends, no spline overshoot), and the heading at the elbow midpoint is the pipe's."""
+    from pipeodo.sim.motion import WHEELBASE_DEFAULT_M
+
+    sc = scenario_from_toml(CALM, "calm")
+    w = PipeWorld.from_scenario(sc)
+    tr = simulate_motion(sc, w, rng=np.random.default_rng(1))
+    el = w.elbows[0]
+    k = el["index"]
+    b_W = w.seg[k, 30:33]
+    kappa = 1.0 / el["bend_radius_m"]
+    L = WHEELBASE_DEFAULT_M
+    w_W = np.einsum("nij,nj->ni", tr.R_WB, tr.w_B)
+    rate_b = w_W @ b_W
+    s_dot = tr._s_spline(tr.t_s, 1)
+    expect = s_dot * kappa * (_hann_cdf(el["end_m"] - tr.s_m, L) - _hann_cdf(el["start_m"] - tr.s_m, L))
+    near = np.abs(tr.s_m - el["chainage_m"]) < 0.5 * (el["end_m"] - el["start_m"]) + L
+    assert near.sum() > 100
+    # the path is shorter than the chainage by the corner cut (< 1e-3 relative), roll wander is about the tangent
+    assert np.max(np.abs(rate_b[near] - expect[near])) < 2e-3 * kappa * 0.2 + 2e-4
+    assert rate_b.max() <= 0.2 * kappa * 1.005
+    # the turn rate changes at most as fast as the smoothed curvature allows: v^2 kappa max(k) = v^2 kappa 2 / L
+    dt = tr.t_s[1] - tr.t_s[0]
+    jerk = np.abs(np.diff(rate_b)) / dt
+    assert jerk.max() <= 0.2**2 * kappa * 2.0 / L * 1.05 + 0.08 * kappa
+    # elbow midpoint: the body heads along the pipe there (symmetry of the average)
+    i = int(np.argmin(np.abs(tr.s_m - el["chainage_m"])))
+    _, R_mid = w.centreline(np.array([tr.s_m[i]]))
+    assert tr.R_WB[i, :, 0] @ R_mid[0, :, 0] > np.cos(1e-6)
+
+
+def test_wheelbase_average_is_the_centreline_on_straights_and_cuts_bends_by_sigma2_over_2rb():
+    from pipeodo.sim.motion import wheelbase_centreline
+
+    sc = scenario_from_toml(CALM, "calm")
+    w = PipeWorld.from_scenario(sc)
+    el = w.elbows[0]
+    L = 0.2
+    s = np.array([1.0, 3.0, el["chainage_m"], el["end_m"] + 1.0])
+    c_avg, R_avg = wheelbase_centreline(w, s, L)
+    c, R = w.centreline(s)
+    for i in (0, 1, 3):
+        assert np.allclose(c_avg[i], c[i], atol=1e-12) and np.allclose(R_avg[i], R[i], atol=1e-12)
+    sigma2 = L**2 * (1 / 12 - 1 / (2 * np.pi**2))
+    rb = el["bend_radius_m"]
+    assert np.linalg.norm(c_avg[2] - c[2]) == pytest.approx(sigma2 / (2 * rb), rel=0.01)
+    assert np.allclose(R_avg[2], R[2], atol=1e-12)
+    assert np.allclose(R_avg[2].T @ R_avg[2], np.eye(3), atol=1e-12)
