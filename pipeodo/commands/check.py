@@ -6,11 +6,15 @@ Wiring (this module may combine drivers, fusion and mapping):
    per sensor verdict OK / DEGRADED / FAILED / MISSING;
 2. the trajectory: the ES-UKF over the log (``pipeodo.pipeline.run_log``, written to
    REPORT/estimate/), or ``--trajectory`` TUM, or ``--ground-truth`` for a simulated log;
-3. one pass over camera, CAN and GPS messages: CAN -> encoder distance; GPS markers; visual
-   frames -> image-quality monitor (fogged intervals) and the colour source of the ring map;
-   every ``--ring-stride``-th profiling frame -> laser ring (extract, triangulate, fit) ->
-   :class:`mapping.profile.ProfileBuilder` and the streamed PLY;
-4. profile, defects, elbows, georeference (GPS markers), exports, plots, report.
+3. one pass over IMU, camera, CAN and GPS messages: IMU -> saturation / NaN; CAN -> encoder
+   distance, lost, garbled and error frames; GPS markers; visual frames -> image-quality monitor
+   (fogged intervals, half-size decodes) and the colour source of the ring map; every
+   ``--ring-stride``-th profiling frame -> laser ring (fast extraction scan, algebraic fit) ->
+   :class:`mapping.profile.ProfileBuilder` and the streamed PLY (the coarse pass); then a
+   full-rate pass over only the time windows around the defects the coarse profile shows
+   (coarse-to-fine: :func:`mapping.defects.refinement_windows`, :func:`~mapping.defects.refine_defects`);
+4. defects outside elbows and fogged stretches, elbows, georeference (GPS markers), exports,
+   plots, report; ``summary["cpu_s"]`` has the CPU seconds per stage.
 
 REPORT/ gets summary.json, report.html (+ PNGs), ring_map.ply, frames.csv and run.geojson
 (with two GPS markers). Missing inputs are reported, never fatal, except a log without IMU and
