@@ -40,7 +40,7 @@ def command(
     robot_path: Path = typer.Option(None, "--robot", "-c", help="Robot TOML for a foreign bag (topics, extrinsics, nominal diameter)."),
     trajectory: Path = typer.Option(None, "--trajectory", help="Use this TUM trajectory instead of running the estimator."),
     ground_truth: bool = typer.Option(False, "--ground-truth", help="Simulated logs: use /ground_truth/pose as the trajectory."),
-    ring_stride: int = typer.Option(4, min=1, help="Coarse pass: every N-th profiling frame (4 = a ring every ~2.7 cm at 0.2 m/s and 30 Hz)."),
+    ring_stride: int = typer.Option(4, min=1, help="Coarse pass: every N-th profiling frame (4 = a ring every ~2.7 cm at 0.2 m/s and 30 Hz), sooner after D/12 of travel, every 8 N-th at a stop."),
     refine: bool = typer.Option(True, help="Full-rate second pass around the defects found by the coarse pass (coarse-to-fine)."),
     voxel_mm: float = typer.Option(5.0, help="Ring-map voxel edge, mm."),
     start_chainage_m: float = typer.Option(None, help="Chainage of the start of the run, m (default: the simulated scenario's, else 0)."),
@@ -490,6 +490,8 @@ def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, sta
 
     bar = _bar(progress, "camera, CAN and GPS")
     k = 0
+    k_last, s_last = -(10**9), -np.inf
+    spacing_m = robot.pipe.nominal_diameter_m / 12.0
     with open_log(log_path, robot) as log:
         start_ns, end_ns, dur = log.start_ns, log.end_ns, max(log.duration_s, 1e-9)
         if ImuSample in types:
@@ -516,12 +518,18 @@ def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, sta
                 continue
             res["n_profile"] += 1
             k += 1
-            if (k - 1) % stride:
-                continue
-            if bar is not None:
-                bar[0].update(bar[1], completed=100.0 * (m.t_ns - start_ns) * 1e-9 / dur)
             if traj is None or not (t_lo <= m.t_ns * 1e-9 <= t_hi):
                 continue
+            # coarse rings by distance as well as by frame count: every ``stride``-th frame, or
+            # sooner once the crawler has moved D/12 (a fast crawler keeps its ring spacing), and
+            # at a stop (under D/48 moved) only every 8 ``stride``-th frame
+            s_now = float(np.interp(m.t_ns * 1e-9, traj.t_s, chain_pose))
+            moved, since = s_now - s_last, k - k_last
+            if not (moved >= spacing_m or (since >= stride and moved >= 0.25 * spacing_m) or since >= 8 * stride):
+                continue
+            k_last, s_last = k, s_now
+            if bar is not None:
+                bar[0].update(bar[1], completed=100.0 * (m.t_ns - start_ns) * 1e-9 / dur)
             n_tried += 1
             done.add(m.t_ns)
             got = make(m)
