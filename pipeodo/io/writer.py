@@ -13,10 +13,20 @@ description (/pipeodo/robot), the extrinsics (/tf_static) and the intrinsics
 (/camera/camera_info) are written first, stamped with the time of the first message
 (or ``t0_ns`` if given).
 
-Throughput (tools/bench_log_io.py, x86_64 VM shared by 8 users, 2026-12-13): IMU write
-28 k msg/s (140x the 200 Hz real rate), read 42 k msg/s; 640x480 JPEG (80 kB) write 2.5 k
-msg/s (40x the 60 frames/s real rate), read 5.3 k msg/s. A Raspberry Pi 4 is roughly
-3-5x slower per core, which still leaves the recorder a wide margin.
+Fast path. IMU samples, ground-truth poses and CAN frames (about 90 % of a log's messages)
+are serialised from CDR byte templates (:class:`pipeodo.io.convert.CdrTemplates`) and their
+MCAP message records written the way rosbags' ``McapWriter.write`` does, updating the same
+writer state; the bytes on disk are identical (tests/pipeodo/test_log_fastpath.py). It is
+enabled only if the templates reproduce the typestore's bytes at open and the rosbags writer
+has the expected attributes; otherwise every message goes through rosbags.
+``write_imu_batch`` / ``write_pose_batch`` take arrays for callers that have them.
+
+Throughput (tools/bench_log_io.py, x86_64 VM shared by 8 users, 2026-12-13, before the fast
+path): IMU write 28 k msg/s (140x the 200 Hz real rate), read 42 k msg/s; 640x480 JPEG
+(80 kB) write 2.5 k msg/s (40x the 60 frames/s real rate), read 5.3 k msg/s. With the fast
+path, ``pipeodo simulate --sensors imu,can`` produces ~135 k messages per CPU second,
+simulation included (tools/bench_simulate.py).
+A Raspberry Pi 4 is roughly 3-5x slower per core, which still leaves the recorder a wide margin.
 """
 
 from __future__ import annotations
