@@ -344,7 +344,7 @@ class CameraRenderer:
         n = self.H * self.W
         G, Sf, PHf, code, alb = self._buf_G, self._buf_S, self._buf_PH, self._buf_code, self._buf_alb
         _interp_visual(E.reshape(hc, wc), S, PH, surf, self.H, self.W, self.F, self.vignetting, G, Sf, PHf, code)
-        albedo_plain(Sf, PHf, tex.tile_pad, tex.spacing, tex.off_s, tex.off_phi, tex.joint_w, alb)
+        albedo_plain(Sf, PHf, code, tex.tile_pad, tex.spacing, tex.off_s, tex.off_phi, tex.joint_w, alb)
         if tex._dfx is not None and tex._dfx.shape[0]:
             crack_darken(Sf, PHf, tex._dfx, alb)
         out = np.empty((self.H, self.W, 3), dtype=np.uint8)

@@ -160,10 +160,12 @@ def tex_plain(tile, spacing, off_s, off_phi, joint_w, s, phi):
 
 
 @njit(cache=True, fastmath=True)
-def albedo_plain(S, PHI, tile, spacing, off_s, off_phi, joint_w, out):
-    """out[i] = tex_sample(S[i], PHI[i]) without cracks (no inner loop: the gathers vectorise).
-    S, PHI finite (H*W,), out (H*W, 3) float32."""
+def albedo_plain(S, PHI, mask, tile, spacing, off_s, off_phi, joint_w, out):
+    """out[i] = tex_sample(S[i], PHI[i]) without cracks where mask[i] == 1 (out is left as it
+    is elsewhere). S, PHI (H*W,) finite where masked, mask (H*W,) int8, out (H*W, 3) float32."""
     for i in range(S.shape[0]):
+        if mask[i] != 1:
+            continue
         vb, vg, vr = tex_plain(tile, spacing, off_s, off_phi, joint_w, S[i], PHI[i])
         out[i, 0] = vb
         out[i, 1] = vg
@@ -187,7 +189,7 @@ def crack_darken(S, PHI, dfx, out):
             hi = max(hi, dfx[d, 1] + dfx[d, 2])
     for i in range(S.shape[0]):
         s = S[i]
-        if s < lo or s > hi:
+        if s < lo or s > hi or not (s == s):
             continue
         dk = _crack_dark(dfx, s, PHI[i])
         if dk != 1.0:
