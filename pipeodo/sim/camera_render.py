@@ -1,8 +1,11 @@
 """Camera frames by ray casting the true pipe: LED-lit visual frames and laser-ring profile frames.
 
 Visual frame (LED on): the wall geometry is ray cast on a grid ``lowres`` times coarser than
-the image (pixel-centre aligned) and upsampled bilinearly (chainage, pipe angle as cos/sin,
-and irradiance are smooth across the wall); the albedo is looked up per full-resolution pixel.
+the image (pixel-centre aligned) and upsampled bilinearly (chainage, pipe angle unwrapped per
+cell, and irradiance are smooth across the wall; the (s, phi) interpolation moves the texture by
+< 0.05 px, tests/sim/test_render.py); the albedo is looked up at every full-resolution pixel's
+interpolated (s, phi), so the texture stays fixed to the wall (three flat numba passes:
+interpolate, texture, noise + clamp).
 Irradiance = led_power * cos(incidence) * beam(theta) / (range / 0.15 m)^falloff + ambient(s),
 scaled by a per-frame auto exposure (the 98th percentile of the wall irradiance times the
 material's bright albedo at 85 % of full scale), times vignetting 1 - v (theta / theta_max)^2, plus Gaussian read
