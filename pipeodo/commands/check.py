@@ -97,7 +97,7 @@ def run_check(log_path, out_dir, robot=None, trajectory=None, ground_truth=False
     fog = rings.get("fogged", []) + rings.get("ring_lost", []) + (rings.get("imu_health") or {}).get("saturated_intervals", [])
     _add_chainage(fog, traj, start_chainage_m, duration, log_path, robot)
     blind = [{"start_m": iv["start_chainage_m"], "end_m": iv["end_chainage_m"]} for iv in fog if iv.get("source") == "camera" and "start_chainage_m" in iv]
-    summary = _analyse(log_path, robot, traj, rings, out, start_chainage_m, notes, blind)
+    summary = _analyse(log_path, robot, traj, rings, out, start_chainage_m, notes, blind, estimated=traj_source == "ES-UKF estimate")
     cpu["analysis"] = time.process_time() - t0
     _pass_health(sensors, rings)
     summary.update(
@@ -645,7 +645,7 @@ def _bar(enabled: bool, label: str):
 
 
 # ------------------------------------------------------------------------------ analysis and exports
-def _analyse(log_path, robot, traj, rings: dict, out: Path, start_chainage_m: float, notes: list, blind=()) -> dict:
+def _analyse(log_path, robot, traj, rings: dict, out: Path, start_chainage_m: float, notes: list, blind=(), estimated: bool = False) -> dict:
     import numpy as np
 
     from mapping.defects import detect_defects, outside_elbows
@@ -683,6 +683,16 @@ def _analyse(log_path, robot, traj, rings: dict, out: Path, start_chainage_m: fl
         if in_bends:
             notes.append(f"{len(in_bends)} ring anomal{'y' if len(in_bends) == 1 else 'ies'} inside elbows not assessed (the rings are not cross-sections there)")
         defects, in_fog = outside_elbows(defects, list(blind), D)  # same test: chainage spans widened by D
+        if estimated:
+            # a lateral step of the ring centres in W with no diameter step: on an estimated
+            # trajectory the estimate's own lateral jumps look the same (seen on a clear 127 s
+            # gas-main stretch: 3-7 mm "offsets" where the truth has none), so these are noted only
+            floor_mm = 1e3 * 0.005 * D
+            lateral = [d for d in defects if d.kind == "dislocation" and abs(d.diameter_step_mm or 0.0) < floor_mm]
+            if lateral:
+                defects = [d for d in defects if d not in lateral]
+                notes.append(f"{len(lateral)} lateral axis step(s) without a diameter step not reported (unconfirmed on an estimated trajectory): "
+                             + ", ".join(f"{d.lateral_offset_mm:.1f} mm at {d.chainage_m:.2f} m" for d in lateral if d.lateral_offset_mm is not None))
         if in_fog:
             notes.append(f"{len(in_fog)} ring anomal{'y' if len(in_fog) == 1 else 'ies'} in fogged / laser-lost stretches not assessed: "
                          + ", ".join(f"{d.kind} {d.size_mm:.1f} mm at {d.chainage_m:.2f} m" for d in in_fog))
