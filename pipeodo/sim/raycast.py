@@ -286,6 +286,66 @@ def _g(seg, ov, dfx, wat, wramp, ox, oy, oz, dx, dy, dz, t, use_water, fr):
 
 
 @njit(cache=True)
+def _torus_hit(seg, k, r0, arc_lo, arc_hi, kappa, ox, oy, oz, dx, dy, dz, t0):
+    """Exit of the ray o + t d (t > t0) through the tube of radius r0 around the arc of segment
+    k, found by sphere tracing on the exact distance to the torus and polished by Newton; -1 if
+    the ray leaves the chainage range [arc_lo, arc_hi] of the arc first (steps stay inside it:
+    kappa bounds how far the nearest-centreline chainage moves per unit step)."""
+    Cx, Cy, Cz = seg[k, 24], seg[k, 25], seg[k, 26]
+    bx, by, bz = seg[k, 30], seg[k, 31], seg[k, 32]
+    ux, uy, uz = -seg[k, 27], -seg[k, 28], -seg[k, 29]  # from the centre C toward the arc start
+    ex, ey, ez = seg[k, 9], seg[k, 12], seg[k, 15]  # tangent at the start
+    rb = seg[k, 3]
+    s0 = seg[k, 0]
+    db = dx * bx + dy * by + dz * bz
+    t = t0
+    for _ in range(100):
+        qx = ox + t * dx - Cx
+        qy = oy + t * dy - Cy
+        qz = oz + t * dz - Cz
+        hb = qx * bx + qy * by + qz * bz
+        px = qx - hb * bx
+        py = qy - hb * by
+        pz = qz - hb * bz
+        rp = math.sqrt(px * px + py * py + pz * pz)
+        dd = math.sqrt((rp - rb) * (rp - rb) + hb * hb)
+        f = r0 - dd
+        sq = s0 + rb * math.atan2(px * ex + py * ey + pz * ez, px * ux + py * uy + pz * uz)
+        room = min(sq - arc_lo, arc_hi - sq)
+        if room <= 1e-6:
+            return -1.0
+        if f < 1e-4:
+            # Newton on f(t) = r0 - distance to the bend circle (f decreases through the wall)
+            for _n in range(8):
+                dpr = (px * dx + py * dy + pz * dz) / rp
+                df = -((rp - rb) * dpr + hb * db) / dd
+                if df > -1e-6:
+                    return -1.0
+                step = f / df
+                if abs(step) > 1e-3:
+                    return -1.0
+                t -= step
+                qx = ox + t * dx - Cx
+                qy = oy + t * dy - Cy
+                qz = oz + t * dz - Cz
+                hb = qx * bx + qy * by + qz * bz
+                px = qx - hb * bx
+                py = qy - hb * by
+                pz = qz - hb * bz
+                rp = math.sqrt(px * px + py * py + pz * pz)
+                dd = math.sqrt((rp - rb) * (rp - rb) + hb * hb)
+                f = r0 - dd
+                if abs(f) < 1e-12:
+                    break
+            sq = s0 + rb * math.atan2(px * ex + py * ey + pz * ez, px * ux + py * uy + pz * uz)
+            if abs(f) < 1e-10 and sq > arc_lo and sq < arc_hi:
+                return t
+            return -1.0
+        t += min(f, kappa * room)
+    return -1.0
+
+
+@njit(cache=True)
 def cast_rays(O, D, seg, ov, dfx, wat, wramp, zone_s, zone_cap, zone_drin, zone_prism, kappa, length, t_max,
               out_t, out_s, out_phi, out_surf, out_cos, out_iter):
     """Cast rays O + t D (D unit, shape (N, 3)); first wall (1) or water (2) hit, 0 miss.
@@ -414,19 +474,27 @@ def cast_rays(O, D, seg, ov, dfx, wat, wramp, zone_s, zone_cap, zone_drin, zone_
                 if tn > 0.0:
                     tau = tn
                     exact = True
-            tau_free = tau
-            if seg[k, 2] != 0.0:
-                tau = min(tau, 0.15 * r_here)
-                if prism:
-                    r_min = nominal_radius(seg, k, s) * (1.0 - abs(zone_prism[z, 2]))
-                    sph = min(r_min - rho, kappa * min(zone_prism[z, 1] - s, s - zone_prism[z, 0])) - 2e-5
-                    tau = max(tau, sph)
-            if dt_ax > 1e-9:
-                tau = min(tau, (zone_s[z + 1] - s) / dt_ax + 1e-5)
-            elif dt_ax < -1e-9:
-                tau = min(tau, (zone_s[z] - s) / dt_ax + 1e-5)
-            if tau < tau_free:
-                exact = False
+            t_torus = -1.0
+            if prism and seg[k, 2] != 0.0 and zone_prism[z, 2] == 0.0 and not close:
+                t_torus = _torus_hit(seg, k, nominal_radius(seg, k, s), max(zone_prism[z, 0], seg[k, 0]),
+                                     min(zone_prism[z, 1], seg[k, 0] + seg[k, 1]), kappa, ox, oy, oz, dx, dy, dz, t)
+            if t_torus > t:
+                tau = t_torus - t  # on the bend's torus: confirmed by the evaluation below
+                exact = True
+            else:
+                tau_free = tau
+                if seg[k, 2] != 0.0:
+                    tau = min(tau, 0.15 * r_here)
+                    if prism:
+                        r_min = nominal_radius(seg, k, s) * (1.0 - abs(zone_prism[z, 2]))
+                        sph = min(r_min - rho, kappa * min(zone_prism[z, 1] - s, s - zone_prism[z, 0])) - 2e-5
+                        tau = max(tau, sph)
+                if dt_ax > 1e-9:
+                    tau = min(tau, (zone_s[z + 1] - s) / dt_ax + 1e-5)
+                elif dt_ax < -1e-9:
+                    tau = min(tau, (zone_s[z] - s) / dt_ax + 1e-5)
+                if tau < tau_free:
+                    exact = False
             close = close or exact
             tau = max(tau, 1e-9 if close else 1e-6)
             t_new = t + tau

@@ -274,7 +274,8 @@ def test_cracks_are_grooves_with_lips_and_dark_in_the_texture():
 
 
 @pytest.mark.parametrize("name, s_list", [("gas-main-500ft", (40.0, 102.2, 116.5, 117.1, 130.0)),
-                                          ("stormwater-18in", (5.0, 13.0, 25.0)), ("elbows-12in", (9.0, 20.2))])
+                                          ("stormwater-18in", (5.0, 13.0, 25.0)), ("elbows-12in", (9.0, 20.2, 40.9)),
+                                          ("duct-90", (1.0, 2.0))])
 def test_prismatic_shortcuts_agree_with_the_general_marcher(name, s_list):
     """Closed-form straight hits, sphere-traced bends and analytic normals (prismatic zones)
     give the same hits as the general marcher with every zone marked non-prismatic."""
