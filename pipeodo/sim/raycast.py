@@ -359,7 +359,8 @@ def cast_rays(O, D, seg, ov, dfx, wat, wramp, zone_s, zone_cap, zone_drin, zone_
     Prismatic zones (``zone_prism`` finite, see PipeWorld: the wall there is r0 (1 + A cos
     2(phi - theta)), nothing else): on a straight the hit is solved in the cross-section (the
     cylinder jump, then Newton on r(phi) - rho, exact for A = 0) and confirmed by one
-    evaluation; on a bend the step is at least the distance to the wall r0 (1 - |A|) - rho
+    evaluation; in a round bend (A = 0) the exit through its torus is found directly
+    (:func:`_torus_hit`); otherwise on a bend the step is at least the distance to the wall r0 (1 - |A|) - rho
     (sphere tracing: the wall keeps that distance from the centreline) while the sphere stays
     inside the prismatic run (kappa = min (rb - r) / rb bounds the chainage a step can move);
     the hit's normal is analytic (no finite differences).
