@@ -90,7 +90,7 @@ def run_check(log_path, out_dir, robot=None, trajectory=None, ground_truth=False
         from mapping.elbows import ElbowParams, detect_elbows
 
         elbows = detect_elbows(traj, start_chainage_m, ElbowParams(diameter_m=robot.pipe.nominal_diameter_m))
-    rings = _log_pass(log_path, robot, traj, out, ring_stride, voxel_m, start_chainage_m, progress, notes, missing, refine, elbows)
+    rings = _log_pass(log_path, robot, traj, out, ring_stride, voxel_m, start_chainage_m, progress, notes, missing, refine, elbows, traj_source == "ES-UKF estimate")
     cpu["log_pass"] = time.process_time() - t0
     t0 = time.process_time()
     enc = rings["encoder_m"]
@@ -430,7 +430,7 @@ class _RingMaker:
         return ring, rp
 
 
-def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, start_chainage_m: float, progress: bool, notes: list, missing: list, refine: bool = True, elbows=None) -> dict:
+def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, start_chainage_m: float, progress: bool, notes: list, missing: list, refine: bool = True, elbows=None, estimated: bool = False) -> dict:
     """Pass over the log: CAN frames -> encoder distance; GPS fixes; visual frames -> fog
     monitor (every third, half-size grey decode) and ring-map colours; every ``stride``-th
     profiling frame -> laser ring -> profile + PLY (the coarse pass). Then, with ``refine``,
@@ -553,7 +553,10 @@ def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, sta
             defects = detect_defects(coarse)
             if elbows:  # not refined: dropped from the report (mapping.defects.outside_elbows)
                 defects = outside_elbows(defects, elbows, robot.pipe.nominal_diameter_m)[0]
-            windows = refinement_windows(coarse, defects) if (refine and stride > 1) else []
+            # lateral-only steps on an estimated trajectory are not reported (see _analyse): not refined
+            floor = 0.005 * robot.pipe.nominal_diameter_m * 1e3
+            to_refine = [d for d in defects if not (estimated and d.kind == "dislocation" and abs(d.diameter_step_mm or 0.0) < floor)]
+            windows = refinement_windows(coarse, to_refine) if (refine and stride > 1) else []
             for a, b in windows:  # the fine pass: every profiling frame in the windows
                 for m in log.messages(types={ImageFrame}, start_ns=a, end_ns=b):
                     if m.kind != "profile" or m.t_ns in done or not (t_lo <= m.t_ns * 1e-9 <= t_hi):
