@@ -6,8 +6,11 @@ thread for numba/BLAS), and writes each table under a heading named after the sc
 the machine description on top. Figures are ratios and real-time factors: the machines here
 are shared and noisy, so absolute times would mislead.
 
-    python tools/benchmarks.py                    # all scripts, rewrite BENCHMARKS.md
-    python tools/benchmarks.py bench_filter ...   # only these; other sections are kept
+    python tools/benchmarks.py                    # every self-contained bench_*.py script
+    python tools/benchmarks.py bench_filter ...   # only these
+    python tools/benchmarks.py baselines          # scripts that need a log simulate it first (RECIPES)
+
+Sections of BENCHMARKS.md that a run does not touch are kept as they are, with their date.
 """
 
 from __future__ import annotations
@@ -51,10 +54,36 @@ def _sections(text: str) -> dict[str, str]:
     return {p.split("\n", 1)[0].strip(): "## " + p.rstrip() + "\n" for p in parts[1:]}
 
 
-def run(name: str) -> str:
+# scripts that take a run log: (scenario, duration_s or None for the whole mission, sensors, extra args)
+RECIPES = {
+    "baselines": ("elbows-12in", None, "imu,can,gps", []),
+    "bench_pipeline": ("elbows-12in", 60.0, "imu,can,camera,lidar,gps", []),
+    "bench_check": ("gas-main-500ft", 60.0, "imu,can,camera,gps", []),
+}
+SELF_CONTAINED = ("bench_filter", "bench_log_io", "bench_mapping", "bench_render", "bench_simulate", "bench_window")
+
+
+def _log_for(recipe, cache: Path) -> Path:
+    scenario, duration, sensors, _ = recipe
+    out = cache / f"{scenario}-{duration or 'all'}-{sensors.replace(',', '_')}"
+    if not out.exists():
+        cmd = [sys.executable, "-m", "pipeodo.cli", "simulate", scenario, "-o", str(out), "--sensors", sensors]
+        if duration:
+            cmd += ["--duration", str(duration)]
+        subprocess.run(cmd, check=True, cwd=ROOT)
+    return out
+
+
+def run(name: str, cache: Path) -> str:
     script = ROOT / "tools" / f"{name}.py"
     env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
     cmd = [sys.executable, str(script)]
+    shown = f"python tools/{name}.py"
+    if name in RECIPES:
+        log = _log_for(RECIPES[name], cache)
+        cmd += [str(log), *RECIPES[name][3]]
+        scenario, duration, sensors, _ = RECIPES[name]
+        shown += f" LOG  (LOG = pipeodo simulate {scenario}{f' --duration {duration:g}' if duration else ''} --sensors {sensors})"
     if shutil.which("taskset"):
         cmd = ["taskset", "-c", "0", *cmd]
     print(f"running {name} ...", file=sys.stderr)
@@ -62,14 +91,16 @@ def run(name: str) -> str:
     body = proc.stdout.strip() or "(no output)"
     if proc.returncode != 0:
         body += f"\n\n(exit status {proc.returncode}: {proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else ''})"
-    return f"## {name}\n\n`python tools/{name}.py`, {dt.date.today().isoformat()}\n\n{body}\n"
+    return f"## {name}\n\n`{shown}`, {dt.date.today().isoformat()}\n\n{body}\n"
 
 
 def main(argv: list[str]) -> int:
-    names = argv or sorted(p.stem for p in (ROOT / "tools").glob("bench_*.py"))
-    sections = _sections(OUT.read_text()) if OUT.exists() and argv else {}
+    names = argv or list(SELF_CONTAINED)
+    sections = _sections(OUT.read_text()) if OUT.exists() else {}
+    cache = Path(os.environ.get("PIPEODO_BENCH_LOGS", "/tmp/pipeodo-bench-logs"))
+    cache.mkdir(parents=True, exist_ok=True)
     for name in names:
-        sections[name] = run(name)
+        sections[name] = run(name, cache)
     OUT.write_text(HEADER.format(machine=_machine()) + "\n" + "\n".join(sections[k] for k in sorted(sections)))
     print(f"wrote {OUT}", file=sys.stderr)
     return 0
