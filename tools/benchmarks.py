@@ -60,7 +60,9 @@ RECIPES = {
     "bench_pipeline": ("elbows-12in", 60.0, "imu,can,camera,lidar,gps", []),
     "bench_check": ("gas-main-500ft", 60.0, "imu,can,camera,gps", []),
 }
-SELF_CONTAINED = ("bench_filter", "bench_log_io", "bench_mapping", "bench_render", "bench_simulate", "bench_window")
+SELF_CONTAINED = (
+    "bench_filter", "bench_log_io", "bench_mapping", "bench_render", "bench_simulate", "bench_window", "nees_monte_carlo",
+)
 
 
 def _log_for(recipe, cache: Path) -> Path:
@@ -88,7 +90,7 @@ def run(name: str, cache: Path) -> str:
         cmd = ["taskset", "-c", "0", *cmd]
     print(f"running {name} ...", file=sys.stderr)
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
-    body = proc.stdout.strip() or "(no output)"
+    body = re.sub(r"^#+ ", "", proc.stdout.strip(), flags=re.M) or "(no output)"  # script notes as plain lines
     if proc.returncode != 0:
         body += f"\n\n(exit status {proc.returncode}: {proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else ''})"
     return f"## {name}\n\n`{shown}`, {dt.date.today().isoformat()}\n\n{body}\n"
