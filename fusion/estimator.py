@@ -112,7 +112,7 @@ class Estimator:
         if refine_window:
             from fusion.window import KeyframeWindow, RefinementScheduler
 
-            self.window = KeyframeWindow(robot, keyframe_every_s=0.5, max_keyframes=10, max_iterations=5)
+            self.window = KeyframeWindow(robot, keyframe_every_s=0.5, max_keyframes=10, max_iterations=10)
             self.scheduler = RefinementScheduler(budget_fraction=refine_budget_fraction, every_s=fc.refine_every_s, max_lag_s=max(fc.max_lag_s, 0.5),
                                                  min_realtime_factor=0.0)
         self.scale_sigmas = [e.scale_prior_sigma for e in robot.encoders]

@@ -86,9 +86,10 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, 
         if robot.topics.lidar not in runlog.topics:
             fusion_sensors -= {"cylinder_axis", "icp"}
         opts = dict(estimator_options or {})
-        if fusion_sensors & {"visual_velocity", "cylinder_axis", "icp"}:
-            # keyframe window refinement with perception, on a small budget (>= 10x real time overall)
-            opts.setdefault("refine_window", True)
+        if opts.get("refine_window"):
+            # keyframe window refinement on a small budget (>= 10x real time overall); off by
+            # default: the window lacks the straight-pipe and ZUPT constraints, so replacing the
+            # filter's state with its refinement loses them (docs/perception.md)
             opts.setdefault("refine_budget_fraction", 0.02)
         est = Estimator(robot, sensors=fusion_sensors, **opts)
         fe = None

@@ -16,6 +16,7 @@ def command(
     rates: Optional[str] = typer.Option(None, "--rates", help="Front-end processing rates, e.g. ring=2,visual=5,lidar=2 (Hz; 0 switches one off)."),
     overrides: Optional[List[str]] = typer.Option(None, "--set", help="Override a robot setting, e.g. --set filter.max_lag_s=0.5 (repeatable)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    refine_window: bool = typer.Option(False, "--refine-window", help="Refine a keyframe window every filter.refine_every_s when compute allows (fusion.window)."),
 ) -> None:
     """Estimate the trajectory of LOG; write OUT/trajectory.tum, OUT/summary.json and an odometry bag."""
     from pipeodo.config import apply_overrides, load_robot
@@ -32,7 +33,7 @@ def command(
                 robot = lg.robot
         if overrides:
             robot = apply_overrides(robot, list(overrides))
-    s = run_log(log, out, robot=robot, sensors=sensors, progress=not quiet, rates=rates)
+    s = run_log(log, out, robot=robot, sensors=sensors, progress=not quiet, rates=rates, estimator_options={"refine_window": refine_window})
     nis = ", ".join(f"{k} {v['mean']:.2f} (m={v['dim']}, {100 * v['band_fraction']:.0f}% in band)" for k, v in s["nis"].items() if v["mean"] is not None)
     typer.echo(
         f"{s['duration_s']:.1f} s of log in {s['wall_s']:.1f} s ({s['realtime_factor']:.0f}x real time), "
@@ -49,6 +50,9 @@ def command(
         sel = fe["selection"]["factors"]
         typer.echo("front-ends: " + ", ".join(f"{k} {v}" for k, v in fe["outputs"].items())
                    + ("; off: " + ", ".join(f"{k} {v['off_intervals']}x {v['off_s']:.1f} s" for k, v in sel.items()) if sel else ""))
+    if s.get("refinement"):
+        r = s["refinement"]
+        typer.echo(f"window refinements: {r['refinements_done']} done ({r['applied']} applied), {r['refinements_skipped']} skipped")
     rd = s.get("ring_diameter")
     if rd and rd.get("n_rings"):
         typer.echo(f"laser ring diameter: median {rd['median_m'] * 1e3:.1f} mm = {rd['median_in']:.2f} in -> {rd['nominal_size_in']} in pipe (records {rd['records_in']:.1f} in)")

@@ -179,5 +179,23 @@ def test_pipeline_with_all_sensors_reports_frontends(tmp_path):
     assert fe["outputs"]["ring"] >= 3 and fe["outputs"]["cylinder_axis"] >= 3
     assert s["fused"].get("cylinder_axis", 0) >= 1
     assert abs(s["ring_diameter"]["median_m"] - 0.3048) < 1e-3 and s["ring_diameter"]["nominal_size_in"] == 12
-    assert "refinements_done" in s["refinement"] and "refinements_skipped" in s["refinement"]
+    assert s["refinement"] is None  # off by default (docs/perception.md)
     assert json.loads((tmp_path / "out" / "summary.json").read_text())["frontends"]["selection"]["switches"] >= 1
+
+
+def test_estimator_counts_window_refinements():
+    from fusion.estimator import Estimator
+    from fusion.synthetic import make_run
+    from pipeodo.config import RobotDescription
+
+    robot = RobotDescription()
+    run = make_run(robot, 12.0, seed=2)
+    est = Estimator(robot, sensors={"imu", "encoder", "nonholonomic", "visual_velocity"}, refine_window=True, refine_budget_fraction=1.0)
+    for m in run.measurements():
+        est.feed(m)
+    est.flush()
+    r = est.stats()["refinement"]
+    assert r["refinements_done"] >= 1 and r["applied"] >= 1
+    assert r["refinements_done"] + r["refinements_skipped"] + r["refinements_failed"] >= 3
+    t, p, q = est.trajectory_arrays()
+    assert np.isfinite(p).all()
