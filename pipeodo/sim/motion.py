@@ -7,7 +7,7 @@ Construction (every number from the scenario's [mission] and [crawler] tables):
    speed ripple and short jerks (surges/stalls) multiply/add while moving. Chainage
    s(t) = start +- u(t).
 2. Path: a rigid crawler does not follow the centreline's curvature steps at elbow ends; its
-   body spans its wheelbase L (``crawler.wheelbase_m`` if the scenario has it, else 0.2 m), so
+   body spans its wheelbase L (``crawler.wheelbase_m``, default 0.2 m), so
    the reference pose is the centreline averaged over the wheelbase with a Hann kernel
    (support [-L/2, L/2]): c~(s) = int c(s + x) k(x) dx, and the frame R~(s) with column 0 along
    c~'(s) (the averaged tangent) and column 2 the averaged column 2 made orthogonal. The
@@ -102,7 +102,7 @@ class CrawlerTruth:
 # --------------------------------------------------------------------------------------
 # the wheelbase-averaged centreline
 # --------------------------------------------------------------------------------------
-WHEELBASE_DEFAULT_M = 0.2
+WHEELBASE_DEFAULT_M = 0.2  # the scenario default of crawler.wheelbase_m
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(8)
 
 
@@ -318,7 +318,7 @@ def simulate_motion(
     u = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) / rate)])
     s = s0 + sign * u
 
-    wheelbase = float(getattr(cr, "wheelbase_m", WHEELBASE_DEFAULT_M))
+    wheelbase = float(cr.wheelbase_m)
     c, R_WP = wheelbase_centreline(world, s, wheelbase)
     g_P = -R_WP[:, 2, :]  # gravity direction in the (averaged) pipe frame, as PipeWorld.invert_angle
     phi_inv = np.unwrap(np.arctan2(g_P[:, 2], g_P[:, 1]))

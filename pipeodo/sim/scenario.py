@@ -247,6 +247,7 @@ class Crawler(_Strict):
     """True motion disturbances. Wheel slip bursts are in the robot's encoders[*].sim."""
 
     axis_offset_m: NonNeg = 0.03  # body (IMU) below the pipe axis, toward the invert
+    wheelbase_m: NonNeg = 0.2  # the body follows the centreline averaged over its wheelbase (smooth turns)
     roll_wander_deg: NonNeg = 4.0  # slow drift of the crawler around the pipe (and its roll)
     roll_wander_period_s: Pos = 40.0
     roll_wobble_deg: NonNeg = 0.6
