@@ -69,7 +69,7 @@ class Estimator:
     """
 
     def __init__(self, robot, *, sensors=None, init_pose: PoseWithCovariance | None = None, init_velocity_W=None, record: bool = True, chunk: int = 64, estimate_accel_scale: bool = False,
-                 refine_window: bool = False, refine_budget_fraction: float = 0.3):
+                 refine_window: bool = False, refine_budget_fraction: float = 0.3, cylinder_replaces_straight: bool = True):
         self.robot = robot
         fc = robot.filter
         self.sensors = set(sensors) if sensors is not None else set(BASE_SENSORS)
@@ -105,6 +105,7 @@ class Estimator:
         self.cylinder = CylinderAxisModel(self.layout, slots.index("cylinder_axis")) if "cylinder_axis" in self.sensors else None
         self.icp = IcpIncrementModel(self.layout, slots.index("icp")) if "icp" in self.sensors else None
         self.rings: list[RingProfile] = []
+        self.cylinder_replaces_straight = cylinder_replaces_straight
         self.window = None
         self.scheduler = None
         self.refinements_applied = 0
@@ -696,7 +697,7 @@ class Estimator:
         r_short = sp.turn_rate(self.imu_g[i_short:i1], bg)
         was = sp.active
         if sp.step(t, self.x, self.P, r_long, r_short):
-            if self.cylinder is not None and self.cylinder.active(t):
+            if self.cylinder is not None and self.cylinder_replaces_straight and self.cylinder.active(t):
                 # the cylinder-axis model measures what this constraint assumes: never both
                 self.health.reject("straight_pipe", "cylinder_axis_active")
             else:
