@@ -665,15 +665,18 @@ class LiveRunner:
 # ---------------------------------------------------------------------------------- estimator
 class OnlineEstimator:
     """The estimator of ``pipeodo run`` fed live: the same CAN decoders and the same
-    :class:`fusion.estimator.Estimator` with the same sensors as :func:`pipeodo.pipeline.run_log`,
-    so a recording replays to the same trajectory.
+    :class:`fusion.estimator.Estimator` as :func:`pipeodo.pipeline.run_log` with
+    ``--sensors imu,can`` (IMU, CAN encoders and the crawler constraints), so a recording
+    replays to the same trajectory with those sensors. The perception front-ends are not run
+    live yet: naming their models here would only switch the straight-pipe constraint over to
+    a cylinder model that never receives a measurement.
 
     ``feed(msg)`` returns the new :class:`pipeodo.types.Odometry` rows (the filter writes one
     at every fused encoder/constraint time); rows revised by a rewind of the filter are not
     re-emitted (the stream stays time-ordered).
     """
 
-    def __init__(self, robot: RobotDescription, sensors: str | None = None) -> None:
+    def __init__(self, robot: RobotDescription, sensors: str = "imu,can") -> None:
         from drivers.can.decode import EncoderDecoder
         from fusion.estimator import Estimator
 
@@ -730,20 +733,8 @@ class OnlineEstimator:
 
 
 def make_estimator(robot: RobotDescription):
-    """The online estimator, or None when the estimator is not available (record only).
-
-    ``pipeodo.pipeline.OnlinePipeline(robot)`` is used when the pipeline provides one (the
-    full front-end chain); otherwise :class:`OnlineEstimator` (IMU + CAN encoders, as
-    ``pipeodo run``).
-    """
-    try:
-        from pipeodo import pipeline
-    except ImportError as exc:
-        log.warning("estimator not available (%s): recording only", exc)
-        return None
-    factory = getattr(pipeline, "OnlinePipeline", None)
-    if factory is not None:
-        return factory(robot)
+    """The online estimator (:class:`OnlineEstimator`: IMU + CAN encoders, as ``pipeodo run
+    --sensors imu,can``), or None when the estimator cannot be imported (record only)."""
     try:
         return OnlineEstimator(robot)
     except ImportError as exc:

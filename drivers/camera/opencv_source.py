@@ -68,9 +68,14 @@ class TriggerBuffer:
         with self._cond:
             return self._t[-1] if self._t else None
 
-    def match(self, t_ns: int, window_ns: int, wait_s: float = 0.0):
+    def match(self, t_ns: int, window_ns: int, wait_s: float = 0.0, causal_tol_ns: int = 2_000_000):
         """Take the unused event nearest ``t_ns`` within ``window_ns``; wait up to ``wait_s``
-        for an event at or after ``t_ns`` to arrive (the serial report may lag the frame)."""
+        for an event at or after ``t_ns`` to arrive (the serial report may lag the frame).
+
+        Causality: a frame is exposed after its trigger, so a trigger later than ``t_ns`` by
+        more than ``causal_tol_ns`` (stamp jitter) cannot be its trigger, however near. Without
+        this, a frame whose own trigger report has not arrived yet (at start-up, or when the
+        serial link lags) was paired with the *next* trigger and got the other kind."""
         deadline = time.monotonic() + wait_s
         with self._cond:
             while (not self._t or self._t[-1] < t_ns) and wait_s > 0:
@@ -79,7 +84,7 @@ class TriggerBuffer:
                     break
                 self._cond.wait(left)
             lo = bisect.bisect_left(self._t, t_ns - window_ns)
-            hi = bisect.bisect_right(self._t, t_ns + window_ns)
+            hi = bisect.bisect_right(self._t, t_ns + min(window_ns, causal_tol_ns))
             best, best_d = None, None
             for i in range(lo, hi):
                 if not self._used[i]:

@@ -142,3 +142,21 @@ def test_directory_capture_paces_without_burst(tmp_path):
         t.append(time.monotonic())
     assert len(t) == 6
     assert min(np.diff(t)) > 0.015  # 20 ms period, never back to back
+
+
+def test_a_frame_is_never_paired_with_a_later_trigger():
+    """A frame exposed after the visual trigger at 0 ms but read out late (10 ms) is nearer the
+    profile trigger at 16.7 ms; that trigger fires after the exposure, so it cannot be the
+    frame's. (At start-up this paired frames with the next trigger and gave the other kind.)"""
+    buf = TriggerBuffer()
+    buf.add(TriggerEvent(0, "visual", 2_000_000, 0, 0))
+    buf.add(TriggerEvent(16_700_000, "profile", 2_000_000, 1, 16_700))
+    ev = buf.match(10_000_000, window_ns=12_000_000)
+    assert ev is not None and ev.kind == "visual" and ev.seq == 0
+    # the profile trigger is still there for its own frame
+    ev2 = buf.match(18_900_000, window_ns=12_000_000)
+    assert ev2 is not None and ev2.kind == "profile"
+    # a frame whose only candidate trigger lies in its future stays unpaired (counted, not guessed)
+    future = TriggerBuffer()
+    future.add(TriggerEvent(33_400_000, "visual", 2_000_000, 2, 33_400))
+    assert future.match(25_000_000, window_ns=12_000_000) is None

@@ -46,7 +46,9 @@ def test_live_recording_replays_to_the_same_trajectory(tmp_path):
 
     from pipeodo.pipeline import run_log
 
-    run_log(out / "log", tmp_path / "replay", progress=False)
+    # the live runner fuses IMU + CAN encoders (the perception front-ends run in replay only):
+    # replay the recording with the same sensors
+    run_log(out / "log", tmp_path / "replay", sensors="imu,can", progress=False)
     replay = [m for m in open_log(tmp_path / "replay" / "odometry").messages(types=[pt.Odometry])]
     t_r = np.array([m.t_ns for m in replay]) * 1e-9
     p_r = np.array([m.p_WB for m in replay])
