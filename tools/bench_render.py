@@ -14,19 +14,11 @@ import platform
 import time
 
 import numpy as np
+from benchmachine import cpu_model  # noqa: E402  (tools/ is on sys.path when run as a script)
 
 
 def _machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return f"{cpu}, {platform.system()} {platform.release().split('-')[0]}"
+    return f"{cpu_model()}, {platform.system()} {platform.release().split('-')[0]}"
 
 
 def main() -> None:

@@ -27,18 +27,11 @@ import shutil  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
+from benchmachine import cpu_model  # noqa: E402  (tools/ is on sys.path when run as a script)
 
 
 def _machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{cpu}, 1 core ({platform.machine()}, Python {platform.python_version()})"
+    return f"{cpu_model()}, 1 core ({platform.machine()}, Python {platform.python_version()})"
 
 
 def _run(scenario: str, duration: float, sensors: tuple[str, ...], tmp: Path, profile: bool):

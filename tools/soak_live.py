@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import tempfile
 import threading
@@ -25,6 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from benchmachine import cpu_model  # noqa: E402  (tools/ is on sys.path when run as a script)
 
 
 def rss_mb() -> float:
@@ -34,16 +34,7 @@ def rss_mb() -> float:
 
 
 def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores (shared)"
+    return f"{cpu_model()}, {os.cpu_count()} cores (shared)"
 
 
 def main() -> None:
