@@ -150,6 +150,9 @@ class Estimator:
         self.n_rec = 0
         self.odo = np.empty((1 << 13, ODO_COLS))
         self.n_odo = 0
+        # absolute row numbers of rec/odo row 0 (rows before them were dropped by forget_history)
+        self.rec_base = 0
+        self.odo_base = 0
         self._latest_ns: int | None = None
 
     # ------------------------------------------------------------------ time helpers
@@ -756,6 +759,34 @@ class Estimator:
         self.health.input_rejected  # (rewinds are counted in stats)
         self.rewinds = getattr(self, "rewinds", 0) + 1
         return True
+
+    def forget_history(self, keep_s: float, min_rows: int = 4096) -> None:
+        """Drop trajectory and odometry rows older than ``keep_s`` before the filter time, for
+        flat memory in long live runs (``pipeodo live``); a replay keeps everything.
+
+        Rows a rewind may still return to (those after the oldest saved snapshot) are always
+        kept. Row numbers stay absolute through ``rec_base``/``odo_base``; ``pose_at`` and
+        ``relative_motion`` answer within the kept history only. Amortised: nothing happens
+        until at least ``min_rows`` trajectory rows can go."""
+        if not self.record or self.n_rec == 0:
+            return
+        snaps = [snap for _, _, snap in self.queue.snapshots()]
+        cut = self.t_s - keep_s
+        dr = int(np.searchsorted(self.rec_t[: self.n_rec], cut))
+        do = int(np.searchsorted(self.odo[: self.n_odo, 0], cut))
+        if snaps:
+            dr = min(dr, min(s[4] for s in snaps))
+            do = min(do, min(s[5] for s in snaps))
+        if dr < min_rows:
+            return
+        n_r, n_o = self.n_rec - dr, self.n_odo - do
+        self.rec_t[:n_r] = self.rec_t[dr : self.n_rec]
+        self.rec_x[:n_r] = self.rec_x[dr : self.n_rec]
+        self.odo[:n_o] = self.odo[do : self.n_odo]
+        self.n_rec, self.n_odo = n_r, n_o
+        self.rec_base += dr
+        self.odo_base += do
+        self.queue.map_snapshots(lambda s: s[:4] + (s[4] - dr, s[5] - do) + s[6:])
 
     # ------------------------------------------------------------------ outputs
     def _require(self) -> None:

@@ -62,6 +62,10 @@ class MeasurementQueue:
             heapq.heappush(self._heap, (key, item))
         return snap
 
+    def map_snapshots(self, fn) -> None:
+        """Replace every saved snapshot by ``fn(snapshot)`` (e.g. to shift record indices)."""
+        self._snaps = type(self._snaps)((t, h, fn(snap)) for t, h, snap in self._snaps)
+
     def oldest_snapshot_ns(self) -> int | None:
         return self._snaps[0][0] if self._snaps else None
 
@@ -89,4 +93,5 @@ class MeasurementQueue:
         self._history.clear()
 
     def snapshots(self):
+        """The saved (t_ns, history index, snapshot) triples, oldest first (read-only use)."""
         return self._snaps

@@ -690,6 +690,7 @@ class OnlineEstimator:
                 self._by_id.setdefault((d.arbitration_id, d.is_extended), []).append(d)
         self._k = 0
         self._last_ns = -(2**62)
+        self.keep_history_s = 30.0  # estimator rows kept for pose queries (the rest is in the recording)
 
     def feed(self, msg) -> list[pt.Odometry]:
         est = self.est
@@ -710,13 +711,14 @@ class OnlineEstimator:
 
     def _new_rows(self) -> list[pt.Odometry]:
         est = self.est
-        n = int(getattr(est, "n_odo", 0))
+        n = est.odo_base + est.n_odo  # absolute row numbers (the estimator forgets old rows)
         if n < self._k:  # the filter rewound: continue from where it is now
             self._k = n
         if n == self._k:
             return []
-        rows = est.odo[self._k : n]
+        rows = est.odo[self._k - est.odo_base : est.n_odo].copy()
         self._k = n
+        est.forget_history(self.keep_history_s)  # flat memory over a long run
         out = []
         t0 = est.t0_ns or 0
         for r in rows:
