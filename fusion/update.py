@@ -43,6 +43,30 @@ def nis_band(m: int, probability: float = 0.95) -> tuple[float, float]:
 
 
 @njit(cache=True)
+def _apply_gain(x, P, Pxz, S, Si, y, n, n_enc, n_clones, dx_out):
+    """K = Pxz S^-1; x (+)= K y on the manifold; P -= K S K^T, symmetrised, reset to the new
+    tangent space. Returns False when a diagonal entry is no longer positive (caller repairs)."""
+    K = Pxz @ Si
+    dx = K @ y
+    KSK = K @ S @ K.T
+    spd_ok = True
+    for i in range(n):
+        for j in range(n):
+            P[i, j] -= KSK[i, j]
+    for i in range(n):
+        if not (P[i, i] > 0.0):
+            spd_ok = False
+        for j in range(i + 1, n):
+            s = 0.5 * (P[i, j] + P[j, i])
+            P[i, j] = s
+            P[j, i] = s
+    dx_out[:] = dx
+    plus_inplace(x, dx, n_enc, n_clones)
+    reset_covariance(P, dx)
+    return spd_ok
+
+
+@njit(cache=True)
 def ukf_correct(x, P, X, Y, Wm, Wc, Rm, gate, force, n_enc, n_clones, dx_out):
     """Unscented correction in place. Returns (nis, accepted, spd_ok)."""
     N, m = Y.shape
@@ -75,23 +99,7 @@ def ukf_correct(x, P, X, Y, Wm, Wc, Rm, gate, force, n_enc, n_clones, dx_out):
         return nis, False, True
     if nis > gate and not force:
         return nis, False, True
-    K = Pxz @ Si
-    dx = K @ y
-    KSK = K @ S @ K.T
-    spd_ok = True
-    for i in range(n):
-        for j in range(n):
-            P[i, j] -= KSK[i, j]
-    for i in range(n):
-        if not (P[i, i] > 0.0):
-            spd_ok = False
-        for j in range(i + 1, n):
-            s = 0.5 * (P[i, j] + P[j, i])
-            P[i, j] = s
-            P[j, i] = s
-    dx_out[:] = dx
-    plus_inplace(x, dx, n_enc, n_clones)
-    reset_covariance(P, dx)
+    spd_ok = _apply_gain(x, P, Pxz, S, Si, y, n, n_enc, n_clones, dx_out)
     return nis, True, spd_ok
 
 
@@ -172,23 +180,7 @@ def ukf_correct_blocks(x, P, X, Y, Wm, Wc, Rm, blocks, gates, n_enc, n_clones, d
     if not ok:
         return False, True
     Si = np.linalg.inv(S)
-    K = Pxz @ Si
-    dx = K @ y
-    KSK = K @ S @ K.T
-    spd_ok = True
-    for i in range(n):
-        for j in range(n):
-            P[i, j] -= KSK[i, j]
-    for i in range(n):
-        if not (P[i, i] > 0.0):
-            spd_ok = False
-        for j in range(i + 1, n):
-            s = 0.5 * (P[i, j] + P[j, i])
-            P[i, j] = s
-            P[j, i] = s
-    dx_out[:] = dx
-    plus_inplace(x, dx, n_enc, n_clones)
-    reset_covariance(P, dx)
+    spd_ok = _apply_gain(x, P, Pxz, S, Si, y, n, n_enc, n_clones, dx_out)
     return True, spd_ok
 
 
