@@ -20,6 +20,7 @@ class PassiveClockSync:
         self.offset_ns: int | None = None
         self._t_dev_last: int | None = None
         self.resets = 0
+        self.samples = 0  # updates since the last (re)start; the minimum needs a few to settle
 
     def update(self, t_dev_ns: int, t_rx_ns: int) -> int:
         """Feed one (device time, host receive time) pair; return the host time of ``t_dev_ns``."""
@@ -28,10 +29,12 @@ class PassiveClockSync:
             if self._t_dev_last is not None and t_dev_ns < self._t_dev_last:
                 self.resets += 1  # the device restarted its clock
             self.offset_ns = o
+            self.samples = 0
         else:
             grown = self.offset_ns + int(self.max_skew * (t_dev_ns - self._t_dev_last))
             self.offset_ns = min(o, grown)
         self._t_dev_last = t_dev_ns
+        self.samples += 1
         return t_dev_ns + self.offset_ns
 
     def to_host(self, t_dev_ns: int) -> int:

@@ -53,6 +53,7 @@ class TriggerSource(SerialPortReader):
         pair_rate_hz: float | None = None,
         exposure_us: int = 2000,
         max_skew: float = 200e-6,
+        warmup_messages: int = 30,
     ) -> None:
         super().__init__(port, baudrate, 0.05, clock)
         self._parser = tp.StreamParser()
@@ -61,6 +62,12 @@ class TriggerSource(SerialPortReader):
         self._exposure_us = exposure_us
         self.status: tp.StatusMessage | None = None
         self.count = 0
+        # The passive sync's first offsets carry the first reads' latency (large on a loaded
+        # host): a trigger stamped half a frame late pairs a frame with the wrong kind. Triggers
+        # are published once the sync has seen ``warmup_messages`` messages since it (re)started;
+        # frames before then stay unpaired (counted by the camera source), never mislabelled.
+        self.warmup_messages = warmup_messages
+        self.warmup_dropped = 0
 
     @property
     def stats(self) -> tp.ParserStats:
@@ -70,6 +77,7 @@ class TriggerSource(SerialPortReader):
         d = self._parser.stats.as_dict()
         d["count"] = self.count
         d["clock_offset_ns"] = self._sync.offset_ns
+        d["warmup_dropped"] = self.warmup_dropped
         d["controller_flags"] = self.status.flags if self.status else None
         return d
 
@@ -89,6 +97,9 @@ class TriggerSource(SerialPortReader):
                 # all messages of one chunk were received at t_rx at the latest; the passive
                 # sync keeps the minimum delay, so the late ones do not bias it
                 t_host = self._sync.update(m.t_us * 1000, t_rx)
+                if self._sync.samples <= self.warmup_messages:
+                    self.warmup_dropped += 1
+                    continue
                 out.append(TriggerEvent(t_host, m.kind, m.exposure_us * 1000, m.seq, m.t_us))
             elif isinstance(m, tp.StatusMessage):
                 self._sync.update(m.t_us * 1000, t_rx)

@@ -100,12 +100,24 @@ def test_gps_no_fix_reports_nothing():
 def test_sequence_wrap_over_pty_is_not_a_gap():
     clock = HostClock(speed=4.0)
     with TriggerControllerModel(60.0, clock=clock, start_seq=65525) as model:
-        src = TriggerSource(model.port, clock=clock.now_ns)
+        # no clock-sync warm-up here: the wrap lies in the first messages
+        src = TriggerSource(model.port, clock=clock.now_ns, warmup_messages=0)
         ev = _collect(src, 30)
         src.close()
     seqs = [e.seq for e in ev]
     assert 65535 in seqs and 0 in seqs
     assert src.stats.seq_gaps == 0 and src.stats.frames_lost == 0
+
+
+def test_triggers_wait_for_the_clock_sync_to_settle():
+    """The first messages' receive latency is in the passive offset: their stamps are held back."""
+    clock = HostClock(speed=4.0)
+    with TriggerControllerModel(60.0, clock=clock) as model:
+        src = TriggerSource(model.port, clock=clock.now_ns, warmup_messages=10)
+        ev = _collect(src, 5)
+        src.close()
+    assert src.warmup_dropped == 10 and src.health()["warmup_dropped"] == 10
+    assert ev[0].seq >= 10  # nothing from the warm-up is published
 
 
 class _BrokenPort:
