@@ -67,8 +67,9 @@ def _apply_gain(x, P, Pxz, S, Si, y, n, n_enc, n_clones, dx_out):
 
 
 @njit(cache=True)
-def ukf_correct(x, P, X, Y, Wm, Wc, Rm, gate, force, n_enc, n_clones, dx_out):
-    """Unscented correction in place. Returns (nis, accepted, spd_ok)."""
+def _innovation(X, Y, Wm, Wc, Rm):
+    """Weighted mean residual y, its covariance S (+ R, symmetrised) and the cross covariance
+    Pxz of the error-state sigma points X with the residuals Y (Y = z (-) h, hence the sign)."""
     N, m = Y.shape
     n = X.shape[1]
     y = np.zeros(m)
@@ -90,6 +91,15 @@ def ukf_correct(x, P, X, Y, Wm, Wc, Rm, gate, force, n_enc, n_clones, dx_out):
             s = 0.5 * (S[a, b] + S[b, a])
             S[a, b] = s
             S[b, a] = s
+    return y, S, Pxz
+
+
+@njit(cache=True)
+def ukf_correct(x, P, X, Y, Wm, Wc, Rm, gate, force, n_enc, n_clones, dx_out):
+    """Unscented correction in place. Returns (nis, accepted, spd_ok)."""
+    y, S, Pxz = _innovation(X, Y, Wm, Wc, Rm)
+    n = X.shape[1]
+    m = Y.shape[1]
     Si = np.linalg.inv(S)
     nis = 0.0
     for a in range(m):
@@ -148,26 +158,9 @@ def ukf_correct_blocks(x, P, X, Y, Wm, Wc, Rm, blocks, gates, n_enc, n_clones, d
     against ``gates[b]``; only if every block passes is the joint update applied (the caller
     falls back to per-model updates otherwise). Returns (accepted, spd_ok).
     """
-    N, m = Y.shape
+    y, S, Pxz = _innovation(X, Y, Wm, Wc, Rm)
     n = X.shape[1]
-    y = np.zeros(m)
-    for i in range(N):
-        for a in range(m):
-            y[a] += Wm[i] * Y[i, a]
-    S = Rm.copy()
-    Pxz = np.zeros((n, m))
-    for i in range(N):
-        for a in range(m):
-            w = Wc[i] * (Y[i, a] - y[a])
-            for b in range(m):
-                S[a, b] += w * (Y[i, b] - y[b])
-            for j in range(n):
-                Pxz[j, a] -= w * X[i, j]
-    for a in range(m):
-        for b in range(a + 1, m):
-            s = 0.5 * (S[a, b] + S[b, a])
-            S[a, b] = s
-            S[b, a] = s
+    m = Y.shape[1]
     ok = True
     for k in range(blocks.shape[0] - 1):
         a0, a1 = blocks[k], blocks[k + 1]

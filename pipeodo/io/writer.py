@@ -169,7 +169,8 @@ class LogWriter:
                   cv.camera_info_to_ros(robot_intrinsics(self.robot, t_ns)))
         self.flush()
 
-    def _put(self, topic: str, msgtype: str, t_ns: int, ros_msg) -> None:
+    def _admit(self, topic: str, t_ns) -> int:
+        """Check the log is open and the stamp valid; start the log at the first message."""
         if self._closed:
             raise LogError(f"{self.path}: run log is closed")
         t_ns = int(t_ns)
@@ -177,6 +178,10 @@ class LogWriter:
             raise LogError(f"{self.path}: {topic}: negative stamp {t_ns} ns")
         if not self._started:
             self._start(t_ns if self._t0_ns is None else int(self._t0_ns))
+        return t_ns
+
+    def _put(self, topic: str, msgtype: str, t_ns: int, ros_msg) -> None:
+        t_ns = self._admit(topic, t_ns)
         conn = self._conn(topic, msgtype)
         self._writer.write(conn, t_ns, self._store.serialize_cdr(ros_msg, msgtype))
         self.counts[topic] = self.counts.get(topic, 0) + 1
@@ -187,13 +192,7 @@ class LogWriter:
 
     def _put_cdr(self, topic: str, msgtype: str, t_ns: int, data) -> None:
         """As :meth:`_put` for an already serialised message (fast path only)."""
-        if self._closed:
-            raise LogError(f"{self.path}: run log is closed")
-        t_ns = int(t_ns)
-        if t_ns < 0:
-            raise LogError(f"{self.path}: {topic}: negative stamp {t_ns} ns")
-        if not self._started:
-            self._start(t_ns if self._t0_ns is None else int(self._t0_ns))
+        t_ns = self._admit(topic, t_ns)
         conn = self._conns.get(topic)
         if conn is None or conn.msgtype != msgtype:
             conn = self._conn(topic, msgtype)
