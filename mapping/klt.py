@@ -2,7 +2,7 @@
 
 :class:`KltTracker` keeps the previous grey frame and its corners; ``step(gray)`` tracks them
 into the new frame with a forward-backward check (a track is kept when tracking it back lands
-within ``fb_max_px`` of where it started), refines each track under a gain + bias model
+within ``fb_max_px`` of where it started), refines each track under an affine photometric model
 (:func:`refine_photometric`: LED falloff and vignetting break LK's brightness constancy),
 tops the set up with new corners away from the
 surviving ones when it falls below ``min_tracks``, and returns the matched pairs.
@@ -30,8 +30,13 @@ class KltParams:
     epsilon: float = 0.01
     fb_max_px: float = 1.0
     min_tracks: int = 150
-    photometric_refine: bool = True  # gain + bias refinement after LK (see refine_photometric)
+    photometric_refine: bool = True  # affine photometric refinement after LK (see refine_photometric)
     refine_half_px: int = 7
+
+    @property
+    def refine_sigma_px(self) -> float:
+        """Std of the refinement's Gaussian window (px): the tracker reports the patch's weighted mean motion."""
+        return 0.6 * self.refine_half_px
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,15 +94,24 @@ def track(gray0: np.ndarray, gray1: np.ndarray, pts0: np.ndarray, params: KltPar
 
 
 def refine_photometric(
-    gray0: np.ndarray, gray1: np.ndarray, p0: np.ndarray, p1: np.ndarray, half: int = 7, iterations: int = 4
+    gray0: np.ndarray, gray1: np.ndarray, p0: np.ndarray, p1: np.ndarray, half: int = 7, iterations: int = 6
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Refine tracked positions under a gain + bias photometric model (vectorised over features).
+    """Refine tracked positions under an affine photometric model (vectorised over features).
 
-    Pyramidal LK assumes brightness constancy; a crawler's own LEDs break it (a wall patch
-    brightens as the camera approaches it, ~1/range^2, and vignetting darkens it as it moves
-    outwards), which biases LK flow short by ~1 % on the simulator's frames. Here each
-    feature's (2 x half + 1)^2 patch of frame 1 is matched to its template in frame 0 by
-    Gauss-Newton on ``I1(p1 + x + d) = a T0(p0 + x) + b`` over ``(d, a, b)``, Gaussian weighted.
+    Pyramidal LK assumes brightness constancy; a crawler's own LEDs break it: a wall patch
+    brightens as the camera approaches it (~1/range^2), vignetting darkens it as it moves
+    outwards, and the brightness *gradient* across the patch changes with both. LK alone reads
+    the simulator's flow ~9 % short; a gain + bias model ~0.9 % short on half-resolution frames
+    (15-px window), growing with the window: an unmodelled change of the gain across the patch,
+    ``c . x T(x)``, correlates with the template's gradient (``sum x T T' = -sum T^2 / 2``) and
+    is absorbed as a shift. So each feature's (2 x half + 1)^2 template is matched in frame 1 by
+    Gauss-Newton on
+
+        I1(p1 + x + d) = (a + a_x x + a_y y) T0(p0 + x) + b + b_x x + b_y y
+
+    over ``(d, a, a_x, a_y, b, b_x, b_y)``, Gaussian weighted (sigma 0.6 half; offsets scaled by
+    ``half`` in the columns for conditioning). On the simulator's frames this leaves the speed
+    within 0.1 % (tools/visual_speed_bias.py), against -0.9 % with gain + bias only.
     Returns ((N, 2) refined positions, (N,) bool converged: small last step, sane gain).
     """
     import cv2
@@ -115,8 +129,8 @@ def refine_photometric(
     ox, oy = np.meshgrid(o, o)
     size = o.size
     oi = np.arange(-half, half + 1, dtype=np.float64)
-    wx, wy = np.meshgrid(oi, oi)
-    w = np.exp(-0.5 * (wx**2 + wy**2) / (0.6 * half) ** 2).ravel()
+    wx, wy = (a.ravel() for a in np.meshgrid(oi, oi))
+    w = np.exp(-0.5 * (wx**2 + wy**2) / (0.6 * half) ** 2)  # sigma = KltParams.refine_sigma_px
 
     def patches(img, p):
         mx = (p[:, 0, None, None] + ox[None]).astype(np.float32).reshape(n * size, size)
@@ -125,34 +139,22 @@ def refine_photometric(
         return out.reshape(n, size, size).astype(np.float64)
 
     T = patches(g0, p0)[:, 1:-1, 1:-1].reshape(n, -1)
-    wT = T * w
-    sw, swT, swTT = w.sum(), wT.sum(axis=1), (wT * T).sum(axis=1)
+    xs, ys = wx / half, wy / half
+    # columns [Gx, Gy, -T, -x T, -y T, -1, -x, -y] times (dx, dy, a, a_x, a_y, b, b_x, b_y) = -I
+    J = np.empty((n, T.shape[1], 8))
+    J[:, :, 2], J[:, :, 3], J[:, :, 4] = -T, -T * xs, -T * ys
+    J[:, :, 5], J[:, :, 6], J[:, :, 7] = -1.0, -xs, -ys
     step = np.zeros(n)
     gain = np.ones(n)
-    H = np.empty((n, 4, 4))
-    g = np.empty((n, 4))
     for _ in range(iterations):
         P1 = patches(g1, p1)
         I = P1[:, 1:-1, 1:-1].reshape(n, -1)
-        Gx = (0.5 * (P1[:, 1:-1, 2:] - P1[:, 1:-1, :-2])).reshape(n, -1)
-        Gy = (0.5 * (P1[:, 2:, 1:-1] - P1[:, :-2, 1:-1])).reshape(n, -1)
-        wGx, wGy = Gx * w, Gy * w
-        # normal equations of [Gx, Gy, -T, -1] (dx, dy, a, b) = -I, weighted, in closed form
-        H[:, 0, 0] = (wGx * Gx).sum(1)
-        H[:, 0, 1] = H[:, 1, 0] = (wGx * Gy).sum(1)
-        H[:, 0, 2] = H[:, 2, 0] = -(wGx * T).sum(1)
-        H[:, 0, 3] = H[:, 3, 0] = -wGx.sum(1)
-        H[:, 1, 1] = (wGy * Gy).sum(1)
-        H[:, 1, 2] = H[:, 2, 1] = -(wGy * T).sum(1)
-        H[:, 1, 3] = H[:, 3, 1] = -wGy.sum(1)
-        H[:, 2, 2] = swTT
-        H[:, 2, 3] = H[:, 3, 2] = swT
-        H[:, 3, 3] = sw
-        g[:, 0] = -(wGx * I).sum(1)
-        g[:, 1] = -(wGy * I).sum(1)
-        g[:, 2] = (wT * I).sum(1)
-        g[:, 3] = (w * I).sum(1)
-        u = np.linalg.solve(H + 1e-9 * np.eye(4), g[..., None])[..., 0]
+        J[:, :, 0] = (0.5 * (P1[:, 1:-1, 2:] - P1[:, 1:-1, :-2])).reshape(n, -1)
+        J[:, :, 1] = (0.5 * (P1[:, 2:, 1:-1] - P1[:, :-2, 1:-1])).reshape(n, -1)
+        Jw = J * w[None, :, None]
+        H = np.einsum("nmi,nmj->nij", Jw, J)
+        g = -np.einsum("nmi,nm->ni", Jw, I)
+        u = np.linalg.solve(H + 1e-9 * np.eye(8), g[..., None])[..., 0]
         d = np.clip(u[:, :2], -2.0, 2.0)
         p1 += d
         step = np.linalg.norm(d, axis=1)

@@ -90,6 +90,30 @@ def wall_from_ring(ring_fit, plane, T_BC: np.ndarray, axis_hint_B=(1.0, 0.0, 0.0
     return WallCylinder.make(point, axis, ring_fit.diameter_m / 2)
 
 
+def axis_from_ring_chord(centre_B0, centre_B1, T_B0B1: np.ndarray, axis_hint_B1, min_chord_m: float) -> np.ndarray | None:
+    """Pipe-axis direction in B1 through two ring centres (the axis points in the laser plane).
+
+    ``centre_B0`` was measured at an earlier ring, in that body frame B0; ``T_B0B1`` (the filter's
+    motion between the two rings) brings it into B1. The chord between the two centres follows the
+    pipe axis (its mean direction over the interval), unlike the single ring's ellipse tilt,
+    which cannot tell a tilt from an oval pipe (1 % ovality reads as an 8-degree tilt).
+    None when the chord is shorter than ``min_chord_m`` (a stop) or turns more than 30 degrees from
+    the hint (a motion glitch). The result points along ``axis_hint_B1``.
+    """
+    T = np.asarray(T_B0B1, np.float64)
+    c0_B1 = T[:3, :3].T @ (np.asarray(centre_B0, np.float64) - T[:3, 3])
+    chord = np.asarray(centre_B1, np.float64) - c0_B1
+    n = float(np.linalg.norm(chord))
+    if not n >= min_chord_m:
+        return None
+    axis = chord / n
+    hint = np.asarray(axis_hint_B1, np.float64)
+    c = float(axis @ hint) / max(float(np.linalg.norm(hint)), 1e-12)
+    if abs(c) < np.cos(np.radians(30.0)):
+        return None
+    return axis if c > 0 else -axis
+
+
 @dataclass(frozen=True, slots=True)
 class TranslationEstimate:
     t_C0: np.ndarray  # (3,) camera displacement, expressed in C0
@@ -120,6 +144,27 @@ def _angular_residuals(t, X, b1, R, e1, e2):
     return np.concatenate([np.einsum("ij,ij->i", d, e1), np.einsum("ij,ij->i", d, e2)])
 
 
+def _patch_mean_offset(uv0: np.ndarray, t: np.ndarray, camera: FisheyeCamera, wall_C0: WallCylinder, R: np.ndarray,
+                       sigma_px: float) -> np.ndarray:
+    """(N, 2) Gaussian-weighted mean of a patch's reprojected pixels minus its centre's (see estimate_translation).
+
+    The wall point under each pixel ``uv0 + x`` is moved by the camera motion ``(R, t)`` and
+    reprojected; the mean over ``x ~ N(0, sigma^2 I)`` is taken by the five-point rule
+    ``E f = (f(+s e_u) + f(-s e_u) + f(+s e_v) + f(-s e_v)) / 2 - f(0)`` (exact to second order).
+    Samples without wall depth or outside the image fall back to the centre (no correction).
+    """
+    offs = np.array([[0.0, 0.0], [sigma_px, 0.0], [-sigma_px, 0.0], [0.0, sigma_px], [0.0, -sigma_px]])
+    uvs = uv0[:, None, :] + offs[None]  # (N, 5, 2)
+    rays = camera.unproject(uvs.reshape(-1, 2))
+    d = wall_C0.range_along(rays)
+    X = np.where(np.isfinite(d)[:, None], d[:, None] * rays, 0.0)
+    uv1, valid = camera.project((X - t) @ R)  # rows R^T (X - t)
+    uv1 = uv1.reshape(-1, 5, 2)
+    good = (np.isfinite(d) & valid).reshape(-1, 5).all(axis=1)
+    mean = 0.5 * uv1[:, 1:].sum(axis=1) - uv1[:, 0]
+    return np.where(good[:, None], mean - uv1[:, 0], 0.0)
+
+
 def estimate_translation(
     uv0: np.ndarray,
     uv1: np.ndarray,
@@ -131,8 +176,19 @@ def estimate_translation(
     ransac_iterations: int = 100,
     min_features: int = 8,
     rng: np.random.Generator | None = None,
+    patch_sigma_px: float = 0.0,
 ) -> TranslationEstimate | None:
-    """Camera translation between two visual frames (see module docstring); None if too few features."""
+    """Camera translation between two visual frames (see module docstring); None if too few features.
+
+    ``patch_sigma_px`` (pixels of ``camera``): the Gaussian weight of the tracker's matching window.
+    A tracker that fits a patch's translation (and gain, or an affine warp) reports the weighted
+    *mean* motion of the patch, not the motion of its centre; where the flow field curves (the
+    wall expanding past the camera) the two differ by ``sigma^2 / 2`` times the flow's Laplacian,
+    which reads the speed short by ~1 % on half-resolution simulator frames with a 15-px window.
+    With ``patch_sigma_px > 0`` that offset is predicted from the fitted motion (five-point
+    Gaussian quadrature of the wall point's reprojection) and removed from ``uv1``, and the
+    fit repeated (twice: the offset is nearly proportional to the translation).
+    """
     uv0 = np.asarray(uv0, np.float64).reshape(-1, 2)
     uv1 = np.asarray(uv1, np.float64).reshape(-1, 2)
     if uv0.shape != uv1.shape:
@@ -185,6 +241,14 @@ def estimate_translation(
     res = fit(t0, inl)
     inl = ang_err(res.x[None])[0] < thr  # re-classify at the refined solution
     res = fit(res.x, inl)
+    if patch_sigma_px > 0:
+        for _ in range(2):
+            B1 = camera.unproject(uv1[idx] - _patch_mean_offset(uv0[idx], res.x, camera, wall_C0, R, patch_sigma_px))
+            e1, e2 = _tangent_basis(B1)
+            inl = ang_err(res.x[None])[0] < thr
+            if inl.sum() < min_features:
+                return None
+            res = fit(res.x, inl)
     r = res.fun
     dof = max(r.size - 3, 1)
     s2 = float(r @ r) / dof

@@ -182,6 +182,8 @@ class FrontEnds:
         self.wall_B = None
         self._wall_t_ns = -(1 << 62)
         self._wall_sigma = 0.0
+        self._ring_anchor: tuple[int, np.ndarray] | None = None  # (t_ns, ring centre in B then): chord origin
+        self._chord_axis: np.ndarray | None = None  # last chord axis, in the anchor ring's body frame
         self.icp = None
         self._icp_prev_ns: int | None = None
         self._last_lidar_choice: str | None = None
@@ -281,7 +283,7 @@ class FrontEnds:
         else:
             hint = self.wall_B.axis if self.wall_B is not None else (1.0, 0.0, 0.0)
             try:
-                wall = wall_from_ring(fit, self.plane, self.T_BC, hint)
+                wall = self._wall_axis_by_chord(wall_from_ring(fit, self.plane, self.T_BC, hint), int(m.t_ns))
                 self.wall_B, self._wall_t_ns = wall, int(m.t_ns)
                 self._wall_sigma = fit.diameter_sigma_m / max(fit.diameter_m, 1e-9)
                 out.append(RingProfile(t_ns=int(m.t_ns), diameter_m=float(fit.diameter_m), diameter_sigma_m=float(fit.diameter_sigma_m),
@@ -293,6 +295,33 @@ class FrontEnds:
                 self.stats.fail("ring:wall_model")
         self.cost_s["ring"] += time.process_time() - c0
         return out
+
+    def _wall_axis_by_chord(self, wall, t_ns: int):
+        """The wall cylinder with its axis through this ring's centre and an earlier one's.
+
+        The ring's own tilt (ellipse) is kept only until the crawler has moved a quarter diameter
+        from the anchor ring; then the chord between the two centres (through the filter's motion)
+        gives the axis (:func:`mapping.visual_velocity.axis_from_ring_chord`), and this ring
+        becomes the anchor. In between (short chord, e.g. at a stop) the last chord axis is kept,
+        rotated into the current body frame.
+        """
+        from mapping.visual_velocity import WallCylinder, axis_from_ring_chord
+
+        D = 2.0 * wall.radius
+        anchor = self._ring_anchor
+        if anchor is None:
+            self._ring_anchor = (t_ns, wall.point)
+            return wall
+        T01 = self._motion(anchor[0], t_ns)
+        hint = wall.axis if self._chord_axis is None else T01[:3, :3].T @ self._chord_axis  # kept in the anchor's frame
+        axis = axis_from_ring_chord(anchor[1], wall.point, T01, hint, 0.25 * D)
+        if axis is not None:
+            self._ring_anchor = (t_ns, wall.point)
+            self._chord_axis = axis
+            return WallCylinder.make(wall.point, axis, wall.radius)
+        if self._chord_axis is not None:
+            return WallCylinder.make(wall.point, hint, wall.radius)
+        return wall
 
     # ------------------------------------------------------------------ visual velocity
     def _visual_first(self, m: ImageFrame) -> None:
@@ -338,7 +367,7 @@ class FrontEnds:
         T01 = self._motion(t_prev, int(m.t_ns))
         try:
             vv = estimate_body_velocity(pair.uv0, pair.uv1, dt, self.vis_camera, self.wall_B, self.T_BC, T01[:3, :3],
-                                        depth_scale_sigma=self._wall_sigma)
+                                        depth_scale_sigma=self._wall_sigma, patch_sigma_px=self.klt.params.refine_sigma_px)
         except Exception as exc:
             log.debug("visual velocity at %d: %s", m.t_ns, exc)
             vv = None

@@ -11,15 +11,15 @@ instantaneous one to second order in the acceleration:
 R = the front-end's covariance (fit residuals and the wall-model scale), plus ``sigma_floor_m_s``
 per axis, plus ``(a_max dt)^2 / 12`` for the midpoint approximation, plus a speed-proportional
 term ``(sigma_scale * z)(sigma_scale * z)^T`` along the measured velocity. The last two are
-measured, not assumed: on the simulated elbows-12in log (pairs of consecutive visual frames at
-half resolution, the pipeline's KLT settings, truth interpolated to the frame times) the
-front-end's speed is 1.1 % low on average with a scatter of 2-3 mm/s, about 1.5x its fit
-covariance; so ``sigma_floor = 2 mm/s``. The speed term is ``sigma_scale = 0.05``, not the
-1.5 % the scatter alone would give: the bias is common to all frames, and treated as white
-noise at 2 pairs/s the visual speed would set the along-track scale (elbows-12in, 217 s: drift
-0.85 % with it against 0.58 % IMU + CAN). At 5 % the visual model keeps the direction of travel
-and bridges encoder slip, and leaves the distance scale to the encoder. (A visual scale state,
-estimated like the encoder scale, would remove such a bias instead of covering it.)
+measured, not assumed. On the simulated logs (pairs of consecutive visual frames at half
+resolution, the pipeline's KLT settings, truth interpolated to the frame times) the front-end's
+forward speed has a scatter of 0.4-0.9 % per pair (2-3 mm/s, about 1.5x its fit covariance; so
+``sigma_floor = 2 mm/s``) and a mean error of +0.04 % (gas-main-500ft, 30-90 s) and +0.26 %
+(elbows-12in, 30-90 s): ``sigma_scale = 0.01``. Its bias used to be -1.1 % (the refinement's
+gain + bias model absorbed the LEDs' changing brightness gradient as a shift, and a single
+ring's ellipse took an oval pipe for a tilted one), so the speed term was 5 % and left the
+distance scale to the encoder; with the bias gone the visual speed calibrates the encoder scale
+(tools/visual_speed_bias.py, docs/perception.md).
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ class VisualVelocityModel:
     name = "visual_velocity"
     dim = 3
 
-    def __init__(self, *, sigma_floor_m_s: float = 2e-3, sigma_scale: float = 0.05, accel_max_m_s2: float = 0.2, max_speed_m_s: float = 3.0):
+    def __init__(self, *, sigma_floor_m_s: float = 2e-3, sigma_scale: float = 0.01, accel_max_m_s2: float = 0.2, max_speed_m_s: float = 3.0):
         self.sigma_floor = sigma_floor_m_s
         self.sigma_scale = sigma_scale
         self.accel_max = accel_max_m_s2

@@ -90,3 +90,21 @@ def test_cylinder_on_sim_lidar_scan(sim):
     _, R_WP = world.centreline(s)
     axis_W = T_WL[:3, :3] @ fit.axis
     assert np.degrees(np.arccos(abs(axis_W @ R_WP[:, 0]))) < 0.5
+
+
+def test_visual_speed_unbiased_on_sim_elbows_frames():
+    """Pipeline decoding (half-size JPEG) and tracking on elbows-12in's straight at 30-45 s, true
+    wall: the forward speed's mean error over 6 pairs stays within 0.3 % (the gain + bias
+    refinement read -0.9 % here, LK alone -9 %: tools/visual_speed_bias.py)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tools"))
+    try:
+        from visual_speed_bias import render_pairs, speed_errors
+    finally:
+        sys.path.pop(0)
+    robot, pairs = render_pairs("elbows-12in", 30.0, 45.0, 6)
+    err = speed_errors(robot, pairs)
+    assert np.isfinite(err).all()
+    assert abs(err.mean()) < 0.003

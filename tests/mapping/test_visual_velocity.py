@@ -189,3 +189,81 @@ def test_wall_from_ring_matches_the_true_cylinder():
     q = probe - wall.point
     on_axis = wall.point + (q @ wall.axis)[:, None] * wall.axis
     assert np.abs(dist_to_cylinder(on_axis, c_B, d_B, 0.0)).max() < 1e-3
+
+
+def test_patch_mean_correction_round_trip():
+    """A tracker reports a patch's Gaussian-weighted mean motion: modelling it recovers t exactly.
+
+    uv1 is made the way a window-matching tracker sees it (mean of the reprojected patch, by
+    the same five-point rule); with ``patch_sigma_px`` the translation comes back to 1e-7 m,
+    without it the speed reads short (the wall expands past the camera).
+    """
+    from mapping.visual_velocity import _patch_mean_offset
+
+    cam = default_camera()
+    rng = np.random.default_rng(5)
+    wall = WallCylinder.make([0.0, 0.01, 0.0], [0.0, 0.0, 1.0], R_PIPE)
+    R = so3_exp([0.003, -0.002, 0.004])
+    t = np.array([0.0005, -0.0003, 0.008])
+    uv0 = rng.uniform([20, 20], [620, 460], (400, 2))
+    r0 = cam.unproject(uv0)
+    d = wall.range_along(r0)
+    keep = np.isfinite(d) & (d < 1.5)
+    uv0, r0, d = uv0[keep], r0[keep], d[keep]
+    uv1, ok = cam.project((d[:, None] * r0 - t) @ R)
+    sigma = 8.0
+    uv1 = uv1 + _patch_mean_offset(uv0, t, cam, wall, R, sigma)
+    uv0, uv1 = uv0[ok], uv1[ok]
+    with_model = estimate_translation(uv0, uv1, cam, wall, R, patch_sigma_px=sigma, ransac_threshold_px=3.0)
+    without = estimate_translation(uv0, uv1, cam, wall, R, ransac_threshold_px=3.0)
+    assert np.linalg.norm(with_model.t_C0 - t) < 1e-6
+    assert abs(without.t_C0[2] / t[2] - 1) > 10 * abs(with_model.t_C0[2] / t[2] - 1)
+
+
+def test_photometric_refinement_under_a_changing_gain_gradient():
+    """The LEDs' brightness gradient across a patch changes between frames: the refined tracks
+    land where they land on the same frames without any lighting change (gain + bias alone:
+    0.056 px median, 0.13 px p90 apart here; LK alone 0.12 px off)."""
+    from mapping.klt import detect_corners, refine_photometric, track
+
+    def frames(amp0, amp1):
+        rng = np.random.default_rng(7)
+        base = cv2.GaussianBlur(rng.normal(0, 1, (240, 320)).astype(np.float32), (0, 0), 1.5)
+        base = 110 + 35 * base / base.std()
+        M = np.float32([[1, 0, 1.6], [0, 1, 0.9]])
+        v, u = np.mgrid[0:240, 0:320].astype(np.float32)
+        g0 = base * (1.0 + 0.5 * amp0 * np.sin(u / 25.0) * np.cos(v / 31.0))  # frame 0 lit one way
+        g1 = cv2.warpAffine(base, M, (320, 240), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+        g1 = g1 * (1.0 + 0.5 * amp1 * np.cos(u / 19.0) * np.sin(v / 23.0)) + 4  # frame 1 another
+        return [np.clip(g, 0, 255).astype(np.uint8) for g in (g0, g1)]
+
+    a0, a1 = frames(0.0, 0.0)
+    b0, b1 = frames(0.4, 0.6)
+    p0 = detect_corners(a0)
+    p0 = p0[(p0[:, 0] > 20) & (p0[:, 0] < 300) & (p0[:, 1] > 20) & (p0[:, 1] < 220)]
+    pa, oka = track(a0, a1, p0)
+    pb, okb = track(b0, b1, p0)
+    ok = oka & okb
+    qa, ga = refine_photometric(a0, a1, p0[ok], pa[ok])
+    qb, gb = refine_photometric(b0, b1, p0[ok], pb[ok])
+    good = ga & gb
+    assert good.mean() > 0.9
+    d = np.linalg.norm(qb[good] - qa[good], axis=1)
+    assert np.median(d) < 0.02 and np.percentile(d, 90) < 0.04
+
+
+def test_axis_from_ring_chord():
+    from mapping.visual_velocity import axis_from_ring_chord
+    from pipeodo.lie import se3_from_Rp
+
+    axis_W = np.array([1.0, 0.02, -0.01]) / np.linalg.norm([1.0, 0.02, -0.01])
+    T_WB0 = se3_from_Rp(so3_exp([0.01, 0.02, -0.03]), [0.0, 0.004, -0.002])
+    T_WB1 = se3_from_Rp(so3_exp([0.015, 0.018, -0.02]), 0.2 * axis_W + [0.0, 0.005, -0.001])
+    c_W = [np.zeros(3) + 0.05 * axis_W, 0.25 * axis_W]  # where the axis crosses each laser plane
+    c_B = [se3_inverse(T)[:3, :3] @ c + se3_inverse(T)[:3, 3] for T, c in zip((T_WB0, T_WB1), c_W)]
+    T01 = se3_inverse(T_WB0) @ T_WB1
+    a_B1 = axis_from_ring_chord(c_B[0], c_B[1], T01, [1.0, 0, 0], 0.05)
+    assert np.allclose(a_B1, T_WB1[:3, :3].T @ axis_W, atol=1e-12)
+    assert np.allclose(axis_from_ring_chord(c_B[0], c_B[1], T01, [-1.0, 0, 0], 0.05), -a_B1)
+    assert axis_from_ring_chord(c_B[0], c_B[1], T01, [1.0, 0, 0], 0.5) is None  # a stop: chord too short
+    assert axis_from_ring_chord(c_B[0], c_B[1], T01, [0.0, 1.0, 0], 0.05) is None  # 90 deg off the hint
