@@ -40,6 +40,7 @@ import numpy as np
 from pipeodo import types as pt
 from pipeodo.config import RobotDescription, robot_from_toml
 from pipeodo.errors import LogError
+from pipeodo.io import cdr_read
 from pipeodo.io import convert as cv
 from pipeodo.io import ros_types as rt
 from pipeodo.io.sources import AnyReaderSource, McapFileSource, RecoveredMcapSource, TopicInfo
@@ -206,15 +207,22 @@ class RunLog:
         self.robot = self._resolve_robot(robot)
         self._check_types()
         self._conv: dict[str, tuple[str, object]] = {}
+        # fast CDR decoders of the high-rate types (pipeodo.io.cdr_read): ROS 2 bags only, and
+        # only where the topic has the expected type; None -> the generic deserialiser
+        self._fast: dict[str, object] = {}
         for key, topic in self.robot.topics.model_dump().items():
             if topic in self.topics and topic not in self._conv:
                 self._conv[topic] = (key, _converter(key, topic))
+                fast = None if source.ros1 else cdr_read.decoder_for(key)
+                if fast is not None:
+                    self._fast[topic] = fast
         self.missing: list[tuple[str, str]] = [
             (k, t) for k, t in self.robot.topics.model_dump().items() if t not in self.topics
         ]
         if self.missing:
             log.info("%s: topics of the topic map not in the log: %s", path, ", ".join(f"{k}={t}" for k, t in self.missing))
         self._warned: set[tuple[str, str]] = set()
+        self.fast_decode = True  # False: every message through the generic deserialiser (tests, benchmarks)
 
     # ------------------------------------------------------------ set-up
     @property
@@ -378,7 +386,19 @@ class RunLog:
             topics = [t for t in dict.fromkeys(tm[k] for k in keys) if t in self._conv]
         src = self._src
         health = self.health
+        fast = self._fast if self.fast_decode else {}
         for topic, msgtype, t, data in self.raw(topics, start_ns, end_ns):
+            f = fast.get(topic)
+            if f is not None:
+                got = f(data)
+                if got is not None:
+                    m, bad = got
+                    if bad:
+                        health.nonfinite[topic] = health.nonfinite.get(topic, 0) + 1
+                        self._warn_once(topic, "nonfinite", f"{self.path}: {topic}: message at t={m.t_ns * 1e-9:.6f} s "
+                                        f"holds NaN/inf; yielded and counted in log.health.nonfinite")
+                    yield m
+                    continue
             key, conv = self._conv[topic]
             try:
                 out = conv(src.deserialize(data, msgtype), t)
