@@ -4,12 +4,25 @@ Two kinds of bookkeeping:
 
 * ``received`` counts (per source) and input faults found on arrival (non-finite IMU,
   duplicates, stalled clock, too late): never rewound;
-* per-model NIS values, rejections at update time (gate, jump, slip) and intervals (slip bursts,
-  IMU gaps): these are produced while measurements are applied, so they are part of the
+* per-model NIS statistics, rejections at update time (gate, jump, slip) and intervals (slip
+  bursts, IMU gaps): these are produced while measurements are applied, so they are part of the
   queue's snapshots and are rolled back and re-produced when late measurements force a replay.
 
-NIS is summarised per model as the mean (expected: the measurement dimension m) and the
-fraction of values inside the two-sided 95% chi-square band of dimension m (expected 0.95).
+Memory is bounded whatever the length of the run (``pipeodo live`` runs for hours):
+
+* NIS is kept per model as running statistics (:class:`NisStats`): count, finite count and sum
+  (the mean; expected: the measurement dimension m), the count inside the two-sided 95%
+  chi-square band of dimension m (the band fraction; expected 0.95), a histogram of
+  log10(NIS) with ``NIS_BINS_PER_DECADE`` bins per decade over [1e-6, 1e6] (the median, to
+  within half a bin: 1.2 % relative) and the last ``NIS_WINDOW`` values (the self-switching
+  test). Mean, band fraction and count are exact; only the median is read off the histogram.
+* At most ``MAX_INTERVALS`` intervals are kept in memory (the newest). Older ones are retired:
+  written to ``interval_sink`` when one is set (the live runner streams them to
+  ``intervals.jsonl`` in the session directory) and always added to per source/cause totals
+  (count, total duration, first start, last end), which the summary reports as
+  ``intervals_retired`` together with where the full list went (``intervals_file``).
+* ``events`` stop at ``MAX_EVENTS`` (the first five of each input fault); every fault is still
+  counted in ``rejected``.
 
 Self-switching (DESIGN.md "Health"): when the mean NIS of a model's last ``NIS_WINDOW`` values
 exceeds the 99.9% quantile of chi2(W m) / W, the model is switched off for ``OFF_S`` seconds
@@ -18,36 +31,139 @@ exceeds the 99.9% quantile of chi2(W m) / W, the model is switched off for ``OFF
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
-
-import numpy as np
-
+from collections.abc import Callable
 from functools import lru_cache
 
+import numpy as np
 from scipy.stats import chi2
 
 from fusion.update import nis_band
+
+MAX_EVENTS = 500
+MAX_INTERVALS = 1000
+NIS_WINDOW = 50
+OFF_S = 2.0
+# NIS histogram: log10 bins over [10^NIS_LOG_MIN, 10^NIS_LOG_MAX], plus an underflow bin (0 and
+# smaller values) and an overflow bin (larger values, inf)
+NIS_LOG_MIN = -6
+NIS_LOG_MAX = 6
+NIS_BINS_PER_DECADE = 100
+_NB = (NIS_LOG_MAX - NIS_LOG_MIN) * NIS_BINS_PER_DECADE
 
 
 @lru_cache(maxsize=16)
 def _window_limit(dim: int) -> float:
     return float(chi2.ppf(0.999, NIS_WINDOW * dim) / NIS_WINDOW)
 
-MAX_EVENTS = 500
-NIS_WINDOW = 50
-OFF_S = 2.0
+
+@lru_cache(maxsize=16)
+def _band(dim: int) -> tuple[float, float]:
+    return nis_band(dim)
+
+
+def _nis_bin(v: float) -> int:
+    """Histogram bin of a finite NIS value: 0 underflow, 1.._NB log bins, _NB + 1 overflow."""
+    if v <= 0.0:
+        return 0
+    b = math.floor((math.log10(v) - NIS_LOG_MIN) * NIS_BINS_PER_DECADE)
+    return 0 if b < 0 else (_NB + 1 if b >= _NB else b + 1)
+
+
+class NisStats:
+    """Running NIS statistics of one model (bounded: a fixed histogram and a ring of the last
+    ``NIS_WINDOW`` values, whatever the number of updates)."""
+
+    __slots__ = ("dim", "count", "n_finite", "sum_finite", "n_in_band", "hist", "last")
+
+    def __init__(self, dim: int) -> None:
+        self.dim = int(dim)
+        self.count = 0  # every recorded value (non-finite included)
+        self.n_finite = 0
+        self.sum_finite = 0.0
+        self.n_in_band = 0
+        self.hist = np.zeros(_NB + 2, dtype=np.int64)
+        self.last: list[float] = [0.0] * NIS_WINDOW  # value number k at index k % NIS_WINDOW
+
+    def add(self, v: float) -> None:
+        v = float(v)
+        self.last[self.count % NIS_WINDOW] = v
+        self.count += 1
+        if math.isfinite(v):
+            self.n_finite += 1
+            self.sum_finite += v
+            lo, hi = _band(self.dim)
+            if lo <= v <= hi:
+                self.n_in_band += 1
+            self.hist[_nis_bin(v)] += 1
+
+    def window(self) -> list[float]:
+        """The last ``min(count, NIS_WINDOW)`` values, oldest first."""
+        n = self.count
+        if n <= NIS_WINDOW:
+            return self.last[:n]
+        i = n % NIS_WINDOW
+        return self.last[i:] + self.last[:i]
+
+    def median(self) -> float | None:
+        """The median of the finite values from the histogram (geometric interpolation within
+        the bin: relative error below 10^(1/NIS_BINS_PER_DECADE) - 1)."""
+        n = self.n_finite
+        if n == 0:
+            return None
+        half = 0.5 * n
+        c = np.cumsum(self.hist)
+        b = int(np.searchsorted(c, half))
+        if b == 0:
+            return 0.0 if c[0] >= half else 10.0 ** NIS_LOG_MIN
+        if b == _NB + 1:
+            return float("inf")
+        below = c[b - 1]
+        u = (half - below) / self.hist[b] if self.hist[b] else 0.5
+        return float(10.0 ** (NIS_LOG_MIN + (b - 1 + u) / NIS_BINS_PER_DECADE))
+
+    def copy(self) -> NisStats:
+        o = NisStats.__new__(NisStats)
+        o.dim, o.count, o.n_finite, o.sum_finite, o.n_in_band = self.dim, self.count, self.n_finite, self.sum_finite, self.n_in_band
+        o.hist = self.hist.copy()
+        o.last = list(self.last)
+        return o
+
+    def as_dict(self) -> dict:
+        n = self.n_finite
+        return {
+            "dim": self.dim,
+            "count": self.count,
+            "mean": self.sum_finite / n if n else None,
+            "median": self.median(),
+            "band_fraction": self.n_in_band / n if n else None,
+            "band": list(_band(self.dim)),
+        }
 
 
 class Health:
-    def __init__(self):
+    """The estimator's bookkeeping; every structure is bounded (see the module docstring).
+
+    interval_sink: optional callable receiving each interval retired from memory (a dict with
+    source, cause, t0_s, t1_s); set it before the run to keep the full list on disk."""
+
+    def __init__(self, interval_sink: Callable[[dict], None] | None = None, max_intervals: int = MAX_INTERVALS):
+        if max_intervals < 16:
+            raise ValueError(f"max_intervals={max_intervals}: expected at least 16 (the rewindable tail is 8)")
         self.received: dict[str, int] = defaultdict(int)
         self.input_rejected: dict[str, int] = defaultdict(int)
         self.events: list[dict] = []
+        self.interval_sink = interval_sink
+        self.intervals_file: str | None = None  # where interval_sink writes (reported in the summary)
+        self.max_intervals = int(max_intervals)
+        # intervals retired from memory (never rewound: far older than any snapshot's tail)
+        self.intervals_retired: dict[str, dict] = {}
+        self.n_intervals_retired = 0
         # rewindable
         self.fused: dict[str, int] = defaultdict(int)
         self.rejected: dict[str, int] = defaultdict(int)
-        self.nis: dict[str, list[float]] = {}
-        self.nis_dim: dict[str, int] = {}
+        self.nis: dict[str, NisStats] = {}
         self.intervals: list[dict] = []
         self.spd_repairs = 0
         self.off_until: dict[str, float] = {}
@@ -74,19 +190,18 @@ class Health:
         return True
 
     def nis_record(self, model: str, dim: int, nis: float, accepted: bool, t_s: float | None = None) -> None:
-        lst = self.nis.get(model)
-        if lst is None:
-            lst = self.nis[model] = []
-            self.nis_dim[model] = dim
-        lst.append(nis)
+        st = self.nis.get(model)
+        if st is None:
+            st = self.nis[model] = NisStats(dim)
+        st.add(nis)
         if accepted:
             self.fused[model] += 1
         else:
             self.rejected[f"{model}:gate"] += 1
-        n = len(lst)
+        n = st.count
         start = self.window_start.get(model, 0)
         if t_s is not None and n - start >= NIS_WINDOW and n % 10 == 0:
-            w = lst[n - NIS_WINDOW:]
+            w = st.window()
             if sum(min(v, 1e6) for v in w) / NIS_WINDOW > _window_limit(dim):
                 self.off_until[model] = t_s + OFF_S
                 self.window_start[model] = n
@@ -102,55 +217,57 @@ class Health:
                 iv["t1_s"] = max(iv["t1_s"], t1_s)
                 return
         self.intervals.append({"source": source, "cause": cause, "t0_s": float(t0_s), "t1_s": float(t1_s)})
+        if len(self.intervals) > self.max_intervals:
+            self._retire(len(self.intervals) - self.max_intervals // 2)
+
+    def _retire(self, n: int) -> None:
+        """Move the ``n`` oldest intervals out of memory: to the sink and into the totals
+        (in batches of half the bound, so the list is not shifted at every new interval)."""
+        old = self.intervals[:n]
+        del self.intervals[:n]
+        self.n_intervals_retired += n
+        for iv in old:
+            key = f"{iv['source']}:{iv['cause']}"
+            tot = self.intervals_retired.get(key)
+            if tot is None:
+                tot = self.intervals_retired[key] = {"count": 0, "total_s": 0.0, "first_t0_s": iv["t0_s"], "last_t1_s": iv["t1_s"]}
+            tot["count"] += 1
+            tot["total_s"] += iv["t1_s"] - iv["t0_s"]
+            tot["first_t0_s"] = min(tot["first_t0_s"], iv["t0_s"])
+            tot["last_t1_s"] = max(tot["last_t1_s"], iv["t1_s"])
+            if self.interval_sink is not None:
+                self.interval_sink(dict(iv))
 
     def snapshot(self):
         return (
             dict(self.fused),
             dict(self.rejected),
-            {k: len(v) for k, v in self.nis.items()},
+            {k: v.copy() for k, v in self.nis.items()},
             [dict(iv) for iv in self.intervals[-8:]],
-            len(self.intervals),
+            self.n_intervals_retired + len(self.intervals),  # absolute count: retirement does not shift it
             self.spd_repairs,
             dict(self.off_until),
             dict(self.window_start),
         )
 
     def restore(self, s) -> None:
-        fused, rejected, nis_len, tail, n_iv, spd, off, ws = s
-        self.off_until = off
-        self.window_start = ws
+        fused, rejected, nis, tail, n_iv, spd, off, ws = s
+        self.off_until = dict(off)
+        self.window_start = dict(ws)
         self.fused = defaultdict(int, fused)
         self.rejected = defaultdict(int, rejected)
-        for k in list(self.nis):
-            if k in nis_len:
-                del self.nis[k][nis_len[k]:]
-            else:
-                del self.nis[k]
-                del self.nis_dim[k]
-        del self.intervals[n_iv:]
-        self.intervals[max(0, n_iv - len(tail)):n_iv] = tail
+        self.nis = {k: v.copy() for k, v in nis.items()}  # the snapshot may be restored again
+        n = max(0, n_iv - self.n_intervals_retired)
+        del self.intervals[n:]
+        self.intervals[max(0, n - len(tail)):n] = [dict(iv) for iv in tail[max(0, len(tail) - n):]]
         self.spd_repairs = spd
 
     # -- summary -------------------------------------------------------------------------
     def nis_summary(self) -> dict:
-        out = {}
-        for k, v in self.nis.items():
-            a = np.asarray(v)
-            m = self.nis_dim[k]
-            lo, hi = nis_band(m)
-            fin = a[np.isfinite(a)]
-            out[k] = {
-                "dim": m,
-                "count": int(a.size),
-                "mean": float(fin.mean()) if fin.size else None,
-                "median": float(np.median(fin)) if fin.size else None,
-                "band_fraction": float(np.mean((fin >= lo) & (fin <= hi))) if fin.size else None,
-                "band": [lo, hi],
-            }
-        return out
+        return {k: v.as_dict() for k, v in self.nis.items()}
 
     def summary(self) -> dict:
-        return {
+        out = {
             "received": dict(self.received),
             "fused": dict(self.fused),
             "rejected": {**dict(self.input_rejected), **dict(self.rejected)},
@@ -160,3 +277,13 @@ class Health:
             "events": list(self.events),
             "covariance_repairs": self.spd_repairs,
         }
+        if self.n_intervals_retired:
+            out["intervals_retired"] = {
+                "count": self.n_intervals_retired,
+                "note": f"the oldest {self.n_intervals_retired} intervals are not listed in 'intervals' (at most "
+                        f"{self.max_intervals} are kept in memory); totals per source:cause here"
+                        + (f", every one in {self.intervals_file}" if self.intervals_file else ""),
+                "file": self.intervals_file,
+                "by_cause": {k: dict(v) for k, v in self.intervals_retired.items()},
+            }
+        return out
