@@ -125,41 +125,60 @@ def refine_photometric(
     g1 = gray1.astype(np.float32)
     # one sampled (2 half + 3)^2 patch per feature and iteration; gradients by central
     # differences inside it (bilinear samples on a unit grid)
-    o = np.arange(-half - 1, half + 2, dtype=np.float64)
+    o = np.arange(-half - 1, half + 2, dtype=np.float32)
     ox, oy = np.meshgrid(o, o)
     size = o.size
-    oi = np.arange(-half, half + 1, dtype=np.float64)
+    oi = np.arange(-half, half + 1, dtype=np.float32)
     wx, wy = (a.ravel() for a in np.meshgrid(oi, oi))
-    w = np.exp(-0.5 * (wx**2 + wy**2) / (0.6 * half) ** 2)  # sigma = KltParams.refine_sigma_px
+    w = np.exp(-0.5 * (wx**2 + wy**2) / (0.6 * half) ** 2).astype(np.float32)  # sigma = KltParams.refine_sigma_px
+    m = w.size
 
-    def patches(img, p):
-        mx = (p[:, 0, None, None] + ox[None]).astype(np.float32).reshape(n * size, size)
-        my = (p[:, 1, None, None] + oy[None]).astype(np.float32).reshape(n * size, size)
-        out = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        return out.reshape(n, size, size).astype(np.float64)
+    def patches(img, p):  # (n, size, size) float32 bilinear samples around each p
+        q = p.astype(np.float32)
+        mx = (q[:, 0, None, None] + ox[None]).reshape(n * size, size)
+        my = (q[:, 1, None, None] + oy[None]).reshape(n * size, size)
+        return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(n, size, size)
 
-    T = patches(g0, p0)[:, 1:-1, 1:-1].reshape(n, -1)
+    def grads(Pt, out):  # central differences inside the sampled patches -> (n, m, 2)
+        out[:, :, 0] = (0.5 * (Pt[:, 1:-1, 2:] - Pt[:, 1:-1, :-2])).reshape(n, m)
+        out[:, :, 1] = (0.5 * (Pt[:, 2:, 1:-1] - Pt[:, :-2, 1:-1])).reshape(n, m)
+        return out
+
+    P0 = patches(g0, p0)
+    T = P0[:, 1:-1, 1:-1].reshape(n, m)
+    GT = grads(P0, np.empty((n, m, 2), np.float32))
     xs, ys = wx / half, wy / half
-    # columns [Gx, Gy, -T, -x T, -y T, -1, -x, -y] times (dx, dy, a, a_x, a_y, b, b_x, b_y) = -I
-    J = np.empty((n, T.shape[1], 8))
-    J[:, :, 2], J[:, :, 3], J[:, :, 4] = -T, -T * xs, -T * ys
-    J[:, :, 5], J[:, :, 6], J[:, :, 7] = -1.0, -xs, -ys
+    # columns [Gx, Gy | -T, -x T, -y T, -1, -x, -y] times (dx, dy | a, a_x, a_y, b, b_x, b_y) = -I;
+    # the photometric block of the normal equations is the same in every iteration
+    P = np.empty((n, m, 6), np.float32)
+    P[:, :, 0], P[:, :, 1], P[:, :, 2] = -T, -T * xs, -T * ys
+    P[:, :, 3], P[:, :, 4], P[:, :, 5] = -1.0, -xs, -ys
+    PwT = (P * w[None, :, None]).transpose(0, 2, 1).copy()
+    H = np.empty((n, 8, 8))
+    H[:, 2:, 2:] = np.matmul(PwT, P)
     step = np.zeros(n)
     gain = np.ones(n)
+    eye = 1e-9 * np.eye(8)
+    G = np.empty((n, m, 2), np.float32)
+    g = np.empty((n, 8, 1))
     for _ in range(iterations):
         P1 = patches(g1, p1)
-        I = P1[:, 1:-1, 1:-1].reshape(n, -1)
-        J[:, :, 0] = (0.5 * (P1[:, 1:-1, 2:] - P1[:, 1:-1, :-2])).reshape(n, -1)
-        J[:, :, 1] = (0.5 * (P1[:, 2:, 1:-1] - P1[:, :-2, 1:-1])).reshape(n, -1)
-        Jw = J * w[None, :, None]
-        H = np.einsum("nmi,nmj->nij", Jw, J)
-        g = -np.einsum("nmi,nm->ni", Jw, I)
-        u = np.linalg.solve(H + 1e-9 * np.eye(8), g[..., None])[..., 0]
+        I = P1[:, 1:-1, 1:-1].reshape(n, m, 1)
+        grads(P1, G)
+        G += gain.astype(np.float32)[:, None, None] * GT  # ESM: the mean of the current and the (gain-scaled)
+        G *= 0.5  # template gradient converges faster than either
+        GwT = (G * w[None, :, None]).transpose(0, 2, 1)
+        H[:, :2, :2] = np.matmul(GwT, G)
+        H[:, :2, 2:] = np.matmul(GwT, P)
+        H[:, 2:, :2] = H[:, :2, 2:].transpose(0, 2, 1)
+        g[:, :2] = np.matmul(GwT, I)
+        g[:, 2:] = np.matmul(PwT, I)
+        u = np.linalg.solve(H + eye, -g)[..., 0]
         d = np.clip(u[:, :2], -2.0, 2.0)
         p1 += d
         step = np.linalg.norm(d, axis=1)
         gain = u[:, 2]
-        if step.max() < 0.01:
+        if np.percentile(step, 95) < 0.01:
             break
     ok = (step < 0.05) & (gain > 0.5) & (gain < 2.0)
     return p1, ok

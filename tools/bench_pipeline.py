@@ -7,7 +7,9 @@ Replays LOG (or its first S seconds, copied by time range into a temporary log) 
 log second of each front-end stage (decode, ring, KLT, image quality, visual velocity, cylinder
 fit, ICP: process time accumulated by pipeodo.frontends), of the keyframe window refinements, of
 the rest (log reading, CAN decoding, the filter), and the real-time factors (log seconds per CPU
-second, and per wall second on this shared machine).
+second, and per wall second on this shared machine), and the memory: peak RSS and its slope
+after the first fifth of the run (RSS sampled every 0.5 s against process time, the slope
+turned into MB per log minute with the run's own CPU real-time factor).
 """
 
 from __future__ import annotations
@@ -17,9 +19,29 @@ import datetime
 import os
 import platform
 import tempfile
+import threading
+import time
 
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def _memory(samples: list, cpu_per_log_s: float) -> tuple[float, float]:
+    """(peak RSS MB, RSS slope MB per log minute after the first fifth)."""
+    import numpy as np
+
+    a = np.array(samples)
+    peak = float(a[:, 1].max())
+    tail = a[a[:, 0] >= a[0, 0] + 0.2 * (a[-1, 0] - a[0, 0])]
+    if len(tail) < 3:
+        return peak, float("nan")
+    slope_per_cpu_s = np.polyfit(tail[:, 0], tail[:, 1], 1)[0]
+    return peak, float(slope_per_cpu_s * cpu_per_log_s * 60.0)
 
 
 def main(argv=None) -> int:
@@ -39,7 +61,20 @@ def main(argv=None) -> int:
     rates = FrontendRates.parse(a.rates)
     out = tempfile.mkdtemp(prefix="pipeodo_bench_")
     opts = {"refine_window": False} if a.no_window else None
-    s = run_log(a.log, out, sensors=a.sensors, progress=False, write_bag=False, rates=rates, estimator_options=opts)
+    samples, done = [], threading.Event()
+
+    def sample():
+        while not done.is_set():
+            samples.append((time.process_time(), _rss_mb()))
+            done.wait(0.5)
+
+    th = threading.Thread(target=sample, daemon=True)
+    th.start()
+    try:
+        s = run_log(a.log, out, sensors=a.sensors, progress=False, write_bag=False, rates=rates, estimator_options=opts)
+    finally:
+        done.set()
+        th.join()
     dur = s["duration_s"]
     fe = s.get("frontends") or {"cpu_s": {}}
     ref = s.get("refinement") or {}
@@ -59,6 +94,9 @@ def main(argv=None) -> int:
     print(f"| {machine} | {date} | pipeline stage: log reading, CAN decoding, filter ({name}) | {rest / dur * 1e3:.1f} ms CPU per log second |")
     print(f"| {machine} | {date} | full pipeline {a.sensors}, rates ring {rates.ring_hz:g} Hz / visual pairs {rates.visual_hz:g} Hz / LiDAR {rates.lidar_hz:g} Hz, {name} | "
           f"{s['cpu_realtime_factor']:.1f}x real time per CPU second (one core), {s['realtime_factor']:.1f}x wall |")
+    peak, slope = _memory(samples, s["cpu_s"] / dur)
+    print(f"| {machine} | {date} | memory of the full pipeline ({name}, {dur:.0f} s) | peak RSS {peak:.0f} MB; "
+          f"slope after the first fifth {slope:+.2f} MB per log minute |")
     return 0
 
 

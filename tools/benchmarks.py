@@ -47,8 +47,11 @@ def _sections(text: str) -> dict[str, str]:
     return {p.split("\n", 1)[0].strip(): "## " + p.rstrip() + "\n" for p in parts[1:]}
 
 
-# scripts that take a run log: (scenario, duration_s or None for the whole mission, sensors, extra args)
+# scripts that take a run log: (scenario, duration_s or None for the whole mission, sensors, extra args),
+# or a list of them (the script gets every log, in order)
+MISSION = "imu,can,camera,lidar"
 RECIPES = {
+    "ablation": [("elbows-12in", None, MISSION, []), ("gas-main-500ft", None, MISSION, [])],
     "baselines": ("elbows-12in", None, "imu,can,gps", []),
     "bench_pipeline": ("elbows-12in", 60.0, "imu,can,camera,lidar,gps", []),
     "bench_check": ("gas-main-500ft", 60.0, "imu,can,camera,gps", []),
@@ -75,10 +78,13 @@ def run(name: str, cache: Path) -> str:
     cmd = [sys.executable, str(script)]
     shown = f"python tools/{name}.py"
     if name in RECIPES:
-        log = _log_for(RECIPES[name], cache)
-        cmd += [str(log), *RECIPES[name][3]]
-        scenario, duration, sensors, _ = RECIPES[name]
-        shown += f" LOG  (LOG = pipeodo simulate {scenario}{f' --duration {duration:g}' if duration else ''} --sensors {sensors})"
+        recipes = RECIPES[name] if isinstance(RECIPES[name], list) else [RECIPES[name]]
+        logs = []
+        for k, recipe in enumerate(recipes):
+            cmd += [str(_log_for(recipe, cache)), *recipe[3]]
+            scenario, duration, sensors, _ = recipe
+            logs.append(f"LOG{k + 1 if len(recipes) > 1 else ''} = pipeodo simulate {scenario}{f' --duration {duration:g}' if duration else ''} --sensors {sensors}")
+        shown += " " + " ".join(f"LOG{k + 1}" if len(recipes) > 1 else "LOG" for k in range(len(recipes))) + f"  ({'; '.join(logs)})"
     if shutil.which("taskset"):
         cmd = ["taskset", "-c", "0", *cmd]
     print(f"running {name} ...", file=sys.stderr)
