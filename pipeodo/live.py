@@ -156,6 +156,11 @@ class Inbox:
             self._cond.notify()
             return True
 
+    def backlog(self) -> int:
+        """Messages waiting (the consumer's lag, in messages)."""
+        with self._cond:
+            return len(self._q)
+
     def get_all(self, timeout_s: float = 0.05) -> list[tuple[str, Any]]:
         with self._cond:
             if not self._q and not self.closed:
@@ -287,6 +292,31 @@ class TumWriter:
 
     def close(self) -> None:
         if not self._f.closed:
+            self._f.close()
+
+
+class JsonlWriter:
+    """One JSON object per line, appended; the file is created at the first record (a session
+    that never needs it has none). Used for the estimator's intervals once they are retired
+    from memory (:class:`fusion.health.Health` keeps a bounded number)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._f = None
+        self.count = 0
+
+    def __call__(self, record: dict) -> None:
+        if self._f is None or self._f.closed:
+            self._f = open(self.path, "a", encoding="utf-8")  # noqa: SIM115
+        self._f.write(json.dumps(_finite(record), default=_json_default, allow_nan=False) + "\n")
+        self.count += 1
+
+    @property
+    def opened(self) -> bool:
+        return self._f is not None
+
+    def close(self) -> None:
+        if self._f is not None and not self._f.closed:
             self._f.close()
 
 
@@ -453,6 +483,11 @@ class LiveRunner:
         self._lock = threading.Lock()
         self._t_start = None
         self.status_history: deque = deque(maxlen=16)
+        self._tum_lock = threading.Lock()
+        # set at shutdown when the estimator is still behind after its join timeout: it stops,
+        # and what it had not processed is counted (estimator_backlog_at_stop) -- it is recorded
+        self._est_abandoned = threading.Event()
+        self.estimator_backlog_at_stop = 0
 
     # -- threads -------------------------------------------------------------------------
     def _source_loop(self, spec: SourceSpec) -> None:
@@ -474,6 +509,9 @@ class LiveRunner:
     def _dispatch_loop(self) -> None:
         rec = self.recorder
         est = self.estimator is not None
+        # an estimator that names what it uses gets only that (ground truth at the IMU rate,
+        # camera frames, triggers would only wait in its inbox to be thrown away)
+        accepts = getattr(self.estimator, "accepts", None)
         while True:
             batch = self.queue.pop_ready(0.05)
             if not batch:
@@ -489,7 +527,7 @@ class LiveRunner:
                     d = self.chainage.update(msg)
                     if d is not None:
                         self.chainage_m = d
-                if est:
+                if est and (accepts is None or accepts(msg)):
                     self.inbox.put(name, msg)
         self.inbox.close()
 
@@ -501,6 +539,8 @@ class LiveRunner:
     def _estimator_loop(self) -> None:
         est = self.estimator
         for msg in self.inbox.drain(0.05):
+            if self._est_abandoned.is_set():
+                return
             try:
                 outs = est.feed(msg)
             except Exception as exc:
@@ -526,7 +566,10 @@ class LiveRunner:
             self._est_chainage_m += float(np.linalg.norm(p - self._last_p))
         self._last_p = p
         if self.tum is not None:
-            self.tum.write(odo.t_ns, odo.p_WB, odo.quat_wxyz)
+            with self._tum_lock:
+                if self._est_abandoned.is_set():
+                    return
+                self.tum.write(odo.t_ns, odo.p_WB, odo.quat_wxyz)
         if self.recorder is not None:
             self.rec_inbox.put("odometry", odo)
 
@@ -563,6 +606,9 @@ class LiveRunner:
             "chainage_m": None if self.chainage_m is None else round(self.chainage_m, 4),
             "chainage_source": "encoder" if self.chainage_m is not None else None,
             "poses": self.poses,
+            # messages waiting for the estimator / the recorder: growing means the computer falls behind
+            "backlog": {"estimator": self.inbox.backlog() if self.estimator is not None else 0,
+                        "recorder": self.rec_inbox.backlog() if self.recorder is not None else 0},
             "sensors": sensors,
         }
         odo = self.last_odometry
@@ -640,6 +686,12 @@ class LiveRunner:
                 if t is rec_thread:
                     self.rec_inbox.close()
                 t.join(timeout=30.0)
+                if t.is_alive() and t.name == "live-estimator":
+                    self.estimator_backlog_at_stop = self.inbox.backlog()
+                    log.warning("estimator still %d messages behind 30 s after the stop: abandoned (they are in the "
+                                "recording; `pipeodo run` on it gives the whole trajectory)", self.estimator_backlog_at_stop)
+                    with self._tum_lock:
+                        self._est_abandoned.set()
             status_t.join(timeout=2.0)
             final = self.status()
             if self.status_pub is not None:
@@ -691,6 +743,11 @@ class OnlineEstimator:
         self._k = 0
         self._last_ns = -(2**62)
         self.keep_history_s = 30.0  # estimator rows kept for pose queries (the rest is in the recording)
+
+    @staticmethod
+    def accepts(msg) -> bool:
+        """What :meth:`feed` uses (the runner sends it nothing else)."""
+        return type(msg) is pt.ImuSample or type(msg) is pt.CanFrame
 
     def feed(self, msg) -> list[pt.Odometry]:
         est = self.est
@@ -769,6 +826,13 @@ def run_session(
     if log_path.exists():
         raise ConfigError(f"{log_path}: exists already; choose a new -o OUTDIR")
     estimator = make_estimator(robot) if estimate else None
+    health = getattr(getattr(estimator, "est", None), "health", None)
+    iv_sink = None
+    if health is not None and hasattr(health, "interval_sink"):
+        # intervals beyond the in-memory bound go to disk (and the summary says where)
+        iv_sink = JsonlWriter(out / "intervals.jsonl")
+        health.interval_sink = iv_sink
+        health.intervals_file = str(iv_sink.path)
     t0 = clock()
     recorder = Recorder(log_path, robot, flush_interval_s=flush_interval_s, t0_ns=t0)
     for topic, text in texts:
@@ -795,13 +859,24 @@ def run_session(
     summary.recorded = recorder.counts
     summary.drivers = {s.name: runner.status()["sensors"][s.name].get("driver") for s in sources}
     summary.drivers["estimator_errors"] = runner.estimator_errors
+    summary.drivers["estimator_backlog_at_stop"] = runner.estimator_backlog_at_stop
     inner = getattr(estimator, "est", None)
     if inner is not None and hasattr(inner, "stats"):
         try:
             st = inner.stats()
-            summary.drivers["estimator"] = {k: st.get(k) for k in ("received", "fused", "rejected", "rewinds")}
+            summary.drivers["estimator"] = {k: st.get(k) for k in ("received", "fused", "rejected", "rewinds", "nis", "intervals")}
+            if iv_sink is not None and iv_sink.opened:
+                # the file then gets the intervals still in memory: it holds every one, in order
+                for iv in st.get("intervals") or ():
+                    iv_sink(iv)
+                ret = dict(st["intervals_retired"])
+                ret["note"] += f"; {iv_sink.path.name} lists all {iv_sink.count} intervals of the session"
+                summary.drivers["estimator"]["intervals_retired"] = ret
         except Exception as exc:  # stats are diagnostics only
             log.debug("estimator stats: %s", exc)
+        finally:
+            if iv_sink is not None:
+                iv_sink.close()
     summary.drivers["source_errors"] = getattr(runner, "source_errors", {})
     (out / "summary.json").write_text(
         json.dumps(summary.as_dict(), indent=2, default=_json_default, allow_nan=False) + "\n", encoding="utf-8"

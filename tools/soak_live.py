@@ -33,6 +33,34 @@ def rss_mb() -> float:
     return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
+def structure_sizes(runner) -> dict:
+    """Lengths of the runner's and the estimator's growable structures (the soak reports
+    those that grew between the warm-up and the end: a leak shows by name)."""
+    out = {
+        "queue": len(runner.queue),
+        "estimator_inbox": runner.inbox.backlog(),
+        "recorder_inbox": runner.rec_inbox.backlog(),
+        "status_history": len(runner.status_history),
+    }
+    rec = runner.recorder
+    for k in ("pending_bytes", "chunks"):
+        v = getattr(rec, k, None)
+        if isinstance(v, int):
+            out[f"recorder.{k}"] = v
+    oe = runner.estimator
+    est = getattr(oe, "est", None)
+    if est is not None:
+        h, q = est.health, est.queue
+        out.update({
+            "est.queue.heap": len(q._heap), "est.queue.history": len(q._history), "est.queue.snapshots": len(q._snaps),
+            "est.queue.keys": len(q._keys), "est.imu_buffer": int(est.imu_t.shape[0]), "est.rec_rows": int(est.rec_t.shape[0]),
+            "est.odo_rows": int(est.odo.shape[0]), "est.rings": len(est.rings),
+            "health.intervals": len(h.intervals), "health.events": len(h.events),
+            "health.nis_models": len(h.nis), "health.keys": len(h.fused) + len(h.rejected) + len(h.received) + len(h.input_rejected),
+        })
+    return out
+
+
 def machine() -> str:
     return f"{cpu_model()}, {os.cpu_count()} cores (shared)"
 
@@ -45,6 +73,10 @@ def main() -> None:
     ap.add_argument("--image-scale", type=float, default=0.5)
     ap.add_argument("--no-camera", action="store_true")
     ap.add_argument("--keep", type=Path, default=None, help="keep the session here (default: a temp dir, removed)")
+    ap.add_argument("--tracemalloc", type=int, default=0, metavar="N",
+                    help="locate growth: snapshot the Python heap after the warm-up and near the end, print the "
+                         "N largest differences grouped by traceback (slows the run down; the RSS row is then not a benchmark)")
+    ap.add_argument("--trace-frames", type=int, default=1, help="frames per tracemalloc traceback (more frames: slower)")
     args = ap.parse_args()
 
     from drivers.serial.clock_sync import HostClock
@@ -70,14 +102,31 @@ def main() -> None:
     samples: list[tuple[float, float]] = []  # (simulated s, RSS MB)
     stop = threading.Event()
     t_start = [None]
+    warm_s = min(120.0, 0.2 * sim_s)
+    snaps: list = []  # tracemalloc (simulated s, snapshot) after the warm-up and at 90 % of the run
+    sizes: list[tuple[float, dict]] = []  # (simulated s, structure_sizes) after the warm-up
+    the_runner = [None]
+    if args.tracemalloc:
+        import tracemalloc
+
+        tracemalloc.start(max(1, args.trace_frames))
 
     def sampler() -> None:
         while not stop.wait(min(5.0, 60.0 / args.speed / 2)):
             if t_start[0] is not None:
-                samples.append(((clock.now_ns() - t_start[0]) / 1e9, rss_mb()))
+                t_sim = (clock.now_ns() - t_start[0]) / 1e9
+                samples.append((t_sim, rss_mb()))
+                if the_runner[0] is not None and t_sim >= warm_s:
+                    try:
+                        sizes.append((t_sim, structure_sizes(the_runner[0])))
+                    except Exception as exc:  # diagnostics only
+                        sizes.append((t_sim, {"error": str(exc)}))
+                if args.tracemalloc and len(snaps) < 2 and t_sim >= (warm_s if not snaps else 0.9 * sim_s):
+                    snaps.append((t_sim, tracemalloc.take_snapshot()))
 
     def on_start(runner) -> None:
         t_start[0] = clock.now_ns()
+        the_runner[0] = runner
         samples.append((0.0, rss_mb()))
 
     th = threading.Thread(target=sampler, daemon=True)
@@ -93,7 +142,7 @@ def main() -> None:
     samples.append((summary.duration_s, rss_mb()))
     t = np.array([s[0] for s in samples])
     m = np.array([s[1] for s in samples])
-    warm = t >= min(120.0, 0.2 * sim_s)
+    warm = t >= warm_s
     slope = float(np.polyfit(t[warm] / 60.0, m[warm], 1)[0]) if warm.sum() >= 3 else float("nan")
     rec = summary.received
     imu_h = summary.sensors.get("imu", {})
@@ -131,9 +180,36 @@ def main() -> None:
     print(f"| {row['machine']} | {row['date']} | {row['mode']} | {row['simulated_min']} | {row['speed']}x | {row['wall_s']} | "
           f"{row['rss_start_mb']} / {row['rss_after_warmup_mb']} / {row['rss_end_mb']} | {row['rss_slope_mb_per_sim_min']} | "
           f"{row['imu_received_ratio']} | {row['imu_dropped']} | {row['imu_fifo_lost_samples']} | {cam_total} / {cam_dropped} |")
-    print(json.dumps({"row": row, "rss_samples": [[round(a, 1), round(b, 1)] for a, b in samples]}))
+    grew = {}
+    if len(sizes) >= 2:
+        # grown: larger at the end than the largest value in the first half after the warm-up
+        first = sizes[: max(1, len(sizes) // 2)]
+        for k, v in sizes[-1][1].items():
+            if isinstance(v, (int, float)) and v > max(d[1].get(k, 0) for d in first):
+                grew[k] = [sizes[0][1].get(k), v]
+    print(json.dumps({"row": row, "rss_samples": [[round(a, 1), round(b, 1)] for a, b in samples],
+                      "structures_end": sizes[-1][1] if sizes else None, "structures_grew": grew}))
+    if len(snaps) == 2:
+        print_growth(snaps, args.tracemalloc)
     if args.keep is None:
         shutil.rmtree(out.parent, ignore_errors=True)
+
+
+def print_growth(snaps, n: int) -> None:
+    """The ``n`` tracebacks whose live Python allocations grew most between the two snapshots."""
+    import tracemalloc
+
+    (t0, s0), (t1, s1) = snaps
+    flt = [tracemalloc.Filter(False, tracemalloc.__file__), tracemalloc.Filter(False, "<frozen importlib._bootstrap>")]
+    s0, s1 = s0.filter_traces(flt), s1.filter_traces(flt)
+    dmin = (t1 - t0) / 60.0
+    total = sum(st.size for st in s1.statistics("filename")) - sum(st.size for st in s0.statistics("filename"))
+    print(f"# tracemalloc: {total / 2**20:+.3f} MB of Python allocations between {t0:.0f} s and {t1:.0f} s "
+          f"({total / 2**20 / max(dmin, 1e-9):+.3f} MB per simulated minute)")
+    for st in s1.compare_to(s0, "traceback")[:n]:
+        print(f"{st.size_diff / 2**10:+10.1f} KiB {st.count_diff:+8d} blocks ({st.size_diff / 2**10 / max(dmin, 1e-9):+.1f} KiB/sim-min)")
+        for line in st.traceback.format()[-12:]:
+            print("    " + line)
 
 
 if __name__ == "__main__":
