@@ -61,19 +61,25 @@ def parse_sensors(text: str | None) -> set[str]:
 
 def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, *, write_bag: bool = True, odometry_rate_hz: float = 50.0,
             rates=None, image_filter=None, estimator_options: dict | None = None) -> dict:
-    """Replay a log through the estimator (see the module docstring). ``sensors``: text as
+    """Replay a log through the estimator (see the module docstring). ``log_path``: a path, or an
+    open :class:`pipeodo.io.reader.RunLog` (then its robot is used and it stays open). ``sensors``: text as
     ``--sensors`` or a set of fusion sensor names; perception models whose topics are missing
     from the log are dropped. ``rates``: :class:`pipeodo.frontends.FrontendRates` or its text form."""
     from drivers.can.decode import EncoderDecoder
     from fusion.estimator import Estimator
     from pipeodo.io import open_log
+    from pipeodo.io.reader import RunLog
     from pipeodo.trajectory import Trajectory, path_length_m, write_tum
     from pipeodo.types import CameraIntrinsics, CanFrame, ImageFrame, ImuSample, PointCloud, TwistMeasurement
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     fusion_sensors = parse_sensors(sensors) if (sensors is None or isinstance(sensors, str)) else set(sensors)
-    runlog = open_log(log_path, robot)
+    # an open RunLog (pipeodo check reads one log several times) is used as it is, with its robot,
+    # and left open
+    own = not isinstance(log_path, RunLog)
+    runlog = open_log(log_path, robot) if own else log_path
+    log_path = log_path if own else runlog.path
     try:
         robot = runlog.robot
         decoders = [EncoderDecoder(e) for e in robot.encoders]
@@ -192,7 +198,8 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, 
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
         return summary
     finally:
-        runlog.close()
+        if own:
+            runlog.close()
 
 
 def _ring_report(est, traj, robot) -> dict:

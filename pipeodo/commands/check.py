@@ -71,16 +71,25 @@ def run_check(log_path, out_dir, robot=None, trajectory=None, ground_truth=False
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     notes: list[str] = []
+    # the log is opened once: every pass below (stamps, estimator, log pass) reads the same RunLog
     with open_log(log_path, robot) as log:
-        robot = log.robot
-        sensors, missing = _sensor_health(log, robot)
-        duration = float(log.duration_s)
-        has_gt = robot.topics.ground_truth in log.topics
-        if start_chainage_m is None:
-            start_chainage_m = _scenario_start_chainage(log, notes)
+        summary = _run_check(log, log_path, out, trajectory, ground_truth, ring_stride, voxel_m, start_chainage_m, progress, refine, cpu, t0, notes)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
+    return summary
+
+
+def _run_check(log, log_path, out: Path, trajectory, ground_truth, ring_stride, voxel_m, start_chainage_m, progress, refine, cpu: dict, t0: float, notes: list) -> dict:
+    import time
+
+    robot = log.robot
+    sensors, missing = _sensor_health(log, robot)
+    duration = float(log.duration_s)
+    has_gt = robot.topics.ground_truth in log.topics
+    if start_chainage_m is None:
+        start_chainage_m = _scenario_start_chainage(log, notes)
     cpu["sensor_health"] = time.process_time() - t0
     t0 = time.process_time()
-    traj, est_summary, traj_source = _trajectory(log_path, out, robot, trajectory, ground_truth, has_gt, progress, notes)
+    traj, est_summary, traj_source = _trajectory(log, out, trajectory, ground_truth, has_gt, progress, notes)
     cpu["trajectory"] = time.process_time() - t0
     t0 = time.process_time()
     if est_summary:
@@ -90,12 +99,12 @@ def run_check(log_path, out_dir, robot=None, trajectory=None, ground_truth=False
         from mapping.elbows import ElbowParams, detect_elbows
 
         elbows = detect_elbows(traj, start_chainage_m, ElbowParams(diameter_m=robot.pipe.nominal_diameter_m))
-    rings = _log_pass(log_path, robot, traj, out, ring_stride, voxel_m, start_chainage_m, progress, notes, missing, refine, elbows, traj_source == "ES-UKF estimate")
+    rings = _log_pass(log, robot, traj, out, ring_stride, voxel_m, start_chainage_m, progress, notes, missing, refine, elbows, traj_source == "ES-UKF estimate")
     cpu["log_pass"] = time.process_time() - t0
     t0 = time.process_time()
     enc = rings["encoder_m"]
     fog = rings.get("fogged", []) + rings.get("ring_lost", []) + (rings.get("imu_health") or {}).get("saturated_intervals", [])
-    _add_chainage(fog, traj, start_chainage_m, duration, log_path, robot)
+    _add_chainage(fog, traj, start_chainage_m, log.start_ns)
     blind = [{"start_m": iv["start_chainage_m"], "end_m": iv["end_chainage_m"]} for iv in fog if iv.get("source") == "camera" and "start_chainage_m" in iv]
     summary = _analyse(log_path, robot, traj, rings, out, start_chainage_m, notes, blind, estimated=traj_source == "ES-UKF estimate")
     cpu["analysis"] = time.process_time() - t0
@@ -121,7 +130,6 @@ def run_check(log_path, out_dir, robot=None, trajectory=None, ground_truth=False
     summary["cpu_s"] = cpu
     summary["ring_passes"] = {"coarse_rings": rings.get("n_rings", 0), "refined_rings": rings.get("n_refined", 0), "stride": ring_stride,
                               "profiling_frames": rings.get("n_profile", 0), "refine_windows_s": rings.get("refine_windows_s", [])}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
     return summary
 
 
@@ -131,17 +139,15 @@ def _degrade(sensor: dict, note: str) -> None:
     sensor.setdefault("notes", []).append(note)
 
 
-def _add_chainage(intervals: list, traj, start_chainage_m: float, duration_s: float, log_path, robot) -> None:
-    """Give each health interval (log seconds) the chainage of its start and end (m)."""
+def _add_chainage(intervals: list, traj, start_chainage_m: float, start_ns: int) -> None:
+    """Give each health interval (log seconds from ``start_ns``) the chainage of its start and end (m)."""
     import numpy as np
 
     from mapping.profile import chainage_at
-    from pipeodo.io import open_log
 
     if traj is None or not intervals:
         return
-    with open_log(log_path, robot) as log:
-        t0 = log.start_ns * 1e-9
+    t0 = start_ns * 1e-9
     for iv in intervals:
         for key, ck in (("start_s", "start_chainage_m"), ("end_s", "end_chainage_m")):
             t = float(np.clip(t0 + iv[key], traj.t_s[0], traj.t_s[-1]))
@@ -289,7 +295,8 @@ def _merge_estimator_health(sensors: dict, est: dict) -> None:
 
 
 # ------------------------------------------------------------------------------ trajectory
-def _trajectory(log_path, out: Path, robot, trajectory, ground_truth: bool, has_gt: bool, progress: bool, notes: list):
+def _trajectory(log, out: Path, trajectory, ground_truth: bool, has_gt: bool, progress: bool, notes: list):
+    """(trajectory or None, estimator summary or None, source) from the open RunLog ``log``."""
     from pipeodo.errors import PipeodoError
     from pipeodo.trajectory import ground_truth_from_log, read_tum
 
@@ -299,18 +306,18 @@ def _trajectory(log_path, out: Path, robot, trajectory, ground_truth: bool, has_
         if not has_gt:
             notes.append("--ground-truth: the log has no /ground_truth/pose; running the estimator instead")
         else:
-            return ground_truth_from_log(log_path), None, "ground truth (simulated log)"
+            return ground_truth_from_log(log), None, "ground truth (simulated log)"
     try:
         from pipeodo.pipeline import run_log
 
-        est = run_log(log_path, out / "estimate", robot=robot, progress=progress, write_bag=False)
+        est = run_log(log, out / "estimate", progress=progress, write_bag=False)
         return read_tum(out / "estimate" / "trajectory.tum"), est, "ES-UKF estimate"
     except PipeodoError as exc:
         notes.append(f"estimator: {exc}")
         logger.warning("check: estimator failed: %s", exc)
         if has_gt:
             notes.append("falling back to the simulated ground truth for the map")
-            return ground_truth_from_log(log_path), None, "ground truth (estimator failed)"
+            return ground_truth_from_log(log), None, "ground truth (estimator failed)"
         return None, None, "none"
 
 
@@ -430,7 +437,7 @@ class _RingMaker:
         return ring, rp
 
 
-def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, start_chainage_m: float, progress: bool, notes: list, missing: list, refine: bool = True, elbows=None, estimated: bool = False) -> dict:
+def _log_pass(log, robot, traj, out: Path, stride: int, voxel_m: float, start_chainage_m: float, progress: bool, notes: list, missing: list, refine: bool = True, elbows=None, estimated: bool = False) -> dict:
     """Pass over the log: CAN frames -> encoder distance; GPS fixes; visual frames -> fog
     monitor (every third, half-size grey decode) and ring-map colours; every ``stride``-th
     profiling frame -> laser ring -> profile + PLY (the coarse pass). Then, with ``refine``,
@@ -447,7 +454,6 @@ def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, sta
     from mapping.ring_map import RingMapWriter
     from pipeodo import lie
     from pipeodo.camera import FisheyeCamera
-    from pipeodo.io import open_log
     from pipeodo.types import CanFrame, GpsFix, ImageFrame, ImuSample
 
     res: dict = {"builder": None, "profile": None, "defects": None, "fogged": [], "n_profile": 0, "n_rings": 0, "n_refined": 0, "fixes": [], "encoder_m": None}
@@ -492,83 +498,82 @@ def _log_pass(log_path, robot, traj, out: Path, stride: int, voxel_m: float, sta
     k = 0
     k_last, s_last = -(10**9), -np.inf
     spacing_m = robot.pipe.nominal_diameter_m / 12.0
-    with open_log(log_path, robot) as log:
-        start_ns, end_ns, dur = log.start_ns, log.end_ns, max(log.duration_s, 1e-9)
-        if ImuSample in types:
-            imu = _ImuWatch(robot.imu, start_ns)
-        for m in log.messages(types=types):
-            if isinstance(m, ImuSample):
-                imu.feed(m)
-                continue
-            if isinstance(m, CanFrame):
-                enc.feed(m)
-                continue
-            if isinstance(m, GpsFix):
-                res["fixes"].append(m)
-                continue
-            if not isinstance(m, ImageFrame):
-                continue
-            if m.kind == "visual":
-                if n_visual % 3 == 0:
-                    q = measure_jpeg_half(m.data)
-                    if q is not None:
-                        monitor.update(m.t_ns, q)
-                n_visual += 1
-                last_visual = [m, None, 1.0]
-                continue
-            res["n_profile"] += 1
-            k += 1
-            if traj is None or not (t_lo <= m.t_ns * 1e-9 <= t_hi):
-                continue
-            # coarse rings by distance as well as by frame count: every ``stride``-th frame, or
-            # sooner once the crawler has moved D/12 (a fast crawler keeps its ring spacing), and
-            # at a stop (under D/48 moved) only every 8 ``stride``-th frame
-            s_now = float(np.interp(m.t_ns * 1e-9, traj.t_s, chain_pose))
-            moved, since = s_now - s_last, k - k_last
-            if not (moved >= spacing_m or (since >= stride and moved >= 0.25 * spacing_m) or since >= 8 * stride):
-                continue
-            k_last, s_last = k, s_now
-            if bar is not None:
-                bar[0].update(bar[1], completed=100.0 * (m.t_ns - start_ns) * 1e-9 / dur)
-            n_tried += 1
-            done.add(m.t_ns)
-            got = make(m)
-            if got is None:
-                n_fail += 1
-                fail_t.append((m.t_ns - start_ns) * 1e-9)
-                continue
-            ring, rp = got
-            T, s_body = place(ring)
-            pts = builder.add(ring, T, s_body)
-            res["n_rings"] += 1
-            if writer is not None:
-                rgb = None
-                if last_visual is not None:
-                    if last_visual[1] is None:  # colours only: half-size JPEG decode (DCT scaling, ~3x faster)
-                        last_visual[1], last_visual[2] = _decode_half(last_visual[0]), 0.5
-                    rgb = _colours(last_visual[1], cam, rp.points_B @ R_CB.T + t_CB, last_visual[2])
-                writer.add(pts.points_W, pts.chainage_m, rgb, pts.deviation_m)
-        if res["n_rings"] >= 3:
-            coarse = builder.finish()
-            defects = detect_defects(coarse)
-            if elbows:  # not refined: dropped from the report (mapping.defects.outside_elbows)
-                defects = outside_elbows(defects, elbows, robot.pipe.nominal_diameter_m)[0]
-            # lateral-only steps on an estimated trajectory are not reported (see _analyse): not refined
-            floor = 0.005 * robot.pipe.nominal_diameter_m * 1e3
-            to_refine = [d for d in defects if not (estimated and d.kind == "dislocation" and abs(d.diameter_step_mm or 0.0) < floor)]
-            windows = refinement_windows(coarse, to_refine) if (refine and stride > 1) else []
-            for a, b in windows:  # the fine pass: every profiling frame in the windows
-                for m in log.messages(types={ImageFrame}, start_ns=a, end_ns=b):
-                    if m.kind != "profile" or m.t_ns in done or not (t_lo <= m.t_ns * 1e-9 <= t_hi):
-                        continue
-                    got = make(m)
-                    if got is not None:
-                        T, s_body = place(got[0])
-                        builder.add(got[0], T, s_body)
-                        res["n_refined"] += 1
-            res["profile"] = builder.finish() if res["n_refined"] else coarse
-            res["defects"] = refine_defects(res["profile"], defects, windows) if windows else defects
-            res["refine_windows_s"] = [((a - start_ns) * 1e-9, (b - start_ns) * 1e-9) for a, b in windows]
+    start_ns, end_ns, dur = log.start_ns, log.end_ns, max(log.duration_s, 1e-9)
+    if ImuSample in types:
+        imu = _ImuWatch(robot.imu, start_ns)
+    for m in log.messages(types=types):
+        if isinstance(m, ImuSample):
+            imu.feed(m)
+            continue
+        if isinstance(m, CanFrame):
+            enc.feed(m)
+            continue
+        if isinstance(m, GpsFix):
+            res["fixes"].append(m)
+            continue
+        if not isinstance(m, ImageFrame):
+            continue
+        if m.kind == "visual":
+            if n_visual % 3 == 0:
+                q = measure_jpeg_half(m.data)
+                if q is not None:
+                    monitor.update(m.t_ns, q)
+            n_visual += 1
+            last_visual = [m, None, 1.0]
+            continue
+        res["n_profile"] += 1
+        k += 1
+        if traj is None or not (t_lo <= m.t_ns * 1e-9 <= t_hi):
+            continue
+        # coarse rings by distance as well as by frame count: every ``stride``-th frame, or
+        # sooner once the crawler has moved D/12 (a fast crawler keeps its ring spacing), and
+        # at a stop (under D/48 moved) only every 8 ``stride``-th frame
+        s_now = float(np.interp(m.t_ns * 1e-9, traj.t_s, chain_pose))
+        moved, since = s_now - s_last, k - k_last
+        if not (moved >= spacing_m or (since >= stride and moved >= 0.25 * spacing_m) or since >= 8 * stride):
+            continue
+        k_last, s_last = k, s_now
+        if bar is not None:
+            bar[0].update(bar[1], completed=100.0 * (m.t_ns - start_ns) * 1e-9 / dur)
+        n_tried += 1
+        done.add(m.t_ns)
+        got = make(m)
+        if got is None:
+            n_fail += 1
+            fail_t.append((m.t_ns - start_ns) * 1e-9)
+            continue
+        ring, rp = got
+        T, s_body = place(ring)
+        pts = builder.add(ring, T, s_body)
+        res["n_rings"] += 1
+        if writer is not None:
+            rgb = None
+            if last_visual is not None:
+                if last_visual[1] is None:  # colours only: half-size JPEG decode (DCT scaling, ~3x faster)
+                    last_visual[1], last_visual[2] = _decode_half(last_visual[0]), 0.5
+                rgb = _colours(last_visual[1], cam, rp.points_B @ R_CB.T + t_CB, last_visual[2])
+            writer.add(pts.points_W, pts.chainage_m, rgb, pts.deviation_m)
+    if res["n_rings"] >= 3:
+        coarse = builder.finish()
+        defects = detect_defects(coarse)
+        if elbows:  # not refined: dropped from the report (mapping.defects.outside_elbows)
+            defects = outside_elbows(defects, elbows, robot.pipe.nominal_diameter_m)[0]
+        # lateral-only steps on an estimated trajectory are not reported (see _analyse): not refined
+        floor = 0.005 * robot.pipe.nominal_diameter_m * 1e3
+        to_refine = [d for d in defects if not (estimated and d.kind == "dislocation" and abs(d.diameter_step_mm or 0.0) < floor)]
+        windows = refinement_windows(coarse, to_refine) if (refine and stride > 1) else []
+        for a, b in windows:  # the fine pass: every profiling frame in the windows
+            for m in log.messages(types={ImageFrame}, start_ns=a, end_ns=b):
+                if m.kind != "profile" or m.t_ns in done or not (t_lo <= m.t_ns * 1e-9 <= t_hi):
+                    continue
+                got = make(m)
+                if got is not None:
+                    T, s_body = place(got[0])
+                    builder.add(got[0], T, s_body)
+                    res["n_refined"] += 1
+        res["profile"] = builder.finish() if res["n_refined"] else coarse
+        res["defects"] = refine_defects(res["profile"], defects, windows) if windows else defects
+        res["refine_windows_s"] = [((a - start_ns) * 1e-9, (b - start_ns) * 1e-9) for a, b in windows]
     if writer is not None:
         res["ply_vertices"] = writer.close()
         res["ply"] = str(out / "ring_map.ply")

@@ -61,42 +61,50 @@ def _mcap_first_last(path: Path) -> dict[str, tuple[int, int]]:
     """{topic: (first, last)} log time from the chunk message indexes of a complete MCAP."""
     from rosbags.rosbag2.storage_mcap import McapReader
 
-    out: dict[str, tuple[int, int]] = {}
     reader = McapReader(path)
     reader.open()
     try:
-        chunks = reader.chunks
-        with path.open("rb") as f:
-
-            def index_times(offset: int) -> list[int]:
-                f.seek(offset)
-                hdr = f.read(15)
-                if len(hdr) < 15 or hdr[0] != 0x07:
-                    return []
-                (n,) = struct.unpack_from("<I", hdr, 11)
-                data = f.read(n)
-                return [t for t, _ in struct.iter_unpack("<QQ", data)]
-
-            for cid, ch in reader.channels.items():
-                cs = [c for c in chunks if cid in c.message_index_offsets]
-                if not cs:
-                    continue
-                first = 2**63 - 1
-                for c in sorted(cs, key=lambda c: c.message_start_time):
-                    if c.message_start_time > first:
-                        break
-                    first = min([first, *index_times(c.message_index_offsets[cid])])
-                last = -1
-                for c in sorted(cs, key=lambda c: -c.message_end_time):
-                    if c.message_end_time < last:
-                        break
-                    last = max([last, *index_times(c.message_index_offsets[cid])])
-                prev = out.get(ch.topic)
-                if prev:
-                    first, last = min(first, prev[0]), max(last, prev[1])
-                out[ch.topic] = (first, last)
+        return _mcap_reader_first_last(reader, path)
     finally:
         reader.close()
+
+
+def _mcap_reader_first_last(reader, path: Path) -> dict[str, tuple[int, int]]:
+    """{topic: (first, last)} from an open rosbags McapReader (its chunk indexes, parsed at open):
+    per channel, the message index records of only the chunks that can hold its first or its
+    last message, so the cost does not grow with the log (a scan of the messages would read it
+    all: ~4 s per open on a 10-minute log with camera and LiDAR)."""
+    out: dict[str, tuple[int, int]] = {}
+    chunks = reader.chunks
+    with Path(path).open("rb") as f:
+
+        def index_times(offset: int) -> list[int]:
+            f.seek(offset)
+            hdr = f.read(15)
+            if len(hdr) < 15 or hdr[0] != 0x07:
+                return []
+            (n,) = struct.unpack_from("<I", hdr, 11)
+            data = f.read(n)
+            return [t for t, _ in struct.iter_unpack("<QQ", data)]
+
+        for cid, ch in reader.channels.items():
+            cs = [c for c in chunks if cid in c.message_index_offsets]
+            if not cs:
+                continue
+            first = 2**63 - 1
+            for c in sorted(cs, key=lambda c: c.message_start_time):
+                if c.message_start_time > first:
+                    break
+                first = min([first, *index_times(c.message_index_offsets[cid])])
+            last = -1
+            for c in sorted(cs, key=lambda c: -c.message_end_time):
+                if c.message_end_time < last:
+                    break
+                last = max([last, *index_times(c.message_index_offsets[cid])])
+            prev = out.get(ch.topic)
+            if prev:
+                first, last = min(first, prev[0]), max(last, prev[1])
+            out[ch.topic] = (first, last)
     return out
 
 
@@ -157,10 +165,15 @@ class AnyReaderSource:
                             out[c.topic] = (min(a, prev[0]), max(b, prev[1])) if prev else (a, b)
                 return out
             sub = r.readers[0]
-            files = [p for p in sub.paths]
-            if all(p.suffix == ".mcap" for p in files):
-                for p in files:
-                    for topic, (a, b) in _mcap_first_last(p).items():
+            # the storage readers rosbags opened (rosbags 0.11: Reader.storage.storages), else the
+            # file paths (older rosbags: Reader.paths)
+            storages = list(getattr(getattr(sub, "storage", None), "storages", None) or [])
+            files = [Path(x.path) for x in storages] if storages else [Path(p) for p in getattr(sub, "paths", [])]
+            if files and all(p.suffix == ".mcap" for p in files):
+                for k, p in enumerate(files):
+                    st = storages[k] if storages else None
+                    fl = _mcap_reader_first_last(st, p) if st is not None and hasattr(st, "chunks") else _mcap_first_last(p)
+                    for topic, (a, b) in fl.items():
                         prev = out.get(topic)
                         out[topic] = (min(a, prev[0]), max(b, prev[1])) if prev else (a, b)
                 return out
@@ -168,10 +181,11 @@ class AnyReaderSource:
                 return _sqlite_first_last(files)
         except Exception as exc:  # noqa: BLE001 - fall back to a scan of the log times
             log.debug("%s: no index for first/last stamps (%s); scanning", self.path, exc)
-        for topic, conns in self._conns.items():
-            for _, t, _ in r.messages(connections=conns):
-                a, b = out.get(topic, (t, t))
-                out[topic] = (min(a, t), max(b, t))
+        by_conn = {c.id: c.topic for c in r.connections}  # one pass over the log, not one per topic
+        for c, t, _ in r.messages(connections=list(r.connections)):
+            topic = by_conn.get(c.id, c.topic)
+            a, b = out.get(topic, (t, t))
+            out[topic] = (min(a, t), max(b, t))
         return out
 
     def raw(self, topics, start_ns=None, stop_ns=None):
