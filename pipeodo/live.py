@@ -232,7 +232,8 @@ class SensorHealth:
             self._last_val = val
 
     def rate_hz(self, now_ns: int, window_s: float = 2.0) -> float:
-        r = self._recent
+        # a copy (one C call under the GIL): the dispatcher appends while the status thread reads
+        r = tuple(self._recent)
         lo = now_ns - int(window_s * 1e9)
         n = sum(1 for t in r if t >= lo)
         if n == len(r) and len(r) >= 2:  # the deque is shorter than the window
@@ -488,6 +489,7 @@ class LiveRunner:
         # and what it had not processed is counted (estimator_backlog_at_stop) -- it is recorded
         self._est_abandoned = threading.Event()
         self.estimator_backlog_at_stop = 0
+        self.status_errors = 0
 
     # -- threads -------------------------------------------------------------------------
     def _source_loop(self, spec: SourceSpec) -> None:
@@ -627,7 +629,13 @@ class LiveRunner:
 
     def _status_loop(self) -> None:
         while not self._stop.wait(self.status_period_s):
-            st = self.status()
+            try:
+                st = self.status()
+            except Exception as exc:  # the operator display must not stop for one bad reading
+                self.status_errors += 1
+                if self.status_errors <= 3:
+                    log.exception("status failed: %s", exc)
+                continue
             self.status_history.append(st)
             if self.status_pub is not None:
                 self.status_pub.send(st)
