@@ -6,12 +6,15 @@ decoded log messages with a compute-aware decimation, and turns their outputs in
 
 * profiling frames (``rates.ring_hz``): ``extract_ring`` -> ``triangulate_ring`` -> ``fit_ring``
   -> :class:`~pipeodo.types.RingProfile` (diameter, centre, tilt) and the local wall cylinder
-  that scales the visual flow;
+  that scales the visual flow (its axis through this ring's centre and an earlier ring's, a
+  quarter diameter back: a single ring's ellipse cannot tell an oval pipe from a tilt);
 * visual frames (``rates.visual_hz``): image quality (contrast, sharpness, tracked features)
   -> :class:`mapping.image_quality.ImageQualityMonitor` -> :class:`fusion.factor_selection.FactorSelector`
   (fog switches the visual model off and on by itself); ``KltTracker`` ->
   ``estimate_body_velocity`` (gyro rotation over the pair from ``motion``) ->
-  :class:`~pipeodo.types.BodyVelocity` stamped at the pair's midpoint;
+  :class:`~pipeodo.types.BodyVelocity` stamped at the pair's midpoint; paused in bends (the body
+  turned more than ``BEND_TURN_RAD`` in the last ``BEND_WINDOW_S``, or two ring chords disagreed
+  by as much within ``BEND_HOLD_S``): the wall there is a torus, not the ring's cylinder;
 * LiDAR scans (``rates.lidar_hz``): ``fit_cylinder`` (in B) -> factor selection on the
   cylindrical regularity R: :class:`~pipeodo.types.CylinderAxisObservation` where R is high,
   else a KISS-ICP increment (``IcpOdometry``, initial guess from ``motion``) ->
@@ -43,6 +46,17 @@ from pipeodo.types import (BodyVelocity, CameraIntrinsics, CylinderAxisObservati
 log = logging.getLogger(__name__)
 
 FRONTENDS = ("ring", "visual_velocity", "cylinder_axis", "icp")
+BEND_WINDOW_S = 1.0  # the visual model pauses while the body turned more than BEND_TURN_RAD over this window
+BEND_TURN_RAD = float(np.radians(3.0))  # a 1.5D elbow turns ~25 deg/s at 0.2 m/s; vibration ~0.5 deg per second
+BEND_HOLD_S = 2.0  # ... and for this long after two ring chords disagreed by as much (the bend is ahead, in view)
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.arccos(np.clip(a @ b / max(float(np.linalg.norm(a) * np.linalg.norm(b)), 1e-12), -1.0, 1.0)))
+
+
+def _rotation_angle(R: np.ndarray) -> float:
+    return float(np.arccos(np.clip(0.5 * (np.trace(R) - 1.0), -1.0, 1.0)))
 
 
 @dataclass(frozen=True)
@@ -184,6 +198,7 @@ class FrontEnds:
         self._wall_sigma = 0.0
         self._ring_anchor: tuple[int, np.ndarray] | None = None  # (t_ns, ring centre in B then): chord origin
         self._chord_axis: np.ndarray | None = None  # last chord axis, in the anchor ring's body frame
+        self._bend_seen_ns = -(1 << 62)  # last time two successive ring chords turned by more than BEND_TURN_RAD
         self.icp = None
         self._icp_prev_ns: int | None = None
         self._last_lidar_choice: str | None = None
@@ -315,6 +330,8 @@ class FrontEnds:
         T01 = self._motion(anchor[0], t_ns)
         hint = wall.axis if self._chord_axis is None else T01[:3, :3].T @ self._chord_axis  # kept in the anchor's frame
         axis = axis_from_ring_chord(anchor[1], wall.point, T01, hint, 0.25 * D)
+        if axis is not None and self._chord_axis is not None and _angle(axis, hint) > BEND_TURN_RAD:
+            self._bend_seen_ns = t_ns  # the pipe axis turns between the rings: a bend at the laser plane
         if axis is not None:
             self._ring_anchor = (t_ns, wall.point)
             self._chord_axis = axis
@@ -365,6 +382,13 @@ class FrontEnds:
         c0 = time.process_time()
         dt = (int(m.t_ns) - t_prev) * 1e-9
         T01 = self._motion(t_prev, int(m.t_ns))
+        turn = _rotation_angle(self._motion(int(m.t_ns) - int(BEND_WINDOW_S * 1e9), int(m.t_ns))[:3, :3])
+        if turn > BEND_TURN_RAD or int(m.t_ns) - self._bend_seen_ns < int(BEND_HOLD_S * 1e9):
+            # in a bend the wall is a torus, not the ring's cylinder: depths and so the speed are off
+            # by a few percent (elbows-12in: +1..+4 %); the encoder carries the distance through it
+            self.cost_s["visual_velocity"] += time.process_time() - c0
+            self.stats.fail("visual:in_bend")
+            return []
         try:
             vv = estimate_body_velocity(pair.uv0, pair.uv1, dt, self.vis_camera, self.wall_B, self.T_BC, T01[:3, :3],
                                         depth_scale_sigma=self._wall_sigma, patch_sigma_px=self.klt.params.refine_sigma_px)
