@@ -16,7 +16,8 @@ Memory is bounded whatever the length of the run (``pipeodo live`` runs for hour
   log10(NIS) with ``NIS_BINS_PER_DECADE`` bins per decade over [1e-6, 1e6] (the median, to
   within half a bin: 1.2 % relative) and the last ``NIS_WINDOW`` values (the self-switching
   test). Mean, band fraction and count are exact; only the median is read off the histogram.
-* At most ``MAX_INTERVALS`` intervals are kept in memory (the newest). Older ones are retired:
+* With ``max_intervals`` set (the live runner sets ``MAX_INTERVALS``; a replay of a log keeps
+  them all, like its trajectory), at most that many intervals are kept in memory (the newest). Older ones are retired:
   written to ``interval_sink`` when one is set (the live runner streams them to
   ``intervals.jsonl`` in the session directory) and always added to per source/cause totals
   (count, total duration, first start, last end), which the summary reports as
@@ -146,17 +147,19 @@ class Health:
     """The estimator's bookkeeping; every structure is bounded (see the module docstring).
 
     interval_sink: optional callable receiving each interval retired from memory (a dict with
-    source, cause, t0_s, t1_s); set it before the run to keep the full list on disk."""
+    source, cause, t0_s, t1_s); set it before the run to keep the full list on disk.
+    max_intervals: bound on the intervals kept in memory (None: all; ``pipeodo live`` uses
+    :data:`MAX_INTERVALS`)."""
 
-    def __init__(self, interval_sink: Callable[[dict], None] | None = None, max_intervals: int = MAX_INTERVALS):
-        if max_intervals < 16:
+    def __init__(self, interval_sink: Callable[[dict], None] | None = None, max_intervals: int | None = None):
+        if max_intervals is not None and max_intervals < 16:
             raise ValueError(f"max_intervals={max_intervals}: expected at least 16 (the rewindable tail is 8)")
         self.received: dict[str, int] = defaultdict(int)
         self.input_rejected: dict[str, int] = defaultdict(int)
         self.events: list[dict] = []
         self.interval_sink = interval_sink
         self.intervals_file: str | None = None  # where interval_sink writes (reported in the summary)
-        self.max_intervals = int(max_intervals)
+        self.max_intervals = max_intervals
         # intervals retired from memory (never rewound: far older than any snapshot's tail)
         self.intervals_retired: dict[str, dict] = {}
         self.n_intervals_retired = 0
@@ -217,7 +220,7 @@ class Health:
                 iv["t1_s"] = max(iv["t1_s"], t1_s)
                 return
         self.intervals.append({"source": source, "cause": cause, "t0_s": float(t0_s), "t1_s": float(t1_s)})
-        if len(self.intervals) > self.max_intervals:
+        if self.max_intervals is not None and len(self.intervals) > self.max_intervals:
             self._retire(len(self.intervals) - self.max_intervals // 2)
 
     def _retire(self, n: int) -> None:
@@ -281,8 +284,9 @@ class Health:
             out["intervals_retired"] = {
                 "count": self.n_intervals_retired,
                 "note": f"the oldest {self.n_intervals_retired} intervals are not listed in 'intervals' (at most "
-                        f"{self.max_intervals} are kept in memory); totals per source:cause here"
-                        + (f", every one in {self.intervals_file}" if self.intervals_file else ""),
+                        f"{self.max_intervals} are kept in memory)"
+                        + (f"; they were written to {self.intervals_file}" if self.intervals_file else "")
+                        + "; by_cause has their totals per source:cause",
                 "file": self.intervals_file,
                 "by_cause": {k: dict(v) for k, v in self.intervals_retired.items()},
             }

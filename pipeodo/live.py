@@ -743,6 +743,11 @@ class OnlineEstimator:
         from pipeodo.pipeline import parse_sensors
 
         self.est = Estimator(robot, sensors=parse_sensors(sensors))
+        if hasattr(self.est.health, "max_intervals"):
+            from fusion.health import MAX_INTERVALS
+
+            # bounded for a run of hours; the older intervals go to run_session's intervals.jsonl
+            self.est.health.max_intervals = MAX_INTERVALS
         self.decoders = [EncoderDecoder(e) for e in robot.encoders]
         self._by_id: dict[tuple[int, bool], list] = {}
         for d in self.decoders:

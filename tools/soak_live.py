@@ -144,6 +144,10 @@ def main() -> None:
     m = np.array([s[1] for s in samples])
     warm = t >= warm_s
     slope = float(np.polyfit(t[warm] / 60.0, m[warm], 1)[0]) if warm.sum() >= 3 else float("nan")
+    # the second half alone: a step from a transient backlog (an fsync stall on a loaded machine
+    # raises the allocator's high-water mark once) weighs on the whole-run slope, not on this one
+    late = t >= 0.5 * max(float(t[-1]), 1e-9)
+    slope2 = float(np.polyfit(t[late] / 60.0, m[late], 1)[0]) if late.sum() >= 3 else float("nan")
     rec = summary.received
     imu_h = summary.sensors.get("imu", {})
     # samples expected over the span the IMU stream covers (the driver starts after the session)
@@ -163,6 +167,7 @@ def main() -> None:
         "rss_after_warmup_mb": round(float(m[warm][0]) if warm.any() else float("nan"), 1),
         "rss_end_mb": round(float(m[-1]), 1),
         "rss_slope_mb_per_sim_min": round(slope, 3),
+        "rss_slope_second_half_mb_per_sim_min": round(slope2, 3),
         "imu_received": rec.get("imu", 0),
         "imu_received_ratio": round(rec.get("imu", 0) / imu_expected, 4) if imu_expected else None,
         "imu_dropped": summary.dropped.get("imu", 0),

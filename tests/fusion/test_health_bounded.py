@@ -86,7 +86,7 @@ def test_self_switching_unchanged_by_running_statistics():
 def test_intervals_bounded_retired_to_sink_and_totals(tmp_path):
     path = tmp_path / "intervals.jsonl"
     f = open(path, "w")
-    h = Health(interval_sink=lambda iv: f.write(json.dumps(iv) + "\n"))
+    h = Health(interval_sink=lambda iv: f.write(json.dumps(iv) + "\n"), max_intervals=MAX_INTERVALS)
     h.intervals_file = str(path)
     n = 5 * MAX_INTERVALS + 123
     for i in range(n):
@@ -118,6 +118,13 @@ def test_interval_retirement_without_sink_still_counts():
     assert s["intervals_retired"]["file"] is None
     with pytest.raises(ValueError, match="max_intervals=4: expected at least 16"):
         Health(max_intervals=4)
+
+
+def test_unbounded_by_default_for_a_replay():
+    h = Health()
+    for i in range(3 * MAX_INTERVALS):
+        h.interval("imu", "gap", float(i), i + 0.5)
+    assert len(h.intervals) == 3 * MAX_INTERVALS and "intervals_retired" not in h.summary()
 
 
 def test_snapshot_restore_rolls_back_nis_and_intervals_across_retirement():

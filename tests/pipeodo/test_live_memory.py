@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from fusion.health import NIS_WINDOW, NisStats
+from fusion.health import MAX_INTERVALS, NIS_WINDOW, NisStats
 from fusion.synthetic import make_run
 from pipeodo import types as pt
 from pipeodo.config import RobotDescription
@@ -66,6 +66,7 @@ def test_online_estimator_structures_do_not_grow_with_the_run():
                 mid = s
             peak = {k: max(v, peak.get(k, 0)) for k, v in s.items()}
     h = oe.est.health
+    assert h.max_intervals == MAX_INTERVALS  # the live estimator is bounded
     nis_values = sum(st.count for st in h.nis.values())
     # thousands of NIS values were recorded (the old lists held one float each) ...
     assert nis_values > 10_000
@@ -110,7 +111,7 @@ def test_intervals_beyond_the_bound_go_to_the_jsonl_file(tmp_path):
     assert str(sink.path) in s["intervals_retired"]["note"]
     # the same run with everything kept in memory: the file then the list are that, exactly
     ref = OnlineEstimator(robot)
-    ref.est.health.max_intervals = 10**9
+    ref.est.health.max_intervals = None  # everything in memory (as in a replay of the log)
     for m in msgs:
         ref.feed(m)
     ref.finish()
