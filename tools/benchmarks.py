@@ -58,6 +58,7 @@ RECIPES = {
 }
 SELF_CONTAINED = (
     "bench_filter", "bench_log_io", "bench_mapping", "bench_render", "bench_simulate", "bench_window", "nees_monte_carlo",
+    "visual_speed_bias",
 )
 
 
