@@ -79,6 +79,33 @@ def test_camera_front_ends_give_ring_and_body_velocity(sim):
     assert fe.summary()["processed"] == {"ring": 2, "visual": 4, "lidar": 0}
 
 
+def test_visual_velocity_pauses_in_a_bend(sim):
+    """A body that turned 10 degrees in the last second is in an elbow: the ring's cylinder is not
+    the wall there, so no visual velocity (counted), and it resumes once the turn is over."""
+    from pipeodo.frontends import BEND_TURN_RAD, BEND_WINDOW_S
+
+    robot, world, truth, rend = sim
+    true_motion = _motion(truth)
+    turning_until_ns = int(8.3e9)
+
+    def motion(t0, t1):  # the truth, plus a 10-degree yaw over any window reaching back >= 1 s before 8.3 s
+        T = true_motion(t0, t1)
+        if t1 <= turning_until_ns and t1 - t0 >= BEND_WINDOW_S * 1e9 * 0.99:
+            T = T.copy()
+            T[:3, :3] = T[:3, :3] @ so3_exp([0.0, 0.0, np.radians(10.0)])
+        return T
+
+    assert np.radians(10.0) > BEND_TURN_RAD
+    fe = FrontEnds(robot, rates=FrontendRates(ring_hz=2.0, visual_hz=2.0), enabled=("ring", "visual_velocity"), motion=motion)
+    dt = 1.0 / robot.camera.rate_hz
+    got = []
+    for t0 in (8.0, 8.5):
+        for t, kind in ((t0, "profile"), (t0 + 0.5 * dt, "visual"), (t0 + 1.5 * dt, "visual")):
+            got += [(t0, o) for o in fe.process(_frame(rend, truth, t, kind)) if isinstance(o, BodyVelocity)]
+    assert [t0 for t0, _ in got] == [8.5]
+    assert fe.stats.failures.get("visual:in_bend") == 1
+
+
 def test_fogged_camera_switches_visual_off_by_itself(sim):
     import cv2
 
