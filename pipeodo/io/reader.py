@@ -345,6 +345,11 @@ class RunLog:
 
         has_header = self.header_stamp_offsets()
         ts = list(self.topics) if topics is None else list(topics)
+        fast = getattr(self._src, "stamps", None)
+        got = fast([t for t in ts if t in self.topics], has_header) if fast is not None else None
+        if got is not None:  # from the MCAP message indexes, vectorised (pipeodo.io.mcap_index)
+            empty = np.zeros(0, dtype=np.int64)
+            return {t: got.get(t, (empty, empty)) for t in ts}
         logt = {t: array("q") for t in ts}
         hdrt = {t: array("q") for t in ts}
         unpack_le = struct.Struct("<iI").unpack_from

@@ -19,6 +19,8 @@ import struct
 from pathlib import Path
 from typing import NamedTuple
 
+import numpy as np
+
 from pipeodo.errors import LogError
 from pipeodo.io import ros_types as rt
 
@@ -126,6 +128,63 @@ def _sqlite_first_last(paths: list[Path]) -> dict[str, tuple[int, int]]:
     return out
 
 
+def _indexed(storage, topics: dict[str, list]):
+    """(IndexedMcap, {topic: [(channel id, msgtype)]}) for an open rosbags McapReader whose chunks
+    index every channel, else None (then rosbags reads). ``topics``: the source's connections per
+    topic; a channel is used only if its type is the one those connections name."""
+    from pipeodo.io.mcap_index import IndexedMcap
+
+    if not getattr(storage, "chunks", None) or not hasattr(storage, "channels"):
+        return None
+    try:
+        idx = IndexedMcap(storage, storage.path)
+    except Exception as exc:  # noqa: BLE001 - an unexpected rosbags layout: rosbags reads
+        log.debug("%s: no indexed reading (%s)", getattr(storage, "path", "?"), exc)
+        return None
+    if not idx.usable:
+        return None
+    by_topic: dict[str, list] = {}
+    for conn in storage.connections:
+        want = {c.msgtype for c in topics.get(conn.topic, [])}
+        if conn.msgtype not in want:
+            return None
+        by_topic.setdefault(conn.topic, []).append((conn.id, conn.msgtype))
+    return idx, by_topic
+
+
+def _indexed_raw(path, indexed, topics, start_ns, stop_ns):
+    idx, by_topic = indexed
+    meta = {cid: (t, mt) for t in topics for cid, mt in by_topic.get(t, ())}
+    if not meta:
+        return
+    try:
+        for cid, t, data in idx.messages(meta, start_ns, stop_ns):
+            topic, mt = meta[cid]
+            yield topic, mt, t, data
+    except Exception as exc:  # noqa: BLE001 - DamagedMcap, struct/IO errors on a damaged file
+        raise LogError(f"{path}: damaged log, reading stopped: {exc}") from None
+
+
+def _indexed_stamps(path, indexed, topics, has_header: dict[str, bool]):
+    idx, by_topic = indexed
+    cids = {cid: t for t in topics for cid, _ in by_topic.get(t, ())}
+    try:
+        got = idx.stamps(cids, {cid: bool(has_header.get(t)) for cid, t in cids.items()})
+    except Exception as exc:  # noqa: BLE001 - DamagedMcap, IO errors
+        raise LogError(f"{path}: damaged log, reading stopped: {exc}") from None
+    out = {}
+    for t in topics:
+        parts = [got[cid] for cid, _ in by_topic.get(t, ()) if cid in got]
+        if not parts:
+            out[t] = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
+            continue
+        lt = np.concatenate([p[0] for p in parts])
+        ht = np.concatenate([p[1] for p in parts])
+        order = np.argsort(lt, kind="stable")
+        out[t] = (lt[order], ht[order])
+    return out
+
+
 class AnyReaderSource:
     """rosbag2 directory or ROS 1 bag through rosbags' AnyReader."""
 
@@ -145,6 +204,11 @@ class AnyReaderSource:
         for c in r.connections:
             self._conns.setdefault(c.topic, []).append(c)
         first_last = self._first_last()
+        # one MCAP file (pipeodo's logs): the selected channels' records by their message index
+        self._idx = None
+        storages = [] if self.ros1 else list(getattr(getattr(r.readers[0], "storage", None), "storages", None) or [])
+        if len(r.readers) == 1 and len(storages) == 1:
+            self._idx = _indexed(storages[0], self._conns)
         self.topics: dict[str, TopicInfo] = {}
         for topic, conns in self._conns.items():
             fl = first_last.get(topic, (None, None))
@@ -189,6 +253,9 @@ class AnyReaderSource:
         return out
 
     def raw(self, topics, start_ns=None, stop_ns=None):
+        if self._idx is not None:
+            yield from _indexed_raw(self.path, self._idx, topics, start_ns, stop_ns)
+            return
         conns = [c for t in topics for c in self._conns.get(t, [])]
         if not conns:
             return
@@ -198,6 +265,10 @@ class AnyReaderSource:
         except Exception as exc:  # rosbags ReaderError on a damaged file
             raise LogError(f"{self.path}: damaged log, reading stopped: {exc}") from None
 
+    def stamps(self, topics, has_header):
+        """{topic: (log_ns, header_ns)} from the message indexes (vectorised), or None: read the messages."""
+        return None if self._idx is None else _indexed_stamps(self.path, self._idx, topics, has_header)
+
     def deserialize(self, data, msgtype):
         return self._reader.deserialize(data, msgtype)
 
@@ -205,6 +276,8 @@ class AnyReaderSource:
         return self._reader.typestore.fielddefs
 
     def close(self) -> None:
+        if self._idx is not None:
+            self._idx[0].close()
         self._reader.close()
 
 
@@ -231,8 +304,12 @@ class McapFileSource:
             count = sum(c.msgcount for c in conns)
             a, b = fl.get(topic, (None, None))
             self.topics[topic] = TopicInfo(conns[0].msgtype, count, a if count else None, b if count else None)
+        self._idx = _indexed(r, self._conns)
 
     def raw(self, topics, start_ns=None, stop_ns=None):
+        if self._idx is not None:
+            yield from _indexed_raw(self.path, self._idx, topics, start_ns, stop_ns)
+            return
         conns = [c for t in topics for c in self._conns.get(t, [])]
         if not conns:
             return
@@ -242,6 +319,9 @@ class McapFileSource:
         except Exception as exc:
             raise LogError(f"{self.path}: damaged log, reading stopped: {exc}") from None
 
+    def stamps(self, topics, has_header):
+        return None if self._idx is None else _indexed_stamps(self.path, self._idx, topics, has_header)
+
     def deserialize(self, data, msgtype):
         return self._store.deserialize_cdr(data, msgtype)
 
@@ -249,6 +329,8 @@ class McapFileSource:
         return self._store.fielddefs
 
     def close(self) -> None:
+        if self._idx is not None:
+            self._idx[0].close()
         self._reader.close()
 
 
