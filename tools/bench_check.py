@@ -2,7 +2,7 @@
 
     /tmp/venv/bin/python tools/bench_check.py LOG [LOG ...] [--stride 4] [--no-refine]
                                               [--ground-truth | --estimator] [--sensors imu,can]
-                                              [--generic-decode]
+                                              [--generic-decode] [--out DIR]
 
 Runs :func:`pipeodo.commands.check.run_check` in this process and prints one Markdown row per
 log for BENCHMARKS.md: machine, date, log length, trajectory source, CPU seconds, real-time
@@ -47,11 +47,12 @@ def _row(log: Path, a, machine: str, date: str) -> str:
         reader.open_log = generic
     try:
         with tempfile.TemporaryDirectory() as tmp:
+            rep = (a.out / log.name) if a.out is not None else Path(tmp) / "rep"
             t0 = time.process_time()
-            s = run_check(log, Path(tmp) / "rep", ground_truth=a.ground_truth, ring_stride=a.stride, progress=False, refine=not a.no_refine,
+            s = run_check(log, rep, ground_truth=a.ground_truth, ring_stride=a.stride, progress=False, refine=not a.no_refine,
                           sensors=a.sensors)
             cpu = time.process_time() - t0
-            est_path = Path(tmp) / "rep" / "estimate" / "summary.json"
+            est_path = rep / "estimate" / "summary.json"
             est = json.loads(est_path.read_text()) if est_path.is_file() else None
     finally:
         if a.generic_decode:
@@ -80,6 +81,7 @@ def main() -> None:
     g.add_argument("--estimator", action="store_true", help="the ES-UKF (the default; kept for old command lines)")
     ap.add_argument("--sensors", default=None, help="what the ES-UKF fuses (default: pipeodo check's, IMU + CAN)")
     ap.add_argument("--generic-decode", action="store_true", help="every message through rosbags' deserialiser")
+    ap.add_argument("--out", type=Path, default=None, help="keep the reports in OUT/<log name>/ (default: a temporary directory)")
     a = ap.parse_args()
 
     machine, date = cpu_model(), datetime.date.today().isoformat()

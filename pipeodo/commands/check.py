@@ -790,7 +790,8 @@ def _report(summary: dict, out: Path) -> None:
 
 
 def _print_summary(console, s: dict) -> None:
-    console.print(f"[bold]pipeodo check[/] {s['log']}  ({s['duration_s']:.1f} s, trajectory: {s['trajectory_source']})")
+    fused = f" fusing {', '.join(s['estimator_sensors'])}" if s.get("estimator_sensors") else ""
+    console.print(f"[bold]pipeodo check[/] {s['log']}  ({s['duration_s']:.1f} s, trajectory: {s['trajectory_source']}{fused})")
     for name, v in s["sensors"].items():
         colour = {"ok": "green", "degraded": "yellow", "failed": "red", "missing": "bright_black"}.get(v["verdict"], "white")
         notes = "; ".join(v.get("notes") or [])

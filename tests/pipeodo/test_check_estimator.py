@@ -49,6 +49,13 @@ def test_default_estimator_fuses_imu_and_can_and_the_log_is_opened_once(short_lo
     # the rings still come from the camera in the check's own pass, placed on the estimate
     assert s["ring_passes"]["coarse_rings"] > 10 and abs(s["diameter_mm"] - 304.8) < 3.0
     assert s["distance"]["estimate_m"] == pytest.approx(s["distance"]["encoder_m"], abs=0.1)
+    from rich.console import Console
+
+    from pipeodo.commands.check import _print_summary
+
+    con = Console(record=True, width=200)
+    _print_summary(con, s)
+    assert "trajectory: ES-UKF estimate fusing encoder, imu, nonholonomic, straight_pipe, zupt" in con.export_text()
 
 
 def test_sensors_option_reaches_the_estimator(short_log):
