@@ -18,6 +18,10 @@ its tilt error growing into offset over the axial distance ``d`` travelled since
 ``J_r = [[M, 0], [-d M, M]]``. The reference's error is common to every update of a window,
 which independent noise cannot represent; windows are therefore bounded (``window_s``) and a new
 reference is taken after it, after an elbow, or after ``max_silence_s`` without an accepted fit.
+``window_s`` is 600 s, i.e. in practice one window per straight: every new reference re-anchors
+the tilt at the current estimate, so short windows let the gyro bias walk the pitch between them
+(gas-main-500ft, 600 s, all sensors: 30-s windows drift 0.57 % with a 0.3-degree pitch error at the
+end, 600-s windows 0.32 %); the model's NIS stays below its dimension either way (0.84-0.87 of 4).
 
 Combination with the straight-pipe constraint (:mod:`fusion.models.straight_pipe`): both constrain
 the same directions (pitch/yaw against a cloned pose, lateral offset), the straight-pipe one by
@@ -92,7 +96,7 @@ class CylinderAxisModel:
     name = "cylinder_axis"
     dim = 4
 
-    def __init__(self, layout, clone_slot: int, *, window_s: float = 30.0, max_silence_s: float = 1.5,
+    def __init__(self, layout, clone_slot: int, *, window_s: float = 600.0, max_silence_s: float = 1.5,
                  exit_angle_rad: float = 0.05, sigma_floor_rad: float = 1e-3, sigma_floor_m: float = 2e-3):
         self.layout = layout
         cn = layout.nominal_clone(clone_slot)
