@@ -197,8 +197,10 @@ class KltTracker:
     def reset(self) -> None:
         self._gray, self._pts, self.n_tracked = None, np.zeros((0, 2), np.float32), 0
 
-    def step(self, img: np.ndarray) -> FlowPair | None:
-        """Feed the next visual frame; the pairs tracked from the previous frame (None on the first)."""
+    def step(self, img: np.ndarray, detect: bool = True) -> FlowPair | None:
+        """Feed the next visual frame; the pairs tracked from the previous frame (None on the first).
+
+        ``detect=False``: no new corners are added to the set (the last frame of a pair)."""
         import cv2
 
         gray = to_gray(img)
@@ -214,7 +216,7 @@ class KltTracker:
             pair = FlowPair(q0, q1)
             self._pts = q1.astype(np.float32)
         self.n_tracked = 0 if pair is None else len(pair.uv0)
-        if len(self._pts) < self.params.min_tracks:
+        if detect and len(self._pts) < self.params.min_tracks:
             mask = np.full(gray.shape, 255, np.uint8) if self.mask is None else self.mask.copy()
             for u, v in self._pts:
                 cv2.circle(mask, (int(round(u)), int(round(v))), int(self.params.min_distance_px), 0, -1)

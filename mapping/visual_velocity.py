@@ -187,7 +187,7 @@ def estimate_translation(
     which reads the speed short by ~1 % on half-resolution simulator frames with a 15-px window.
     With ``patch_sigma_px > 0`` that offset is predicted from the fitted motion (five-point
     Gaussian quadrature of the wall point's reprojection) and removed from ``uv1``, and the
-    fit repeated (twice: the offset is nearly proportional to the translation).
+    fit repeated once (the offset is nearly proportional to the translation).
     """
     uv0 = np.asarray(uv0, np.float64).reshape(-1, 2)
     uv1 = np.asarray(uv1, np.float64).reshape(-1, 2)
@@ -242,7 +242,7 @@ def estimate_translation(
     inl = ang_err(res.x[None])[0] < thr  # re-classify at the refined solution
     res = fit(res.x, inl)
     if patch_sigma_px > 0:
-        for _ in range(2):
+        for _ in range(1):  # once: the offset scales with t, so a 1 % error in t leaves 1 % of a 0.1 % offset
             B1 = camera.unproject(uv1[idx] - _patch_mean_offset(uv0[idx], res.x, camera, wall_C0, R, patch_sigma_px))
             e1, e2 = _tangent_basis(B1)
             inl = ang_err(res.x[None])[0] < thr

@@ -368,7 +368,7 @@ class FrontEnds:
         img = self._decode_visual(m)
         self.stats.processed["visual"] += 1
         c0 = time.process_time()
-        pair = self.klt.step(img)
+        pair = self.klt.step(img, detect=False)  # a pair's second frame: corners start afresh with the next pair
         self.cost_s["klt"] += time.process_time() - c0
         c0 = time.process_time()
         ok = self.monitor.update(int(m.t_ns), measure(img, len(pair.uv0) if pair is not None else 0))
