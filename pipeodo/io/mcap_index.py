@@ -47,6 +47,7 @@ class IndexedMcap:
             cid in c.message_index_offsets for c in self.chunks for cid, n in c.channel_count.items() if n
         ) and all(c.compression in ("", "lz4", "zstd") for c in self.chunks)
         self._f = None
+        self._mm = None
 
     # ------------------------------------------------------------ file access
     def _file(self):
@@ -58,6 +59,7 @@ class IndexedMcap:
         if self._f is not None:
             self._f.close()
             self._f = None
+        self._mm = None
 
     def _index(self, chunk, cid: int) -> np.ndarray:
         """(n, 2) uint64 [log_time, offset] of channel ``cid`` in ``chunk`` (file order)."""
@@ -87,6 +89,18 @@ class IndexedMcap:
         if len(raw) != chunk.uncompressed_size:
             raise DamagedMcap(f"MCAP chunk at byte {chunk.chunk_start_offset} does not decompress to its size")
         return raw
+
+    def _chunk_view(self, chunk) -> np.ndarray:
+        """The uncompressed records of ``chunk`` as uint8: a view of the memory-mapped file for an
+        uncompressed chunk (only the pages a gather touches are read), else the decompressed bytes."""
+        if chunk.compression:
+            return np.frombuffer(self._chunk_data(chunk), dtype=np.uint8)
+        if self._mm is None:
+            self._mm = np.memmap(self.path, dtype=np.uint8, mode="r")
+        start = chunk.chunk_start_offset + _REC + 8 + 8 + 8 + 4 + 4 + 8
+        if chunk.compressed_size != chunk.uncompressed_size or start + chunk.uncompressed_size > self._mm.size:
+            raise DamagedMcap(f"MCAP chunk at byte {chunk.chunk_start_offset} is cut off")
+        return self._mm[start : start + chunk.uncompressed_size]
 
     def _selected(self, chunk, cids: Iterable[int], start: int, stop: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(log_time, offset, channel) of the chunk's wanted messages in rosbags' order."""
@@ -155,7 +169,7 @@ class IndexedMcap:
             want = [c for c in cids if ch.channel_count.get(c, 0)]
             if not want:
                 continue
-            buf = np.frombuffer(self._chunk_data(ch), dtype=np.uint8)
+            buf = self._chunk_view(ch)
             for c in want:
                 idx = self._index(ch, c)
                 t = idx[:, 0].astype(np.int64)
