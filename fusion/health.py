@@ -76,28 +76,33 @@ class NisStats:
     """Running NIS statistics of one model (bounded: a fixed histogram and a ring of the last
     ``NIS_WINDOW`` values, whatever the number of updates)."""
 
-    __slots__ = ("dim", "count", "n_finite", "sum_finite", "n_in_band", "hist", "last")
+    __slots__ = ("dim", "lo", "hi", "count", "n_finite", "sum_finite", "n_in_band", "hist", "last")
 
     def __init__(self, dim: int) -> None:
         self.dim = int(dim)
+        self.lo, self.hi = _band(self.dim)
         self.count = 0  # every recorded value (non-finite included)
         self.n_finite = 0
         self.sum_finite = 0.0
         self.n_in_band = 0
-        self.hist = np.zeros(_NB + 2, dtype=np.int64)
+        self.hist: list[int] = [0] * (_NB + 2)  # a list: one increment per update is cheaper than numpy
         self.last: list[float] = [0.0] * NIS_WINDOW  # value number k at index k % NIS_WINDOW
 
     def add(self, v: float) -> None:
         v = float(v)
-        self.last[self.count % NIS_WINDOW] = v
-        self.count += 1
-        if math.isfinite(v):
+        n = self.count
+        self.last[n % NIS_WINDOW] = v
+        self.count = n + 1
+        if v - v == 0.0:  # finite
             self.n_finite += 1
             self.sum_finite += v
-            lo, hi = _band(self.dim)
-            if lo <= v <= hi:
+            if self.lo <= v <= self.hi:
                 self.n_in_band += 1
-            self.hist[_nis_bin(v)] += 1
+            if v <= 0.0:
+                self.hist[0] += 1
+            else:  # _nis_bin, inline (one call per update less)
+                b = math.floor((math.log10(v) - NIS_LOG_MIN) * NIS_BINS_PER_DECADE)
+                self.hist[0 if b < 0 else (_NB + 1 if b >= _NB else b + 1)] += 1
 
     def window(self) -> list[float]:
         """The last ``min(count, NIS_WINDOW)`` values, oldest first."""
@@ -114,7 +119,7 @@ class NisStats:
         if n == 0:
             return None
         half = 0.5 * n
-        c = np.cumsum(self.hist)
+        c = np.cumsum(np.asarray(self.hist, dtype=np.int64))
         b = int(np.searchsorted(c, half))
         if b == 0:
             return 0.0 if c[0] >= half else 10.0 ** NIS_LOG_MIN
@@ -126,8 +131,9 @@ class NisStats:
 
     def copy(self) -> NisStats:
         o = NisStats.__new__(NisStats)
-        o.dim, o.count, o.n_finite, o.sum_finite, o.n_in_band = self.dim, self.count, self.n_finite, self.sum_finite, self.n_in_band
-        o.hist = self.hist.copy()
+        o.dim, o.lo, o.hi = self.dim, self.lo, self.hi
+        o.count, o.n_finite, o.sum_finite, o.n_in_band = self.count, self.n_finite, self.sum_finite, self.n_in_band
+        o.hist = list(self.hist)
         o.last = list(self.last)
         return o
 

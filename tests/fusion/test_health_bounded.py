@@ -23,7 +23,7 @@ def test_nis_statistics_bounded_and_exact():
         h.nis_record("nonholonomic", 2, float(x), True)
     st = h.nis["nonholonomic"]
     # the structure does not grow with the number of updates
-    assert len(st.last) == NIS_WINDOW and st.hist.size == NisStats(2).hist.size
+    assert len(st.last) == NIS_WINDOW and len(st.hist) == len(NisStats(2).hist)
     assert not hasattr(st, "__dict__")  # slots only: nothing else can accumulate
     s = h.nis_summary()["nonholonomic"]
     fin = v[np.isfinite(v)]

@@ -39,7 +39,7 @@ def _sizes(oe):
     est = oe.est
     h, q = est.health, est.queue
     return {
-        "nis_structure": sum(st.hist.size + len(st.last) for st in h.nis.values()),
+        "nis_structure": sum(len(st.hist) + len(st.last) for st in h.nis.values()),
         "nis_models": len(h.nis),
         "intervals": len(h.intervals),
         "events": len(h.events),
@@ -71,7 +71,7 @@ def test_online_estimator_structures_do_not_grow_with_the_run():
     # thousands of NIS values were recorded (the old lists held one float each) ...
     assert nis_values > 10_000
     # ... in a structure of fixed size: a histogram and a ring of NIS_WINDOW per model
-    assert peak["nis_structure"] == mid["nis_structure"] == len(h.nis) * (NisStats(1).hist.size + NIS_WINDOW)
+    assert peak["nis_structure"] == mid["nis_structure"] == len(h.nis) * (len(NisStats(1).hist) + NIS_WINDOW)
     assert peak["nis_models"] == mid["nis_models"]
     # the measurement queue keeps only what a rewind within the lag can need
     assert peak["queue_history"] <= 4 * robot.encoders[0].rate_hz * robot.filter.max_lag_s + 8
