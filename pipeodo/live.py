@@ -829,7 +829,9 @@ def run_session(
     on_start: Callable[[LiveRunner], None] | None = None,
 ) -> LiveSummary:
     """Record (and estimate) one session into ``outdir``: ``log/`` (run log), ``trajectory.tum``,
-    ``summary.json``."""
+    ``summary.json``, and ``intervals.jsonl`` when the estimator produced more health intervals
+    than it keeps in memory (:data:`fusion.health.MAX_INTERVALS`): then that file lists every
+    interval of the session, one JSON object per line, and the summary says so."""
     from pipeodo.errors import ConfigError
     from pipeodo.recorder import Recorder
 

@@ -20,17 +20,17 @@ from pipeodo.live import JsonlWriter, LiveRunner, OnlineEstimator, SourceSpec
 from pipeodo.sim.encoder_model import EncoderModel
 
 
-def _stream(robot, duration_s, seed=3, gaps_every_s=None):
+def _stream(robot, duration_s, seed=3, gaps_every_s=None, t0_ns=0):
     """Time-ordered IMU samples and encoder CAN frames of a synthetic crawler run; with
     ``gaps_every_s`` an IMU gap of 0.1 s is cut out every that many seconds."""
-    run = make_run(robot, duration_s, seed=seed, t0_ns=0)
-    t_s = run.t_ns * 1e-9
+    run = make_run(robot, duration_s, seed=seed, t0_ns=t0_ns)
+    t_s = (run.t_ns - t0_ns) * 1e-9
     keep = np.ones(t_s.size, bool)
     if gaps_every_s:
         ph = np.mod(t_s, gaps_every_s)
         keep &= ~((ph > 0.5 * gaps_every_s) & (ph < 0.5 * gaps_every_s + 0.1) & (t_s > 5.0))
     imu = [pt.ImuSample(int(t), g, a) for t, g, a, k in zip(run.t_ns, run.gyro_B, run.accel_B, keep) if k]
-    enc = EncoderModel(robot.encoders[0], np.random.default_rng(seed), error_frame_probability=0.0)
+    enc = EncoderModel(robot.encoders[0], np.random.default_rng(seed), t0_ns=t0_ns, error_frame_probability=0.0)
     frames, _ = enc.frames(t_s, run.s_m)
     return sorted(imu + frames, key=lambda m: m.t_ns)
 
@@ -160,3 +160,32 @@ def test_runner_sends_the_estimator_only_what_it_accepts():
     assert est.got == ["ImuSample"] * 40  # ground truth never waited in the estimator's inbox
     st = runner.status()
     assert st["backlog"] == {"estimator": 0, "recorder": 0}
+
+
+def test_run_session_streams_retired_intervals_and_reports_them(tmp_path, monkeypatch):
+    """End to end through ``run_session``: with a bound of 16 (patched), a session with an IMU
+    gap every 2 s writes ``intervals.jsonl`` with every interval, and ``summary.json`` says so."""
+    import fusion.health
+
+    from drivers.serial.clock_sync import HostClock
+    from pipeodo.live import run_session
+
+    monkeypatch.setattr(fusion.health, "MAX_INTERVALS", 16)
+    robot = RobotDescription()
+    clock = HostClock(40.0)
+    t0 = clock.now_ns() + 200_000_000
+    msgs = _stream(robot, 60.0, gaps_every_s=2.0, t0_ns=t0)
+    imu = [m for m in msgs if type(m) is pt.ImuSample]
+    can = [m for m in msgs if type(m) is pt.CanFrame]
+    sources = [SourceSpec("imu", _ListSource(imu)), SourceSpec("can", _ListSource(can))]
+    summary = run_session(robot, sources, tmp_path / "s", clock=clock.now_ns, duration_s=62.0)
+    est = summary.drivers["estimator"]
+    path = tmp_path / "s" / "intervals.jsonl"
+    lines = [json.loads(x) for x in path.read_text().splitlines()]
+    assert est["intervals_retired"]["count"] > 0 and len(est["intervals"]) <= 16
+    assert len(lines) == est["intervals_retired"]["count"] + len(est["intervals"])
+    assert lines[-len(est["intervals"]):] == est["intervals"]
+    assert f"intervals.jsonl lists all {len(lines)} intervals" in est["intervals_retired"]["note"]
+    assert sum(iv["cause"] == "gap" for iv in lines) == est["rejected"]["imu:gap"] >= 20
+    on_disk = json.loads((tmp_path / "s" / "summary.json").read_text())
+    assert on_disk["drivers"]["estimator"]["intervals_retired"]["count"] == est["intervals_retired"]["count"]
