@@ -10,6 +10,14 @@ memory slope is fitted after a warm-up. Prints a row for BENCHMARKS.md::
 
 At speed S the camera would have to deliver 60*S frames per second: most are dropped and
 counted, by design (the IMU path is never blocked); IMU samples must all arrive.
+
+The JSON line after the table also has the slope over the second half alone (a transient
+backlog on a loaded machine raises the allocator's high-water mark once, which weighs on the
+whole-run slope), the lengths of the runner's and estimator's growable structures at the end
+(``structures_end``) and those that grew after the warm-up (``structures_grew``: a leak shows
+by name). To locate Python-level growth, ``--tracemalloc N`` compares heap snapshots taken
+after the warm-up and at 90 % of the run and prints the N largest differences (run it slower,
+e.g. ``--speed 3 --image-scale 0.25``: tracing costs CPU, and its RSS figures are not a benchmark).
 """
 
 from __future__ import annotations
