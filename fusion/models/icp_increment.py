@@ -17,6 +17,13 @@ eigenvectors with ``w >= ratio * w_max`` form ``U = S^-1 ... `` i.e. the measure
 directions receive no update at all (the eigen-projection, not a large-variance inverse), so
 the filter's covariance along the pipe axis is left exactly as the prediction made it
 (test: tests/fusion/test_perception_models.py).
+
+Noise. The point-to-plane information (range noise only) is far too confident for what a
+scan-to-map increment really carries (motion distortion within a scan, voxel and normal
+errors, a map restarted at each selection): on elbows-12in the increments' NIS averaged 41
+(ICP everywhere) and 123 (ICP only where the cylinder is not regular, i.e. in the elbows, each
+with a fresh map), and 26 such updates in the elbows set the encoder scale 2.6 % off (drift 3.6 %).
+``inflate`` (default 25) scales the projected noise: NIS 5.9 there, drift 0.26 %.
 """
 
 from __future__ import annotations
@@ -86,7 +93,7 @@ def observable_projection(information: np.ndarray, length_m: float = 1.0, ratio:
 class IcpIncrementModel:
     name = "icp"
 
-    def __init__(self, layout, clone_slot: int, *, ratio: float = 1e-3, length_m: float = 1.5, inflate: float = 1.0, min_dims: int = 1):
+    def __init__(self, layout, clone_slot: int, *, ratio: float = 1e-3, length_m: float = 1.5, inflate: float = 25.0, min_dims: int = 1):
         self.layout = layout
         cn = layout.nominal_clone(clone_slot)
         ce = layout.clone(clone_slot)

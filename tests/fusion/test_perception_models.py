@@ -242,7 +242,7 @@ def test_icp_rank_deficient_update_leaves_axial_covariance_untouched():
     x, P = _prior(rng)
     # the body along W x (R = I) so that the pipe axis is x_B0 = x_W
     x[0:9] = np.eye(3).ravel()
-    model = IcpIncrementModel(LAYOUT, 1)
+    model = IcpIncrementModel(LAYOUT, 1, inflate=1.0)  # the projection itself; the default noise inflation is a tuning (docstring)
     model.clone(100, x, P)
     xc = x.copy()
     _grow(x, P, rng, np.array([0.05, 0.0, 0.0]))
@@ -269,7 +269,7 @@ def test_icp_nis_consistent():
     def trial(rng):
         x, P = _prior(rng)
         xt = _sample(x, P, rng)
-        model = IcpIncrementModel(LAYOUT, 1)
+        model = IcpIncrementModel(LAYOUT, 1, inflate=1.0)  # noise drawn from the stated information itself
         model.clone(100, x, P)
         xt[LAYOUT.nominal_clone(1)] = xt[0:12]
         xt = _move_both(x, P, xt, rng, x[0:9].reshape(3, 3) @ np.array([0.05, 0.0, 0.0]))
