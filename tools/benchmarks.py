@@ -49,7 +49,7 @@ def _sections(text: str) -> dict[str, str]:
 
 # scripts that take a run log: (scenario, duration_s or None for the whole mission, sensors, extra args),
 # or a list of them (the script gets every log, in order)
-MISSION = "imu,can,camera,lidar"
+MISSION = "imu,can,camera,lidar,gps"
 RECIPES = {
     "ablation": [("elbows-12in", None, MISSION, []), ("gas-main-500ft", None, MISSION, [])],
     "baselines": ("elbows-12in", None, "imu,can,gps", []),
