@@ -34,9 +34,12 @@ import typer
 logger = logging.getLogger(__name__)
 
 M_PER_FT = 0.3048
-# what the ES-UKF fuses for the check's trajectory: on the 10-minute gas-main log (all sensors) IMU +
-# CAN runs the estimator in ~7 s of CPU against ~78 s with the camera and LiDAR front-ends, and puts
-# the dislocation at 102.69 m (truth 102.41 m) against 101.46 m (drift 0.56 % against 0.96 %)
+# what the ES-UKF fuses for the check's trajectory. On the 10-minute gas-main log (all sensors, one
+# core here) the whole check takes 43 s of CPU with IMU + CAN (estimator ~6 s; dislocation at
+# 102.69 m = 336.9 ft, truth 102.41 m = 336.0 ft; drift 0.56 %), 84 s with the camera and LiDAR
+# front-ends as well (estimator ~50 s; 102.58 m, drift 0.33 %) and 56 s with IMU + CAN + LiDAR
+# (102.94 m, drift 0.60 %): IMU + CAN is what meets "a 10-minute log in under 60 s" and the
+# +-1 ft of the issue; --sensors imu,can,camera,lidar buys the better estimate with the time
 ESTIMATOR_SENSORS = "imu,can"
 
 
@@ -46,7 +49,7 @@ def command(
     robot_path: Path = typer.Option(None, "--robot", "-c", help="Robot TOML for a foreign bag (topics, extrinsics, nominal diameter)."),
     trajectory: Path = typer.Option(None, "--trajectory", help="Use this TUM trajectory instead of running the estimator."),
     ground_truth: bool = typer.Option(False, "--ground-truth", help="Simulated logs: use /ground_truth/pose as the trajectory."),
-    sensors: str = typer.Option(ESTIMATOR_SENSORS, "--sensors", help="Sensors the ES-UKF fuses for the trajectory (as pipeodo run --sensors); IMU + CAN by default: ~10x cheaper than with the camera and LiDAR front-ends and, on gas-main, the better chainage (docs/profile.md)."),
+    sensors: str = typer.Option(ESTIMATOR_SENSORS, "--sensors", help="Sensors the ES-UKF fuses for the trajectory (as pipeodo run --sensors). IMU + CAN by default: a 10-minute log is checked in ~45 s; imu,can,camera,lidar takes ~85 s for a better estimate (gas-main drift 0.33 % against 0.56 %)."),
     ring_stride: int = typer.Option(4, min=1, help="Coarse pass: every N-th profiling frame (4 = a ring every ~2.7 cm at 0.2 m/s and 30 Hz), sooner after D/12 of travel, every 8 N-th at a stop."),
     refine: bool = typer.Option(True, help="Full-rate second pass around the defects found by the coarse pass (coarse-to-fine)."),
     voxel_mm: float = typer.Option(5.0, help="Ring-map voxel edge, mm."),
