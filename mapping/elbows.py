@@ -9,8 +9,10 @@
    into one elbow (a double fitting, or a bend broken up by noise).
 3. The elbow angle is the angle between the chord directions of the straights on either side
    (``flank_D x D`` long, clipped by the neighbouring elbows and the ends of the run); the chainage
-   is where the integrated turn ``int omega ds`` reaches half of its total over the elbow: the
-   bend's midpoint. The bend plane's normal says left/right (horizontal) or up/down.
+   is where the integrated turn ``int omega ds`` over the bend's core (turn rate above half its
+   peak) reaches half of its total: the bend's midpoint, which a slow tail of curvature on an
+   estimated path (heading corrections after the elbow) does not move. The bend plane's normal
+   says left/right (horizontal) or up/down.
 4. Confidence: ``Phi((angle - min_angle) / sigma_angle)`` with ``sigma_angle`` from the turn-rate
    noise integrated over the elbow's length.
 """
@@ -47,6 +49,22 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.where(n > 0, n, 1.0)
 
 
+def _attitude_midpoint(s, x_W, lo: int, a: int, b: int, hi: int, path_angle_rad: float) -> float | None:
+    """Chainage where the forward axis has turned half way from its mean over [lo, a] to [b, hi];
+    None when that turn differs from the path's by more than 10 degrees."""
+    x_in, x_out = _unit(x_W[lo : a + 1].mean(axis=0)), _unit(x_W[b : hi + 1].mean(axis=0))
+    total = float(np.arccos(np.clip(x_in @ x_out, -1.0, 1.0)))
+    if not total > 0 or abs(total - path_angle_rad) > np.radians(10.0):
+        return None
+    ang = np.maximum.accumulate(np.arccos(np.clip(x_W[a : b + 1] @ x_in, -1.0, 1.0)))
+    sa = s[a : b + 1]
+    if ang[-1] < 0.5 * total:
+        return None
+    # the middle of where the turn passes half (a plateau there: the straight between two merged turns)
+    tol = 0.02 * total
+    return 0.5 * float(np.interp(0.5 * total - tol, ang, sa) + np.interp(0.5 * total + tol, ang, sa))
+
+
 def path_on_chainage(traj: Trajectory, start_chainage_m: float = 0.0, step_m: float = 0.02, min_step_m: float = 0.1):
     """(s (n,), p_W (n, 3)) positions of ``traj`` on a uniform chainage grid."""
     s_pose = chainage_at(traj, traj.t_s, start_chainage_m, min_step_m)
@@ -60,13 +78,25 @@ def path_on_chainage(traj: Trajectory, start_chainage_m: float = 0.0, step_m: fl
 
 
 def detect_elbows(traj: Trajectory, start_chainage_m: float = 0.0, params: ElbowParams = ElbowParams()) -> list[Elbow]:
-    """Elbows along a trajectory; chainage as in :func:`mapping.profile.chainage_at`."""
+    """Elbows along a trajectory; chainage as in :func:`mapping.profile.chainage_at`.
+
+    The bend's midpoint is taken from the body's forward axis (the trajectory's attitude) where
+    it has one: an estimator's attitude follows the gyro, while its positions integrate the
+    velocity and carry corrections (elbows-12in / gas-main: the position path's half-turn lagged
+    the truth by 0.3 m with the IMU + CAN estimate, its attitude by 0.2 m)."""
+    from pipeodo.lie import quat_wxyz_to_R
+
+    s_pose = chainage_at(traj, traj.t_s, start_chainage_m, params.min_step_m)
     s, p = path_on_chainage(traj, start_chainage_m, params.step_m, params.min_step_m)
-    return detect_elbows_on_path(s, p, params)
+    keep = np.concatenate([[True], np.diff(s_pose) > 1e-9])
+    x = quat_wxyz_to_R(traj.quat_wxyz[keep])[:, :, 0]
+    x_grid = _unit(np.stack([np.interp(s, s_pose[keep], x[:, i]) for i in range(3)], axis=1)) if s.size else None
+    return detect_elbows_on_path(s, p, params, x_grid)
 
 
-def detect_elbows_on_path(s: np.ndarray, p_W: np.ndarray, params: ElbowParams = ElbowParams()) -> list[Elbow]:
-    """Elbows of a path sampled on the uniform chainage grid ``s`` (n,) with positions (n, 3)."""
+def detect_elbows_on_path(s: np.ndarray, p_W: np.ndarray, params: ElbowParams = ElbowParams(), forward_W: np.ndarray | None = None) -> list[Elbow]:
+    """Elbows of a path sampled on the uniform chainage grid ``s`` (n,) with positions (n, 3);
+    ``forward_W`` (n, 3): the body's forward axis on the same grid, for the bend's midpoint."""
     s = np.asarray(s, dtype=np.float64)
     p_W = np.asarray(p_W, dtype=np.float64)
     D = params.diameter_m
@@ -112,13 +142,17 @@ def detect_elbows_on_path(s: np.ndarray, p_W: np.ndarray, params: ElbowParams = 
         angle = float(np.degrees(np.arccos(np.clip(t_in @ t_out, -1.0, 1.0))))
         if angle < params.min_angle_deg:
             continue
-        cum = np.cumsum(om[a : b + 1]) * ds
-        mid = a + int(np.searchsorted(cum, 0.5 * cum[-1]))
-        frac = 0.0
-        if 0 < mid - a < cum.size:
-            c0, c1 = cum[mid - a - 1], cum[mid - a]
-            frac = (0.5 * cum[-1] - c0) / (c1 - c0) - 0.5 if c1 > c0 else 0.0
-        s_mid = float(s[min(mid, n - 1)] + frac * ds)
+        # midpoint of the bend's core (turn rate above half its peak): a slow tail of curvature that
+        # an estimated path carries after an elbow (heading corrections) must not pull it along
+        w = om[a : b + 1]
+        w = np.where(w >= 0.5 * w.max(), w, 0.0) if w.max() > 0 else w
+        cum = np.cumsum(w) * ds + 1e-12 * np.arange(w.size)  # at each cell's end, strictly increasing
+        x_end = s[a : b + 1] + 0.5 * ds
+        tol = 0.02 * cum[-1]  # the middle of where it passes half (a plateau: the straight between merged turns)
+        s_mid = 0.5 * float(np.interp(0.5 * cum[-1] - tol, cum, x_end) + np.interp(0.5 * cum[-1] + tol, cum, x_end))
+        if forward_W is not None:  # unless the body's axis does not follow the path here (reversing, a glitch)
+            s_att = _attitude_midpoint(s, forward_W, lo, a, b, hi, np.radians(angle))
+            s_mid = s_att if s_att is not None else s_mid
         nrm = np.cross(t_in, t_out)
         nrm = nrm / np.linalg.norm(nrm) if np.linalg.norm(nrm) > 0 else np.array([0.0, 0.0, 1.0])
         if abs(nrm[2]) > 0.7:

@@ -74,3 +74,30 @@ def test_profile_and_elbow_chainages_agree():
     assert np.abs(prof.chainage_m - run.ring_chainage_m).max() < 0.02
     (e,) = detect_elbows(run.traj, start_chainage_m=105.0)
     assert abs(e.chainage_m - 117.04) < 0.05
+
+
+def test_midpoint_from_the_attitude_when_the_position_path_lags():
+    """An estimated position path turns late (it integrates a velocity the filter corrects after
+    the gyro has turned); the body's attitude follows the gyro: the midpoint comes from it."""
+    from mapping.elbows import path_on_chainage
+    from pipeodo.lie import R_to_quat_wxyz
+    from pipeodo.trajectory import Trajectory
+
+    ds = 0.02
+    s = np.arange(0.0, 30.0, ds)
+
+    def heading_at(x):
+        return np.radians(45.0) * np.clip((x - 11.82) / 0.36, 0.0, 1.0)  # 45 degrees over 0.36 m at 12 m
+
+    heading = heading_at(s)
+    path_heading = heading_at(s - 0.3)  # the position path turns 0.3 m late
+    p = np.cumsum(np.stack([np.cos(path_heading), np.sin(path_heading), np.zeros_like(s)], 1), axis=0) * ds
+    c, sn = np.cos(heading), np.sin(heading)
+    R = np.zeros((s.size, 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -sn, sn, c, 1.0
+    traj = Trajectory(s / 0.2, p, R_to_quat_wxyz(R), name="estimate")
+    with_attitude = detect_elbows(traj)
+    positions_only = detect_elbows_on_path(*path_on_chainage(traj))
+    assert len(with_attitude) == 1 and len(positions_only) == 1
+    assert abs(with_attitude[0].chainage_m - 12.0) < 0.03
+    assert abs(positions_only[0].chainage_m - 12.3) < 0.03
