@@ -691,9 +691,12 @@ def _analyse(log_path, robot, traj, rings: dict, out: Path, start_chainage_m: fl
     s["_arrays"] = {}
     path_s = path_p = None
     if traj is not None:
-        from pipeodo.trajectory import path_length_m
+        from mapping.profile import chainage_at
 
-        s["_path_length_m"] = path_length_m(traj)
+        # measured as the chainage is (positions thinned to 0.1 m): summing every 200-Hz position
+        # step counts the estimate's jitter as distance (gas main: 156.4 m for a 150.7 m run)
+        ends = chainage_at(traj, traj.t_s[[0, -1]], 0.0, 0.1)
+        s["_path_length_m"] = float(ends[1] - ends[0])
         elbows = detect_elbows(traj, start_chainage_m, ElbowParams(diameter_m=D))
         s["elbows"] = [e.to_dict() for e in elbows]
         path_s, path_p = path_on_chainage(traj, start_chainage_m, 0.05)
