@@ -760,14 +760,16 @@ class Estimator:
         self.rewinds = getattr(self, "rewinds", 0) + 1
         return True
 
-    def forget_history(self, keep_s: float, min_rows: int = 4096) -> None:
+    def forget_history(self, keep_s: float, min_rows: int = 4096, on_drop=None) -> None:
         """Drop trajectory and odometry rows older than ``keep_s`` before the filter time, for
         flat memory in long live runs (``pipeodo live``); a replay keeps everything.
 
         Rows a rewind may still return to (those after the oldest saved snapshot) are always
         kept. Row numbers stay absolute through ``rec_base``/``odo_base``; ``pose_at`` and
         ``relative_motion`` answer within the kept history only. Amortised: nothing happens
-        until at least ``min_rows`` trajectory rows can go."""
+        until at least ``min_rows`` trajectory rows can go. ``on_drop(t_ns, p_WB, quat_wxyz, odometry)``
+        receives the rows about to go (as :meth:`trajectory_arrays` and :meth:`odometry_arrays`
+        give them): final rows, which no rewind can change, e.g. to stream them to disk."""
         if not self.record or self.n_rec == 0:
             return
         snaps = [snap for _, _, snap in self.queue.snapshots()]
@@ -779,6 +781,10 @@ class Estimator:
             do = min(do, min(s[5] for s in snaps))
         if dr < min_rows:
             return
+        if on_drop is not None:
+            t_ns, p, q = self.trajectory_arrays()
+            odo = self.odometry_arrays()
+            on_drop(t_ns[:dr], p[:dr], q[:dr], {k: v[:do] for k, v in odo.items()})
         n_r, n_o = self.n_rec - dr, self.n_odo - do
         self.rec_t[:n_r] = self.rec_t[dr : self.n_rec]
         self.rec_x[:n_r] = self.rec_x[dr : self.n_rec]

@@ -9,6 +9,10 @@
   second of processing), per-sensor counts, fused and rejected measurements with reasons,
   NIS per model (mean, band fraction), health intervals, CAN decoder stats, final state.
 
+Memory stays flat over any run length: every ``FORGET_EVERY_S`` of log time the estimator's rows
+older than ``KEEP_HISTORY_S`` (and its rewind horizon) are written to the TUM file and the
+odometry bag and dropped (:class:`_StreamedOutputs`).
+
 This module and pipeodo/cli.py are the only places where drivers and fusion meet.
 """
 
@@ -69,7 +73,6 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, 
     from fusion.estimator import Estimator
     from pipeodo.io import open_log
     from pipeodo.io.reader import RunLog
-    from pipeodo.trajectory import Trajectory, path_length_m, write_tum
     from pipeodo.types import CameraIntrinsics, CanFrame, ImageFrame, ImuSample, PointCloud, TwistMeasurement
 
     out = Path(out_dir)
@@ -129,7 +132,13 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, 
         feed = est.feed
         next_tick = 0.0
         n_can = 0
+        outputs = _StreamedOutputs(out, robot, write_bag, odometry_rate_hz)
+        next_forget = start_ns + int(FORGET_EVERY_S * 1e9)
         for m in runlog.messages(types=types):
+            if m.t_ns >= next_forget and est.initialised:
+                # rows older than the rewind horizon are final: to disk, out of memory (flat over any run length)
+                est.forget_history(KEEP_HISTORY_S, on_drop=outputs.add)
+                next_forget = m.t_ns + int(FORGET_EVERY_S * 1e9)
             if type(m) is CanFrame:
                 n_can += 1
                 ds = by_id.get((m.arbitration_id, bool(m.is_extended)))
@@ -158,15 +167,11 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, 
             bar[0].update(bar[1], completed=duration)
             bar[0].stop()
         if not est.initialised:
+            outputs.close()
             raise LogError(f"{log_path}: the estimator never initialised (needs {robot.filter.static_init_s} s of IMU at rest at the start)")
         t_ns, p, q = est.trajectory_arrays()
-        keep = np.concatenate([[True], np.diff(t_ns) > 0])
-        traj = Trajectory(t_s=t_ns[keep] * 1e-9, p_WB=p[keep], quat_wxyz=q[keep], name="estimate")
-        write_tum(out / "trajectory.tum", traj)
-        odo = est.odometry_arrays()
-        bag_path = None
-        if write_bag and odo["t_ns"].size:
-            bag_path = _write_odometry_bag(out / "odometry", robot, odo, odometry_rate_hz)
+        outputs.add(t_ns, p, q, est.odometry_arrays())
+        bag_path = outputs.close()
         stats = est.stats()
         summary = {
             "log": str(log_path),
@@ -177,8 +182,8 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, 
             "realtime_factor": float(duration / wall) if wall > 0 else None,
             "cpu_s": cpu,
             "cpu_realtime_factor": float(duration / cpu) if cpu > 0 else None,
-            "path_length_m": float(path_length_m(traj)),
-            "poses": int(traj.t_s.size),
+            "path_length_m": float(outputs.length_m),
+            "poses": int(outputs.n_poses),
             "counts": {**stats["received"], "can_frames": n_can},
             "fused": stats["fused"],
             "rejected": stats["rejected"],
@@ -192,7 +197,7 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, 
             "state": stats.get("state"),
             "refinement": stats.get("refinement"),
             "frontends": fe.summary(duration) if fe is not None else None,
-            "ring_diameter": _ring_report(est, traj, robot) if fe is not None else None,
+            "ring_diameter": _ring_report(est, outputs, robot) if fe is not None else None,
             "outputs": {"trajectory": str(out / "trajectory.tum"), "odometry_bag": str(bag_path) if bag_path else None},
         }
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
@@ -202,12 +207,92 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool = True, 
             runlog.close()
 
 
-def _ring_report(est, traj, robot) -> dict:
+def _ring_report(est, outputs, robot) -> dict:
     from pipeodo.frontends import ring_diameter_report
 
-    d = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(traj.p_WB, axis=0), axis=1))]
-    t_ns = np.round(traj.t_s * 1e9).astype(np.int64)
+    t_ns, d = outputs.distance_table()
     return ring_diameter_report(est.rings, lambda t: np.interp(t, t_ns, d), robot.pipe.nominal_diameter_m)
+
+
+FORGET_EVERY_S = 10.0  # run_log hands final rows to disk this often (log time) ...
+KEEP_HISTORY_S = 30.0  # ... keeping this much history for the front-ends' motion queries and rewinds
+
+
+class _StreamedOutputs:
+    """trajectory.tum, the odometry bag and the path length, written as rows become final.
+
+    Rows come in time order in chunks (:meth:`fusion.estimator.Estimator.forget_history`'s
+    ``on_drop``, then the rest at the end); repeated stamps are dropped as before, the odometry is
+    decimated to ``rate_hz``; a table of the distance travelled at 10 Hz is kept for the ring report.
+    """
+
+    def __init__(self, out: Path, robot, write_bag: bool, rate_hz: float):
+        self.out, self.robot, self.write_bag = out, robot, write_bag
+        self.min_dt = int(1e9 / rate_hz * 0.9)
+        self.tum = open(out / "trajectory.tum", "w", encoding="utf-8")
+        self.tum.write("# timestamp tx ty tz qx qy qz qw\n")
+        self.writer = None
+        self.last_t: int | None = None
+        self.last_p: np.ndarray | None = None
+        self.last_odo: int | None = None
+        self.length_m = 0.0
+        self.n_poses = 0
+        self._dist_t: list[int] = []
+        self._dist_d: list[float] = []
+
+    def add(self, t_ns, p, q, odo: dict) -> None:
+        from pipeodo.lie import quat_wxyz_to_xyzw
+
+        t_ns = np.asarray(t_ns, np.int64)
+        prev = self.last_t if self.last_t is not None else int(t_ns[0]) - 1 if t_ns.size else 0
+        keep = np.diff(np.r_[prev, t_ns]) > 0
+        t_ns, p, q = t_ns[keep], p[keep], q[keep]
+        if t_ns.size:
+            np.savetxt(self.tum, np.column_stack([t_ns * 1e-9, p, quat_wxyz_to_xyzw(q)]), fmt="%.9f")
+            if self.last_p is None:  # the first pose starts the path
+                steps = np.r_[0.0, np.linalg.norm(np.diff(p, axis=0), axis=1)]
+            else:  # continue from the last pose of the previous chunk
+                steps = np.linalg.norm(np.diff(np.vstack([self.last_p, p]), axis=0), axis=1)
+            d = self.length_m + np.cumsum(steps)
+            for i in range(0, t_ns.size, 20):  # 10 Hz at the 200-Hz IMU rate
+                self._dist_t.append(int(t_ns[i]))
+                self._dist_d.append(float(d[i]))
+            self.length_m = float(d[-1])
+            self.n_poses += int(t_ns.size)
+            self.last_t, self.last_p = int(t_ns[-1]), p[-1].copy()
+        if self.write_bag and odo["t_ns"].size:
+            self._odometry(odo)
+
+    def _odometry(self, odo: dict) -> None:
+        import shutil
+
+        from pipeodo.io import LogWriter
+        from pipeodo.types import Odometry
+
+        if self.writer is None:
+            path = self.out / "odometry"
+            if path.exists():
+                shutil.rmtree(path)
+            self.writer = LogWriter(path, self.robot).__enter__()
+        t = odo["t_ns"]
+        for i in range(t.size):
+            if self.last_odo is not None and t[i] - self.last_odo < self.min_dt:
+                continue
+            self.last_odo = int(t[i])
+            self.writer.write(Odometry(t_ns=int(t[i]), quat_wxyz=odo["quat_wxyz"][i], p_WB=odo["p_WB"][i], covariance=odo["cov6"][i],
+                                       v_W=odo["v_W"][i], v_covariance=odo["v_cov"][i]))
+
+    def distance_table(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.asarray(self._dist_t, np.int64), np.asarray(self._dist_d)
+
+    def close(self) -> Path | None:
+        """Close the files; the odometry bag's path (None when none was written)."""
+        self.tum.close()
+        if self.writer is None:
+            return None
+        self.writer.__exit__(None, None, None)
+        self.writer = None
+        return self.out / "odometry"
 
 
 def _json_default(o):
@@ -216,26 +301,6 @@ def _json_default(o):
     if isinstance(o, np.ndarray):
         return o.tolist()
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
-def _write_odometry_bag(path: Path, robot, odo: dict, rate_hz: float) -> Path:
-    import shutil
-
-    from pipeodo.io import LogWriter
-    from pipeodo.types import Odometry
-
-    if path.exists():
-        shutil.rmtree(path)
-    t = odo["t_ns"]
-    min_dt = int(1e9 / rate_hz * 0.9)
-    with LogWriter(path, robot) as w:
-        last = None
-        for i in range(t.size):
-            if last is not None and t[i] - last < min_dt:
-                continue
-            last = int(t[i])
-            w.write(Odometry(t_ns=int(t[i]), quat_wxyz=odo["quat_wxyz"][i], p_WB=odo["p_WB"][i], covariance=odo["cov6"][i], v_W=odo["v_W"][i], v_covariance=odo["v_cov"][i]))
-    return path
 
 
 def _progress(enabled: bool, total: float):
