@@ -253,17 +253,7 @@ class AnyReaderSource:
         return out
 
     def raw(self, topics, start_ns=None, stop_ns=None):
-        if self._idx is not None:
-            yield from _indexed_raw(self.path, self._idx, topics, start_ns, stop_ns)
-            return
-        conns = [c for t in topics for c in self._conns.get(t, [])]
-        if not conns:
-            return
-        try:
-            for c, t, data in self._reader.messages(connections=conns, start=start_ns, stop=stop_ns):
-                yield c.topic, c.msgtype, t, data
-        except Exception as exc:  # rosbags ReaderError on a damaged file
-            raise LogError(f"{self.path}: damaged log, reading stopped: {exc}") from None
+        yield from _raw(self, topics, start_ns, stop_ns, lambda conns: self._reader.messages(connections=conns, start=start_ns, stop=stop_ns))
 
     def stamps(self, topics, has_header):
         """{topic: (log_ns, header_ns)} from the message indexes (vectorised), or None: read the messages."""
@@ -279,6 +269,22 @@ class AnyReaderSource:
         if self._idx is not None:
             self._idx[0].close()
         self._reader.close()
+
+
+def _raw(src, topics, start_ns, stop_ns, read):
+    """(topic, msgtype, log_ns, cdr) of ``topics`` for a source with ``path``, ``_idx`` (the MCAP message
+    index, or None) and ``_conns``; ``read(connections)`` is the rosbags reader's message iterator."""
+    if src._idx is not None:
+        yield from _indexed_raw(src.path, src._idx, topics, start_ns, stop_ns)
+        return
+    conns = [c for t in topics for c in src._conns.get(t, [])]
+    if not conns:
+        return
+    try:
+        for c, t, data in read(conns):
+            yield c.topic, c.msgtype, t, data
+    except Exception as exc:  # rosbags ReaderError on a damaged file
+        raise LogError(f"{src.path}: damaged log, reading stopped: {exc}") from None
 
 
 class McapFileSource:
@@ -307,20 +313,9 @@ class McapFileSource:
         self._idx = _indexed(r, self._conns)
 
     def raw(self, topics, start_ns=None, stop_ns=None):
-        if self._idx is not None:
-            yield from _indexed_raw(self.path, self._idx, topics, start_ns, stop_ns)
-            return
-        conns = [c for t in topics for c in self._conns.get(t, [])]
-        if not conns:
-            return
-        try:
-            for c, t, data in self._reader.messages(conns, start_ns, stop_ns):
-                yield c.topic, c.msgtype, t, data
-        except Exception as exc:
-            raise LogError(f"{self.path}: damaged log, reading stopped: {exc}") from None
+        yield from _raw(self, topics, start_ns, stop_ns, lambda conns: self._reader.messages(conns, start_ns, stop_ns))
 
-    def stamps(self, topics, has_header):
-        return None if self._idx is None else _indexed_stamps(self.path, self._idx, topics, has_header)
+    stamps = AnyReaderSource.stamps
 
     def deserialize(self, data, msgtype):
         return self._store.deserialize_cdr(data, msgtype)
