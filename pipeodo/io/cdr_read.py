@@ -60,38 +60,40 @@ def _finite(vals) -> bool:
     return all(math.isfinite(v) for v in vals)  # a huge finite sum overflowing to inf
 
 
-def imu_from_cdr(data) -> tuple[pt.ImuSample, bool] | None:
+def _body(data, align: int, skip: int, need: int) -> tuple[int, int] | None:
+    """(stamp ns, offset of the fields after the header, aligned, plus ``skip``), or None when fewer
+    than ``need`` bytes follow there (a truncated message: the caller falls back)."""
     h = _header(data)
     if h is None:
         return None
     t, off = h
-    off = _align(off, 8) + _IMU_TAIL
-    if off + _IMU.size + 72 > len(data):
+    off = _align(off, align) + skip
+    return None if off + need > len(data) else (t, off)
+
+
+def imu_from_cdr(data) -> tuple[pt.ImuSample, bool] | None:
+    b = _body(data, 8, _IMU_TAIL, _IMU.size + 72)
+    if b is None:
         return None
+    t, off = b
     v = _IMU.unpack_from(data, off)
     return pt.ImuSample(t, np.array(v[:3]), np.array(v[3:])), not _finite(v)
 
 
 def pose_from_cdr(data) -> tuple[pt.Pose, bool] | None:
-    h = _header(data)
-    if h is None:
+    b = _body(data, 8, 0, _POSE.size)
+    if b is None:
         return None
-    t, off = h
-    off = _align(off, 8)
-    if off + _POSE.size > len(data):
-        return None
+    t, off = b
     v = _POSE.unpack_from(data, off)
     return pt.Pose(t, np.array((v[6], v[3], v[4], v[5])), np.array(v[:3])), not _finite(v)
 
 
 def can_from_cdr(data) -> tuple[pt.CanFrame, bool] | None:
-    h = _header(data)
-    if h is None:
+    b = _body(data, 4, 0, _CAN.size)
+    if b is None:
         return None
-    t, off = h
-    off = _align(off, 4)
-    if off + _CAN.size > len(data):
-        return None
+    t, off = b
     ident, rtr, ext, err, dlc, payload = _CAN.unpack_from(data, off)
     return pt.CanFrame(t, ident, payload[: min(dlc, 8)], bool(ext), bool(err), bool(rtr)), False
 
@@ -106,13 +108,10 @@ def _image_format(fmt: str) -> str:
 
 
 def image_from_cdr(data, kind: pt.ImageKind) -> tuple[pt.ImageFrame, bool] | None:
-    h = _header(data)
-    if h is None:
+    b = _body(data, 4, 0, 4)
+    if b is None:
         return None
-    t, off = h
-    off = _align(off, 4)
-    if off + 4 > len(data):
-        return None
+    t, off = b
     (n,) = _U32.unpack_from(data, off)
     off += 4
     if n == 0 or off + n > len(data):
