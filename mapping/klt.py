@@ -32,6 +32,7 @@ class KltParams:
     min_tracks: int = 150
     photometric_refine: bool = True  # affine photometric refinement after LK (see refine_photometric)
     refine_half_px: int = 7
+    refine_gradients: bool = True  # gain and bias each with an x/y gradient (False: gain + bias only)
 
     @property
     def refine_sigma_px(self) -> float:
@@ -94,7 +95,8 @@ def track(gray0: np.ndarray, gray1: np.ndarray, pts0: np.ndarray, params: KltPar
 
 
 def refine_photometric(
-    gray0: np.ndarray, gray1: np.ndarray, p0: np.ndarray, p1: np.ndarray, half: int = 7, iterations: int = 6
+    gray0: np.ndarray, gray1: np.ndarray, p0: np.ndarray, p1: np.ndarray, half: int = 7, iterations: int = 6,
+    gradients: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Refine tracked positions under an affine photometric model (vectorised over features).
 
@@ -109,7 +111,8 @@ def refine_photometric(
 
         I1(p1 + x + d) = (a + a_x x + a_y y) T0(p0 + x) + b + b_x x + b_y y
 
-    over ``(d, a, a_x, a_y, b, b_x, b_y)``, Gaussian weighted (sigma 0.6 half; offsets scaled by
+    over ``(d, a, a_x, a_y, b, b_x, b_y)`` (``gradients=False``: gain and bias only, the earlier
+    model, kept for comparison in tools/visual_speed_bias.py), Gaussian weighted (sigma 0.6 half; offsets scaled by
     ``half`` in the columns for conditioning). On the simulator's frames this leaves the speed
     within 0.1 % (tools/visual_speed_bias.py), against -0.9 % with gain + bias only.
     Returns ((N, 2) refined positions, (N,) bool converged: small last step, sane gain).
@@ -150,17 +153,17 @@ def refine_photometric(
     xs, ys = wx / half, wy / half
     # columns [Gx, Gy | -T, -x T, -y T, -1, -x, -y] times (dx, dy | a, a_x, a_y, b, b_x, b_y) = -I;
     # the photometric block of the normal equations is the same in every iteration
-    P = np.empty((n, m, 6), np.float32)
-    P[:, :, 0], P[:, :, 1], P[:, :, 2] = -T, -T * xs, -T * ys
-    P[:, :, 3], P[:, :, 4], P[:, :, 5] = -1.0, -xs, -ys
+    cols = [-T, -T * xs, -T * ys, -np.ones_like(T), -np.broadcast_to(xs, T.shape), -np.broadcast_to(ys, T.shape)] if gradients else [-T, -np.ones_like(T)]
+    P = np.stack(cols, axis=2).astype(np.float32)
+    k = 2 + P.shape[2]
     PwT = (P * w[None, :, None]).transpose(0, 2, 1).copy()
-    H = np.empty((n, 8, 8))
+    H = np.empty((n, k, k))
     H[:, 2:, 2:] = np.matmul(PwT, P)
     step = np.zeros(n)
     gain = np.ones(n)
-    eye = 1e-9 * np.eye(8)
+    eye = 1e-9 * np.eye(k)
     G = np.empty((n, m, 2), np.float32)
-    g = np.empty((n, 8, 1))
+    g = np.empty((n, k, 1))
     for _ in range(iterations):
         P1 = patches(g1, p1)
         I = P1[:, 1:-1, 1:-1].reshape(n, m, 1)
@@ -209,7 +212,8 @@ class KltTracker:
             p1, ok = track(self._gray, gray, self._pts, self.params)
             q0, q1 = self._pts[ok].astype(np.float64), p1[ok].astype(np.float64)
             if self.params.photometric_refine and len(q0):
-                q1, good = refine_photometric(self._gray, gray, q0, q1, self.params.refine_half_px)
+                q1, good = refine_photometric(self._gray, gray, q0, q1, self.params.refine_half_px,
+                                                gradients=self.params.refine_gradients)
                 h, w = gray.shape[:2]
                 good &= (q1[:, 0] >= 0) & (q1[:, 0] <= w - 1) & (q1[:, 1] >= 0) & (q1[:, 1] <= h - 1)
                 q0, q1 = q0[good], q1[good]

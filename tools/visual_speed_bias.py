@@ -29,46 +29,6 @@ import numpy as np
 from benchmachine import cpu_model  # noqa: E402  (tools/ is on sys.path when run as a script)
 
 
-def refine_gain_bias(gray0, gray1, p0, p1, half=7, iterations=4):
-    """The earlier refinement (gain + bias only), kept here to show what it read."""
-    import cv2
-
-    p0 = np.asarray(p0, np.float64).reshape(-1, 2)
-    p1 = np.asarray(p1, np.float64).reshape(-1, 2).copy()
-    n = len(p0)
-    if n == 0:
-        return p1, np.zeros(0, bool)
-    o = np.arange(-half - 1, half + 2, dtype=np.float64)
-    ox, oy = np.meshgrid(o, o)
-    size = o.size
-    oi = np.arange(-half, half + 1, dtype=np.float64)
-    wx, wy = (a.ravel() for a in np.meshgrid(oi, oi))
-    w = np.exp(-0.5 * (wx**2 + wy**2) / (0.6 * half) ** 2)
-
-    def patches(img, p):
-        mx = (p[:, 0, None, None] + ox[None]).astype(np.float32).reshape(n * size, size)
-        my = (p[:, 1, None, None] + oy[None]).astype(np.float32).reshape(n * size, size)
-        return cv2.remap(img.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(n, size, size).astype(np.float64)
-
-    T = patches(gray0, p0)[:, 1:-1, 1:-1].reshape(n, -1)
-    J = np.empty((n, T.shape[1], 4))
-    J[:, :, 2], J[:, :, 3] = -T, -1.0
-    step, gain = np.zeros(n), np.ones(n)
-    for _ in range(iterations):
-        P1 = patches(gray1, p1)
-        I = P1[:, 1:-1, 1:-1].reshape(n, -1)
-        J[:, :, 0] = (0.5 * (P1[:, 1:-1, 2:] - P1[:, 1:-1, :-2])).reshape(n, -1)
-        J[:, :, 1] = (0.5 * (P1[:, 2:, 1:-1] - P1[:, :-2, 1:-1])).reshape(n, -1)
-        Jw = J * w[None, :, None]
-        u = np.linalg.solve(np.einsum("nmi,nmj->nij", Jw, J) + 1e-9 * np.eye(4), -np.einsum("nmi,nm->ni", Jw, I)[..., None])[..., 0]
-        d = np.clip(u[:, :2], -2.0, 2.0)
-        p1 += d
-        step, gain = np.linalg.norm(d, axis=1), u[:, 2]
-        if step.max() < 0.01:
-            break
-    return p1, (step < 0.05) & (gain > 0.5) & (gain < 2.0)
-
-
 def render_pairs(scenario: str, start: float, end: float, pairs: int, seed: int = 1):
     """[(jpeg0, jpeg1, wall_B0, T_B0B1, dt)] of consecutive visual frames at ``pairs`` times."""
     import cv2
@@ -99,7 +59,7 @@ def render_pairs(scenario: str, start: float, end: float, pairs: int, seed: int 
     return sc.robot, out
 
 
-def speed_errors(robot, pairs, *, refine=None, patch_mean: bool = True, photometric: bool = True) -> np.ndarray:
+def speed_errors(robot, pairs, *, gradients: bool = True, patch_mean: bool = True, photometric: bool = True) -> np.ndarray:
     """Relative error of the forward speed per pair (NaN where no estimate)."""
     import cv2
 
@@ -111,22 +71,16 @@ def speed_errors(robot, pairs, *, refine=None, patch_mean: bool = True, photomet
     s = 0.5
     vcam = FisheyeCamera(int(cam.width * s), int(cam.height * s), cam.fx * s, cam.fy * s, (cam.cx + 0.5) * s - 0.5, (cam.cy + 0.5) * s - 0.5, cam.k)
     T_BC = robot.camera.T_BC.matrix()
-    params = klt.KltParams(max_corners=200, min_tracks=10**6, photometric_refine=photometric)  # as pipeodo.frontends
-    saved = klt.refine_photometric
-    if refine is not None:
-        klt.refine_photometric = refine
-    try:
-        err = []
-        for j0, j1, wall, T01, dt in pairs:
-            g = [cv2.imdecode(j, cv2.IMREAD_REDUCED_GRAYSCALE_2) for j in (j0, j1)]
-            trk = klt.KltTracker(params)
-            trk.step(g[0])
-            p = trk.step(g[1])
-            vv = estimate_body_velocity(p.uv0, p.uv1, dt, vcam, wall, T_BC, T01[:3, :3],
-                                        patch_sigma_px=params.refine_sigma_px if patch_mean else 0.0)
-            err.append(np.nan if vv is None else vv.v_B[0] / (T01[0, 3] / dt) - 1.0)
-    finally:
-        klt.refine_photometric = saved
+    params = klt.KltParams(max_corners=200, min_tracks=10**6, photometric_refine=photometric, refine_gradients=gradients)  # as pipeodo.frontends
+    err = []
+    for j0, j1, wall, T01, dt in pairs:
+        g = [cv2.imdecode(j, cv2.IMREAD_REDUCED_GRAYSCALE_2) for j in (j0, j1)]
+        trk = klt.KltTracker(params)
+        trk.step(g[0])
+        p = trk.step(g[1], detect=False)
+        vv = estimate_body_velocity(p.uv0, p.uv1, dt, vcam, wall, T_BC, T01[:3, :3],
+                                    patch_sigma_px=params.refine_sigma_px if patch_mean else 0.0)
+        err.append(np.nan if vv is None else vv.v_B[0] / (T01[0, 3] / dt) - 1.0)
     return np.array(err)
 
 
@@ -202,7 +156,7 @@ def main() -> None:
     configs = [
         ("pipeline: affine photometric refinement + patch-mean correction", {}),
         ("affine photometric refinement, no patch-mean correction", {"patch_mean": False}),
-        ("gain + bias refinement (before), no patch-mean correction", {"refine": refine_gain_bias, "patch_mean": False}),
+        ("gain + bias refinement (the earlier model), no patch-mean correction", {"gradients": False, "patch_mean": False}),
         ("LK alone", {"photometric": False, "patch_mean": False}),
     ]
     print("| machine | date | frames | configuration | speed error mean | median | std |")

@@ -250,6 +250,9 @@ def test_photometric_refinement_under_a_changing_gain_gradient():
     assert good.mean() > 0.9
     d = np.linalg.norm(qb[good] - qa[good], axis=1)
     assert np.median(d) < 0.02 and np.percentile(d, 90) < 0.04
+    qa2, ga2 = refine_photometric(a0, a1, p0[ok], pa[ok], gradients=False)  # the gain + bias model moves them
+    qb2, gb2 = refine_photometric(b0, b1, p0[ok], pb[ok], gradients=False)
+    assert np.median(np.linalg.norm(qb2[ga2 & gb2] - qa2[ga2 & gb2], axis=1)) > 2 * np.median(d)
 
 
 def test_axis_from_ring_chord():
