@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeodo.errors import ConfigError
+from pipeodo.lie import so3_log
 from pipeodo.types import (BodyVelocity, CameraIntrinsics, CylinderAxisObservation, ImageFrame, PointCloud, RelativePose,
                            RingProfile)
 
@@ -53,10 +54,6 @@ BEND_HOLD_S = 2.0  # ... and for this long after two ring chords disagreed by as
 
 def _angle(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.arccos(np.clip(a @ b / max(float(np.linalg.norm(a) * np.linalg.norm(b)), 1e-12), -1.0, 1.0)))
-
-
-def _rotation_angle(R: np.ndarray) -> float:
-    return float(np.arccos(np.clip(0.5 * (np.trace(R) - 1.0), -1.0, 1.0)))
 
 
 @dataclass(frozen=True)
@@ -382,7 +379,7 @@ class FrontEnds:
         c0 = time.process_time()
         dt = (int(m.t_ns) - t_prev) * 1e-9
         T01 = self._motion(t_prev, int(m.t_ns))
-        turn = _rotation_angle(self._motion(int(m.t_ns) - int(BEND_WINDOW_S * 1e9), int(m.t_ns))[:3, :3])
+        turn = float(np.linalg.norm(so3_log(self._motion(int(m.t_ns) - int(BEND_WINDOW_S * 1e9), int(m.t_ns))[:3, :3])))
         if turn > BEND_TURN_RAD or int(m.t_ns) - self._bend_seen_ns < int(BEND_HOLD_S * 1e9):
             # in a bend the wall is a torus, not the ring's cylinder: depths and so the speed are off
             # by a few percent (elbows-12in: +1..+4 %); the encoder carries the distance through it
