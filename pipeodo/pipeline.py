@@ -229,8 +229,10 @@ class _StreamedOutputs:
     def __init__(self, out: Path, robot, write_bag: bool, rate_hz: float):
         self.out, self.robot, self.write_bag = out, robot, write_bag
         self.min_dt = int(1e9 / rate_hz * 0.9)
+        from pipeodo.trajectory import TUM_HEADER
+
         self.tum = open(out / "trajectory.tum", "w", encoding="utf-8")
-        self.tum.write("# timestamp tx ty tz qx qy qz qw\n")
+        self.tum.write(TUM_HEADER)
         self.writer = None
         self.last_t: int | None = None
         self.last_p: np.ndarray | None = None
@@ -241,14 +243,15 @@ class _StreamedOutputs:
         self._dist_d: list[float] = []
 
     def add(self, t_ns, p, q, odo: dict) -> None:
-        from pipeodo.lie import quat_wxyz_to_xyzw
+        from pipeodo.trajectory import write_tum_rows
 
         t_ns = np.asarray(t_ns, np.int64)
-        prev = self.last_t if self.last_t is not None else int(t_ns[0]) - 1 if t_ns.size else 0
-        keep = np.diff(np.r_[prev, t_ns]) > 0
-        t_ns, p, q = t_ns[keep], p[keep], q[keep]
         if t_ns.size:
-            np.savetxt(self.tum, np.column_stack([t_ns * 1e-9, p, quat_wxyz_to_xyzw(q)]), fmt="%.9f")
+            prev = self.last_t if self.last_t is not None else int(t_ns[0]) - 1
+            keep = np.diff(np.r_[prev, t_ns]) > 0
+            t_ns, p, q = t_ns[keep], p[keep], q[keep]
+        if t_ns.size:
+            write_tum_rows(self.tum, t_ns * 1e-9, p, q)
             if self.last_p is None:  # the first pose starts the path
                 steps = np.r_[0.0, np.linalg.norm(np.diff(p, axis=0), axis=1)]
             else:  # continue from the last pose of the previous chunk

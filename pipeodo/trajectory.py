@@ -349,14 +349,21 @@ def read_tum(path) -> Trajectory:
     return Trajectory(t_s, arr[:, 1:4], quat, name=str(path))
 
 
+TUM_HEADER = "# timestamp tx ty tz qx qy qz qw\n"
+
+
 def write_tum(path, traj: Trajectory) -> None:
     """Write a TUM file: ``t tx ty tz qx qy qz qw``, 9 decimals for time, 9 for the rest."""
     path = Path(path)
-    data = np.column_stack([traj.t_s, traj.p_WB, lie.quat_wxyz_to_xyzw(traj.quat_wxyz)])
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", encoding="utf-8") as fh:
-        fh.write("# timestamp tx ty tz qx qy qz qw\n")
-        np.savetxt(fh, data, fmt=["%.9f"] + ["%.9f"] * 3 + ["%.9f"] * 4)
+        fh.write(TUM_HEADER)
+        write_tum_rows(fh, traj.t_s, traj.p_WB, traj.quat_wxyz)
+
+
+def write_tum_rows(fh, t_s, p_WB, quat_wxyz) -> None:
+    """Append TUM lines to an open text file (after :data:`TUM_HEADER`), as :func:`write_tum` writes them."""
+    np.savetxt(fh, np.column_stack([t_s, p_WB, lie.quat_wxyz_to_xyzw(quat_wxyz)]), fmt="%.9f")
 
 
 # ---------------------------------------------------------------------------------- KITTI
