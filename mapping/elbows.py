@@ -67,14 +67,19 @@ def _attitude_midpoint(s, x_W, lo: int, a: int, b: int, hi: int, path_angle_rad:
 
 def path_on_chainage(traj: Trajectory, start_chainage_m: float = 0.0, step_m: float = 0.02, min_step_m: float = 0.1):
     """(s (n,), p_W (n, 3)) positions of ``traj`` on a uniform chainage grid."""
+    s, (p,) = _on_chainage(traj, [traj.p_WB], start_chainage_m, step_m, min_step_m)
+    return s, p
+
+
+def _on_chainage(traj: Trajectory, columns, start_chainage_m: float, step_m: float, min_step_m: float):
+    """(s (n,), [each (N, k) per-pose array of ``columns`` resampled on the uniform chainage grid s])."""
     s_pose = chainage_at(traj, traj.t_s, start_chainage_m, min_step_m)
     keep = np.concatenate([[True], np.diff(s_pose) > 1e-9])
-    s_k, p_k = s_pose[keep], traj.p_WB[keep]
+    s_k = s_pose[keep]
     if s_k.size < 2:
-        return s_k, p_k
+        return s_k, [c[keep] for c in columns]
     s = np.arange(s_k[0], s_k[-1], step_m)
-    p = np.stack([np.interp(s, s_k, p_k[:, i]) for i in range(3)], axis=1)
-    return s, p
+    return s, [np.stack([np.interp(s, s_k, c[keep][:, i]) for i in range(c.shape[1])], axis=1) for c in columns]
 
 
 def detect_elbows(traj: Trajectory, start_chainage_m: float = 0.0, params: ElbowParams = ElbowParams()) -> list[Elbow]:
@@ -86,12 +91,9 @@ def detect_elbows(traj: Trajectory, start_chainage_m: float = 0.0, params: Elbow
     the truth by 0.3 m with the IMU + CAN estimate, its attitude by 0.2 m)."""
     from pipeodo.lie import quat_wxyz_to_R
 
-    s_pose = chainage_at(traj, traj.t_s, start_chainage_m, params.min_step_m)
-    s, p = path_on_chainage(traj, start_chainage_m, params.step_m, params.min_step_m)
-    keep = np.concatenate([[True], np.diff(s_pose) > 1e-9])
-    x = quat_wxyz_to_R(traj.quat_wxyz[keep])[:, :, 0]
-    x_grid = _unit(np.stack([np.interp(s, s_pose[keep], x[:, i]) for i in range(3)], axis=1)) if s.size else None
-    return detect_elbows_on_path(s, p, params, x_grid)
+    forward = quat_wxyz_to_R(traj.quat_wxyz)[:, :, 0]
+    s, (p, x) = _on_chainage(traj, [traj.p_WB, forward], start_chainage_m, params.step_m, params.min_step_m)
+    return detect_elbows_on_path(s, p, params, _unit(x))
 
 
 def detect_elbows_on_path(s: np.ndarray, p_W: np.ndarray, params: ElbowParams = ElbowParams(), forward_W: np.ndarray | None = None) -> list[Elbow]:
