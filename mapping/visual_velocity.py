@@ -242,13 +242,13 @@ def estimate_translation(
     inl = ang_err(res.x[None])[0] < thr  # re-classify at the refined solution
     res = fit(res.x, inl)
     if patch_sigma_px > 0:
-        for _ in range(1):  # once: the offset scales with t, so a 1 % error in t leaves 1 % of a 0.1 % offset
-            B1 = camera.unproject(uv1[idx] - _patch_mean_offset(uv0[idx], res.x, camera, wall_C0, R, patch_sigma_px))
-            e1, e2 = _tangent_basis(B1)
-            inl = ang_err(res.x[None])[0] < thr
-            if inl.sum() < min_features:
-                return None
-            res = fit(res.x, inl)
+        # once: the offset scales with t, so a 1 % error in t leaves 1 % of a 0.1 % offset
+        B1 = camera.unproject(uv1[idx] - _patch_mean_offset(uv0[idx], res.x, camera, wall_C0, R, patch_sigma_px))
+        e1, e2 = _tangent_basis(B1)
+        inl = ang_err(res.x[None])[0] < thr
+        if inl.sum() < min_features:
+            return None
+        res = fit(res.x, inl)
     r = res.fun
     dof = max(r.size - 3, 1)
     s2 = float(r @ r) / dof
