@@ -77,14 +77,27 @@ def true_diameter(log_path: str) -> float | None:
         os.unlink(path)
 
 
-def run_one(log_path: str, cfg: str, out_root: str, overrides: tuple = ()) -> dict:
+def log_labels(logs: list[str]) -> dict[str, str]:
+    """A distinct label per log: its name, or parent-name where names repeat (rosbag2 logs from
+    ``pipeodo simulate SC -o DIR/log`` are all called "log"; their runs must not share a directory)."""
+    names = [Path(lg).name for lg in logs]
+    out = {}
+    for lg, n in zip(logs, names):
+        out[lg] = n if names.count(n) == 1 else f"{Path(lg).resolve().parent.name}-{n}"
+    if len(set(out.values())) != len(out):
+        out = {lg: f"{i}-{out[lg]}" for i, lg in enumerate(logs)}
+    return out
+
+
+def run_one(log_path: str, cfg: str, out_root: str, overrides: tuple = (), label: str | None = None) -> dict:
     from pipeodo.config import apply_overrides
     from pipeodo.eval import evaluate
     from pipeodo.io import open_log
     from pipeodo.pipeline import run_log
     from pipeodo.trajectory import ground_truth_from_log, read_tum
 
-    out = Path(out_root) / (Path(log_path).name + "_" + cfg.replace("+", "p").replace("-", "no_"))
+    label = label or Path(log_path).name
+    out = Path(out_root) / (label + "_" + cfg.replace("+", "p").replace("-", "no_"))
     robot = None
     if overrides:
         with open_log(log_path) as lg:
@@ -98,7 +111,7 @@ def run_one(log_path: str, cfg: str, out_root: str, overrides: tuple = ()) -> di
         ev = {"drift_pct": float("nan"), "ate_rmse_m": float("nan"), "error": str(exc)}
     fe = s.get("frontends") or {}
     sel = (fe.get("selection") or {}).get("factors", {})
-    return {"log": Path(log_path).name, "config": cfg, "drift_pct": ev.get("drift_pct"), "ate_rmse_m": ev.get("ate_rmse_m"),
+    return {"log": label, "config": cfg, "drift_pct": ev.get("drift_pct"), "ate_rmse_m": ev.get("ate_rmse_m"),
             "path_length_m": ev.get("path_length_m"), "duration_s": s["duration_s"], "cpu_rtf": s.get("cpu_realtime_factor"),
             "outputs": fe.get("outputs"), "off": {k: round(v["off_s"], 1) for k, v in sel.items()},
             "fog": fe.get("fog_intervals", [])[:3], "ring": s.get("ring_diameter"), "nis": {k: v["mean"] for k, v in s["nis"].items()}}
@@ -119,12 +132,14 @@ def main(argv=None) -> int:
         print(f"unknown configuration(s) {bad}; valid: {list(CONFIGS)}", file=sys.stderr)
         return 2
     out_root = a.out or tempfile.mkdtemp(prefix="pipeodo_ablation_")
+    labels = log_labels(a.logs)
     jobs = [(lg, c) for lg in a.logs for c in cfgs]
     if a.jobs > 1:
         with ProcessPoolExecutor(a.jobs) as ex:
-            rows = list(ex.map(run_one, [j[0] for j in jobs], [j[1] for j in jobs], [out_root] * len(jobs), [tuple(a.overrides)] * len(jobs)))
+            rows = list(ex.map(run_one, [j[0] for j in jobs], [j[1] for j in jobs], [out_root] * len(jobs), [tuple(a.overrides)] * len(jobs),
+                               [labels[j[0]] for j in jobs]))
     else:
-        rows = [run_one(lg, c, out_root, tuple(a.overrides)) for lg, c in jobs]
+        rows = [run_one(lg, c, out_root, tuple(a.overrides), labels[lg]) for lg, c in jobs]
     machine = f"{platform.machine()} {platform.system()} (shared, 2 cores)"
     date = datetime.date.today().isoformat()
     if a.overrides:
@@ -141,10 +156,10 @@ def main(argv=None) -> int:
               f"{f(r['drift_pct'], '.2f')} | {f(r['ate_rmse_m'], '.3f')} | {f(r['path_length_m'], '.1f')} | {f(r['cpu_rtf'], '.1f')}x | {outs} | {off} |")
     for lg in a.logs:
         truth = true_diameter(lg)
-        rr = [r for r in rows if r["log"] == Path(lg).name and r["config"] == "all" and r["ring"] and r["ring"].get("n_rings")]
+        rr = [r for r in rows if r["log"] == labels[lg] and r["config"] == "all" and r["ring"] and r["ring"].get("n_rings")]
         if rr and truth:
             rd = rr[0]["ring"]
-            print(f"| {machine} | {date} | {Path(lg).name} | laser ring diameter ({rd['n_rings']} rings) | median {rd['median_m'] * 1e3:.2f} mm, "
+            print(f"| {machine} | {date} | {labels[lg]} | laser ring diameter ({rd['n_rings']} rings) | median {rd['median_m'] * 1e3:.2f} mm, "
                   f"truth {truth * 1e3:.2f} mm, error {(rd['median_m'] - truth) * 1e3:+.2f} mm; reported {rd['nominal_size_in']} in, records "
                   f"{rd['records_in']:.0f} in |")
     if a.json:
