@@ -50,6 +50,7 @@ FRONTENDS = ("ring", "visual_velocity", "cylinder_axis", "icp")
 BEND_WINDOW_S = 1.0  # the visual model pauses while the body turned more than BEND_TURN_RAD over this window
 BEND_TURN_RAD = float(np.radians(3.0))  # a 1.5D elbow turns ~25 deg/s at 0.2 m/s; vibration ~0.5 deg per second
 BEND_HOLD_S = 2.0  # ... and for this long after two ring chords disagreed by as much (the bend is ahead, in view)
+CHORD_MAX_AGE_S = 10.0  # an anchor ring older than this (rings lost in fog) is dropped: the chord restarts
 
 
 def _angle(a: np.ndarray, b: np.ndarray) -> float:
@@ -315,12 +316,16 @@ class FrontEnds:
         from the anchor ring; then the chord between the two centres (through the filter's motion)
         gives the axis (:func:`mapping.visual_velocity.axis_from_ring_chord`), and this ring
         becomes the anchor. In between (short chord, e.g. at a stop) the last chord axis is kept,
-        rotated into the current body frame.
+        rotated into the current body frame. An anchor older than ``CHORD_MAX_AGE_S`` starts over.
         """
         from mapping.visual_velocity import WallCylinder, axis_from_ring_chord
 
         D = 2.0 * wall.radius
         anchor = self._ring_anchor
+        if anchor is not None and (t_ns - anchor[0]) * 1e-9 > CHORD_MAX_AGE_S:
+            # no ring for a while (fog, laser lost): the filter's motion since then is no base
+            # for a chord, and it may reach past the history the estimator keeps
+            anchor = self._ring_anchor = self._chord_axis = None
         if anchor is None:
             self._ring_anchor = (t_ns, wall.point)
             return wall

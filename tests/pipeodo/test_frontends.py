@@ -226,3 +226,33 @@ def test_estimator_counts_window_refinements():
     assert r["refinements_done"] + r["refinements_skipped"] + r["refinements_failed"] >= 3
     t, p, q = est.trajectory_arrays()
     assert np.isfinite(p).all()
+
+
+def test_a_stale_chord_anchor_is_dropped_and_motion_is_not_asked_past_it():
+    """After rings were lost for longer than CHORD_MAX_AGE_S (fog), the chord restarts from the
+    next ring instead of asking the estimator for the motion since the old anchor (which a
+    replay that forgets history cannot answer, so results depended on the memory policy)."""
+    from mapping.visual_velocity import WallCylinder
+    from pipeodo.config import RobotDescription
+    from pipeodo.frontends import CHORD_MAX_AGE_S
+
+    asked = []
+
+    def motion(t0, t1):
+        asked.append((t0, t1))
+        T = np.eye(4)
+        T[0, 3] = (t1 - t0) * 1e-9 * 0.2
+        return T
+
+    fe = FrontEnds(RobotDescription(), motion=motion, enabled=["ring"])
+    wall = WallCylinder.make([0.25, 0.0, 0.03], [1.0, 0.0, 0.0], 0.1524)
+    t0 = 10**9
+    fe._wall_axis_by_chord(wall, t0)  # the anchor
+    fe._wall_axis_by_chord(wall, t0 + int(0.5e9))  # 0.1 m on: a chord
+    assert fe._chord_axis is not None and asked[-1] == (t0, t0 + int(0.5e9))
+    late = t0 + int(0.5e9) + int((CHORD_MAX_AGE_S + 1.0) * 1e9)
+    n = len(asked)
+    out = fe._wall_axis_by_chord(wall, late)
+    assert len(asked) == n  # no motion query across the gap
+    assert fe._ring_anchor == (late, wall.point) and fe._chord_axis is None
+    np.testing.assert_allclose(out.axis, wall.axis)
