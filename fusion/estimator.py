@@ -97,10 +97,11 @@ class Estimator:
         self.gyro_range = imu.gyro_range_rad_s
         self.accel_range = imu.accel_range_m_s2
         self.encoders = {e.name: EncoderModel(e, i) for i, e in enumerate(robot.encoders)}
-        self.nhc = NonholonomicModel(fc.nonholonomic_sigma_m_s)
+        self.nhc = NonholonomicModel(fc.nonholonomic_sigma_m_s, robot.crawler.axis_offset_m)
         self.zupt = ZuptModel(fc.zupt_velocity_sigma_m_s, imu.rate_hz, imu.gyro_noise_density_rad_s_sqrt_hz, imu.accel_noise_density_m_s2_sqrt_hz)
         self.wheel = WheelOdometryModel()
-        self.straight = StraightPipeModel(self.layout) if "straight_pipe" in self.sensors else None
+        self.straight = (StraightPipeModel(self.layout, axis_offset_m=robot.crawler.axis_offset_m, sigma_lat_m=fc.straight_pipe_lateral_sigma_m)
+                         if "straight_pipe" in self.sensors else None)
         self.visual = VisualVelocityModel()
         self.cylinder = CylinderAxisModel(self.layout, slots.index("cylinder_axis")) if "cylinder_axis" in self.sensors else None
         self.icp = IcpIncrementModel(self.layout, slots.index("icp")) if "icp" in self.sensors else None
@@ -540,7 +541,7 @@ class Estimator:
                 nis = None
                 if use_nhc and not force and self.health.enabled(model.name, t) and self.health.enabled("nonholonomic", t):
                     # encoder and NHC in one joint update (marginal NIS gated per model)
-                    zz, RR, pp = self.nhc.measurement()
+                    zz, RR, pp = self.nhc.measurement(self._roll_rate(t))
                     nis = stacked_update(self.x, self.P, self.weights, self.n_enc, self.n_clones,
                                          [(enc_model.residual, z, R, params), (nonholonomic.residual, zz, RR, pp)], self.gate_p)
                 if nis is not None:
@@ -555,7 +556,7 @@ class Estimator:
                 if model.in_slip(t):
                     self.health.interval(model.name, "slip", t, model.slip_until)
             if use_nhc and not done_nhc:
-                zz, RR, pp = self.nhc.measurement()
+                zz, RR, pp = self.nhc.measurement(self._roll_rate(t))
                 self._update("nonholonomic", 2, nonholonomic.residual, zz, RR, pp)
             if "zupt" in self.sensors:
                 still = model.still_for(t)
@@ -685,6 +686,14 @@ class Estimator:
         self.P[:] = P_new
         self.refinements_applied += 1
         self._save()
+
+    def _roll_rate(self, t: float) -> float:
+        """Mean roll rate (gyro x minus its bias) over the NHC's window up to t, rad/s."""
+        i1 = self.k + 1
+        i0 = int(np.searchsorted(self.imu_t[:i1], t - self.nhc.window_s))
+        if i1 <= i0:
+            return 0.0
+        return float(self.imu_g[i0:i1, 0].mean() - self.x[15])
 
     def _straight_pipe(self, t: float) -> None:
         sp = self.straight

@@ -236,6 +236,20 @@ class PipeRecords(_Strict):
     mismatch_tolerance_m: Pos = 0.0254  # 1 inch
 
 
+class CrawlerGeometry(_Strict):
+    """How the crawler sits in the pipe.
+
+    ``axis_offset_m``: distance from the body origin B (the IMU) to the pipe axis along +z_B,
+    metres. The crawler's z axis points from the wall it rides on to the axis, so when it rolls
+    around the pipe B moves on a circle of this radius about the axis while the point
+    ``p_WB + R_WB (0, 0, axis_offset_m)`` stays on the axis: that point is what the straight-pipe
+    constraint holds on a line (0 holds B itself). For a crawler on the invert: the pipe radius
+    minus the height of B above the wheel contacts.
+    """
+
+    axis_offset_m: NonNeg = 0.03
+
+
 class FilterConfig(_Strict):
     """Estimator tuning that is not a sensor noise figure."""
 
@@ -244,6 +258,7 @@ class FilterConfig(_Strict):
     static_init_s: Pos = 1.0
     zupt_velocity_sigma_m_s: Pos = 0.005
     nonholonomic_sigma_m_s: Pos = 0.02
+    straight_pipe_lateral_sigma_m: Pos = 0.01
     covariance_propagation: Literal["per_sample", "at_update"] = "at_update"
     keyframe_window_s: Pos = 5.0
     refine_every_s: Pos = 2.0
@@ -284,6 +299,7 @@ class RobotDescription(_Strict):
     lidar: LidarConfig = LidarConfig()
     gps: GpsConfig = GpsConfig()
     pipe: PipeRecords = PipeRecords()
+    crawler: CrawlerGeometry = CrawlerGeometry()
     filter: FilterConfig = FilterConfig()
     topics: TopicMap = TopicMap()
 

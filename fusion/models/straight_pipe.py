@@ -7,11 +7,15 @@ When the pitch/yaw rate (gyro minus bias, averaged over ``window_s``) has stayed
 is consistent). While the straight lasts:
 
     h(x) = [ (R e_x) . (R_c e_y),  (R e_x) . (R_c e_z),          heading/pitch against the clone
-             (p - p_c) . (R_c e_y), (p - p_c) . (R_c e_z) ] = 0   lateral offset against the clone
+             (a - a_c) . (R_c e_y), (a - a_c) . (R_c e_z) ] = 0   lateral offset against the clone
 
-(roll about the pipe axis is free: the crawler wanders around the pipe). Noise: ``sigma_dir``
-(pitch/yaw vibration of the body, both ends) and ``sigma_lat`` (roll wander about an
-off-axis ride line). An elbow ends the straight: a rate above ``exit_rad_s`` over a short
+with a = p + R (0, 0, d) the point of the body on the pipe axis (d = ``axis_offset_m``: the
+crawler's z axis points from the wall to the axis). Roll about the pipe axis is free: the crawler
+wanders around the pipe, and as it rolls by phi its body origin moves d sin(phi) sideways while
+``a`` stays on the axis (d = 0 holds the body origin itself, which is then off by the roll wander
+times d: 2 mm for 4 deg at 30 mm). Noise: ``sigma_dir`` (pitch/yaw vibration of the body, both
+ends) and ``sigma_lat`` (what moves ``a`` off the line: roll wobble about the contact line, an
+error in ``d`` times the roll, joint offsets). An elbow ends the straight: a rate above ``exit_rad_s`` over a short
 window, or a direction residual above ``exit_angle_rad``; updates are skipped whenever the short
 window shows any turning. This makes gyro bias (pitch/yaw axes) observable between elbows,
 which IMU + encoder alone cannot, and is what keeps the heading between elbows.
@@ -27,10 +31,11 @@ from fusion._so3 import exp3
 
 @njit(cache=True)
 def residual(x, X, z, params):
-    """params = [nominal offset of the clone, error offset of the clone]."""
+    """params = [nominal offset of the clone, error offset of the clone, axis offset d (m)]."""
     N = X.shape[0]
     xa = int(params[0])
     ea = int(params[1])
+    d = params[2]
     Y = np.empty((N, 4))
     E = np.empty((3, 3))
     R = x[0:9].reshape(3, 3)
@@ -41,9 +46,9 @@ def residual(x, X, z, params):
         Ri = R @ E
         exp3(Xi[ea], Xi[ea + 1], Xi[ea + 2], E)
         Rci = Rc @ E
-        dpx = x[9] + Xi[3] - x[xa + 9] - Xi[ea + 3]
-        dpy = x[10] + Xi[4] - x[xa + 10] - Xi[ea + 4]
-        dpz = x[11] + Xi[5] - x[xa + 11] - Xi[ea + 5]
+        dpx = x[9] + Xi[3] - x[xa + 9] - Xi[ea + 3] + d * (Ri[0, 2] - Rci[0, 2])
+        dpy = x[10] + Xi[4] - x[xa + 10] - Xi[ea + 4] + d * (Ri[1, 2] - Rci[1, 2])
+        dpz = x[11] + Xi[5] - x[xa + 11] - Xi[ea + 5] + d * (Ri[2, 2] - Rci[2, 2])
         Y[i, 0] = z[0] - (Ri[0, 0] * Rci[0, 1] + Ri[1, 0] * Rci[1, 1] + Ri[2, 0] * Rci[2, 1])
         Y[i, 1] = z[1] - (Ri[0, 0] * Rci[0, 2] + Ri[1, 0] * Rci[1, 2] + Ri[2, 0] * Rci[2, 2])
         Y[i, 2] = z[2] - (dpx * Rci[0, 1] + dpy * Rci[1, 1] + dpz * Rci[2, 1])
@@ -55,14 +60,16 @@ class StraightPipeModel:
     name = "straight_pipe"
     dim = 4
 
-    def __init__(self, layout, *, sigma_dir_rad: float = 4e-3, sigma_lat_m: float = 0.01, window_s: float = 0.5,
+    def __init__(self, layout, *, axis_offset_m: float = 0.0, sigma_dir_rad: float = 4e-3, sigma_lat_m: float = 0.01, window_s: float = 0.5,
                  short_window_s: float = 0.25, enter_rad_s: float = 0.02, exit_rad_s: float = 0.05,
                  exit_angle_rad: float = 0.02, settle_s: float = 1.0, period_s: float = 0.2):
         self.layout = layout
         cn = layout.nominal_clone(0)
         ce = layout.clone(0)
         self.xa, self.ea = cn.start, ce.start
-        self.params = np.array([float(self.xa), float(self.ea)])
+        if not (np.isfinite(axis_offset_m) and axis_offset_m >= 0.0):
+            raise ValueError(f"straight pipe: axis_offset_m must be a finite distance >= 0 (got {axis_offset_m})")
+        self.params = np.array([float(self.xa), float(self.ea), float(axis_offset_m)])
         self.z = np.zeros(4)
         self.R = np.diag([sigma_dir_rad ** 2, sigma_dir_rad ** 2, sigma_lat_m ** 2, sigma_lat_m ** 2])
         self.window_s, self.short_window_s = window_s, short_window_s

@@ -150,3 +150,48 @@ def test_straight_pipe_residual_zero_for_pure_roll_and_along_axis_motion():
     x[0:9] = (R @ so3_exp(np.array([0.0, 0.0, 0.01]))).ravel()
     Y = straight_pipe.residual(x, X0, np.zeros(4), sp.params)[0]
     assert np.hypot(Y[0], Y[1]) == pytest.approx(0.01, rel=1e-3)
+
+
+def test_straight_pipe_holds_the_axis_point_when_the_crawler_rolls_around_the_pipe():
+    """A crawler riding d below the axis that rolls by phi about the pipe axis moves its body
+    origin d sin(phi) sideways: with axis_offset_m = d the lateral residual stays zero, with 0
+    it reads that sideways motion."""
+    from fusion.models import straight_pipe
+
+    d, phi = 0.03, 0.07
+    lay = Layout(1, 1)
+    x = new_nominal(lay)
+    Rc = so3_exp(np.array([0.0, 0.05, 0.3]))
+    axis_pt = np.array([1.0, 2.0, 3.0])
+    x[9:12] = axis_pt - d * Rc[:, 2]
+    X0 = np.zeros((2 * lay.dim + 1, lay.dim))
+    for offset, expect_zero in ((d, True), (0.0, False)):
+        sp = straight_pipe.StraightPipeModel(lay, axis_offset_m=offset)
+        x[sp.xa:sp.xa + 9] = Rc.ravel()
+        x[sp.xa + 9:sp.xa + 12] = axis_pt - d * Rc[:, 2]
+        R = Rc @ so3_exp(np.array([phi, 0.0, 0.0]))  # rolled about the pipe axis through axis_pt
+        x[0:9] = R.ravel()
+        x[9:12] = axis_pt - d * R[:, 2] + 1.5 * Rc[:, 0]
+        Y = straight_pipe.residual(x, X0, np.zeros(4), sp.params)[0]
+        if expect_zero:
+            np.testing.assert_allclose(Y, 0.0, atol=1e-12)
+        else:
+            assert np.hypot(Y[2], Y[3]) == pytest.approx(d * 2 * np.sin(phi / 2), rel=1e-6)
+    with pytest.raises(ValueError, match="axis_offset_m"):
+        straight_pipe.StraightPipeModel(lay, axis_offset_m=-0.01)
+
+
+def test_nonholonomic_expects_the_sideways_speed_of_rolling_about_the_axis():
+    """Rolling at w_x about the pipe axis, d above the body origin, moves the body at d w_x along
+    its y axis: the model with that roll rate has zero residual there, and reads it without."""
+    d, w_x = 0.03, 0.02
+    v_B = np.array([0.2, d * w_x, 0.0])
+    lay, x = _state(v_B)
+    X0 = np.zeros((2 * lay.dim + 1, lay.dim))
+    model = nonholonomic.NonholonomicModel(0.02, axis_offset_m=d)
+    z, R, params = model.measurement(w_x)
+    np.testing.assert_allclose(nonholonomic.residual(x, X0, z, params), 0.0, atol=1e-15)
+    z0, _, _ = model.measurement(0.0)
+    assert nonholonomic.residual(x, X0, z0, params)[0, 0] == pytest.approx(-d * w_x, rel=1e-9)
+    with pytest.raises(ValueError, match="axis_offset_m"):
+        nonholonomic.NonholonomicModel(0.02, axis_offset_m=float("nan"))
