@@ -215,9 +215,8 @@ class RingMapWriter:
         self.close()
 
 
-def read_ply(path) -> np.ndarray:
-    """Read a binary little-endian PLY with one vertex element into a structured array."""
-    path = Path(path)
+def _ply_layout(path: Path) -> tuple[np.dtype, int, int]:
+    """(vertex dtype, vertex count, byte offset of the vertices) of a binary little-endian PLY."""
     try:
         f = open(path, "rb")
     except OSError as exc:
@@ -254,4 +253,35 @@ def read_ply(path) -> np.ndarray:
     size = os.path.getsize(path) - offset
     if size < count * dt.itemsize:
         raise RingMapError(f"PLY {path}: truncated: header says {count} vertices ({count * dt.itemsize} bytes), {size} bytes follow")
+    return dt, count, offset
+
+
+def read_ply(path) -> np.ndarray:
+    """Read a binary little-endian PLY with one vertex element into a structured array."""
+    path = Path(path)
+    dt, count, offset = _ply_layout(path)
     return np.fromfile(path, dtype=dt, count=count, offset=offset)
+
+
+def shift_ply(path, shift_at, chunk: int = 1 << 18) -> int:
+    """Move every vertex of a written ring map by ``shift_at(chainage) -> (n, 3)`` metres, in
+    place and in chunks (memory bounded by ``chunk`` vertices). Needs ``x, y, z`` and
+    ``chainage`` properties; returns the number of vertices moved."""
+    path = Path(path)
+    dt, count, offset = _ply_layout(path)
+    missing = [k for k in ("x", "y", "z", "chainage") if k not in dt.names]
+    if missing:
+        raise RingMapError(f"PLY {path}: no {', '.join(missing)} propert{'y' if len(missing) == 1 else 'ies'} to shift by chainage")
+    if count == 0:
+        return 0
+    mm = np.memmap(path, dtype=dt, mode="r+", offset=offset, shape=(count,))
+    for a in range(0, count, chunk):
+        block = mm[a : a + chunk]
+        d = np.asarray(shift_at(block["chainage"].astype(np.float64)), dtype=np.float64)
+        if d.shape != (block.shape[0], 3):
+            raise RingMapError(f"PLY {path}: shift_at returned {d.shape}, expected ({block.shape[0]}, 3)")
+        for k, name in enumerate(("x", "y", "z")):
+            block[name] = (block[name].astype(np.float64) + d[:, k]).astype(block[name].dtype)
+    mm.flush()
+    del mm
+    return count
