@@ -85,6 +85,7 @@ def main() -> None:
     ap.add_argument("log")
     ap.add_argument("report", type=Path)
     ap.add_argument("--segment-m", type=float, default=None, help="also fit each piece of this much chainage on its own")
+    ap.add_argument("--per-piece", action="store_true", help="with --segment-m: print each piece's chainage span and mean error")
     a = ap.parse_args()
 
     from mapping.ring_map import read_ply
@@ -131,6 +132,8 @@ def main() -> None:
                 continue
             T = fit_rigid(world, P0[sel])
             means.append(np.abs(surface_error(world, P0[sel] @ T[:3, :3].T + T[:3, 3])).mean() * 1e3)
+            if a.per_piece:
+                print(f"piece {ch[sel].min():8.2f} - {ch[sel].max():8.2f} m: {int(sel.sum()):7d} voxels, mean |error| {means[-1]:.3f} mm")
         m = np.array(means)
         print(f"| {a.report.name} | each {a.segment_m:g} m of chainage fitted on its own ({m.size} pieces) | {len(P0)} | "
               f"{m.mean():.3f} mm (mean of the pieces) | {np.median(m):.3f} mm | {np.percentile(m, 95):.3f} mm (p95 piece) | worst piece {m.max():.3f} mm |")

@@ -53,6 +53,7 @@ def command(
     ring_stride: int = typer.Option(4, min=1, help="Coarse pass: every N-th profiling frame (4 = a ring every ~2.7 cm at 0.2 m/s and 30 Hz), sooner after D/12 of travel, every 8 N-th at a stop."),
     refine: bool = typer.Option(True, help="Full-rate second pass around the defects found by the coarse pass (coarse-to-fine)."),
     voxel_mm: float = typer.Option(5.0, help="Ring-map voxel edge, mm."),
+    anchor_map: bool = typer.Option(True, help="Register the ring map's rings across the pipe on an axis fitted over +-10 m of ring centres (takes the trajectory's lateral wander out; joint steps and elbows kept)."),
     start_chainage_m: float = typer.Option(None, help="Chainage of the start of the run, m (default: the simulated scenario's, else 0)."),
     progress: bool = typer.Option(True, help="Show progress bars."),
 ) -> None:
@@ -62,17 +63,18 @@ def command(
     from pipeodo.config import load_robot
 
     robot = load_robot(robot_path) if robot_path is not None else None
-    summary = run_check(log_path, out, robot, trajectory, ground_truth, ring_stride, voxel_mm * 1e-3, start_chainage_m, progress, refine, sensors)
+    summary = run_check(log_path, out, robot, trajectory, ground_truth, ring_stride, voxel_mm * 1e-3, start_chainage_m, progress, refine, sensors, anchor_map)
     _print_summary(Console(), summary)
 
 
 # ------------------------------------------------------------------------------ the check
 def run_check(log_path, out_dir, robot=None, trajectory=None, ground_truth=False, ring_stride=4, voxel_m=0.005, start_chainage_m=None, progress=True, refine=True,
-              sensors: str | None = None) -> dict:
+              sensors: str | None = None, anchor_map: bool = True) -> dict:
     """Run the check and write REPORT/ (see the module docstring); returns the summary dict.
 
     ``sensors``: what the ES-UKF fuses when it gives the trajectory (``--sensors`` text of
-    ``pipeodo run``), None = :data:`ESTIMATOR_SENSORS` (IMU + CAN).
+    ``pipeodo run``), None = :data:`ESTIMATOR_SENSORS` (IMU + CAN). ``anchor_map``: register the
+    ring map on the pipe axis (:mod:`mapping.axis_anchor`).
 
     ``start_chainage_m`` None: the ``[mission] start_chainage_m`` of a simulated log's scenario
     (``/sim/scenario``), else 0 (a real run starts at the entry)."""
@@ -88,13 +90,13 @@ def run_check(log_path, out_dir, robot=None, trajectory=None, ground_truth=False
     # the log is opened once: every pass below (stamps, estimator, log pass) reads the same RunLog
     with open_log(log_path, robot) as log:
         summary = _run_check(log, log_path, out, trajectory, ground_truth, ring_stride, voxel_m, start_chainage_m, progress, refine, cpu, t0, notes,
-                             ESTIMATOR_SENSORS if sensors is None else sensors)
+                             ESTIMATOR_SENSORS if sensors is None else sensors, anchor_map)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
     return summary
 
 
 def _run_check(log, log_path, out: Path, trajectory, ground_truth, ring_stride, voxel_m, start_chainage_m, progress, refine, cpu: dict, t0: float, notes: list,
-               est_sensors: str) -> dict:
+               est_sensors: str, anchor_map: bool = True) -> dict:
     import time
 
     robot = log.robot
@@ -115,7 +117,8 @@ def _run_check(log, log_path, out: Path, trajectory, ground_truth, ring_stride, 
         from mapping.elbows import ElbowParams, detect_elbows
 
         elbows = detect_elbows(traj, start_chainage_m, ElbowParams(diameter_m=robot.pipe.nominal_diameter_m))
-    rings = _log_pass(log, robot, traj, out, ring_stride, voxel_m, start_chainage_m, progress, notes, missing, refine, elbows, traj_source == "ES-UKF estimate")
+    rings = _log_pass(log, robot, traj, out, ring_stride, voxel_m, start_chainage_m, progress, notes, missing, refine, elbows, traj_source == "ES-UKF estimate",
+                      anchor_map)
     cpu["log_pass"] = time.process_time() - t0
     t0 = time.process_time()
     enc = rings["encoder_m"]
@@ -145,6 +148,7 @@ def _run_check(log, log_path, out: Path, trajectory, ground_truth, ring_stride, 
     _report(summary, out)
     cpu["report"] = time.process_time() - t0
     summary["cpu_s"] = cpu
+    summary["ring_map_anchor"] = rings.get("axis_anchor")
     summary["ring_passes"] = {"coarse_rings": rings.get("n_rings", 0), "refined_rings": rings.get("n_refined", 0), "stride": ring_stride,
                               "profiling_frames": rings.get("n_profile", 0), "refine_windows_s": rings.get("refine_windows_s", [])}
     return summary
@@ -454,7 +458,8 @@ class _RingMaker:
         return ring, rp
 
 
-def _log_pass(log, robot, traj, out: Path, stride: int, voxel_m: float, start_chainage_m: float, progress: bool, notes: list, missing: list, refine: bool = True, elbows=None, estimated: bool = False) -> dict:
+def _log_pass(log, robot, traj, out: Path, stride: int, voxel_m: float, start_chainage_m: float, progress: bool, notes: list, missing: list, refine: bool = True, elbows=None, estimated: bool = False,
+              anchor: bool = True) -> dict:
     """Pass over the log: CAN frames -> encoder distance; GPS fixes; visual frames -> fog
     monitor (every third, half-size grey decode) and ring-map colours; every ``stride``-th
     profiling frame -> laser ring -> profile + PLY (the coarse pass). Then, with ``refine``,
@@ -462,7 +467,9 @@ def _log_pass(log, robot, traj, out: Path, stride: int, voxel_m: float, start_ch
     time windows around them (:func:`mapping.defects.refinement_windows`) to size them
     (:func:`mapping.defects.refine_defects`): coarse-to-fine, so a short bump keeps its height.
 
-    A visual frame is decoded in colour only when a ring needs its colours (half size)."""
+    A visual frame is decoded in colour only when a ring needs its colours (half size).
+    With ``anchor`` the written ring map is then registered on the pipe axis
+    (:mod:`mapping.axis_anchor`, :func:`_anchor_map`)."""
     import numpy as np
 
     from mapping.defects import detect_defects, outside_elbows, refine_defects, refinement_windows
@@ -573,6 +580,7 @@ def _log_pass(log, robot, traj, out: Path, stride: int, voxel_m: float, start_ch
     if res["n_rings"] >= 3:
         coarse = builder.finish()
         defects = detect_defects(coarse)
+        defects_all = defects
         if elbows:  # not refined: dropped from the report (mapping.defects.outside_elbows)
             defects = outside_elbows(defects, elbows, robot.pipe.nominal_diameter_m)[0]
         # lateral-only steps on an estimated trajectory are not reported (see _analyse): not refined
@@ -594,6 +602,8 @@ def _log_pass(log, robot, traj, out: Path, stride: int, voxel_m: float, start_ch
     if writer is not None:
         res["ply_vertices"] = writer.close()
         res["ply"] = str(out / "ring_map.ply")
+        if anchor and res.get("profile") is not None:
+            res["axis_anchor"] = _anchor_map(out / "ring_map.ply", coarse, defects_all, elbows, robot.pipe.nominal_diameter_m)
     if bar is not None:
         bar[0].update(bar[1], completed=100.0)
         bar[0].stop()
@@ -618,6 +628,24 @@ def _log_pass(log, robot, traj, out: Path, stride: int, voxel_m: float, start_ch
     elif traj is None and camera:
         notes.append("no trajectory: laser rings cannot be placed along the pipe")
     return res
+
+
+def _anchor_map(ply: Path, coarse, defects, elbows, diameter_m: float) -> dict:
+    """Move the written ring map's rings across the pipe onto a locally fitted pipe axis
+    (:func:`mapping.axis_anchor.fit_axis_anchor` on the coarse rings' centres and body positions):
+    dislocations with a diameter step and the axis steps the fit finds itself are kept as steps,
+    elbows (widened by D) as registered, the trajectory's own jumps are taken out; returns the
+    anchor's summary for summary.json."""
+    from mapping.axis_anchor import fit_axis_anchor
+    from mapping.ring_map import shift_ply
+
+    floor_mm = 1e3 * 0.005 * diameter_m  # as _analyse: a diameter step confirms a dislocation
+    breaks = [d.chainage_m for d in defects or () if d.kind == "dislocation" and abs(d.diameter_step_mm or 0.0) >= floor_mm]
+    spans = [(e.start_m - diameter_m, e.end_m + diameter_m) for e in elbows or ()]
+    anchor = fit_axis_anchor(coarse.chainage_m, coarse.centre_W, coarse.axis_W, coarse.p_WB, breaks, spans)
+    if anchor.rings_moved:
+        shift_ply(ply, anchor.at)
+    return anchor.summary()
 
 
 def _runs(t: list, gap_s: float, min_len: int = 3, source: str = "camera", cause: str = "laser ring lost") -> list[dict]:
