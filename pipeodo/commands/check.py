@@ -750,8 +750,8 @@ def _analyse(log_path, robot, traj, rings: dict, out: Path, start_chainage_m: fl
                 notes.append(f"{len(lateral)} lateral axis step(s) without a diameter step not reported (unconfirmed on an estimated trajectory): "
                              + ", ".join(f"{d.lateral_offset_mm:.1f} mm at {d.chainage_m:.2f} m" for d in lateral if d.lateral_offset_mm is not None))
         if in_fog:
-            notes.append(f"{len(in_fog)} ring anomal{'y' if len(in_fog) == 1 else 'ies'} in fogged / laser-lost stretches not assessed: "
-                         + ", ".join(f"{d.kind} {d.size_mm:.1f} mm at {d.chainage_m:.2f} m" for d in in_fog))
+            notes.append(_not_assessed_note(in_fog, "in fogged / laser-lost stretches"))
+            s["not_assessed"] = [d.to_dict() for d in in_fog]
         s["defects"] = [d.to_dict() for d in defects]
         s["diameter_mm"] = prof.median_diameter_m() * 1e3
         s["ovality_pct"] = float(np.nanmedian(prof.ovality_pct))
@@ -787,6 +787,18 @@ def _analyse(log_path, robot, traj, rings: dict, out: Path, start_chainage_m: fl
         )
     s["_arrays"] = {"profile": prof, "path_s": path_s, "path_p": path_p, "geo": geo}
     return s
+
+
+def _not_assessed_note(items: list, where: str, listed: int = 3) -> str:
+    """One line for the operator: up to ``listed`` anomalies by name, else their count, span and
+    the largest (the whole list is in summary.json ``not_assessed``)."""
+    n = len(items)
+    head = f"{n} ring anomal{'y' if n == 1 else 'ies'} {where} not assessed"
+    if n <= listed:
+        return head + ": " + ", ".join(f"{d.kind} {d.size_mm:.1f} mm at {d.chainage_m:.2f} m" for d in items)
+    big = max(items, key=lambda d: d.size_mm)
+    lo, hi = min(d.chainage_m for d in items), max(d.chainage_m for d in items)
+    return head + f" ({lo:.2f}-{hi:.2f} m; largest {big.kind} {big.size_mm:.1f} mm at {big.chainage_m:.2f} m; all in summary.json not_assessed)"
 
 
 def _report(summary: dict, out: Path) -> None:

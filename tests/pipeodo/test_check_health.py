@@ -52,3 +52,16 @@ def test_saturation_and_fog_degrade_imu_and_camera():
     cam = s["camera"]
     assert cam["verdict"] == "degraded" and cam["fogged_intervals"] == fog
     assert cam["notes"] == ["laser ring lost in 63 % of profiling frames", "fogged 13.2-64.8 s (60.8-71.1 m)"]
+
+
+def test_many_not_assessed_anomalies_make_one_short_line():
+    from mapping.profile_types import Defect
+    from pipeodo.commands.check import _not_assessed_note
+
+    few = [Defect("dislocation", 61.46, 3.3, 0.6), Defect("bump", 62.0, 5.0, 0.7)]
+    line = _not_assessed_note(few, "in fogged stretches")
+    assert line.startswith("2 ring anomalies in fogged stretches not assessed: ") and "bump 5.0 mm at 62.00 m" in line
+    many = [Defect("dislocation", 61.0 + 0.4 * k, 4.0, 0.6) for k in range(25)] + [Defect("dislocation", 71.4, 137.2, 0.9)]
+    line = _not_assessed_note(many, "in fogged stretches")
+    assert "26 ring anomalies" in line and "61.00-71.40 m" in line and "largest dislocation 137.2 mm at 71.40 m" in line
+    assert len(line) < 200
