@@ -34,10 +34,43 @@ def surface_error(world, P: np.ndarray) -> np.ndarray:
     return rho - world.radius(s, phi)
 
 
-def fit_rigid(world, P: np.ndarray, iterations: int = 20, h: float = 1e-6) -> np.ndarray:
-    """4x4 T minimising sum e(T P)^2: Levenberg-Marquardt on SE(3) (left perturbation about the
-    map's centroid, numerical Jacobian of the surface distance); a step is kept only if it lowers
-    the cost, so a degenerate direction (axial slide, roll in a round pipe) cannot run away."""
+def axial_slide(world, P: np.ndarray, reach_m: float = 0.6, step_m: float = 0.005, n_sample: int = 20000) -> np.ndarray:
+    """(3,) translation along the map's own axis (first principal direction) that minimises the
+    mean squared surface error, by a grid search over +-reach_m. A feature (a joint's diameter
+    step) that the estimate placed some decimetres off along the pipe is out of reach of the local
+    least-squares fit below, which would tilt the section instead of sliding it."""
+    rng = np.random.default_rng(0)
+    Q = P[rng.choice(len(P), n_sample, replace=False)] if len(P) > n_sample else P
+    X = Q - Q.mean(axis=0)
+    axis = np.linalg.svd(X, full_matrices=False)[2][0]
+    best, best_t = np.inf, 0.0
+    for t in np.arange(-reach_m, reach_m + 0.5 * step_m, step_m):
+        e = surface_error(world, Q + t * axis)
+        cost = float(np.nanmean(e * e))
+        if cost < best:
+            best, best_t = cost, t
+    return best_t * axis
+
+
+def fit_rigid(world, P: np.ndarray, iterations: int = 20, h: float = 1e-6, slide: bool = True) -> np.ndarray:
+    """4x4 T minimising sum e(T P)^2 (see :func:`_lm_rigid`); with ``slide``, the local fit is
+    followed by the best slide along the pipe (:func:`axial_slide`) and fitted again: a feature
+    that the estimate placed decimetres off along the pipe is out of reach of the local fit."""
+    T = _lm_rigid(world, P, iterations, h)
+    if slide:
+        Q = P @ T[:3, :3].T + T[:3, 3]
+        S = np.eye(4)
+        S[:3, 3] = axial_slide(world, Q)
+        T = S @ T
+        Q = P @ T[:3, :3].T + T[:3, 3]
+        T = _lm_rigid(world, Q, iterations, h) @ T
+    return T
+
+
+def _lm_rigid(world, P: np.ndarray, iterations: int = 20, h: float = 1e-6) -> np.ndarray:
+    """Levenberg-Marquardt on SE(3) (left perturbation about the map's centroid, numerical
+    Jacobian of the surface distance); a step is kept only if it lowers the cost, so a degenerate
+    direction (axial slide, roll in a round pipe) cannot run away."""
     from pipeodo.lie import so3_exp
 
     c = P.mean(axis=0)
