@@ -22,8 +22,9 @@ What stays from the trajectory: the axis path on scales longer than the window (
 reproduces a constant curvature, so a sag or a long-radius bend keeps its shape), the steps
 between pieces (a dislocated joint keeps its offset in the map), the elbows (delta is
 interpolated across them: the rings are not cross-sections there). What goes: the estimate's
-lateral wander on shorter scales. Measured on the 10-minute gas-main log (docs/profile.md): ring
-map per 12-ft section 1.07 mm -> see BENCHMARKS.md / docs/profile.md for the current figure.
+lateral wander on shorter scales. Measured on a 10-minute gas-main log with the IMU + CAN
+trajectory (docs/profile.md): ring map per 12-ft section 2.63 mm as registered -> 0.30 mm (mean of
+the 30 sections; median 1.01 -> 0.15 mm, the true trajectory gives 0.13 mm).
 
 Pure numpy, no I/O: :func:`fit_axis_anchor` gives an :class:`AxisAnchor` (the correction as a
 function of chainage); :func:`mapping.ring_map.shift_ply` applies it to a written ring map.

@@ -88,6 +88,10 @@ def test_check_writes_every_output_and_says_why_no_georef(joint_report):
     before, after = ply["chainage"] < 102.35, ply["chainage"] > 102.5  # the joint: +18 mm in diameter
     assert abs(np.median(r[before]) - 0.1524) < 0.003
     assert abs(np.median(r[after]) - 0.1614) < 0.003
+    # the map is registered on the pipe axis by default; with the true trajectory that moves the
+    # rings by a fraction of a millimetre (the joint's step is kept: the radii above)
+    anchor = summary["ring_map_anchor"]
+    assert anchor["rings_moved"] > 0 and anchor["max_correction_mm"] < 1.0
     dev = ply["deviation_mm"]
     assert np.isfinite(dev).all()
     assert abs(np.median(dev[before])) < 1.5 and abs(np.median(dev[after]) - 9.0) < 1.5
