@@ -117,7 +117,10 @@ def _run_check(log, log_path, out: Path, trajectory, ground_truth, ring_stride, 
         from mapping.elbows import ElbowParams, detect_elbows
 
         elbows = detect_elbows(traj, start_chainage_m, ElbowParams(diameter_m=robot.pipe.nominal_diameter_m))
-    rings = _log_pass(log, robot, traj, out, ring_stride, voxel_m, start_chainage_m, progress, notes, missing, refine, elbows, traj_source == "ES-UKF estimate",
+    map_traj, bridges = traj, []
+    if anchor_map and traj_source == "ES-UKF estimate" and elbows and "encoders" not in missing and robot.encoders:
+        map_traj, bridges = _bridge_bends(log, robot, traj, elbows, start_chainage_m)
+    rings = _log_pass(log, robot, map_traj, out, ring_stride, voxel_m, start_chainage_m, progress, notes, missing, refine, elbows, traj_source == "ES-UKF estimate",
                       anchor_map)
     cpu["log_pass"] = time.process_time() - t0
     t0 = time.process_time()
@@ -149,6 +152,8 @@ def _run_check(log, log_path, out: Path, trajectory, ground_truth, ring_stride, 
     cpu["report"] = time.process_time() - t0
     summary["cpu_s"] = cpu
     summary["ring_map_anchor"] = rings.get("axis_anchor")
+    if summary["ring_map_anchor"] is not None:
+        summary["ring_map_anchor"]["bends_bridged"] = bridges
     summary["ring_passes"] = {"coarse_rings": rings.get("n_rings", 0), "refined_rings": rings.get("n_refined", 0), "stride": ring_stride,
                               "profiling_frames": rings.get("n_profile", 0), "refine_windows_s": rings.get("refine_windows_s", [])}
     return summary
@@ -628,6 +633,49 @@ def _log_pass(log, robot, traj, out: Path, stride: int, voxel_m: float, start_ch
     elif traj is None and camera:
         notes.append("no trajectory: laser rings cannot be placed along the pipe")
     return res
+
+
+def _bridge_bends(log, robot, traj, elbows, start_chainage_m: float):
+    """The trajectory the rings are placed with: the estimate, with each elbow (its span widened
+    by D + 0.3 m) bridged by dead reckoning on the encoder (:func:`mapping.bend_bridge.bridge_bends`:
+    the filter corrects its vertical drift there in a second or two). Returns (trajectory,
+    bridges as dicts for summary.json)."""
+    import numpy as np
+
+    from drivers.can.decode import EncoderDecoder, unwrap_ticks
+    from mapping.bend_bridge import bridge_bends
+    from mapping.profile import chainage_at
+    from pipeodo.types import CanFrame
+
+    enc = next((e for e in robot.encoders if e.kind == "tether"), robot.encoders[0])
+    dec = EncoderDecoder(enc)
+    t, d, last = [], [], None
+    for m in log.messages(types={CanFrame}):
+        if m.is_error:
+            continue
+        r = dec.decode(m)
+        if r is None:
+            continue
+        last = unwrap_ticks(last, int(r.ticks), int(r.bits))
+        if t and m.t_ns * 1e-9 <= t[-1]:
+            continue
+        t.append(m.t_ns * 1e-9)
+        d.append(last * enc.metres_per_tick * enc.direction)
+    if len(t) < 2:
+        return traj, []
+    ch = chainage_at(traj, traj.t_s, start_chainage_m, 0.1)
+    D = robot.pipe.nominal_diameter_m
+    spans, which = [], []
+    for e in elbows:
+        a, b = np.searchsorted(ch, [e.start_m - D - 0.3, e.end_m + D + 0.3])
+        spans.append((traj.t_s[min(a, len(ch) - 1)], traj.t_s[min(b, len(ch) - 1)]))
+        which.append(e)
+    bridged, bridges = bridge_bends(traj, spans, np.asarray(t), np.asarray(d))
+    out = []
+    for br in bridges:
+        e = min(which, key=lambda e: abs(float(np.interp(0.5 * (br.t0_s + br.t1_s), traj.t_s, ch)) - e.chainage_m))
+        out.append({"elbow_chainage_m": e.chainage_m, "jump_mm": [1e3 * v for v in br.jump_W], "distance_m": br.distance_m})
+    return bridged, out
 
 
 def _anchor_map(ply: Path, coarse, defects, elbows, diameter_m: float) -> dict:
