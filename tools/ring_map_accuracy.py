@@ -159,17 +159,21 @@ def main() -> None:
         ch = np.asarray(ply["chainage"], np.float64)
         P0 = rows[0][1]
         means = []
+        abs_sum, n_sum = 0.0, 0
         for k in np.unique(np.floor((ch - ch.min()) / a.segment_m)):
             sel = np.floor((ch - ch.min()) / a.segment_m) == k
             if sel.sum() < 500:
                 continue
             T = fit_rigid(world, P0[sel])
-            means.append(np.abs(surface_error(world, P0[sel] @ T[:3, :3].T + T[:3, 3])).mean() * 1e3)
+            e_abs = np.abs(surface_error(world, P0[sel] @ T[:3, :3].T + T[:3, 3]))
+            means.append(e_abs.mean() * 1e3)
+            abs_sum, n_sum = abs_sum + float(e_abs.sum()) * 1e3, n_sum + int(e_abs.size)
             if a.per_piece:
                 print(f"piece {ch[sel].min():8.2f} - {ch[sel].max():8.2f} m: {int(sel.sum()):7d} voxels, mean |error| {means[-1]:.3f} mm")
         m = np.array(means)
         print(f"| {a.report.name} | each {a.segment_m:g} m of chainage fitted on its own ({m.size} pieces) | {len(P0)} | "
-              f"{m.mean():.3f} mm (mean of the pieces) | {np.median(m):.3f} mm | {np.percentile(m, 95):.3f} mm (p95 piece) | worst piece {m.max():.3f} mm |")
+              f"{m.mean():.3f} mm (mean of the pieces; {abs_sum / max(n_sum, 1):.3f} mm over their {n_sum} voxels) | {np.median(m):.3f} mm | "
+              f"{np.percentile(m, 95):.3f} mm (p95 piece) | worst piece {m.max():.3f} mm |")
 
 
 if __name__ == "__main__":
