@@ -269,7 +269,7 @@ class Estimator:
             self._stuck += 1
             if self._stuck >= 2:
                 h.reject_input("imu", "stuck", self._ts(t_ns))
-                h.interval("imu", "stuck", self._ts(t_ns) - self._stuck * self.imu_dt, self._ts(t_ns))
+                h.interval("imu", "stuck", self._ts(t_ns) - self._stuck * self.imu_dt, self._ts(t_ns), input=True)
                 return  # dropped: the propagation bridges it as a gap
         else:
             self._stuck = 0
@@ -277,17 +277,17 @@ class Estimator:
         if max(abs(g0), abs(g1), abs(g2)) >= 0.999 * self.gyro_range or max(abs(a0), abs(a1), abs(a2)) >= 0.999 * self.accel_range:
             # clipped: still the best rate available; reported with its interval
             h.reject_input("imu", "saturated", self._ts(t_ns))
-            h.interval("imu", "saturated", self._ts(t_ns) - self.imu_dt, self._ts(t_ns))
+            h.interval("imu", "saturated", self._ts(t_ns) - self.imu_dt, self._ts(t_ns), input=True)
         jump = False
         if last is not None:
             dt = (t_ns - last) * 1e-9
             if dt > self.time_jump_s:
                 # a clock jump, not a journey: the filter skips the interval without motion
-                h.interval("imu", "time_jump", self._ts(last), self._ts(t_ns))
+                h.interval("imu", "time_jump", self._ts(last), self._ts(t_ns), input=True)
                 h.reject_input("imu", "time_jump", self._ts(t_ns))
                 jump = True
             elif dt > self.gap_s:
-                h.interval("imu", "gap", self._ts(last), self._ts(t_ns))
+                h.interval("imu", "gap", self._ts(last), self._ts(t_ns), input=True)
                 h.reject_input("imu", "gap", self._ts(t_ns))  # reported; the gap is bridged, not integrated
         n = self.n_imu
         if n == self.imu_t.shape[0]:

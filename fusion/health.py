@@ -174,6 +174,7 @@ class Health:
         self.rejected: dict[str, int] = defaultdict(int)
         self.nis: dict[str, NisStats] = {}
         self.intervals: list[dict] = []
+        self._input_ids: set[int] = set()  # intervals of inputs (IMU gaps, ...): a rewind keeps them
         self.spd_repairs = 0
         self.off_until: dict[str, float] = {}
         self.window_start: dict[str, int] = {}
@@ -219,13 +220,20 @@ class Health:
     def reject(self, model: str, reason: str) -> None:
         self.rejected[f"{model}:{reason}"] += 1
 
-    def interval(self, source: str, cause: str, t0_s: float, t1_s: float) -> None:
-        """Record (or extend, if it touches the last one of the same cause) an interval."""
+    def interval(self, source: str, cause: str, t0_s: float, t1_s: float, *, input: bool = False) -> None:
+        """Record (or extend, if it touches the last one of the same cause) an interval.
+
+        ``input``: the interval belongs to an input as it arrived (an IMU gap, a stuck or
+        saturated sample), which a rewind of the filter does not replay, so :meth:`restore`
+        keeps it (measurement intervals are recorded again when the queue replays them)."""
         for iv in reversed(self.intervals[-8:]):
             if iv["source"] == source and iv["cause"] == cause and t0_s <= iv["t1_s"] + 1e-9:
                 iv["t1_s"] = max(iv["t1_s"], t1_s)
                 return
-        self.intervals.append({"source": source, "cause": cause, "t0_s": float(t0_s), "t1_s": float(t1_s)})
+        iv = {"source": source, "cause": cause, "t0_s": float(t0_s), "t1_s": float(t1_s)}
+        self.intervals.append(iv)
+        if input:
+            self._input_ids.add(id(iv))
         if self.max_intervals is not None and len(self.intervals) > self.max_intervals:
             self._retire(len(self.intervals) - self.max_intervals // 2)
 
@@ -234,6 +242,8 @@ class Health:
         (in batches of half the bound, so the list is not shifted at every new interval)."""
         old = self.intervals[:n]
         del self.intervals[:n]
+        for iv in old:
+            self._input_ids.discard(id(iv))
         self.n_intervals_retired += n
         for iv in old:
             key = f"{iv['source']}:{iv['cause']}"
@@ -267,8 +277,18 @@ class Health:
         self.rejected = defaultdict(int, rejected)
         self.nis = {k: v.copy() for k, v in nis.items()}  # the snapshot may be restored again
         n = max(0, n_iv - self.n_intervals_retired)
+        kept = [iv for iv in self.intervals[n:] if id(iv) in self._input_ids]  # inputs are not replayed
         del self.intervals[n:]
-        self.intervals[max(0, n - len(tail)):n] = [dict(iv) for iv in tail[max(0, len(tail) - n):]]
+        lo = max(0, n - len(tail))
+        was_input = [id(iv) in self._input_ids for iv in self.intervals[lo:n]]
+        for iv in self.intervals[lo:n]:
+            self._input_ids.discard(id(iv))
+        copies = [dict(iv) for iv in tail[max(0, len(tail) - n):]]
+        self.intervals[lo:n] = copies
+        for iv, flag in zip(copies, was_input):
+            if flag:
+                self._input_ids.add(id(iv))
+        self.intervals.extend(kept)
         self.spd_repairs = spd
 
     # -- summary -------------------------------------------------------------------------

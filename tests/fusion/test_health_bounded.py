@@ -154,3 +154,20 @@ def test_snapshot_restore_rolls_back_nis_and_intervals_across_retirement():
     assert h.summary()["intervals"][-1]["t1_s"] == 39.5
     # retired + kept is the absolute count the snapshot was taken at
     assert h.n_intervals_retired + len(h.intervals) == 40
+
+
+def test_a_rewind_keeps_input_intervals_and_drops_replayed_ones():
+    """IMU gaps are recorded as the samples arrive and are not replayed by a rewind of the
+    filter; measurement intervals are (the queue applies the measurements again)."""
+    from fusion.health import Health
+
+    h = Health()
+    h.interval("zupt", "still", 0.0, 1.0)
+    snap = h.snapshot()
+    h.interval("imu", "gap", 2.0, 2.1, input=True)
+    h.interval("encoder:wheel", "slip", 2.5, 3.0)
+    h.restore(snap)
+    assert [(iv["source"], iv["cause"]) for iv in h.intervals] == [("zupt", "still"), ("imu", "gap")]
+    h.interval("encoder:wheel", "slip", 2.5, 3.0)  # the replay records it again
+    h.restore(snap)  # a second rewind to the same snapshot keeps the gap once
+    assert [(iv["source"], iv["cause"]) for iv in h.intervals] == [("zupt", "still"), ("imu", "gap")]
