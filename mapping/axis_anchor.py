@@ -83,7 +83,8 @@ class AxisAnchor:
     """The lateral correction delta(s) to add to a ring (or a map point) at chainage s.
 
     chainage_m: (G,) increasing knots; delta_W: (G, 3) metres in W; linear in between, the end
-    values held beyond the ends. ``pieces``: straight pieces fitted; ``rings_moved``: rings that
+    values held beyond the ends. ``pieces``: axis fits made (straight pieces; pieces joined across
+    a trajectory jump share one); ``rings_moved``: rings that
     got a correction; ``rms_m`` / ``max_m``: size of the corrections over those rings."""
 
     chainage_m: np.ndarray
