@@ -378,6 +378,10 @@ class _EncoderDistance:
         per = {d.cfg.name: d.stats.as_dict() if hasattr(d.stats, "as_dict") else dict(vars(d.stats)) for d in self.decs}
         return {"decoders": per, "error_frames": self.error_frames}
 
+    def metres(self) -> float | None:
+        """Distance by encoder so far (tether, else the mean of the wheels), or None before a reading."""
+        return self.result()
+
     def result(self) -> float | None:
         dist = {d.cfg.name: abs(self.last[d.cfg.name] - self.first[d.cfg.name]) * d.cfg.metres_per_tick for d in self.decs if d.cfg.name in self.last}
         if not dist:
@@ -526,6 +530,7 @@ def _log_pass(log, robot, traj, out: Path, stride: int, voxel_m: float, start_ch
     bar = _bar(progress, "camera, CAN and GPS")
     k = 0
     k_last, s_last = -(10**9), -np.inf
+    enc_last_map = None  # encoder distance at the last ring written to the map
     spacing_m = robot.pipe.nominal_diameter_m / 12.0
     start_ns, end_ns, dur = log.start_ns, log.end_ns, max(log.duration_s, 1e-9)
     if ImuSample in types:
@@ -575,7 +580,12 @@ def _log_pass(log, robot, traj, out: Path, stride: int, voxel_m: float, start_ch
         T, s_body = place(ring)
         pts = builder.add(ring, T, s_body)
         res["n_rings"] += 1
-        if writer is not None:
+        enc_now = enc.metres() if enc is not None else None
+        if writer is not None and (enc_now is None or enc_last_map is None or abs(enc_now - enc_last_map) >= 0.25 * spacing_m):
+            # the map takes a ring only once the wheels have turned since the last one: at a stop
+            # the rings repeat the same wall while the filter's pose may still move (a stop's
+            # correction: 0.4 m back and 0.25 m up on the gas main), and the profile keeps them
+            enc_last_map = enc_now
             rgb = None
             if last_visual is not None:
                 if last_visual[1] is None:  # colours only: half-size JPEG decode (DCT scaling, ~3x faster)
