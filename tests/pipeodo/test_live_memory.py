@@ -186,6 +186,7 @@ def test_run_session_streams_retired_intervals_and_reports_them(tmp_path, monkey
     assert len(lines) == est["intervals_retired"]["count"] + len(est["intervals"])
     assert lines[-len(est["intervals"]):] == est["intervals"]
     assert f"intervals.jsonl lists all {len(lines)} intervals" in est["intervals_retired"]["note"]
-    assert sum(iv["cause"] == "gap" for iv in lines) == est["rejected"]["imu:gap"] >= 20
+    # the IMU's gaps (a loaded machine may also show an encoder gap: host-stamped CAN at 40x)
+    assert sum(iv["source"] == "imu" and iv["cause"] == "gap" for iv in lines) == est["rejected"]["imu:gap"] >= 20
     on_disk = json.loads((tmp_path / "s" / "summary.json").read_text())
     assert on_disk["drivers"]["estimator"]["intervals_retired"]["count"] == est["intervals_retired"]["count"]
