@@ -98,7 +98,8 @@ def can_from_cdr(data) -> tuple[pt.CanFrame, bool] | None:
     return pt.CanFrame(t, ident, payload[: min(dlc, 8)], bool(ext), bool(err), bool(rtr)), False
 
 
-def _image_format(fmt: str) -> str:
+def image_format(fmt: str) -> str:
+    """pipeodo's image format name for a sensor_msgs/CompressedImage ``format`` string."""
     f = fmt.lower()
     if "png" in f:
         return "png"
@@ -124,7 +125,7 @@ def image_from_cdr(data, kind: pt.ImageKind) -> tuple[pt.ImageFrame, bool] | Non
     off += 4
     if off + size > len(data):
         return None
-    return pt.ImageFrame(t, kind, bytes(data[off : off + size]), _image_format(fmt)), False
+    return pt.ImageFrame(t, kind, bytes(data[off : off + size]), image_format(fmt)), False
 
 
 def decoder_for(key: str):

@@ -27,6 +27,7 @@ import numpy as np
 from pipeodo import types as pt
 from pipeodo.errors import LogError
 from pipeodo.io import ros_types as rt
+from pipeodo.io.cdr_read import image_format
 
 _NS = 1_000_000_000
 
@@ -240,17 +241,8 @@ def imu_from_ros(msg) -> pt.ImuSample:
     return pt.ImuSample(stamp_ns(msg.header.stamp), _xyz(msg.angular_velocity), _xyz(msg.linear_acceleration))
 
 
-def _image_format(fmt: str) -> str:
-    f = fmt.lower()
-    if "png" in f:
-        return "png"
-    if "jpeg" in f or "jpg" in f:
-        return "jpeg"
-    return fmt
-
-
 def image_from_ros(msg, kind: pt.ImageKind) -> pt.ImageFrame:
-    return pt.ImageFrame(stamp_ns(msg.header.stamp), kind, bytes(np.asarray(msg.data, dtype=np.uint8)), _image_format(msg.format))
+    return pt.ImageFrame(stamp_ns(msg.header.stamp), kind, bytes(np.asarray(msg.data, dtype=np.uint8)), image_format(msg.format))
 
 
 def camera_info_from_ros(msg) -> pt.CameraIntrinsics:
