@@ -98,7 +98,7 @@ class AxisAnchor:
         s = np.asarray(chainage_m, dtype=np.float64).reshape(-1)
         if self.chainage_m.size == 0:
             return np.zeros((s.size, 3))
-        return np.stack([np.interp(s, self.chainage_m, self.delta_W[:, k]) for k in range(3)], axis=1)
+        return _interp3(s, self.chainage_m, self.delta_W)
 
     def summary(self) -> dict:
         return {"pieces": self.pieces, "rings_moved": self.rings_moved, "rms_correction_mm": self.rms_m * 1e3, "max_correction_mm": self.max_m * 1e3}

@@ -378,10 +378,6 @@ class _EncoderDistance:
         per = {d.cfg.name: d.stats.as_dict() if hasattr(d.stats, "as_dict") else dict(vars(d.stats)) for d in self.decs}
         return {"decoders": per, "error_frames": self.error_frames}
 
-    def metres(self) -> float | None:
-        """Distance by encoder so far (tether, else the mean of the wheels), or None before a reading."""
-        return self.result()
-
     def result(self) -> float | None:
         dist = {d.cfg.name: abs(self.last[d.cfg.name] - self.first[d.cfg.name]) * d.cfg.metres_per_tick for d in self.decs if d.cfg.name in self.last}
         if not dist:
@@ -580,7 +576,7 @@ def _log_pass(log, robot, traj, out: Path, stride: int, voxel_m: float, start_ch
         T, s_body = place(ring)
         pts = builder.add(ring, T, s_body)
         res["n_rings"] += 1
-        enc_now = enc.metres() if enc is not None else None
+        enc_now = enc.result() if enc is not None else None
         if writer is not None and (enc_now is None or enc_last_map is None or abs(enc_now - enc_last_map) >= 0.25 * spacing_m):
             # the map takes a ring only once the wheels have turned since the last one: at a stop
             # the rings repeat the same wall while the filter's pose may still move (a stop's
@@ -675,15 +671,14 @@ def _bridge_bends(log, robot, traj, elbows, start_chainage_m: float):
         return traj, []
     ch = chainage_at(traj, traj.t_s, start_chainage_m, 0.1)
     D = robot.pipe.nominal_diameter_m
-    spans, which = [], []
+    spans = []
     for e in elbows:
         a, b = np.searchsorted(ch, [e.start_m - D - 0.3, e.end_m + D + 0.3])
         spans.append((traj.t_s[min(a, len(ch) - 1)], traj.t_s[min(b, len(ch) - 1)]))
-        which.append(e)
     bridged, bridges = bridge_bends(traj, spans, np.asarray(t), np.asarray(d))
     out = []
     for br in bridges:
-        e = min(which, key=lambda e: abs(float(np.interp(0.5 * (br.t0_s + br.t1_s), traj.t_s, ch)) - e.chainage_m))
+        e = min(elbows, key=lambda e: abs(float(np.interp(0.5 * (br.t0_s + br.t1_s), traj.t_s, ch)) - e.chainage_m))
         out.append({"elbow_chainage_m": e.chainage_m, "jump_mm": [1e3 * v for v in br.jump_W], "distance_m": br.distance_m})
     return bridged, out
 
