@@ -689,11 +689,13 @@ class Estimator:
 
     def _roll_rate(self, t: float) -> float:
         """Mean roll rate (gyro x minus its bias) over the NHC's window up to t, rad/s."""
+        if self.nhc.axis_offset_m == 0.0:
+            return 0.0  # the NHC's expected sideways speed d w_x is then zero anyway
         i1 = self.k + 1
-        i0 = int(np.searchsorted(self.imu_t[:i1], t - self.nhc.window_s))
+        i0 = int(self.imu_t[:i1].searchsorted(t - self.nhc.window_s))
         if i1 <= i0:
             return 0.0
-        return float(self.imu_g[i0:i1, 0].mean() - self.x[15])
+        return float(self.imu_g[i0:i1, 0].sum()) / (i1 - i0) - float(self.x[15])  # sum / n: a third of mean()'s overhead
 
     def _straight_pipe(self, t: float) -> None:
         sp = self.straight
