@@ -1,4 +1,4 @@
-"""Hardware sources of pipeodo: they yield :mod:`pipeodo.types` measurements.
+"""Hardware sources of pipeodo: they yield :mod:`pipeodo.core.types` measurements.
 
 Sub-packages (each imports only ``pipeodo`` core modules; hardware libraries such as
 ``smbus2`` and ``can`` are imported inside the function that opens a real device):

@@ -17,7 +17,7 @@ sample every phase of the sensor's clock (see :mod:`drivers.i2c.timestamps`). Pi
 a quarter of the time the smallest FIFO of the supported parts (BMI088 gyro, 100 frames)
 takes to fill at the configured rate, at most 20 ms.
 
-Errors: a :class:`pipeodo.errors.DeviceError` from a readout (a NACK storm, a bus gone)
+Errors: a :class:`pipeodo.core.errors.DeviceError` from a readout (a NACK storm, a bus gone)
 is counted; the driver is re-opened (identity check and configuration again) once, and if
 ``max_consecutive_errors`` readouts in a row fail the error propagates to the caller.
 """
@@ -30,8 +30,8 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
-from pipeodo.errors import ConfigError, DeviceError
-from pipeodo.types import ImuSample
+from pipeodo.core.errors import ConfigError, DeviceError
+from pipeodo.core.types import ImuSample
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +79,7 @@ def make_imu_driver(model: str, bus: Any, *, address: int | tuple[int, int] | No
 
 
 def driver_from_config(imu_cfg: Any, bus: Any, **kwargs: Any) -> Any:
-    """A driver for a :class:`pipeodo.config.ImuConfig` (model, rate_hz, ranges)."""
+    """A driver for a :class:`pipeodo.core.config.ImuConfig` (model, rate_hz, ranges)."""
     return make_imu_driver(
         imu_cfg.model,
         bus,

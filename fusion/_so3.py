@@ -1,8 +1,8 @@
 """Compiled SO(3) kernels (numba, cache=True) for the hot paths of the filter.
 
-Same conventions as :mod:`pipeodo.lie` (right perturbation ``R = R_hat @ Exp(dtheta)``); these
+Same conventions as :mod:`pipeodo.core.lie` (right perturbation ``R = R_hat @ Exp(dtheta)``); these
 are scalar (one rotation) versions so that numba loops over sigma points and IMU samples can
-call them without allocation-heavy numpy broadcasting. Tested against :mod:`pipeodo.lie`.
+call them without allocation-heavy numpy broadcasting. Tested against :mod:`pipeodo.core.lie`.
 """
 
 from __future__ import annotations

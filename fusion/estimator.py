@@ -39,9 +39,9 @@ from fusion.queue import MeasurementQueue
 from fusion.sigma_points import make_spd, merwe_weights
 from fusion.state import NP, NR, NV, Layout
 from fusion.update import UpdateResult, gate_threshold, stacked_update, unscented_update
-from pipeodo.errors import PipeodoError
-from pipeodo.lie import R_to_quat_wxyz, hat, quat_wxyz_to_R
-from pipeodo.types import (BodyVelocity, CylinderAxisObservation, EncoderReading, ImuSample, PoseWithCovariance, RelativePose,
+from pipeodo.core.errors import PipeodoError
+from pipeodo.core.lie import R_to_quat_wxyz, hat, quat_wxyz_to_R
+from pipeodo.core.types import (BodyVelocity, CylinderAxisObservation, EncoderReading, ImuSample, PoseWithCovariance, RelativePose,
                            RingProfile, TwistMeasurement)
 
 log = logging.getLogger(__name__)
@@ -61,7 +61,7 @@ class EstimatorError(PipeodoError):
 class Estimator:
     """Error-state UKF over IMU, CAN encoders, wheel odometry, ZUPT and the crawler constraints.
 
-    robot: :class:`pipeodo.config.RobotDescription`. sensors: subset of :data:`ALL_SENSORS`
+    robot: :class:`pipeodo.core.config.RobotDescription`. sensors: subset of :data:`ALL_SENSORS`
     (None: :data:`BASE_SENSORS`, i.e. without the perception models, which only cost state when
     asked for: each of cylinder_axis and icp adds a pose clone); "straight_pipe" assumes a network of straight pipes joined by elbows. init_pose: start from an external
     pose instead of the static interval. record: keep the trajectory and odometry rows.
@@ -853,7 +853,7 @@ class Estimator:
             u = 0.0 if t1 <= t0 else float(np.clip((t - t0) / (t1 - t0), 0.0, 1.0))
             R0 = quat_wxyz_to_R(self.rec_x[i - 1, 3:7])
             R1 = quat_wxyz_to_R(self.rec_x[i, 3:7])
-            from pipeodo.lie import so3_exp, so3_log
+            from pipeodo.core.lie import so3_exp, so3_log
 
             R = R0 @ so3_exp(u * so3_log(R0.T @ R1))
             p = (1 - u) * self.rec_x[i - 1, 0:3] + u * self.rec_x[i, 0:3]

@@ -14,8 +14,8 @@ from __future__ import annotations
 import numpy as np
 
 from fusion.state import NBA, NBG, NP, NR, NV, Layout, new_nominal
-from pipeodo.errors import PipeodoError
-from pipeodo.lie import hat, quat_wxyz_to_R
+from pipeodo.core.errors import PipeodoError
+from pipeodo.core.lie import hat, quat_wxyz_to_R
 
 # priors the robot description does not carry (turn-on biases of a BMI088-class IMU)
 ACCEL_BIAS_PRIOR_M_S2 = 0.08

@@ -9,7 +9,7 @@ Nominal state (one flat float64 array ``x``, preallocated, numba-friendly):
     then, if ``accel_scale``, k_a (3): accelerometer scale errors, f_m - b_a = (1 + k_a) * f
 
 Error state (tangent space, dimension ``n = 15 + E + 6 C``), right perturbation as in
-:mod:`pipeodo.lie`:
+:mod:`pipeodo.core.lie`:
 
     R = R_hat @ Exp(dtheta), p = p_hat + dp, v = v_hat + dv, b = b_hat + db, s = s_hat + ds,
     clones: R_c = R_c_hat @ Exp(dtheta_c), p_c = p_c_hat + dp_c; everything after the clones

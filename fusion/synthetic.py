@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeodo.lie import vee
-from pipeodo.types import EncoderReading, ImuSample
+from pipeodo.core.lie import vee
+from pipeodo.core.types import EncoderReading, ImuSample
 
 G_W = np.array([0.0, 0.0, -9.80665])
 

@@ -1,7 +1,7 @@
 """Geometry front-ends: laser ring, circle/ellipse and cylinder fits, KISS-ICP, visual velocity.
 
 Every front-end is a pure function or a small class working on numpy arrays (no file I/O);
-``pipeodo.pipeline`` decodes the log and wires these into the estimator. Modules:
+``pipeodo.app.pipeline`` decodes the log and wires these into the estimator. Modules:
 
 * :mod:`mapping.ring_extract`: laser-ring pixels in a profiling frame (red dominance, sub-pixel).
 * :mod:`mapping.ring_triangulate`: fisheye rays intersected with the laser plane (C and B).

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeodo.errors import PipeodoError
+from pipeodo.core.errors import PipeodoError
 
 
 class AxisAnchorError(PipeodoError):

@@ -19,7 +19,7 @@ corrected straights before and after do not notice: a rigid offset). The encoder
 (about 1 %) bends the bridge by millimetres over a 2-m span. Measured on the gas main's elbow:
 the two sections 10.2 / 4.2 mm -> 0.54 / 0.31 mm per point (docs/profile.md).
 
-Pure numpy on a :class:`pipeodo.trajectory.Trajectory`; the caller gives the spans and the
+Pure numpy on a :class:`pipeodo.core.trajectory.Trajectory`; the caller gives the spans and the
 encoder's distance as a time series.
 """
 
@@ -29,8 +29,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from pipeodo.errors import PipeodoError
-from pipeodo.lie import quat_wxyz_to_R
+from pipeodo.core.errors import PipeodoError
+from pipeodo.core.lie import quat_wxyz_to_R
 
 
 class BendBridgeError(PipeodoError):

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeodo.errors import PipeodoError
+from pipeodo.core.errors import PipeodoError
 
 log = logging.getLogger(__name__)
 

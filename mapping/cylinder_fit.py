@@ -48,7 +48,7 @@ from numba import njit
 from scipy.spatial import cKDTree
 
 from mapping.circle_fit import gauss_newton
-from pipeodo.errors import PipeodoError
+from pipeodo.core.errors import PipeodoError
 
 log = logging.getLogger(__name__)
 

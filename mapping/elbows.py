@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import ndtr
 
-from pipeodo.trajectory import Trajectory
+from pipeodo.core.trajectory import Trajectory
 from mapping.profile import chainage_at
 from mapping.profile_types import Elbow
 
@@ -89,7 +89,7 @@ def detect_elbows(traj: Trajectory, start_chainage_m: float = 0.0, params: Elbow
     it has one: an estimator's attitude follows the gyro, while its positions integrate the
     velocity and carry corrections (elbows-12in / gas-main: the position path's half-turn lagged
     the truth by 0.3 m with the IMU + CAN estimate, its attitude by 0.2 m)."""
-    from pipeodo.lie import quat_wxyz_to_R
+    from pipeodo.core.lie import quat_wxyz_to_R
 
     forward = quat_wxyz_to_R(traj.quat_wxyz)[:, :, 0]
     s, (p, x) = _on_chainage(traj, [traj.p_WB, forward], start_chainage_m, params.step_m, params.min_step_m)

@@ -1,7 +1,7 @@
 """Georeferencing: W (local odometry frame, z up) -> ENU at the pipe entry -> WGS84; GeoJSON and CSV.
 
 * WGS84 geodetic <-> ECEF <-> ENU (the local tangent plane at the entry fix,
-  ``x_ECEF = x0_ECEF + R_ECEF_ENU @ p_ENU``) is :mod:`pipeodo.geodesy`; its four conversions are re-exported here.
+  ``x_ECEF = x0_ECEF + R_ECEF_ENU @ p_ENU``) is :mod:`pipeodo.core.geodesy`; its four conversions are re-exported here.
 * W -> ENU: W's z is up already (gravity), so the transform is a yaw about up and a translation,
   ``p_ENU = Rz(yaw) p_W + t``: two GPS markers (entry and a point along the axis) fix it; more
   are fitted by weighted least squares (2-D Procrustes, weights from the fixes' horizontal
@@ -28,9 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeodo.errors import PipeodoError
-from pipeodo.geodesy import ecef_to_geodetic, enu_to_geodetic, geodetic_to_ecef, geodetic_to_enu  # noqa: F401
-from pipeodo.trajectory import Trajectory
+from pipeodo.core.errors import PipeodoError
+from pipeodo.core.geodesy import ecef_to_geodetic, enu_to_geodetic, geodetic_to_ecef, geodetic_to_enu  # noqa: F401
+from pipeodo.core.trajectory import Trajectory
 
 logger = logging.getLogger(__name__)
 
@@ -88,7 +88,7 @@ def _origin_index(fixes: Sequence) -> int:
 
 
 def fit_georef(p_W, fixes: Sequence, yaw_rad: float | None = None) -> Georef:
-    """Fit W -> ENU from marker positions in W (K, 3) and their GPS fixes (``pipeodo.types.GpsFix``).
+    """Fit W -> ENU from marker positions in W (K, 3) and their GPS fixes (``pipeodo.core.types.GpsFix``).
 
     The ENU origin is the fix labelled "entry" (else the earliest). ``yaw_rad`` (ENU yaw of W's x
     axis, from a surveyed azimuth) is needed when only one marker is given and overrides the fit."""
@@ -149,7 +149,7 @@ def georef_from_trajectory(
     t = np.clip(np.array([f.t_ns for f in fixes], dtype=np.float64) * 1e-9, traj.t_s[0], traj.t_s[-1])
     p = np.stack([np.interp(t, traj.t_s, traj.p_WB[:, i]) for i in range(3)], axis=1)
     if entry_chainage_m is not None:
-        from pipeodo.trajectory import distance_travelled
+        from pipeodo.core.trajectory import distance_travelled
 
         s = start_chainage_m + distance_travelled(traj)
         for i, f in enumerate(fixes):

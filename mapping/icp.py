@@ -15,7 +15,7 @@ constrains is the component of each point-to-point residual along the local surf
 :func:`icp_information` projects each point-to-point residual onto the normal of the map at
 its correspondence (PCA of the map's k nearest points) and accumulates
 ``Lambda = sum_i J_i^T n_i n_i^T J_i / sigma^2`` over the 6 increment parameters
-``[dtheta, dp]`` (right perturbation, as :mod:`pipeodo.types` covariances). In a straight pipe
+``[dtheta, dp]`` (right perturbation, as :mod:`pipeodo.core.types` covariances). In a straight pipe
 the normals are radial: translation along the axis and rotation about it get (near) zero
 information (normals from 30 neighbours: with 4 mm range noise, 8 neighbours leave normal
 errors whose squares alone give the axis ~3 % of the radial information). A torus (elbow) has
@@ -37,8 +37,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pipeodo.errors import PipeodoError
-from pipeodo.lie import hat
+from pipeodo.core.errors import PipeodoError
+from pipeodo.core.lie import hat
 
 log = logging.getLogger(__name__)
 
@@ -141,7 +141,7 @@ def remap_solution(T_inc: np.ndarray, T_pred: np.ndarray, degenerate: np.ndarray
     The correction ``[dtheta, dp]`` from ``T_pred`` to ``T_inc`` (right perturbation) is
     projected, in length-scaled coordinates, onto the complement of ``degenerate`` (k, 6).
     """
-    from pipeodo.lie import so3_exp, so3_log
+    from pipeodo.core.lie import so3_exp, so3_log
 
     R_p, t_p = T_pred[:3, :3], T_pred[:3, 3]
     d = np.concatenate([so3_log(R_p.T @ T_inc[:3, :3]) * length_m, T_inc[:3, 3] - t_p])

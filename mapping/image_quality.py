@@ -16,7 +16,7 @@ frame does not switch the visual model off and a half-clear lens does not chatte
 the list of fogged intervals (start and end ``t_ns`` and the metric that failed first) for
 the run summary.
 
-Default thresholds, calibrated on simulator frames (``pipeodo.sim.camera_render``, 640x480,
+Default thresholds, calibrated on simulator frames (``pipeodo.services.sim.camera_render``, 640x480,
 12-inch pipes, LED lit): clear frames read contrast 0.05-0.09, sharpness 16-25 and ~280 KLT
 tracks of 300; at half fog (contrast loss 0.35, blur 2 px) 0.03-0.055, 3-4 and 210-270 tracks
 (still usable: the state holds); in full fog (0.7, 4 px) 0.015-0.025, ~0.3 and 0 tracks.

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeodo.errors import PipeodoError
+from pipeodo.core.errors import PipeodoError
 
 
 @dataclass(frozen=True, slots=True)

@@ -34,8 +34,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from pipeodo import lie
-from pipeodo.trajectory import Trajectory, distance_travelled
+from pipeodo.core import lie
+from pipeodo.core.trajectory import Trajectory, distance_travelled
 from mapping.profile_types import ProfileError, RingObservation
 
 logger = logging.getLogger(__name__)

@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from pipeodo.errors import PipeodoError
+from pipeodo.core.errors import PipeodoError
 
 M_PER_FT = 0.3048
 

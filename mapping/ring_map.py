@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeodo.errors import PipeodoError
+from pipeodo.core.errors import PipeodoError
 
 logger = logging.getLogger(__name__)
 

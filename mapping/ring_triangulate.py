@@ -1,8 +1,8 @@
 """Laser-ring triangulation: fisheye rays through ring pixels intersected with the laser plane.
 
 The ring laser (a conic mirror) spans the plane ``normal_C . p_C = offset_m`` in the camera
-frame C (:class:`pipeodo.config.LaserConfig`). A ring pixel is unprojected through the
-equidistant fisheye model (:class:`pipeodo.camera.FisheyeCamera`) to a unit ray ``r_C``; the
+frame C (:class:`pipeodo.core.config.LaserConfig`). A ring pixel is unprojected through the
+equidistant fisheye model (:class:`pipeodo.core.camera.FisheyeCamera`) to a unit ray ``r_C``; the
 wall point is ``p_C = offset_m / (normal_C . r_C) * r_C``. Points are handed on in C, in the
 body frame B (``p_B = R_BC @ p_C + t_BC``) and as 2-D coordinates in the laser plane, where the
 circle and ellipse fits (:mod:`mapping.circle_fit`) work.
@@ -18,9 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeodo.camera import FisheyeCamera
-from pipeodo.config import LaserConfig
-from pipeodo.errors import ConfigError
+from pipeodo.core.camera import FisheyeCamera
+from pipeodo.core.config import LaserConfig
+from pipeodo.core.errors import ConfigError
 
 _MIN_COS = 1e-3  # rays closer than ~0.06 deg to the plane are rejected (range would explode)
 

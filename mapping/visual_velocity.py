@@ -28,9 +28,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from mapping.circle_fit import gauss_newton
-from pipeodo.camera import FisheyeCamera
-from pipeodo.errors import PipeodoError
-from pipeodo.lie import hat
+from pipeodo.core.camera import FisheyeCamera
+from pipeodo.core.errors import PipeodoError
+from pipeodo.core.lie import hat
 
 log = logging.getLogger(__name__)
 

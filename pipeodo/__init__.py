@@ -1,11 +1,12 @@
 """pipeodo: fallback odometry for in-pipe inspection crawlers.
 
-This package holds the core (types, Lie groups, configuration, log and trajectory I/O,
-evaluation, the simulator and the pipeline/CLI wiring). It must stay light to import:
-no hardware library, and neither ``drivers``, ``fusion`` nor ``mapping`` is imported here.
+Three layers, one folder each: ``pipeodo.core`` (types, Lie groups, configuration, camera,
+errors, trajectories), ``pipeodo.services`` (log I/O, simulator, evaluation, reports) and
+``pipeodo.app`` (the estimation session, replay, live, check, CLI). It must stay light to
+import: no hardware library, and neither ``drivers``, ``fusion`` nor ``mapping`` is imported here.
 """
 
-from pipeodo.errors import PipeodoError
+from pipeodo.core.errors import PipeodoError
 
 __all__ = ["PipeodoError", "__version__"]
 __version__ = "0.1.0"

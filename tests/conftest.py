@@ -8,14 +8,14 @@ import pytest
 
 @pytest.fixture
 def robot():
-    from pipeodo.config import RobotDescription
+    from pipeodo.core.config import RobotDescription
 
     return RobotDescription()
 
 
 def make_measurements(t0_ns: int = 1_000_000_000, seconds: float = 2.0, imu_hz: float = 200.0, seed: int = 0):
-    """A deterministic mixed stream of pipeodo.types measurements in time order."""
-    from pipeodo import types as pt
+    """A deterministic mixed stream of pipeodo.core.types measurements in time order."""
+    from pipeodo.core import types as pt
 
     rng = np.random.default_rng(seed)
     out = []
@@ -38,7 +38,7 @@ def make_measurements(t0_ns: int = 1_000_000_000, seconds: float = 2.0, imu_hz: 
 @pytest.fixture
 def small_log(tmp_path, robot):
     """Path of a 2 s run log (rosbag2/MCAP) written by LogWriter, and the measurements in it."""
-    from pipeodo.io import LogWriter
+    from pipeodo.services.io import LogWriter
 
     msgs = make_measurements()
     path = tmp_path / "run"

@@ -1,8 +1,8 @@
-"""The dependency rule of DESIGN.md, checked on the source (module-level imports).
+"""The dependency rule of DESIGN.md as a table of layers, checked on the source.
 
-drivers, fusion and mapping import pipeodo core and never each other; only the wiring
-modules (pipeodo.pipeline, pipeodo.live, pipeodo.cli, pipeodo.commands) combine them;
-pipeodo/__init__.py imports none of them; no hardware library is imported at module level.
+Every import (module level and inside functions) is checked: a layer may import only the layers
+its row names. ``pipeodo/__init__.py`` imports only the core; no hardware library is imported at module
+level (so everything runs and tests on a machine without I2C, CAN or a camera).
 """
 
 import ast
@@ -11,9 +11,29 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("pipeodo", "drivers", "fusion", "mapping")
-WIRING = ("pipeodo/pipeline.py", "pipeodo/frontends.py", "pipeodo/live", "pipeodo/cli.py", "pipeodo/commands/")
+
+#: layer -> the layers it may import (itself included). The folders are the layers.
+MAY_IMPORT = {
+    "pipeodo.core": {"pipeodo.core"},
+    "pipeodo.services": {"pipeodo.core", "pipeodo.services"},
+    "drivers": {"pipeodo.core", "drivers"},
+    "fusion": {"pipeodo.core", "fusion"},
+    "mapping": {"pipeodo.core", "mapping"},
+    "pipeodo.app": {"pipeodo.core", "pipeodo.services", "pipeodo.app", "drivers", "fusion", "mapping"},
+}
 HARDWARE = ("smbus2", "can", "serial", "pyrealsense2")
+
+
+def _layer_of_module(name: str) -> str | None:
+    parts = name.split(".")
+    if parts[0] == "pipeodo":
+        return ".".join(parts[:2]) if len(parts) > 1 else "pipeodo"
+    return parts[0] if parts[0] in MAY_IMPORT else None
+
+
+def _layer_of_path(path: Path) -> str:
+    rel = path.relative_to(ROOT).parts
+    return f"pipeodo.{rel[1]}" if rel[0] == "pipeodo" else rel[0]
 
 
 def _imports(path: Path, module_level_only: bool) -> set[str]:
@@ -22,35 +42,49 @@ def _imports(path: Path, module_level_only: bool) -> set[str]:
     names = set()
     for node in nodes:
         if isinstance(node, ast.Import):
-            names.update(a.name.split(".")[0] for a in node.names)
+            names.update(a.name for a in node.names)
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module.split(".")[0])
+            names.add(node.module)
+            if node.module == "pipeodo":  # from pipeodo import core
+                names.update(f"pipeodo.{a.name}" for a in node.names)
     return names
 
 
 def _sources():
-    for pkg in PACKAGES:
+    for pkg in ("pipeodo", "drivers", "fusion", "mapping"):
         for path in sorted((ROOT / pkg).rglob("*.py")):
-            yield pkg, path
+            if path.parent != ROOT / "pipeodo":  # pipeodo/__init__.py: test_package_init_is_light
+                yield path
 
 
-@pytest.mark.parametrize("pkg,path", list(_sources()), ids=lambda x: str(x) if isinstance(x, str) else x.name)
-def test_dependency_rule(pkg, path):
-    rel = path.relative_to(ROOT).as_posix()
-    if rel.startswith(WIRING):
-        return
-    imported = _imports(path, module_level_only=False)
-    others = {p for p in PACKAGES if p not in (pkg, "pipeodo")}
-    assert not (imported & others), f"{rel} imports {sorted(imported & others)}"
-    if pkg == "pipeodo":
-        assert not (imported & {"drivers", "fusion", "mapping"}), f"core module {rel} imports a sibling package"
+def test_every_source_file_is_in_a_layer():
+    loose = [p.relative_to(ROOT).as_posix() for p in _sources() if _layer_of_path(p) not in MAY_IMPORT]
+    assert not loose, f"files outside pipeodo/core, services, app and the three packages: {loose}"
 
 
-@pytest.mark.parametrize("pkg,path", list(_sources()), ids=lambda x: str(x) if isinstance(x, str) else x.name)
-def test_no_hardware_library_at_module_level(pkg, path):
-    imported = _imports(path, module_level_only=True)
+@pytest.mark.parametrize("path", list(_sources()), ids=lambda p: p.relative_to(ROOT).as_posix())
+def test_dependency_rule(path):
+    layer = _layer_of_path(path)
+    allowed = MAY_IMPORT[layer]
+    wrong = sorted(m for m in _imports(path, module_level_only=False)
+                   if (lay := _layer_of_module(m)) is not None and lay != "pipeodo" and lay not in allowed)
+    assert not wrong, f"{path.relative_to(ROOT)} ({layer}) imports {wrong}; {layer} may import {sorted(allowed)}"
+
+
+@pytest.mark.parametrize("path", list(_sources()), ids=lambda p: p.relative_to(ROOT).as_posix())
+def test_no_hardware_library_at_module_level(path):
+    imported = {m.split(".")[0] for m in _imports(path, module_level_only=True)}
     assert not (imported & set(HARDWARE)), f"{path.relative_to(ROOT)} imports {sorted(imported & set(HARDWARE))} at module level"
 
 
 def test_package_init_is_light():
-    assert _imports(ROOT / "pipeodo" / "__init__.py", module_level_only=False) <= {"pipeodo"}
+    layers = {_layer_of_module(m) for m in _imports(ROOT / "pipeodo" / "__init__.py", module_level_only=False)}
+    assert layers <= {"pipeodo.core"}, f"pipeodo/__init__.py imports {layers}"
+
+
+def test_the_table_catches_a_violation(tmp_path):
+    bad = tmp_path / "bad.py"
+    bad.write_text("def f():\n    from mapping.profile import x\n    import pipeodo.app.cli\n")
+    got = {_layer_of_module(m) for m in _imports(bad, module_level_only=False)}
+    assert got == {"mapping", "pipeodo.app"}
+    assert not got <= MAY_IMPORT["fusion"]

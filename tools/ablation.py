@@ -3,8 +3,8 @@
     python tools/ablation.py LOG [LOG ...] [--configs all,fog,...] [--out DIR] [--jobs 2]
 
 Each LOG (a simulated run log with IMU, CAN, camera and LiDAR; ``pipeodo simulate SC -o LOG``) is
-replayed through ``pipeodo.pipeline.run_log`` once per configuration and evaluated against its
-ground truth (``pipeodo.eval.evaluate``: drift_pct with the VILL-SLAM 10 m yaw+translation
+replayed through ``pipeodo.app.pipeline.run_log`` once per configuration and evaluated against its
+ground truth (``pipeodo.services.eval.evaluate``: drift_pct with the VILL-SLAM 10 m yaw+translation
 alignment, ATE). Configurations:
 
 * ``all``        imu, can, camera, lidar (cylinder axis / ICP by factor selection)
@@ -58,9 +58,9 @@ def fog(img: np.ndarray, veil: float = 0.9, blur_sigma: float = 4.0) -> np.ndarr
 
 
 def true_diameter(log_path: str) -> float | None:
-    from pipeodo.io import open_log
-    from pipeodo.sim.scenario import load_scenario
-    from pipeodo.sim.world import PipeWorld
+    from pipeodo.services.io import open_log
+    from pipeodo.services.sim.scenario import load_scenario
+    from pipeodo.services.sim.world import PipeWorld
 
     with open_log(log_path) as lg:
         text = lg.text("/sim/scenario")
@@ -90,11 +90,12 @@ def log_labels(logs: list[str]) -> dict[str, str]:
 
 
 def run_one(log_path: str, cfg: str, out_root: str, overrides: tuple = (), label: str | None = None) -> dict:
-    from pipeodo.config import apply_overrides
-    from pipeodo.eval import evaluate
-    from pipeodo.io import open_log
-    from pipeodo.pipeline import run_log
-    from pipeodo.trajectory import ground_truth_from_log, read_tum
+    from pipeodo.core.config import apply_overrides
+    from pipeodo.services.eval import evaluate
+    from pipeodo.services.io import open_log
+    from pipeodo.app.pipeline import run_log
+    from pipeodo.core.trajectory import read_tum
+    from pipeodo.services.io.ground_truth import ground_truth_from_log
 
     label = label or Path(log_path).name
     out = Path(out_root) / (label + "_" + cfg.replace("+", "p").replace("-", "no_"))

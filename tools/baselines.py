@@ -30,12 +30,13 @@ from numba import njit
 
 from drivers.can.decode import EncoderDecoder
 from fusion.init import rotation_from_gravity
-from pipeodo.eval import align, associate, evaluate
-from pipeodo.io import open_log
-from pipeodo.lie import R_to_quat_wxyz, quat_wxyz_to_R
-from pipeodo.pipeline import run_log
-from pipeodo.trajectory import Trajectory, ground_truth_from_log, read_tum
-from pipeodo.types import CanFrame, ImuSample
+from pipeodo.services.eval import align, associate, evaluate
+from pipeodo.services.io import open_log
+from pipeodo.core.lie import R_to_quat_wxyz, quat_wxyz_to_R
+from pipeodo.app.pipeline import run_log
+from pipeodo.core.trajectory import Trajectory, read_tum
+from pipeodo.services.io.ground_truth import ground_truth_from_log
+from pipeodo.core.types import CanFrame, ImuSample
 
 
 @njit(cache=True)

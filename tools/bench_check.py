@@ -4,14 +4,14 @@
                                               [--ground-truth | --estimator] [--sensors imu,can]
                                               [--generic-decode] [--out DIR]
 
-Runs :func:`pipeodo.commands.check.run_check` in this process and prints one Markdown row per
+Runs :func:`pipeodo.app.commands.check.run_check` in this process and prints one Markdown row per
 log for BENCHMARKS.md: machine, date, log length, trajectory source, CPU seconds, real-time
 factor (log s / CPU s; > 10 meets "a 10-minute log in under 60 s on one core"), the CPU per
 stage from ``summary["cpu_s"]``, the estimator's own split (message loop, of which the
 front-ends), and the rings of the coarse and the refining pass. The trajectory is what
 ``pipeodo check LOG -o REPORT`` uses by default (the ES-UKF with IMU + CAN) unless
 ``--ground-truth`` (the check's own cost) or ``--sensors``. ``--generic-decode`` reads every
-message through rosbags' deserialiser (the state before pipeodo.io.cdr_read), for comparison.
+message through rosbags' deserialiser (the state before pipeodo.services.io.cdr_read), for comparison.
 CPU time (``time.process_time``), not wall: the machine is shared. Run a log once before
 measuring it if numba's cache may be cold.
 """
@@ -32,10 +32,10 @@ from benchmachine import cpu_model  # noqa: E402  (tools/ is on sys.path when ru
 def _row(log: Path, a, machine: str, date: str) -> str:
     import json
 
-    from pipeodo.commands.check import ESTIMATOR_SENSORS, run_check
+    from pipeodo.app.commands.check import ESTIMATOR_SENSORS, run_check
 
     if a.generic_decode:
-        import pipeodo.io.reader as reader
+        import pipeodo.services.io.reader as reader
 
         real = reader.open_log
 

@@ -21,7 +21,7 @@ from fusion.models import wheel_odometry
 from fusion.sigma_points import merwe_weights
 from fusion.synthetic import make_run
 from fusion.update import unscented_update
-from pipeodo.config import RobotDescription
+from pipeodo.core.config import RobotDescription
 
 
 def _numpy_ukf_step(x, P, Wm, Wc, R, z, lam_n):

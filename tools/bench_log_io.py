@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeodo import types as pt
-from pipeodo.config import RobotDescription
-from pipeodo.io import LogWriter, open_log
+from pipeodo.core import types as pt
+from pipeodo.core.config import RobotDescription
+from pipeodo.services.io import LogWriter, open_log
 
 
 def _jpeg() -> bytes:

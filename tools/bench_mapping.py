@@ -2,7 +2,7 @@
 
     python tools/bench_mapping.py [--scenario straight-12in] [--frames 20] [--t0 8]
 
-Renders consecutive camera frames (pipeodo.sim.camera_render) and LiDAR scans (rays of the
+Renders consecutive camera frames (pipeodo.services.sim.camera_render) and LiDAR scans (rays of the
 LiDAR grid cast into the simulator's PipeWorld with the configured range noise) along the
 true trajectory, then times each stage on one core. Prints rows for BENCHMARKS.md: machine,
 date, stage, median CPU time per call (process time, single-threaded OpenCV and numba, so
@@ -42,12 +42,12 @@ def main(argv=None) -> int:
     from mapping.ring_extract import extract_ring
     from mapping.ring_triangulate import LaserPlane, triangulate_ring
     from mapping.visual_velocity import WallCylinder, estimate_body_velocity
-    from pipeodo.camera import FisheyeCamera
-    from pipeodo.lie import se3_inverse
-    from pipeodo.sim.camera_render import CameraRenderer
-    from pipeodo.sim.motion import simulate_motion
-    from pipeodo.sim.scenario import load_scenario
-    from pipeodo.sim.world import PipeWorld
+    from pipeodo.core.camera import FisheyeCamera
+    from pipeodo.core.lie import se3_inverse
+    from pipeodo.services.sim.camera_render import CameraRenderer
+    from pipeodo.services.sim.motion import simulate_motion
+    from pipeodo.services.sim.scenario import load_scenario
+    from pipeodo.services.sim.world import PipeWorld
 
     sc = load_scenario(a.scenario)
     world = PipeWorld.from_scenario(sc)

@@ -3,9 +3,9 @@
     python tools/bench_pipeline.py LOG [--sensors imu,can,camera,lidar] [--rates ring=2,visual=3,lidar=2] [--seconds S]
 
 Replays LOG (or its first S seconds, copied by time range into a temporary log) through
-``pipeodo.pipeline.run_log`` with OpenCV and numba on one thread, and prints: the CPU time per
+``pipeodo.app.pipeline.run_log`` with OpenCV and numba on one thread, and prints: the CPU time per
 log second of each front-end stage (decode, ring, KLT, image quality, visual velocity, cylinder
-fit, ICP: process time accumulated by pipeodo.frontends), of the keyframe window refinements, of
+fit, ICP: process time accumulated by pipeodo.app.frontends), of the keyframe window refinements, of
 the rest (log reading, CAN decoding, the filter), and the real-time factors (log seconds per CPU
 second, and per wall second on this shared machine), and the memory: peak RSS and its slope
 after the first fifth of the run (RSS sampled every 0.5 s against process time, the slope
@@ -55,8 +55,8 @@ def main(argv=None) -> int:
     import cv2
 
     cv2.setNumThreads(1)
-    from pipeodo.frontends import FrontendRates
-    from pipeodo.pipeline import run_log
+    from pipeodo.app.frontends import FrontendRates
+    from pipeodo.app.pipeline import run_log
 
     rates = FrontendRates.parse(a.rates)
     out = tempfile.mkdtemp(prefix="pipeodo_bench_")

@@ -28,11 +28,11 @@ def main() -> None:
     ap.add_argument("--t0", type=float, default=20.0, help="start time of the benchmarked stretch (s)")
     args = ap.parse_args()
 
-    from pipeodo.sim.camera_render import CameraRenderer
-    from pipeodo.sim.lidar_render import LidarRenderer
-    from pipeodo.sim.motion import simulate_motion
-    from pipeodo.sim.scenario import load_scenario
-    from pipeodo.sim.world import PipeWorld
+    from pipeodo.services.sim.camera_render import CameraRenderer
+    from pipeodo.services.sim.lidar_render import LidarRenderer
+    from pipeodo.services.sim.motion import simulate_motion
+    from pipeodo.services.sim.scenario import load_scenario
+    from pipeodo.services.sim.world import PipeWorld
 
     sc = load_scenario(args.scenario)
     world = PipeWorld.from_scenario(sc)

@@ -35,7 +35,7 @@ def _machine() -> str:
 
 
 def _run(scenario: str, duration: float, sensors: tuple[str, ...], tmp: Path, profile: bool):
-    from pipeodo.sim.simulate import simulate
+    from pipeodo.services.sim.simulate import simulate
 
     out = tmp / f"log_{'_'.join(sensors)}"
     shutil.rmtree(out, ignore_errors=True)

@@ -25,7 +25,7 @@ from test_window_synthetic import core_error, make_problem  # noqa: E402
 
 from fusion.window.factors import make_batches  # noqa: E402
 from fusion.window.solver import linearise, marginal_covariance_last, solve  # noqa: E402
-from pipeodo.config import RobotDescription  # noqa: E402
+from pipeodo.core.config import RobotDescription  # noqa: E402
 
 
 def main(argv=None) -> int:

@@ -66,7 +66,7 @@ def _log_for(recipe, cache: Path) -> Path:
     scenario, duration, sensors, _ = recipe
     out = cache / f"{scenario}-{duration or 'all'}-{sensors.replace(',', '_')}"
     if not out.exists():
-        cmd = [sys.executable, "-m", "pipeodo.cli", "simulate", scenario, "-o", str(out), "--sensors", sensors]
+        cmd = [sys.executable, "-m", "pipeodo.app.cli", "simulate", scenario, "-o", str(out), "--sensors", sensors]
         if duration:
             cmd += ["--duration", str(duration)]
         subprocess.run(cmd, check=True, cwd=ROOT)

@@ -24,8 +24,8 @@ from scipy.stats import chi2
 from fusion.estimator import Estimator
 from fusion.init import ACCEL_BIAS_PRIOR_M_S2
 from fusion.synthetic import make_run
-from pipeodo.config import RobotDescription, apply_overrides
-from pipeodo.lie import quat_wxyz_to_R, so3_log
+from pipeodo.core.config import RobotDescription, apply_overrides
+from pipeodo.core.lie import quat_wxyz_to_R, so3_log
 
 
 def mc_robot(propagation: str = "per_sample") -> RobotDescription:

@@ -71,7 +71,7 @@ def _lm_rigid(world, P: np.ndarray, iterations: int = 20, h: float = 1e-6) -> np
     """Levenberg-Marquardt on SE(3) (left perturbation about the map's centroid, numerical
     Jacobian of the surface distance); a step is kept only if it lowers the cost, so a degenerate
     direction (axial slide, roll in a round pipe) cannot run away."""
-    from pipeodo.lie import so3_exp
+    from pipeodo.core.lie import so3_exp
 
     c = P.mean(axis=0)
 
@@ -122,11 +122,12 @@ def main() -> None:
     a = ap.parse_args()
 
     from mapping.ring_map import read_ply
-    from pipeodo.io import open_log
-    from pipeodo.lie import quat_wxyz_to_R
-    from pipeodo.sim.scenario import load_scenario
-    from pipeodo.sim.world import PipeWorld
-    from pipeodo.trajectory import ground_truth_from_log, read_tum
+    from pipeodo.services.io import open_log
+    from pipeodo.core.lie import quat_wxyz_to_R
+    from pipeodo.services.sim.scenario import load_scenario
+    from pipeodo.services.sim.world import PipeWorld
+    from pipeodo.core.trajectory import read_tum
+    from pipeodo.services.io.ground_truth import ground_truth_from_log
 
     log = open_log(a.log)
     with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:

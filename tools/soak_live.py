@@ -89,9 +89,9 @@ def main() -> None:
 
     from drivers.serial.clock_sync import HostClock
 
-    from pipeodo.config import RobotDescription, apply_overrides
-    from pipeodo.live import run_session
-    from pipeodo.live_sim import SimRig
+    from pipeodo.core.config import RobotDescription, apply_overrides
+    from pipeodo.app.live import run_session
+    from pipeodo.app.live_sim import SimRig
 
     robot = RobotDescription()
     if args.image_scale != 1.0:

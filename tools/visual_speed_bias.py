@@ -8,7 +8,7 @@ geometry) is measured. Prints a row per configuration for BENCHMARKS.md / docs/p
 
     python tools/visual_speed_bias.py elbows-12in --start 30 --end 60 --pairs 16
 
-``--log LOG`` instead measures the pipeline's own front-end (:class:`pipeodo.frontends.FrontEnds`,
+``--log LOG`` instead measures the pipeline's own front-end (:class:`pipeodo.app.frontends.FrontEnds`,
 its rates, the laser-ring wall model) on a simulated log's frames between ``--start`` and ``--end``
 (log seconds) against the log's ground truth, and once more with the true wall in place of the
 ring's, so the wall model's share of the error shows::
@@ -34,11 +34,11 @@ def render_pairs(scenario: str, start: float, end: float, pairs: int, seed: int 
     import cv2
 
     from mapping.visual_velocity import WallCylinder
-    from pipeodo.lie import se3_inverse
-    from pipeodo.sim.camera_render import CameraRenderer
-    from pipeodo.sim.motion import simulate_motion
-    from pipeodo.sim.scenario import load_scenario
-    from pipeodo.sim.world import PipeWorld
+    from pipeodo.core.lie import se3_inverse
+    from pipeodo.services.sim.camera_render import CameraRenderer
+    from pipeodo.services.sim.motion import simulate_motion
+    from pipeodo.services.sim.scenario import load_scenario
+    from pipeodo.services.sim.world import PipeWorld
 
     sc = load_scenario(scenario)
     world = PipeWorld.from_scenario(sc)
@@ -65,13 +65,13 @@ def speed_errors(robot, pairs, *, gradients: bool = True, patch_mean: bool = Tru
 
     import mapping.klt as klt
     from mapping.visual_velocity import estimate_body_velocity
-    from pipeodo.camera import FisheyeCamera
+    from pipeodo.core.camera import FisheyeCamera
 
     cam = FisheyeCamera.from_config(robot.camera)
     s = 0.5
     vcam = FisheyeCamera(int(cam.width * s), int(cam.height * s), cam.fx * s, cam.fy * s, (cam.cx + 0.5) * s - 0.5, (cam.cy + 0.5) * s - 0.5, cam.k)
     T_BC = robot.camera.T_BC.matrix()
-    params = klt.KltParams(max_corners=200, min_tracks=10**6, photometric_refine=photometric, refine_gradients=gradients)  # as pipeodo.frontends
+    params = klt.KltParams(max_corners=200, min_tracks=10**6, photometric_refine=photometric, refine_gradients=gradients)  # as pipeodo.app.frontends
     err = []
     for j0, j1, wall, T01, dt in pairs:
         g = [cv2.imdecode(j, cv2.IMREAD_REDUCED_GRAYSCALE_2) for j in (j0, j1)]
@@ -89,13 +89,13 @@ def log_errors(path: str, start: float, end: float, true_wall: bool):
     import tempfile
 
     from mapping.visual_velocity import WallCylinder
-    from pipeodo.frontends import FrontEnds, FrontendRates
-    from pipeodo.io import open_log
-    from pipeodo.lie import quat_wxyz_to_R, se3_inverse
-    from pipeodo.sim.scenario import load_scenario
-    from pipeodo.sim.world import PipeWorld
-    from pipeodo.trajectory import ground_truth_from_log
-    from pipeodo.types import BodyVelocity, ImageFrame
+    from pipeodo.app.frontends import FrontEnds, FrontendRates
+    from pipeodo.services.io import open_log
+    from pipeodo.core.lie import quat_wxyz_to_R, se3_inverse
+    from pipeodo.services.sim.scenario import load_scenario
+    from pipeodo.services.sim.world import PipeWorld
+    from pipeodo.services.io.ground_truth import ground_truth_from_log
+    from pipeodo.core.types import BodyVelocity, ImageFrame
 
     log = open_log(path)
     gt = ground_truth_from_log(path)

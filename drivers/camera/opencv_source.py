@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeodo.errors import DeviceError
-from pipeodo.types import ImageFrame
+from pipeodo.core.errors import DeviceError
+from pipeodo.core.types import ImageFrame
 
 log = logging.getLogger(__name__)
 
@@ -181,7 +181,7 @@ def open_capture(spec: str | int, width: int | None = None, height: int | None =
 
 
 class CameraSource:
-    """Iterable of :class:`pipeodo.types.ImageFrame` from a capture, paired with triggers."""
+    """Iterable of :class:`pipeodo.core.types.ImageFrame` from a capture, paired with triggers."""
 
     name = "camera"
 

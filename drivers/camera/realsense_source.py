@@ -1,8 +1,8 @@
 """Optional LiDAR / depth source through pyrealsense2 (Intel RealSense L515, D4xx).
 
 ``pip install pipeodo[realsense]`` installs the extra; pyrealsense2 is imported only when a
-source is opened, and its absence is a :class:`~pipeodo.errors.DeviceError` that says how
-to install it. Each depth frame becomes a :class:`pipeodo.types.PointCloud` in the sensor's
+source is opened, and its absence is a :class:`~pipeodo.core.errors.DeviceError` that says how
+to install it. Each depth frame becomes a :class:`pipeodo.core.types.PointCloud` in the sensor's
 optical frame L (x right, y down, z forward), the RealSense depth-frame convention, with
 invalid (zero-depth) points removed and the range cropped to the configured band.
 """
@@ -14,8 +14,8 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 
-from pipeodo.errors import DeviceError
-from pipeodo.types import PointCloud
+from pipeodo.core.errors import DeviceError
+from pipeodo.core.types import PointCloud
 
 
 def _import_rs():

@@ -2,8 +2,8 @@
 
 Interface (docs/architecture.md)::
 
-    dec = EncoderDecoder(encoder_cfg)            # pipeodo.config.EncoderConfig
-    reading = dec.decode(frame)                  # pipeodo.types.CanFrame -> EncoderReading | None
+    dec = EncoderDecoder(encoder_cfg)            # pipeodo.core.config.EncoderConfig
+    reading = dec.decode(frame)                  # pipeodo.core.types.CanFrame -> EncoderReading | None
     dec.stats                                    # DecoderStats: counters, see below
     unwrapped = unwrap_ticks(prev_unwrapped, raw, bits)
 
@@ -46,9 +46,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipeodo.config import EncoderConfig
-from pipeodo.errors import ConfigError
-from pipeodo.types import CanFrame, EncoderReading
+from pipeodo.core.config import EncoderConfig
+from pipeodo.core.errors import ConfigError
+from pipeodo.core.types import CanFrame, EncoderReading
 
 log = logging.getLogger(__name__)
 

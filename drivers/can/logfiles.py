@@ -1,4 +1,4 @@
-"""CAN log files (candump ``-L``, Vector ASC, Vector BLF) <-> :class:`pipeodo.types.CanFrame`.
+"""CAN log files (candump ``-L``, Vector ASC, Vector BLF) <-> :class:`pipeodo.core.types.CanFrame`.
 
 Interface::
 
@@ -10,7 +10,7 @@ ASC and BLF go through python-can's readers and writers (imported lazily). ASC f
 absolute times (``relative_timestamp=False``: the ``date`` header plus the offsets), so a
 log keeps its wall-clock stamps and lines up with the other sensors of a run. Error frames
 are carried through as ``CanFrame(is_error=True)``. A missing file, an unknown suffix or a
-corrupt file raise :class:`pipeodo.errors.LogError` naming the file.
+corrupt file raise :class:`pipeodo.core.errors.LogError` naming the file.
 
 candump files are parsed and written here (the format is one line per frame,
 ``(seconds.micros) channel ID#HEX`` / ``ID#R`` for remote frames, 3 hex digits for a standard
@@ -32,8 +32,8 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
-from pipeodo.errors import LogError
-from pipeodo.types import CanFrame
+from pipeodo.core.errors import LogError
+from pipeodo.core.types import CanFrame
 
 log = logging.getLogger(__name__)
 

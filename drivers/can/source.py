@@ -1,4 +1,4 @@
-"""Live CAN reader: a python-can bus yielding :class:`pipeodo.types.CanFrame`.
+"""Live CAN reader: a python-can bus yielding :class:`pipeodo.core.types.CanFrame`.
 
 Interface::
 
@@ -36,8 +36,8 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from pipeodo.errors import DeviceError
-from pipeodo.types import CanFrame
+from pipeodo.core.errors import DeviceError
+from pipeodo.core.types import CanFrame
 
 log = logging.getLogger(__name__)
 

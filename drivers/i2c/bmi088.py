@@ -47,7 +47,7 @@ import numpy as np
 from drivers.i2c.bus import I2CBus
 from drivers.i2c.common import G, DriverStats, ImuBatch, check_identity, pick_range, verify_register
 from drivers.i2c.timestamps import FifoTimestamper
-from pipeodo.errors import DeviceError
+from pipeodo.core.errors import DeviceError
 
 log = logging.getLogger(__name__)
 

@@ -19,7 +19,7 @@ NACKs: Linux reports an address or data NACK as ``OSError(errno.EREMOTEIO)`` (12
 adapters give ``EIO`` (5) or ``ETIMEDOUT`` (110) for a clock-stretch timeout or arbitration
 loss. Each is retried up to ``retries`` times with exponential backoff (``backoff_s``,
 doubling), and counted. A transaction that still fails is a NACK storm: a
-:class:`pipeodo.errors.DeviceError` naming the bus, address and register. Isolated NACKs
+:class:`pipeodo.core.errors.DeviceError` naming the bus, address and register. Isolated NACKs
 are recovered silently except for the counters (``stats.nacks``, ``stats.recovered``).
 Other OSErrors (ENODEV: adapter gone) raise DeviceError at once.
 
@@ -39,7 +39,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from pipeodo.errors import DeviceError
+from pipeodo.core.errors import DeviceError
 
 log = logging.getLogger(__name__)
 

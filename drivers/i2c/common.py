@@ -12,7 +12,7 @@ Driver interface (MPU-6050/9250, BMI088, LSM6DSOX all follow it)::
     drv.close()                 # put the device to sleep / suspend
 
 A driver does not know the filter: it returns batches; :mod:`drivers.imu_source` turns
-them into :class:`pipeodo.types.ImuSample`. ``now_ns`` is the host clock the timestamps
+them into :class:`pipeodo.core.types.ImuSample`. ``now_ns`` is the host clock the timestamps
 are aligned to (default ``time.time_ns``, the clock of the other pipeodo sources).
 """
 
@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeodo.errors import DeviceError
-from pipeodo.types import ImuSample
+from pipeodo.core.errors import DeviceError
+from pipeodo.core.types import ImuSample
 
 G = 9.80665
 

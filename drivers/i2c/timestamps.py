@@ -40,7 +40,6 @@ Interface::
 from __future__ import annotations
 
 import logging
-import math
 from collections import deque
 from dataclasses import dataclass
 

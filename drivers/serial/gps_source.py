@@ -1,4 +1,4 @@
-"""NMEA GPS over a serial port: an iterable of :class:`pipeodo.types.GpsFix`.
+"""NMEA GPS over a serial port: an iterable of :class:`pipeodo.core.types.GpsFix`.
 
 Fixes are stamped with the host receive time of the GGA sentence (an NMEA receiver
 sends its sentences some tens of milliseconds after the epoch; for entry markers taken
@@ -12,7 +12,7 @@ from collections.abc import Callable, Iterator
 
 from drivers.serial.nmea import GgaSentence, NmeaStream, RmcSentence, gga_to_fix
 from drivers.serial.port import SerialPortReader
-from pipeodo.types import GpsFix
+from pipeodo.core.types import GpsFix
 
 
 class GpsSource(SerialPortReader):

@@ -1,11 +1,11 @@
-"""NMEA 0183 parser for GGA and RMC sentences, with checksums, to :class:`pipeodo.types.GpsFix`.
+"""NMEA 0183 parser for GGA and RMC sentences, with checksums, to :class:`pipeodo.core.types.GpsFix`.
 
 A sentence is ``$TTSSS,field,...*HH\\r\\n``: talker (GP, GN, GL, GA, ...), sentence type,
 comma-separated fields and the checksum ``HH``, the XOR of every byte between ``$`` and
 ``*`` in hexadecimal. Latitude is ``ddmm.mmmm,N|S`` and longitude ``dddmm.mmmm,E|W``.
 
 GGA gives the position fix, its quality, the satellites used, HDOP, the altitude above
-mean sea level and the geoid separation N; :class:`pipeodo.types.GpsFix` carries the
+mean sea level and the geoid separation N; :class:`pipeodo.core.types.GpsFix` carries the
 ellipsoidal height ``h = MSL + N``. RMC gives the date and validity (A/V), speed and course.
 The position covariance is diagonal in ENU: horizontal sigma = HDOP x ``horizontal_sigma_m``
 (the config's user-equivalent range error), vertical sigma = HDOP x ``vertical_sigma_m``.
@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeodo.errors import DeviceError
-from pipeodo.types import GpsFix
+from pipeodo.core.errors import DeviceError
+from pipeodo.core.types import GpsFix
 
 
 class NmeaError(DeviceError):

@@ -10,7 +10,7 @@ import threading
 import time
 from collections.abc import Callable
 
-from pipeodo.errors import DeviceError
+from pipeodo.core.errors import DeviceError
 
 
 def open_serial(port: str, baudrate: int = 921600, timeout_s: float = 0.05):

@@ -119,7 +119,7 @@ class IcpIncrementModel:
         self.clone_t_ns = int(t_ns)
 
     def measurement(self, m):
-        """(z, R, params, k) for a :class:`pipeodo.types.RelativePose` that matches the clone, or (None, reason)."""
+        """(z, R, params, k) for a :class:`pipeodo.core.types.RelativePose` that matches the clone, or (None, reason)."""
         if not m.converged:
             return None, "not_converged"
         if self.clone_t_ns is None or int(m.t0_ns) != self.clone_t_ns:

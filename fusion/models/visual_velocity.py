@@ -1,6 +1,6 @@
 """Laser-scaled visual velocity: the body velocity v_B measured by KLT flow + ring-laser depth.
 
-The front-end (:mod:`mapping.visual_velocity`, wired by :mod:`pipeodo.frontends`) gives the mean
+The front-end (:mod:`mapping.visual_velocity`, wired by :mod:`pipeodo.app.frontends`) gives the mean
 velocity of B over a frame interval [t0, t1], expressed in B, with the camera lever arm and the
 gyro-measured rotation over the interval already removed (``v_B = (R_BC t + (I - R_B0B1) t_BC) / dt``).
 The measurement is stamped at the interval's midpoint, where the mean velocity equals the
@@ -57,7 +57,7 @@ class VisualVelocityModel:
         self.params = np.zeros(1)
 
     def measurement(self, m):
-        """(z, R, params) for a :class:`pipeodo.types.BodyVelocity`, or None if unusable."""
+        """(z, R, params) for a :class:`pipeodo.core.types.BodyVelocity`, or None if unusable."""
         z = np.asarray(m.v_B, dtype=np.float64).reshape(3)
         C = np.asarray(m.covariance, dtype=np.float64).reshape(3, 3)
         if not (np.isfinite(z).all() and np.isfinite(C).all()) or float(np.linalg.norm(z)) > self.max_speed:

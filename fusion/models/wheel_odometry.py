@@ -1,6 +1,6 @@
 """Wheel odometry twist (nav_msgs/Odometry of a robot that already publishes one).
 
-``h(x) = R_WB^T v_W`` (the linear part of :class:`pipeodo.types.TwistMeasurement` ``v_B``) with
+``h(x) = R_WB^T v_W`` (the linear part of :class:`pipeodo.core.types.TwistMeasurement` ``v_B``) with
 R the linear 3x3 block of the message covariance (floored so that a zero covariance, common in
 bags, does not make the update singular). The angular part duplicates the gyro and is not fused.
 """
@@ -11,7 +11,7 @@ import numpy as np
 from numba import njit
 
 from fusion.models._kinematics import body_velocity
-from pipeodo.types import TwistMeasurement
+from pipeodo.core.types import TwistMeasurement
 
 
 @njit(cache=True)

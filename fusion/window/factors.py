@@ -37,8 +37,8 @@ import numpy as np
 
 from fusion.state import GRAVITY_W
 from fusion.window.preintegration import Preintegrated
-from pipeodo.errors import PipeodoError
-from pipeodo.lie import hat, so3_exp, so3_log, so3_right_jacobian, so3_right_jacobian_inv
+from pipeodo.core.errors import PipeodoError
+from pipeodo.core.lie import hat, so3_exp, so3_log, so3_right_jacobian, so3_right_jacobian_inv
 
 SCALE = -1  # key of the encoder-scale block
 KF_DIM = 15

@@ -35,7 +35,7 @@ import numpy as np
 from numba import njit
 
 from fusion._so3 import exp3
-from pipeodo.errors import PipeodoError
+from pipeodo.core.errors import PipeodoError
 
 
 class PreintegrationError(PipeodoError):
@@ -187,7 +187,7 @@ class Preintegrated:
 
     def corrected(self, b_g, b_a):
         """(dR, dv, dp) corrected to first order for biases (b_g, b_a)."""
-        from pipeodo.lie import so3_exp
+        from pipeodo.core.lie import so3_exp
 
         dbg = np.asarray(b_g, dtype=float) - self.b_g0
         dba = np.asarray(b_a, dtype=float) - self.b_a0

@@ -14,7 +14,7 @@ The scheduler is asked ``decide(log_t_s, lag_s=None, behind=None)`` when a refin
 
 ``run(log_t_s, fn, ...)`` decides, and when allowed times ``fn()`` with the injected clock
 (``time.perf_counter`` by default) and returns its result, else None. A refinement that raises a
-:class:`~pipeodo.errors.PipeodoError` (e.g. a singular window) is logged and counted as failed;
+:class:`~pipeodo.core.errors.PipeodoError` (e.g. a singular window) is logged and counted as failed;
 the pipeline goes on with the filter's own state. ``stats()`` gives the counts
 for the run summary: done, skipped (by reason), wall time per refinement and budget used.
 """
@@ -25,7 +25,7 @@ import logging
 import time
 from dataclasses import dataclass
 
-from pipeodo.errors import PipeodoError
+from pipeodo.core.errors import PipeodoError
 
 log = logging.getLogger(__name__)
 

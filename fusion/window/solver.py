@@ -26,7 +26,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from fusion.window.factors import Factor, WindowState, huber_weights, make_batches
-from pipeodo.errors import PipeodoError
+from pipeodo.core.errors import PipeodoError
 
 log = logging.getLogger(__name__)
 

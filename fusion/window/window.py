@@ -57,7 +57,7 @@ from fusion.window.factors import (
 )
 from fusion.window.preintegration import preintegrate
 from fusion.window.solver import marginal_covariance, solve
-from pipeodo.errors import PipeodoError
+from pipeodo.core.errors import PipeodoError
 
 log = logging.getLogger(__name__)
 

@@ -10,7 +10,7 @@ from drivers.devicemodels import stimulus
 from drivers.devicemodels.bmi088 import Bmi088AccelModel, Bmi088GyroModel
 from drivers.i2c.bmi088 import Bmi088
 from imu_rig import concat, match_truth, poll, rig
-from pipeodo.errors import DeviceError
+from pipeodo.core.errors import DeviceError
 
 G = 9.80665
 

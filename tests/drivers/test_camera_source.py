@@ -10,7 +10,7 @@ from drivers.camera.opencv_source import CameraSource, DirectoryCapture, Trigger
 from drivers.camera.realsense_source import depth_to_points
 from drivers.serial.clock_sync import HostClock
 from drivers.serial.trigger_source import TriggerEvent
-from pipeodo.errors import DeviceError
+from pipeodo.core.errors import DeviceError
 
 
 def _render(t_ns, kind):

@@ -8,9 +8,9 @@ import pytest
 from hypothesis import given, strategies as st
 
 from drivers.can.decode import EncoderDecoder, TickUnwrapper, unwrap_ticks
-from pipeodo.config import EncoderConfig
-from pipeodo.errors import ConfigError
-from pipeodo.types import CanFrame
+from pipeodo.core.config import EncoderConfig
+from pipeodo.core.errors import ConfigError
+from pipeodo.core.types import CanFrame
 
 
 def cia406_frame(t_ns, ticks, cob_id=0x185, bits=32, offset=0, dlc=None):
@@ -150,8 +150,8 @@ def test_cia406_offset_beyond_payload_is_config_error():
 
 @pytest.mark.parametrize("protocol", ["cia406", "odrive"])
 def test_decodes_the_simulators_independent_encoder(protocol):
-    """pipeodo.sim encodes from the specifications on its own: decoded distance = its truth."""
-    from pipeodo.sim.encoder_model import EncoderModel
+    """pipeodo.services.sim encodes from the specifications on its own: decoded distance = its truth."""
+    from pipeodo.services.sim.encoder_model import EncoderModel
 
     cfg = EncoderConfig(protocol=protocol, node_id=5, rate_hz=50.0)
     model = EncoderModel(cfg, np.random.default_rng(4), t0_ns=10**18)

@@ -9,9 +9,9 @@ import pytest
 from drivers.can.decode import EncoderDecoder, TickUnwrapper
 from drivers.can.logfiles import format_candump_line, frame_to_message, parse_candump_line, read_can_log, write_can_log
 from drivers.can.source import CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_RESTARTED, CanSource
-from pipeodo.config import EncoderConfig
-from pipeodo.errors import LogError
-from pipeodo.types import CanFrame
+from pipeodo.core.config import EncoderConfig
+from pipeodo.core.errors import LogError
+from pipeodo.core.types import CanFrame
 
 
 @pytest.fixture
@@ -161,7 +161,7 @@ def test_candump_garbage_line_names_file_and_line(tmp_path):
 
 
 def test_bus_that_cannot_open_is_a_device_error():
-    from pipeodo.errors import DeviceError
+    from pipeodo.core.errors import DeviceError
 
     with pytest.raises(DeviceError, match=r"CAN bus socketcan:pipeodo-nonexistent0: cannot be opened"):
         CanSource(interface="socketcan", channel="pipeodo-nonexistent0")

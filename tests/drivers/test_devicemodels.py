@@ -12,8 +12,8 @@ from drivers.devicemodels import stimulus
 from drivers.devicemodels.base import ByteFifo, SimClock, SimI2CBus
 from drivers.devicemodels.mpu6050 import Mpu6050Model
 from drivers.i2c.bus import I2CBus, open_i2c_bus
-from pipeodo.errors import DeviceError
-from pipeodo.types import CanFrame
+from pipeodo.core.errors import DeviceError
+from pipeodo.core.types import CanFrame
 
 
 def mpu(variant="mpu6050"):

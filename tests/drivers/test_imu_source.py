@@ -10,9 +10,9 @@ from drivers.devicemodels.mpu6050 import Mpu6050Model
 from drivers.imu_source import ImuSource, driver_from_config, make_imu_driver
 from drivers.i2c.mpu6050 import Mpu6050
 from imu_rig import rig
-from pipeodo.config import ImuConfig
-from pipeodo.errors import ConfigError, DeviceError
-from pipeodo.types import ImuSample
+from pipeodo.core.config import ImuConfig
+from pipeodo.core.errors import ConfigError, DeviceError
+from pipeodo.core.types import ImuSample
 
 
 def test_loop_yields_time_ordered_samples_at_rate():
@@ -87,7 +87,7 @@ def test_open_imu_source_for_the_live_runner():
     import threading
 
     from drivers.imu_source import open_imu_source
-    from pipeodo.config import RobotDescription
+    from pipeodo.core.config import RobotDescription
 
     clock, sim, bus = rig()
     model = sim.attach(Mpu6050Model(stimulus.constant(), clock))
@@ -114,7 +114,7 @@ def drv_is_awake(model):
 
 def test_open_imu_source_wrong_device_fails_before_run():
     from drivers.imu_source import open_imu_source
-    from pipeodo.config import RobotDescription
+    from pipeodo.core.config import RobotDescription
 
     clock, sim, bus = rig()
     sim.attach(Mpu6050Model(stimulus.constant(), clock))

@@ -10,7 +10,7 @@ from drivers.devicemodels import stimulus
 from drivers.devicemodels.lsm6dsox import Lsm6dsoxModel, tag_byte
 from drivers.i2c.lsm6dsox import Lsm6dsox
 from imu_rig import concat, match_truth, poll, rig
-from pipeodo.errors import DeviceError
+from pipeodo.core.errors import DeviceError
 
 G = 9.80665
 

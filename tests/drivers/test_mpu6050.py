@@ -10,7 +10,7 @@ from drivers.devicemodels import stimulus
 from drivers.devicemodels.mpu6050 import Mpu6050Model
 from drivers.i2c.mpu6050 import Mpu6050
 from imu_rig import concat, match_truth, poll, rig
-from pipeodo.errors import DeviceError
+from pipeodo.core.errors import DeviceError
 
 G = 9.80665
 

@@ -9,7 +9,7 @@ from drivers.devicemodels.trigger_controller import TriggerControllerModel
 from drivers.serial.clock_sync import HostClock, PassiveClockSync
 from drivers.serial.gps_source import GpsSource
 from drivers.serial.trigger_source import TriggerSource
-from pipeodo.errors import DeviceError
+from pipeodo.core.errors import DeviceError
 
 
 def _collect(source, n, timeout_s=5.0):

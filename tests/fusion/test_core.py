@@ -8,7 +8,7 @@ from fusion._so3 import exp3, log3, mat_to_quat_wxyz
 from fusion.sigma_points import merwe_weights, sigma_points
 from fusion.state import Layout, new_nominal, plus, state_minus
 from fusion.update import gate_threshold, ukf_correct
-from pipeodo.lie import R_to_quat_wxyz, so3_exp, so3_log
+from pipeodo.core.lie import R_to_quat_wxyz, so3_exp, so3_log
 
 
 def test_so3_kernels_match_lie():

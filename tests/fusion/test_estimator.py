@@ -7,9 +7,9 @@ from scipy.stats import chi2
 from fusion.estimator import Estimator, EstimatorError
 from fusion.init import ACCEL_BIAS_PRIOR_M_S2, rotation_from_gravity
 from fusion.synthetic import make_run
-from pipeodo.config import RobotDescription, apply_overrides
-from pipeodo.lie import quat_wxyz_to_R, so3_exp, so3_log
-from pipeodo.types import EncoderReading, ImuSample, PoseWithCovariance
+from pipeodo.core.config import RobotDescription, apply_overrides
+from pipeodo.core.lie import quat_wxyz_to_R, so3_exp, so3_log
+from pipeodo.core.types import EncoderReading, ImuSample, PoseWithCovariance
 
 
 @pytest.fixture(scope="module")
@@ -180,7 +180,7 @@ def test_no_state_before_initialisation(robot):
 
 def test_init_from_external_pose(robot):
     run = make_run(robot, 6.0, seed=8, t_static_s=0.5)
-    from pipeodo.lie import R_to_quat_wxyz
+    from pipeodo.core.lie import R_to_quat_wxyz
 
     p0 = PoseWithCovariance(int(run.t_ns[0]), R_to_quat_wxyz(run.R_WB[0]), run.p_WB[0], np.eye(6) * 1e-8)
     est = _run_est(robot, run.measurements(), init_pose=p0)
@@ -213,7 +213,7 @@ def test_nees_small_monte_carlo(robot):
 
 def test_model_with_nis_out_of_band_is_switched_off_and_back_on(robot):
     """A wheel-odometry source that is biased (and claims to be precise) is switched off by itself."""
-    from pipeodo.types import TwistMeasurement
+    from pipeodo.core.types import TwistMeasurement
 
     run = make_run(robot, 20.0, seed=9)
     ms = run.measurements()

@@ -5,7 +5,7 @@ import pytest
 
 from fusion.estimator import Estimator, EstimatorError
 from fusion.synthetic import make_run
-from pipeodo.config import RobotDescription
+from pipeodo.core.config import RobotDescription
 
 
 def test_forget_history_keeps_the_estimate_and_bounds_the_records():

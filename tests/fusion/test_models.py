@@ -7,9 +7,9 @@ from fusion.models import encoder, nonholonomic, wheel_odometry, zupt
 from fusion.models.encoder import EncoderModel
 from fusion.sigma_points import merwe_weights, sigma_points
 from fusion.state import Layout, new_nominal
-from pipeodo.config import RobotDescription
-from pipeodo.lie import so3_exp
-from pipeodo.types import TwistMeasurement
+from pipeodo.core.config import RobotDescription
+from pipeodo.core.lie import so3_exp
+from pipeodo.core.types import TwistMeasurement
 
 
 def _state(v_B, scale=1.01):

@@ -2,7 +2,6 @@
 synthetic Monte Carlo run), the rank-deficient ICP update, factor selection and fog switching."""
 
 import numpy as np
-import pytest
 from scipy.stats import chi2
 
 from fusion.factor_selection import FactorSelector
@@ -11,10 +10,10 @@ from fusion.models.cylinder_axis import CylinderAxisModel, perp_basis
 from fusion.models.icp_increment import IcpIncrementModel, observable_projection
 from fusion.models.visual_velocity import VisualVelocityModel
 from fusion.sigma_points import merwe_weights
-from fusion.state import Layout, new_nominal, plus, state_minus
+from fusion.state import Layout, new_nominal, plus
 from fusion.update import unscented_update
-from pipeodo.lie import so3_exp
-from pipeodo.types import BodyVelocity, CylinderAxisObservation, RelativePose
+from pipeodo.core.lie import so3_exp
+from pipeodo.core.types import BodyVelocity, CylinderAxisObservation, RelativePose
 
 LAYOUT = Layout(n_encoders=1, n_clones=2)  # clone 0: cylinder reference, clone 1: ICP scan
 

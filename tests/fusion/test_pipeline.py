@@ -5,14 +5,14 @@ import json
 import numpy as np
 import pytest
 
-from pipeodo.cli import main
-from pipeodo.errors import ConfigError
-from pipeodo.pipeline import parse_sensors
+from pipeodo.app.cli import main
+from pipeodo.core.errors import ConfigError
+from pipeodo.app.pipeline import parse_sensors
 
 
 @pytest.fixture(scope="module")
 def sim_log(tmp_path_factory):
-    from pipeodo.sim.simulate import simulate
+    from pipeodo.services.sim.simulate import simulate
 
     d = tmp_path_factory.mktemp("sim")
     simulate("straight-12in", d / "log", duration_s=25.0, sensors="imu,can", progress=False)
@@ -40,8 +40,8 @@ def test_run_writes_outputs(sim_log, tmp_path):
     rows = np.loadtxt(out / "trajectory.tum")
     assert rows.shape[1] == 8 and np.all(np.isfinite(rows))
     assert s["path_length_m"] > 1.0
-    from pipeodo.io import open_log
-    from pipeodo.types import Odometry
+    from pipeodo.services.io import open_log
+    from pipeodo.core.types import Odometry
 
     with open_log(out / "odometry") as lg:
         odo = list(lg.messages(types=[Odometry]))

@@ -10,9 +10,9 @@ import numpy as np
 from fusion.estimator import Estimator
 from fusion.synthetic import make_run
 from fusion.window import KeyframeWindow, apply_to_filter
-from pipeodo.config import RobotDescription
-from pipeodo.lie import so3_log
-from pipeodo.types import EncoderReading
+from pipeodo.core.config import RobotDescription
+from pipeodo.core.lie import so3_log
+from pipeodo.core.types import EncoderReading
 
 
 def test_window_on_the_filter_agrees_with_the_filter():

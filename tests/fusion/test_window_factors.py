@@ -22,7 +22,7 @@ from fusion.window.factors import (
     sqrt_information,
 )
 from fusion.window.preintegration import preintegrate
-from pipeodo.lie import so3_exp
+from pipeodo.core.lie import so3_exp
 
 from test_window_synthetic import Truth, imu_samples
 
@@ -228,7 +228,7 @@ def test_lidar_increment_to_body_frame():
 def _J_lidar(R_L, R_BL, p_BL):
     """Finite-difference Jacobian of the body-frame increment w.r.t. the LiDAR perturbation."""
     from fusion.window.factors import relative_pose_to_body
-    from pipeodo.lie import so3_log
+    from pipeodo.core.lie import so3_log
 
     p_L = np.array([0.01, -0.02, 0.3])
     R0, p0, _ = relative_pose_to_body(R_L, p_L, np.eye(6), R_BL, p_BL)

@@ -8,7 +8,7 @@ import pytest
 from scipy.stats import chi2
 
 from fusion.window.preintegration import PreintegrationError, preintegrate
-from pipeodo.lie import so3_log
+from pipeodo.core.lie import so3_log
 
 from test_window_synthetic import Truth, imu_samples, true_deltas
 

@@ -13,8 +13,8 @@ from fusion.window import KeyframeWindow, Refinement, apply_to_filter
 from fusion.window.factors import KF_DIM
 from fusion.window.solver import marginal_covariance_last, solve
 from fusion.window.window import WindowError
-from pipeodo.config import RobotDescription
-from pipeodo.lie import so3_exp, so3_log
+from pipeodo.core.config import RobotDescription
+from pipeodo.core.lie import so3_exp, so3_log
 
 from test_window_synthetic import core_error, make_problem
 
@@ -222,7 +222,6 @@ def test_estimated_pipe_axis_ties_the_keyframes_together():
 
 
 def so3_log_(R):
-    from pipeodo.lie import so3_log
 
     return so3_log(R)
 

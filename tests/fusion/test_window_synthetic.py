@@ -22,7 +22,7 @@ import numpy as np
 from fusion.propagation import noise_densities
 from fusion.state import GRAVITY_W
 from fusion.window.factors import WindowState
-from pipeodo.lie import so3_exp, so3_log
+from pipeodo.core.lie import so3_exp, so3_log
 
 
 def _Rx(a):

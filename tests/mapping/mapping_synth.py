@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeodo.camera import FisheyeCamera
+from pipeodo.core.camera import FisheyeCamera
 
 
 def orthonormal(d):

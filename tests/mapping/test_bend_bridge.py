@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from mapping.bend_bridge import BendBridgeError, bridge_bends
-from pipeodo.lie import R_to_quat_wxyz, so3_exp
-from pipeodo.trajectory import Trajectory
+from pipeodo.core.lie import R_to_quat_wxyz, so3_exp
+from pipeodo.core.trajectory import Trajectory
 
 
 def _arc_run(rate=200.0, v=0.2):

@@ -5,7 +5,7 @@ import pytest
 from mapping_synth import cylinder_cloud, orthonormal, torus_cloud
 
 from mapping.cylinder_fit import crop_range, estimate_normals, fit_cylinder, voxel_downsample
-from pipeodo.errors import PipeodoError
+from pipeodo.core.errors import PipeodoError
 
 R_PIPE = 0.1524
 
@@ -64,7 +64,7 @@ def test_cylinder_with_30pct_outliers(seed):
 
 
 def test_transformed_to_body_frame():
-    from pipeodo.config import RobotDescription
+    from pipeodo.core.config import RobotDescription
 
     rng = np.random.default_rng(5)
     P, c, d = _straight(rng)

@@ -80,8 +80,8 @@ def test_midpoint_from_the_attitude_when_the_position_path_lags():
     """An estimated position path turns late (it integrates a velocity the filter corrects after
     the gyro has turned); the body's attitude follows the gyro: the midpoint comes from it."""
     from mapping.elbows import path_on_chainage
-    from pipeodo.lie import R_to_quat_wxyz
-    from pipeodo.trajectory import Trajectory
+    from pipeodo.core.lie import R_to_quat_wxyz
+    from pipeodo.core.trajectory import Trajectory
 
     ds = 0.02
     s = np.arange(0.0, 30.0, ds)

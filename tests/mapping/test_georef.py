@@ -20,8 +20,8 @@ from mapping.georef import (
     write_frames_csv,
     write_geojson,
 )
-from pipeodo.trajectory import Trajectory
-from pipeodo.types import GpsFix
+from pipeodo.core.trajectory import Trajectory
+from pipeodo.core.types import GpsFix
 
 LAT0, LON0, H0 = 40.7128, -74.0060, 8.0
 
@@ -63,7 +63,7 @@ def _fix(t_ns, p_ENU, label, sigma=0.5):
 
 
 def test_geodesy_round_trip_and_against_vermeille():
-    from pipeodo.sim.gps_model import ecef_to_geodetic as vermeille
+    from pipeodo.services.sim.gps_model import ecef_to_geodetic as vermeille
 
     rng = np.random.default_rng(0)
     lat = rng.uniform(-89, 89, 200)

@@ -5,8 +5,8 @@ import pytest
 from mapping_synth import cylinder_cloud, torus_cloud
 
 from mapping.icp import IcpOdometry, analyse_information
-from pipeodo.errors import PipeodoError
-from pipeodo.lie import se3_from_Rp, se3_inverse, so3_exp
+from pipeodo.core.errors import PipeodoError
+from pipeodo.core.lie import se3_from_Rp, se3_inverse, so3_exp
 
 R_PIPE = 0.1524
 

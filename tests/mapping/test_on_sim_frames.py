@@ -1,4 +1,4 @@
-"""The front-ends on the simulator's own frames and scans (pipeodo.sim), against its truth."""
+"""The front-ends on the simulator's own frames and scans (pipeodo.services.sim), against its truth."""
 
 import numpy as np
 import pytest
@@ -8,10 +8,10 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def sim():
-    from pipeodo.sim.camera_render import CameraRenderer
-    from pipeodo.sim.motion import simulate_motion
-    from pipeodo.sim.scenario import load_scenario
-    from pipeodo.sim.world import PipeWorld
+    from pipeodo.services.sim.camera_render import CameraRenderer
+    from pipeodo.services.sim.motion import simulate_motion
+    from pipeodo.services.sim.scenario import load_scenario
+    from pipeodo.services.sim.world import PipeWorld
 
     sc = load_scenario("straight-12in")
     world = PipeWorld.from_scenario(sc)
@@ -23,7 +23,7 @@ def test_ring_diameter_and_points_on_sim_profile_frame(sim):
     from mapping.circle_fit import fit_ring
     from mapping.ring_extract import extract_ring
     from mapping.ring_triangulate import LaserPlane, triangulate_ring
-    from pipeodo.camera import FisheyeCamera
+    from pipeodo.core.camera import FisheyeCamera
 
     robot, world, truth, rend = sim
     t = 8.0
@@ -47,8 +47,8 @@ def test_ring_diameter_and_points_on_sim_profile_frame(sim):
 def test_visual_speed_on_sim_visual_frames(sim):
     from mapping.klt import KltTracker
     from mapping.visual_velocity import WallCylinder, estimate_body_velocity
-    from pipeodo.camera import FisheyeCamera
-    from pipeodo.lie import se3_inverse
+    from pipeodo.core.camera import FisheyeCamera
+    from pipeodo.core.lie import se3_inverse
 
     robot, world, truth, rend = sim
     cam = FisheyeCamera.from_config(robot.camera)

@@ -15,7 +15,7 @@ from mapping.profile import (
     sector_medians,
 )
 from mapping.profile_types import ProfileError, RingObservation
-from pipeodo.trajectory import Trajectory
+from pipeodo.core.trajectory import Trajectory
 
 D = 0.3048
 

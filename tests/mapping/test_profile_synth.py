@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mapping.profile_types import RingObservation
-from pipeodo import lie
-from pipeodo.trajectory import Trajectory
+from pipeodo.core import lie
+from pipeodo.core.trajectory import Trajectory
 
 
 @dataclass

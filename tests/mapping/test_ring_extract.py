@@ -7,7 +7,7 @@ from mapping_synth import default_camera, dist_to_cylinder, ray_cylinder
 from mapping.circle_fit import fit_ring
 from mapping.ring_extract import extract_ring, red_dominance
 from mapping.ring_triangulate import LaserPlane, triangulate_ring
-from pipeodo.errors import PipeodoError
+from pipeodo.core.errors import PipeodoError
 
 R_PIPE = 0.1524
 

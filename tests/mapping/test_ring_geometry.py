@@ -13,7 +13,7 @@ from mapping.circle_fit import (
     fit_ring,
 )
 from mapping.ring_triangulate import LaserPlane, triangulate_ring
-from pipeodo.config import LaserConfig, RobotDescription
+from pipeodo.core.config import LaserConfig, RobotDescription
 
 R_PIPE = 0.1524  # 12-inch pipe
 
@@ -71,7 +71,7 @@ def test_ray_parallel_to_plane_is_rejected():
 
 
 def test_plane_rejects_zero_normal():
-    from pipeodo.errors import ConfigError
+    from pipeodo.core.errors import ConfigError
 
     with pytest.raises(ConfigError, match="laser.normal_C"):
         LaserPlane.make((0, 0, 0), 0.1)

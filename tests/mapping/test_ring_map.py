@@ -8,7 +8,7 @@ from test_profile_synth import PipeSpec, axis_shift, make_pipe_run, wall_radius
 
 from mapping.profile import ProfileBuilder, poses_at
 from mapping.ring_map import PLY_DTYPE, RingMapError, RingMapWriter, read_ply
-from pipeodo import lie
+from pipeodo.core import lie
 
 
 def test_round_trip_one_point_per_voxel(tmp_path):

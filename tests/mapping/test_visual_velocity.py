@@ -7,9 +7,9 @@ from mapping_synth import default_camera
 
 from mapping.klt import KltParams, KltTracker, to_gray
 from mapping.visual_velocity import WallCylinder, estimate_body_velocity, estimate_translation
-from pipeodo.config import RobotDescription
-from pipeodo.errors import PipeodoError
-from pipeodo.lie import se3_from_Rp, se3_inverse, so3_exp
+from pipeodo.core.config import RobotDescription
+from pipeodo.core.errors import PipeodoError
+from pipeodo.core.lie import se3_from_Rp, se3_inverse, so3_exp
 
 R_PIPE = 0.1524
 TEX_RES = 1e-3  # texture pixel on the wall, m
@@ -257,7 +257,7 @@ def test_photometric_refinement_under_a_changing_gain_gradient():
 
 def test_axis_from_ring_chord():
     from mapping.visual_velocity import axis_from_ring_chord
-    from pipeodo.lie import se3_from_Rp
+    from pipeodo.core.lie import se3_from_Rp
 
     axis_W = np.array([1.0, 0.02, -0.01]) / np.linalg.norm([1.0, 0.02, -0.01])
     T_WB0 = se3_from_Rp(so3_exp([0.01, 0.02, -0.03]), [0.0, 0.004, -0.002])

@@ -3,7 +3,7 @@
 import cv2
 import numpy as np
 
-from pipeodo.camera import FisheyeCamera
+from pipeodo.core.camera import FisheyeCamera
 
 
 def _cam():

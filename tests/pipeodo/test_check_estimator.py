@@ -6,12 +6,14 @@ from pathlib import Path
 
 import pytest
 
-SCENARIOS = Path(__file__).resolve().parents[2] / "pipeodo" / "sim" / "scenarios"
+from pipeodo.services.sim.scenario import SCENARIO_DIR
+
+SCENARIOS = SCENARIO_DIR
 
 
 @pytest.fixture(scope="module")
 def short_log(tmp_path_factory):
-    from pipeodo.sim.simulate import simulate
+    from pipeodo.services.sim.simulate import simulate
 
     tmp = tmp_path_factory.mktemp("check_est")
     text = (SCENARIOS / "gas-main-500ft.toml").read_text()
@@ -26,8 +28,8 @@ def short_log(tmp_path_factory):
 
 
 def test_default_estimator_fuses_imu_and_can_and_the_log_is_opened_once(short_log, monkeypatch):
-    import pipeodo.io.reader as reader
-    from pipeodo.commands.check import ESTIMATOR_SENSORS, run_check
+    import pipeodo.services.io.reader as reader
+    from pipeodo.app.commands.check import ESTIMATOR_SENSORS, run_check
 
     tmp, log = short_log
     opened = []
@@ -51,7 +53,7 @@ def test_default_estimator_fuses_imu_and_can_and_the_log_is_opened_once(short_lo
     assert s["distance"]["estimate_m"] == pytest.approx(s["distance"]["encoder_m"], abs=0.1)
     from rich.console import Console
 
-    from pipeodo.commands.check import _print_summary
+    from pipeodo.app.commands.check import _print_summary
 
     con = Console(record=True, width=200)
     _print_summary(con, s)
@@ -59,7 +61,7 @@ def test_default_estimator_fuses_imu_and_can_and_the_log_is_opened_once(short_lo
 
 
 def test_sensors_option_reaches_the_estimator(short_log):
-    from pipeodo.commands.check import run_check
+    from pipeodo.app.commands.check import run_check
 
     tmp, log = short_log
     s = run_check(log, tmp / "rep_vv", progress=False, sensors="imu,can,camera")

@@ -4,7 +4,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from pipeodo.commands.check import _ImuWatch, _pass_health, _runs
+from pipeodo.app.commands.check import _ImuWatch, _pass_health, _runs
 
 
 def _imu(t_ns, gyro, accel):
@@ -56,7 +56,7 @@ def test_saturation_and_fog_degrade_imu_and_camera():
 
 def test_many_not_assessed_anomalies_make_one_short_line():
     from mapping.profile_types import Defect
-    from pipeodo.commands.check import _not_assessed_note
+    from pipeodo.app.commands.check import _not_assessed_note
 
     few = [Defect("dislocation", 61.46, 3.3, 0.6), Defect("bump", 62.0, 5.0, 0.7)]
     line = _not_assessed_note(few, "in fogged stretches")

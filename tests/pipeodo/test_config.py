@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from pipeodo import config, lie
-from pipeodo.errors import ConfigError
+from pipeodo.core import config, lie
+from pipeodo.core.errors import ConfigError
 
 
 def test_defaults_round_trip_through_toml():

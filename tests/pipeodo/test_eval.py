@@ -1,4 +1,4 @@
-"""pipeodo.eval agrees with evo on the same inputs, and drift_pct gives the numbers geometry predicts."""
+"""pipeodo.services.eval agrees with evo on the same inputs, and drift_pct gives the numbers geometry predicts."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeodo import eval as ev
-from pipeodo import lie
-from pipeodo.errors import TrajectoryError
-from pipeodo.trajectory import Trajectory
+from pipeodo.services import eval as ev
+from pipeodo.core import lie
+from pipeodo.core.errors import TrajectoryError
+from pipeodo.core.trajectory import Trajectory
 
 evo_traj = pytest.importorskip("evo.core.trajectory")
 from evo.core import geometry, metrics, sync  # noqa: E402

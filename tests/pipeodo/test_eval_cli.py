@@ -9,10 +9,10 @@ import sys
 import numpy as np
 import pytest
 
-from pipeodo import lie
-from pipeodo.cli import main
-from pipeodo.eval import evaluate
-from pipeodo.trajectory import Trajectory, read_tum, write_tum
+from pipeodo.core import lie
+from pipeodo.app.cli import main
+from pipeodo.services.eval import evaluate
+from pipeodo.core.trajectory import Trajectory, read_tum, write_tum
 
 
 def _pair(tmp_path, lag=0.0):
@@ -81,13 +81,13 @@ def test_no_overlap_exit_2(tmp_path, capsys):
 
 def test_ground_truth_from_a_log(tmp_path, capsys):
     try:
-        from pipeodo import io
+        from pipeodo.services import io
 
-        io.open_log, io.LogWriter  # noqa: B018 - lazy attributes of pipeodo.io
+        io.open_log, io.LogWriter  # noqa: B018 - lazy attributes of pipeodo.services.io
     except ImportError:
-        pytest.skip("pipeodo.io has no log reader yet")
-    from pipeodo.config import load_robot
-    from pipeodo.types import Pose
+        pytest.skip("pipeodo.services.io has no log reader yet")
+    from pipeodo.core.config import load_robot
+    from pipeodo.core.types import Pose
 
     fe, fg = _pair(tmp_path)
     gt = read_tum(fg)
@@ -104,7 +104,7 @@ def test_ground_truth_from_a_log(tmp_path, capsys):
 
 
 def test_log_detection(tmp_path):
-    from pipeodo.commands.eval_cmd import _is_log
+    from pipeodo.app.commands.eval_cmd import _is_log
 
     mcap = tmp_path / "x.dat"
     mcap.write_bytes(b"\x89MCAP0\r\n" + b"\0" * 8)
@@ -115,14 +115,14 @@ def test_log_detection(tmp_path):
 
 def test_cli_import_does_not_import_numpy():
     code = (
-        "import sys, pipeodo.cli, pipeodo.commands.eval_cmd\n"
-        "heavy = sorted(m for m in ('numpy', 'scipy', 'rosbags', 'pipeodo.eval', 'rich.table') if m in sys.modules)\n"
+        "import sys, pipeodo.app.cli, pipeodo.app.commands.eval_cmd\n"
+        "heavy = sorted(m for m in ('numpy', 'scipy', 'rosbags', 'pipeodo.services.eval', 'rich.table') if m in sys.modules)\n"
         "print(','.join(heavy))\n"
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert res.stdout.strip() == ""
     commands = subprocess.run(
-        [sys.executable, "-c", "from pipeodo.commands import COMMANDS; print([n for n, _ in COMMANDS])"],
+        [sys.executable, "-c", "from pipeodo.app.commands import COMMANDS; print([n for n, _ in COMMANDS])"],
         capture_output=True, text=True, timeout=60, check=True,
     )
     assert "'eval'" in commands.stdout

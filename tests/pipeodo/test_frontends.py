@@ -1,21 +1,21 @@
-"""pipeodo.frontends on the simulator's own frames and scans: decimation, measurement objects
+"""pipeodo.app.frontends on the simulator's own frames and scans: decimation, measurement objects
 against the truth, factor selection, fog, the LiDAR -> body increment transform, the diameter report."""
 
 import numpy as np
 import pytest
 
-from pipeodo.errors import ConfigError
-from pipeodo.frontends import FrontEnds, FrontendRates, increment_to_body, ring_diameter_report
-from pipeodo.lie import se3_inverse, so3_exp, so3_log
-from pipeodo.types import BodyVelocity, CylinderAxisObservation, ImageFrame, PointCloud, RelativePose, RingProfile
+from pipeodo.core.errors import ConfigError
+from pipeodo.app.frontends import FrontEnds, FrontendRates, increment_to_body, ring_diameter_report
+from pipeodo.core.lie import se3_inverse, so3_exp, so3_log
+from pipeodo.core.types import BodyVelocity, CylinderAxisObservation, ImageFrame, PointCloud, RelativePose, RingProfile
 
 
 @pytest.fixture(scope="module")
 def sim():
-    from pipeodo.sim.camera_render import CameraRenderer
-    from pipeodo.sim.motion import simulate_motion
-    from pipeodo.sim.scenario import load_scenario
-    from pipeodo.sim.world import PipeWorld
+    from pipeodo.services.sim.camera_render import CameraRenderer
+    from pipeodo.services.sim.motion import simulate_motion
+    from pipeodo.services.sim.scenario import load_scenario
+    from pipeodo.services.sim.world import PipeWorld
 
     sc = load_scenario("straight-12in")
     world = PipeWorld.from_scenario(sc)
@@ -54,7 +54,7 @@ def test_rates_parse():
     with pytest.raises(ConfigError, match=r"--rates: 'camera=3' must look like ring=2, visual=5 or lidar=2 \(Hz, >= 0\)"):
         FrontendRates.parse("camera=3")
     with pytest.raises(ConfigError, match="front-ends: unknown"):
-        FrontEnds(__import__("pipeodo.config", fromlist=["x"]).RobotDescription(), enabled=("sonar",))
+        FrontEnds(__import__("pipeodo.core.config", fromlist=["x"]).RobotDescription(), enabled=("sonar",))
 
 
 def test_camera_front_ends_give_ring_and_body_velocity(sim):
@@ -82,7 +82,7 @@ def test_camera_front_ends_give_ring_and_body_velocity(sim):
 def test_visual_velocity_pauses_in_a_bend(sim):
     """A body that turned 10 degrees in the last second is in an elbow: the ring's cylinder is not
     the wall there, so no visual velocity (counted), and it resumes once the turn is over."""
-    from pipeodo.frontends import BEND_TURN_RAD, BEND_WINDOW_S
+    from pipeodo.app.frontends import BEND_TURN_RAD, BEND_WINDOW_S
 
     robot, world, truth, rend = sim
     true_motion = _motion(truth)
@@ -195,8 +195,8 @@ def test_ring_report_says_18_inches_against_24_in_records():
 def test_pipeline_with_all_sensors_reports_frontends(tmp_path):
     import json
 
-    from pipeodo.pipeline import parse_sensors, run_log
-    from pipeodo.sim.simulate import simulate
+    from pipeodo.app.pipeline import parse_sensors, run_log
+    from pipeodo.services.sim.simulate import simulate
 
     assert parse_sensors("imu,can,camera,lidar,-icp") == {"imu", "encoder", "zupt", "nonholonomic", "straight_pipe", "visual_velocity", "cylinder_axis"}
     simulate("straight-12in", tmp_path / "log", duration_s=3.5, sensors="imu,can,camera,lidar", progress=False)
@@ -213,7 +213,7 @@ def test_pipeline_with_all_sensors_reports_frontends(tmp_path):
 def test_estimator_counts_window_refinements():
     from fusion.estimator import Estimator
     from fusion.synthetic import make_run
-    from pipeodo.config import RobotDescription
+    from pipeodo.core.config import RobotDescription
 
     robot = RobotDescription()
     run = make_run(robot, 12.0, seed=2)
@@ -233,8 +233,8 @@ def test_a_stale_chord_anchor_is_dropped_and_motion_is_not_asked_past_it():
     next ring instead of asking the estimator for the motion since the old anchor (which a
     replay that forgets history cannot answer, so results depended on the memory policy)."""
     from mapping.visual_velocity import WallCylinder
-    from pipeodo.config import RobotDescription
-    from pipeodo.frontends import CHORD_MAX_AGE_S
+    from pipeodo.core.config import RobotDescription
+    from pipeodo.app.frontends import CHORD_MAX_AGE_S
 
     asked = []
 

@@ -1,4 +1,4 @@
-"""pipeodo.geodesy against published values, the ellipsoid's geometry and an independent inverse."""
+"""pipeodo.core.geodesy against published values, the ellipsoid's geometry and an independent inverse."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeodo.geodesy import (
+from pipeodo.core.geodesy import (
     WGS84_A,
     WGS84_B,
     R_ecef_enu,

@@ -6,14 +6,14 @@ import re
 
 import numpy as np
 
-from pipeodo import types as pt
-from pipeodo.io import LogWriter
+from pipeodo.core import types as pt
+from pipeodo.services.io import LogWriter
 
 
 def run_info(path, *args) -> str:
     from typer.testing import CliRunner
 
-    from pipeodo.cli import app
+    from pipeodo.app.cli import app
 
     res = CliRunner().invoke(app, ["info", str(path), *args])
     assert res.exit_code == 0, res.output
@@ -40,8 +40,8 @@ def test_info_lists_topics_counts_rates(small_log):
 def test_info_flags_gaps_and_backward_stamps(tmp_path, robot):
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from pipeodo.io import convert
-    from pipeodo.io.ros_types import typestore
+    from pipeodo.services.io import convert
+    from pipeodo.services.io.ros_types import typestore
 
     path = tmp_path / "run"
     t = [1_000_000_000 + i * 5_000_000 for i in range(100)]
@@ -65,7 +65,7 @@ def test_info_flags_gaps_and_backward_stamps(tmp_path, robot):
 
 
 def test_info_error_message(tmp_path):
-    from pipeodo.cli import main
+    from pipeodo.app.cli import main
 
     assert main(["info", str(tmp_path / "missing")]) == 2
 
@@ -73,7 +73,7 @@ def test_info_error_message(tmp_path):
 def test_help_registers_info():
     from typer.testing import CliRunner
 
-    from pipeodo.cli import app
+    from pipeodo.app.cli import app
 
     res = CliRunner().invoke(app, ["--help"])
     assert "info" in res.output

@@ -1,4 +1,4 @@
-"""Property tests for pipeodo.lie: round trips, Jacobians against finite differences, adjoint, batches."""
+"""Property tests for pipeodo.core.lie: round trips, Jacobians against finite differences, adjoint, batches."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from pipeodo import lie
+from pipeodo.core import lie
 
 settings.register_profile("pipeodo", max_examples=60, deadline=None)
 settings.load_profile("pipeodo")

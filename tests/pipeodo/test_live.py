@@ -10,10 +10,10 @@ import time
 import numpy as np
 import pytest
 
-from pipeodo import types as pt
-from pipeodo.config import RobotDescription
-from pipeodo.live import LiveRunner, SourceSpec, TimeOrderedQueue, parse_address, quat_wxyz_to_rpy_deg
-from pipeodo.errors import ConfigError
+from pipeodo.core import types as pt
+from pipeodo.core.config import RobotDescription
+from pipeodo.app.live import LiveRunner, SourceSpec, TimeOrderedQueue, parse_address, quat_wxyz_to_rpy_deg
+from pipeodo.core.errors import ConfigError
 
 
 class PacedSource:
@@ -178,7 +178,7 @@ def test_udp_status_stream_is_json():
 
 
 def test_chainage_from_encoder_frames():
-    from pipeodo.sim.encoder_model import encode_cia406
+    from pipeodo.services.sim.encoder_model import encode_cia406
 
     robot = RobotDescription()
     enc = robot.encoders[0]
@@ -202,7 +202,7 @@ def test_rpy_and_address_parsing():
 
 
 def test_live_without_devices_names_the_missing_port(tmp_path, capsys):
-    from pipeodo.cli import main
+    from pipeodo.app.cli import main
 
     rc = main(["live", "-o", str(tmp_path / "o"), "--i2c-bus", "none", "--can", "none", "--camera", "none",
                "--gps-port", str(tmp_path / "ttyGPS"), "--udp", "none"])
@@ -211,14 +211,14 @@ def test_live_without_devices_names_the_missing_port(tmp_path, capsys):
 
 
 def test_speed_needs_simulate(tmp_path, capsys):
-    from pipeodo.cli import main
+    from pipeodo.app.cli import main
 
     assert main(["record", "--speed", "3", "-o", str(tmp_path / "o")]) == 2
     assert "--speed applies to --simulate only" in capsys.readouterr().err
 
 
 def test_inbox_drain_yields_everything_in_order_then_stops_on_close():
-    from pipeodo.live import Inbox
+    from pipeodo.app.live import Inbox
 
     box = Inbox({"imu": None, "camera": 2})
 

@@ -1,5 +1,5 @@
 """End to end: device models feed `pipeodo live` for 20 s; the recorded log replays through
-`pipeodo run` (pipeodo.pipeline.run_log) to the same trajectory."""
+`pipeodo run` (pipeodo.app.pipeline.run_log) to the same trajectory."""
 
 import json
 import subprocess
@@ -8,15 +8,15 @@ import sys
 import numpy as np
 import pytest
 
-from pipeodo import types as pt
-from pipeodo.io import open_log
-from pipeodo.trajectory import read_tum
+from pipeodo.core import types as pt
+from pipeodo.services.io import open_log
+from pipeodo.core.trajectory import read_tum
 
 
 @pytest.mark.slow
 def test_live_recording_replays_to_the_same_trajectory(tmp_path):
     out = tmp_path / "live"
-    cmd = [sys.executable, "-m", "pipeodo.cli", "live", "--simulate", "straight-12in", "-o", str(out),
+    cmd = [sys.executable, "-m", "pipeodo.app.cli", "live", "--simulate", "straight-12in", "-o", str(out),
            "--duration", "20", "--udp", "none", "--image-scale", "0.5"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
@@ -44,7 +44,7 @@ def test_live_recording_replays_to_the_same_trajectory(tmp_path):
     # the live poses are in the recording too (nav_msgs/Odometry)
     assert log.topics["/odometry/fallback"].count == live.t_s.size
 
-    from pipeodo.pipeline import run_log
+    from pipeodo.app.pipeline import run_log
 
     # the live runner fuses IMU + CAN encoders (the perception front-ends run in replay only):
     # replay the recording with the same sensors

@@ -14,10 +14,10 @@ import numpy as np
 
 from fusion.health import MAX_INTERVALS, NIS_WINDOW, NisStats
 from fusion.synthetic import make_run
-from pipeodo import types as pt
-from pipeodo.config import RobotDescription
-from pipeodo.live import JsonlWriter, LiveRunner, OnlineEstimator, SourceSpec
-from pipeodo.sim.encoder_model import EncoderModel
+from pipeodo.core import types as pt
+from pipeodo.core.config import RobotDescription
+from pipeodo.app.live import JsonlWriter, LiveRunner, OnlineEstimator, SourceSpec
+from pipeodo.services.sim.encoder_model import EncoderModel
 
 
 def _stream(robot, duration_s, seed=3, gaps_every_s=None, t0_ns=0):
@@ -168,7 +168,7 @@ def test_run_session_streams_retired_intervals_and_reports_them(tmp_path, monkey
     import fusion.health
 
     from drivers.serial.clock_sync import HostClock
-    from pipeodo.live import run_session
+    from pipeodo.app.live import run_session
 
     monkeypatch.setattr(fusion.health, "MAX_INTERVALS", 16)
     robot = RobotDescription()

@@ -1,14 +1,14 @@
-"""The simulated sources of pipeodo.live_sim deliver the true motion table once, in order, on the clock."""
+"""The simulated sources of pipeodo.app.live_sim deliver the true motion table once, in order, on the clock."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from drivers.serial.clock_sync import HostClock
-from pipeodo import types as pt
-from pipeodo.config import load_robot
-from pipeodo.lie import quat_wxyz_to_R
-from pipeodo.live_sim import SimImuSource, SimTruthSource, analytic_motion
+from pipeodo.core import types as pt
+from pipeodo.core.config import load_robot
+from pipeodo.core.lie import quat_wxyz_to_R
+from pipeodo.app.live_sim import SimImuSource, SimTruthSource, analytic_motion
 
 
 def _run(src):

@@ -1,4 +1,4 @@
-"""pipeodo.io.cdr_read against rosbags' deserialiser: same measurements, alignment, refusals."""
+"""pipeodo.services.io.cdr_read against rosbags' deserialiser: same measurements, alignment, refusals."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeodo import types as pt
-from pipeodo.config import RobotDescription
-from pipeodo.io import LogWriter, cdr_read, open_log
-from pipeodo.io import convert as cv
-from pipeodo.io.ros_types import typestore
+from pipeodo.core import types as pt
+from pipeodo.core.config import RobotDescription
+from pipeodo.services.io import LogWriter, cdr_read, open_log
+from pipeodo.services.io import convert as cv
+from pipeodo.services.io.ros_types import typestore
 
 IMU, CAN, POSE, IMG = "sensor_msgs/msg/Imu", "can_msgs/msg/Frame", "geometry_msgs/msg/PoseStamped", "sensor_msgs/msg/CompressedImage"
 T0 = 1_700_000_000_123_456_789

@@ -1,4 +1,4 @@
-"""pipeodo.types <-> ROS conversions: PointCloud2 layouts, CAN, GPS label, timing stats."""
+"""pipeodo.core.types <-> ROS conversions: PointCloud2 layouts, CAN, GPS label, timing stats."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeodo import types as pt
-from pipeodo.errors import LogError
-from pipeodo.io import convert
-from pipeodo.io.ros_types import typestore
-from pipeodo.io.stats import timing
+from pipeodo.core import types as pt
+from pipeodo.core.errors import LogError
+from pipeodo.services.io import convert
+from pipeodo.services.io.ros_types import typestore
+from pipeodo.services.io.stats import timing
 
 
 def _cloud(pts: np.ndarray, *, step: int, offsets: tuple[int, int, int], bigendian: bool, f64: bool, height: int, pad: int):

@@ -8,8 +8,8 @@ import shutil
 import numpy as np
 import pytest
 
-from pipeodo import types as pt
-from pipeodo.io import LogWriter, open_log
+from pipeodo.core import types as pt
+from pipeodo.services.io import LogWriter, open_log
 
 T0 = 1_000_000_000
 

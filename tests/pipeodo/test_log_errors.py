@@ -8,10 +8,10 @@ import shutil
 import numpy as np
 import pytest
 
-from pipeodo import types as pt
-from pipeodo.config import RobotDescription, apply_overrides
-from pipeodo.errors import LogError
-from pipeodo.io import LogWriter, open_log
+from pipeodo.core import types as pt
+from pipeodo.core.config import RobotDescription, apply_overrides
+from pipeodo.core.errors import LogError
+from pipeodo.services.io import LogWriter, open_log
 
 
 def test_missing_path(tmp_path):
@@ -60,7 +60,7 @@ def test_missing_topic_is_reported_not_an_error(tmp_path, robot, caplog):
     path = tmp_path / "run"
     with LogWriter(path, robot) as w:
         w.write(pt.ImuSample(1000, np.zeros(3), np.zeros(3)))
-    with caplog.at_level(logging.INFO, logger="pipeodo.io.reader"):
+    with caplog.at_level(logging.INFO, logger="pipeodo.services.io.reader"):
         log = open_log(path)
     assert ("lidar", "/lidar/points") in log.missing
     assert "topics of the topic map not in the log:" in caplog.text and "lidar=/lidar/points" in caplog.text
@@ -102,8 +102,8 @@ def test_nonfinite_cloud_points_are_dropped(tmp_path, robot):
 def test_foreign_bag_uses_defaults_with_warning(tmp_path, caplog):
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from pipeodo.io import convert
-    from pipeodo.io.ros_types import typestore
+    from pipeodo.services.io import convert
+    from pipeodo.services.io.ros_types import typestore
 
     store = typestore()
     path = tmp_path / "foreign"
@@ -180,7 +180,7 @@ def test_truncated_bare_mcap_reports_bytes(tmp_path, robot, caplog, cut_at):
 
 
 def test_damaged_chunk_is_skipped_and_reported(tmp_path, robot, caplog):
-    from pipeodo.io.mcap_scan import McapScan
+    from pipeodo.services.io.mcap_scan import McapScan
 
     src = tmp_path / "run"
     stamps = _write_long(src, robot, seconds=2.0)
@@ -198,7 +198,7 @@ def test_damaged_chunk_is_skipped_and_reported(tmp_path, robot, caplog):
     # footer intact: the indexed reader stops at the damage with a message naming the file
     q = tmp_path / "damaged_full.mcap"
     q.write_bytes(bytes(data))
-    from pipeodo.io.sources import RecoveredMcapSource
+    from pipeodo.services.io.sources import RecoveredMcapSource
 
     rec = RecoveredMcapSource(q)
     assert rec.scan.complete and len(rec.scan.damaged) == 1
@@ -210,8 +210,8 @@ def test_damaged_chunk_is_skipped_and_reported(tmp_path, robot, caplog):
 def test_undecodable_message_is_skipped_and_counted(tmp_path, robot, caplog):
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from pipeodo.io import convert
-    from pipeodo.io.ros_types import typestore
+    from pipeodo.services.io import convert
+    from pipeodo.services.io.ros_types import typestore
 
     store = typestore()
     path = tmp_path / "bad"

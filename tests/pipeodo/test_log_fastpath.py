@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeodo import types as pt
-from pipeodo.config import RobotDescription
-from pipeodo.errors import LogError
-from pipeodo.io import LogWriter, open_log
-from pipeodo.io.convert import CdrTemplates, can_to_ros, imu_to_ros, pose_to_ros
-from pipeodo.io.ros_types import typestore
+from pipeodo.core import types as pt
+from pipeodo.core.config import RobotDescription
+from pipeodo.core.errors import LogError
+from pipeodo.services.io import LogWriter, open_log
+from pipeodo.services.io.convert import CdrTemplates, can_to_ros, imu_to_ros, pose_to_ros
+from pipeodo.services.io.ros_types import typestore
 
 T0 = 1_700_000_000_000_000_000
 

@@ -1,4 +1,4 @@
-"""pipeodo.io.mcap_index: selected-channel reading by the MCAP message index = rosbags' stream."""
+"""pipeodo.services.io.mcap_index: selected-channel reading by the MCAP message index = rosbags' stream."""
 
 from __future__ import annotations
 
@@ -7,10 +7,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from pipeodo import types as pt
-from pipeodo.config import RobotDescription
-from pipeodo.io import LogWriter, open_log
-from pipeodo.io.mcap_index import IndexedMcap
+from pipeodo.core import types as pt
+from pipeodo.core.config import RobotDescription
+from pipeodo.services.io import LogWriter, open_log
+from pipeodo.services.io.mcap_index import IndexedMcap
 
 T0 = 1_700_000_000_000_000_000
 MS = 1_000_000
@@ -104,8 +104,8 @@ def test_messages_through_the_index_equal_the_written_ones(messy_log):
 
 
 def test_a_record_that_is_not_the_indexed_message_stops_reading_with_the_file_named(messy_log, tmp_path):
-    from pipeodo.errors import LogError
-    from pipeodo.io.mcap_scan import McapScan
+    from pipeodo.core.errors import LogError
+    from pipeodo.services.io.mcap_scan import McapScan
 
     src = next(messy_log.glob("*.mcap"))
     data = bytearray(src.read_bytes())

@@ -7,10 +7,10 @@ import struct
 import numpy as np
 import pytest
 
-from pipeodo import types as pt
-from pipeodo.io import convert, open_log
-from pipeodo.io.mcap_scan import MAGIC, McapScan
-from pipeodo.io.ros_types import typestore
+from pipeodo.core import types as pt
+from pipeodo.services.io import convert, open_log
+from pipeodo.services.io.mcap_scan import MAGIC, McapScan
+from pipeodo.services.io.ros_types import typestore
 
 
 def _rec(op: int, payload: bytes) -> bytes:
@@ -128,7 +128,7 @@ def test_crc_mismatch_marks_chunk_damaged(tmp_path):
 
 
 def test_not_mcap(tmp_path):
-    from pipeodo.errors import LogError
+    from pipeodo.core.errors import LogError
 
     p = tmp_path / "x.mcap"
     p.write_bytes(b"#ROSBAG V2.0\n")

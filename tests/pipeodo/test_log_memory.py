@@ -7,8 +7,8 @@ import tracemalloc
 
 import numpy as np
 
-from pipeodo import types as pt
-from pipeodo.io import LogWriter, open_log
+from pipeodo.core import types as pt
+from pipeodo.services.io import LogWriter, open_log
 
 
 def _peak_while_reading(path) -> tuple[int, int]:

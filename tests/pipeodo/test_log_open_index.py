@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeodo import types as pt
-from pipeodo.config import RobotDescription
-from pipeodo.io import LogWriter, open_log
+from pipeodo.core import types as pt
+from pipeodo.core.config import RobotDescription
+from pipeodo.services.io import LogWriter, open_log
 
 T0 = 1_700_000_000_000_000_000
 
@@ -52,7 +52,7 @@ def test_open_does_not_read_the_messages(tmp_path, monkeypatch):
 
     with open_log(path) as log:  # reads the robot description (one message) before the patch
         expected = {t: (i.first_ns, i.last_ns, i.count) for t, i in log.topics.items()}
-    import pipeodo.io.reader as reader
+    import pipeodo.services.io.reader as reader
 
     monkeypatch.setattr(AnyReader, "messages", refuse)
     monkeypatch.setattr(reader.RunLog, "_resolve_robot", lambda self, robot: RobotDescription())

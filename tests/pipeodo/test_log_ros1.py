@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeodo import types as pt
-from pipeodo.config import RobotDescription, robot_to_toml
-from pipeodo.io import open_log
+from pipeodo.core import types as pt
+from pipeodo.core.config import RobotDescription, robot_to_toml
+from pipeodo.services.io import open_log
 
 T0 = 1_700_000_000_000_000_000
 
@@ -79,7 +79,7 @@ def test_ros1_bag_reads(ros1_bag):
 def test_ros1_bag_info(ros1_bag):
     from typer.testing import CliRunner
 
-    from pipeodo.cli import app, main
+    from pipeodo.app.cli import app, main
 
     res = CliRunner().invoke(app, ["info", str(ros1_bag)])
     assert res.exit_code == 0, res.output

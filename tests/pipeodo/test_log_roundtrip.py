@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeodo import types as pt
-from pipeodo.config import QUAT_B_OPTICAL_WXYZ, RobotDescription, apply_overrides
-from pipeodo.io import LogWriter, open_log
-from pipeodo.io.ros_types import TOPIC_TYPES, typestore
+from pipeodo.core import types as pt
+from pipeodo.core.config import QUAT_B_OPTICAL_WXYZ, RobotDescription, apply_overrides
+from pipeodo.services.io import LogWriter, open_log
+from pipeodo.services.io.ros_types import TOPIC_TYPES, typestore
 
 
 def _key(m):
@@ -109,7 +109,7 @@ def test_anyreader_lists_design_types(small_log, tmp_path):
 
 
 def test_odometry_and_twist_round_trip(tmp_path, robot):
-    from pipeodo.lie import R_to_quat_wxyz, so3_exp
+    from pipeodo.core.lie import R_to_quat_wxyz, so3_exp
 
     rng = np.random.default_rng(3)
     q = R_to_quat_wxyz(so3_exp(np.array([0.3, -0.2, 1.1])))
@@ -131,7 +131,7 @@ def test_odometry_and_twist_round_trip(tmp_path, robot):
 
 
 def test_writer_refuses_unloggable_and_existing(tmp_path, robot):
-    from pipeodo.errors import LogError
+    from pipeodo.core.errors import LogError
 
     path = tmp_path / "run"
     with LogWriter(path, robot) as w:
@@ -145,7 +145,7 @@ def test_sqlite3_rosbag2_is_read(tmp_path):
     """A rosbag2 with sqlite3 storage (e.g. from an older ros2 bag record) reads the same way."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from pipeodo.io import convert
+    from pipeodo.services.io import convert
 
     store = typestore()
     path = tmp_path / "sq"

@@ -2,10 +2,10 @@
 
 import numpy as np
 
-import pipeodo.pipeline as pipeline
-from pipeodo.io import open_log
-from pipeodo.sim.simulate import simulate
-from pipeodo.trajectory import read_tum
+import pipeodo.app.pipeline as pipeline
+from pipeodo.services.io import open_log
+from pipeodo.services.sim.simulate import simulate
+from pipeodo.core.trajectory import read_tum
 
 
 def test_streamed_outputs_equal_the_unbounded_run(tmp_path, monkeypatch):

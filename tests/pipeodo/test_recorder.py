@@ -5,10 +5,10 @@ import time
 
 import numpy as np
 
-from pipeodo import types as pt
-from pipeodo.config import RobotDescription
-from pipeodo.io import open_log
-from pipeodo.recorder import Recorder
+from pipeodo.core import types as pt
+from pipeodo.core.config import RobotDescription
+from pipeodo.services.io import open_log
+from pipeodo.app.recorder import Recorder
 
 
 def test_wall_clock_flush_makes_data_readable_while_open(tmp_path):

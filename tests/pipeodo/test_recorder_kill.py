@@ -8,13 +8,13 @@ import time
 
 import numpy as np
 
-from pipeodo import types as pt
-from pipeodo.io import open_log
+from pipeodo.core import types as pt
+from pipeodo.services.io import open_log
 
 
 def _record_cmd(out):
     """``pipeodo record`` of a simulated 60 s run into ``out``, small images, no status stream."""
-    return [sys.executable, "-m", "pipeodo.cli", "record", "--simulate", "straight-12in", "-o", str(out),
+    return [sys.executable, "-m", "pipeodo.app.cli", "record", "--simulate", "straight-12in", "-o", str(out),
             "--duration", "60", "--udp", "none", "--image-scale", "0.25"]
 
 

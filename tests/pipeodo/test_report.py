@@ -6,8 +6,8 @@ import re
 import numpy as np
 import pytest
 
-from pipeodo.report.html import diameter_mismatch, render_report
-from pipeodo.report.plots import plot_diameter_oor, plot_oor_heatmap, plot_plan_elevation
+from pipeodo.services.report.html import diameter_mismatch, render_report
+from pipeodo.services.report.plots import plot_diameter_oor, plot_oor_heatmap, plot_plan_elevation
 
 
 def _summary(**kw):

@@ -8,7 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-SCENARIOS = Path(__file__).resolve().parents[2] / "pipeodo" / "sim" / "scenarios"
+from pipeodo.services.sim.scenario import SCENARIO_DIR
+
+SCENARIOS = SCENARIO_DIR
 
 
 def _scenario(tmp: Path, start_m: float, distance_m: float, fog: tuple[float, float] | None = None, name: str = "gas-main-500ft") -> Path:
@@ -30,7 +32,7 @@ FOG = (103.0, 103.3)  # camera chainage of the moved fog: after the joint, so th
 
 @pytest.fixture(scope="module")
 def joint_log(tmp_path_factory):
-    from pipeodo.sim.simulate import simulate
+    from pipeodo.services.sim.simulate import simulate
 
     tmp = tmp_path_factory.mktemp("check")
     log = tmp / "joint"
@@ -42,7 +44,7 @@ def joint_log(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def joint_report(joint_log):
-    from pipeodo.commands.check import run_check
+    from pipeodo.app.commands.check import run_check
 
     tmp, log = joint_log
     summary = run_check(log, tmp / "report", ground_truth=True, start_chainage_m=101.8, progress=False)  # fast path: stride 4 + refinement
@@ -105,8 +107,8 @@ def test_check_writes_every_output_and_says_why_no_georef(joint_report):
 def test_check_cli_without_camera_says_what_is_missing(joint_log, tmp_path):
     from typer.testing import CliRunner
 
-    from pipeodo.cli import app
-    from pipeodo.sim.simulate import simulate
+    from pipeodo.app.cli import app
+    from pipeodo.services.sim.simulate import simulate
 
     tmp, _ = joint_log
     log = tmp_path / "imu_only"
@@ -141,8 +143,8 @@ def test_check_reports_the_fogged_stretch_with_chainage(joint_report):
 
 
 def test_check_flags_the_stormwater_diameter_mismatch(tmp_path):
-    from pipeodo.commands.check import run_check
-    from pipeodo.sim.simulate import simulate
+    from pipeodo.app.commands.check import run_check
+    from pipeodo.services.sim.simulate import simulate
 
     log = tmp_path / "storm"
     simulate(_scenario(tmp_path, 0.6, 0.5, name="stormwater-18in"), log, duration_s=4.0, sensors="imu,can,camera", progress=False)

@@ -5,13 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeodo import lie
-from pipeodo.errors import TrajectoryError
-from pipeodo.trajectory import (
+from pipeodo.core import lie
+from pipeodo.core.errors import TrajectoryError
+from pipeodo.core.trajectory import (
     Trajectory,
     distance_travelled,
     from_poses,
-    ground_truth_from_log,
     interpolate,
     path_length_m,
     read_kitti,
@@ -19,7 +18,8 @@ from pipeodo.trajectory import (
     write_kitti,
     write_tum,
 )
-from pipeodo.types import Pose
+from pipeodo.core.types import Pose
+from pipeodo.services.io.ground_truth import ground_truth_from_log
 
 
 def helix(n=200, t0=1_700_000_000.0, dt=0.005):
@@ -203,12 +203,12 @@ def test_ground_truth_from_log_packs_many_poses_in_chunks_and_sorts(caplog):
 
 def test_ground_truth_from_a_written_log(tmp_path):
     try:
-        from pipeodo import io
+        from pipeodo.services import io
 
-        io.open_log, io.LogWriter  # noqa: B018 - lazy attributes of pipeodo.io
+        io.open_log, io.LogWriter  # noqa: B018 - lazy attributes of pipeodo.services.io
     except ImportError:
-        pytest.skip("pipeodo.io has no log reader yet")
-    from pipeodo.config import load_robot
+        pytest.skip("pipeodo.services.io has no log reader yet")
+    from pipeodo.core.config import load_robot
 
     tr = helix(50, t0=100.0)
     out = tmp_path / "run"

@@ -7,9 +7,9 @@ import struct
 import numpy as np
 import pytest
 
-from pipeodo.config import EncoderConfig, EncoderSimTruth
-from pipeodo.errors import ConfigError
-from pipeodo.sim.encoder_model import EncoderModel
+from pipeodo.core.config import EncoderConfig, EncoderSimTruth
+from pipeodo.core.errors import ConfigError
+from pipeodo.services.sim.encoder_model import EncoderModel
 
 RATE = 200.0
 

@@ -6,8 +6,8 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeodo.config import GpsConfig
-from pipeodo.sim.gps_model import GpsModel, ecef_to_geodetic, enu_to_geodetic, geodetic_to_ecef
+from pipeodo.core.config import GpsConfig
+from pipeodo.services.sim.gps_model import GpsModel, ecef_to_geodetic, enu_to_geodetic, geodetic_to_ecef
 
 A, F = 6378137.0, 1 / 298.257223563
 B = A * (1 - F)

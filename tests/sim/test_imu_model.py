@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from pipeodo.config import ImuConfig, ImuSimTruth
-from pipeodo.sim.imu_model import G_W, ImuModel, ar1, specific_force_B
+from pipeodo.core.config import ImuConfig, ImuSimTruth
+from pipeodo.services.sim.imu_model import G_W, ImuModel, ar1, specific_force_B
 
 RATE = 200.0
 

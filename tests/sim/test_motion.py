@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeodo.lie import so3_log
-from pipeodo.sim.motion import simulate_motion
-from pipeodo.sim.scenario import load_scenario, scenario_from_toml
-from pipeodo.sim.world import PipeWorld
+from pipeodo.core.lie import so3_log
+from pipeodo.services.sim.motion import simulate_motion
+from pipeodo.services.sim.scenario import load_scenario, scenario_from_toml
+from pipeodo.services.sim.world import PipeWorld
 
 CALM = """
 name = "calm"
@@ -158,7 +158,7 @@ def _hann_cdf(y, L):
 def test_turn_rate_ramps_smoothly_over_the_wheelbase_at_elbow_ends():
     """The rate about the bend axis is v kappa W(s), W the Hann-smoothed elbow indicator (no jump
     at the elbow ends, no spline overshoot), and the heading at the elbow midpoint is the pipe's."""
-    from pipeodo.sim.motion import WHEELBASE_DEFAULT_M
+    from pipeodo.services.sim.motion import WHEELBASE_DEFAULT_M
 
     sc = scenario_from_toml(CALM, "calm")
     w = PipeWorld.from_scenario(sc)
@@ -188,7 +188,7 @@ def test_turn_rate_ramps_smoothly_over_the_wheelbase_at_elbow_ends():
 
 
 def test_wheelbase_average_is_the_centreline_on_straights_and_cuts_bends_by_sigma2_over_2rb():
-    from pipeodo.sim.motion import wheelbase_centreline
+    from pipeodo.services.sim.motion import wheelbase_centreline
 
     sc = scenario_from_toml(CALM, "calm")
     w = PipeWorld.from_scenario(sc)

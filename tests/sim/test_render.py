@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 from scipy.ndimage import map_coordinates
 
-from pipeodo.camera import FisheyeCamera
-from pipeodo.config import apply_overrides
-from pipeodo.lie import se3_from_Rp, so3_exp
-from pipeodo.sim.camera_render import CameraRenderer
-from pipeodo.sim.lidar_render import LidarRenderer
-from pipeodo.sim.scenario import load_scenario
-from pipeodo.sim.world import PipeWorld
+from pipeodo.core.camera import FisheyeCamera
+from pipeodo.core.config import apply_overrides
+from pipeodo.core.lie import se3_from_Rp, so3_exp
+from pipeodo.services.sim.camera_render import CameraRenderer
+from pipeodo.services.sim.lidar_render import LidarRenderer
+from pipeodo.services.sim.scenario import load_scenario
+from pipeodo.services.sim.world import PipeWorld
 
 
 def _pose(world, s, dy=0.0, dz=-0.03, tilt=(0.0, 0.0, 0.0)):

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from pipeodo.errors import ConfigError
-from pipeodo.sim.scenario import list_scenarios, load_scenario, network_length_estimate, scenario_from_toml
+from pipeodo.core.errors import ConfigError
+from pipeodo.services.sim.scenario import list_scenarios, load_scenario, network_length_estimate, scenario_from_toml
 
 SHIPPED = ["duct-90", "elbows-12in", "gas-main-500ft", "stormwater-18in", "straight-12in"]
 

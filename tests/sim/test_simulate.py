@@ -14,13 +14,13 @@ import json
 import numpy as np
 import pytest
 
-from pipeodo.io import open_log
-from pipeodo.io import ros_types as rt
-from pipeodo.lie import quat_wxyz_to_R, so3_log
-from pipeodo.sim.scenario import scenario_from_toml
-from pipeodo.sim.simulate import ALL_SENSORS, parse_sensors, simulate
-from pipeodo.sim.world import PipeWorld
-from pipeodo.types import CanFrame, GpsFix, ImuSample, Pose
+from pipeodo.services.io import open_log
+from pipeodo.services.io import ros_types as rt
+from pipeodo.core.lie import quat_wxyz_to_R, so3_log
+from pipeodo.services.sim.scenario import scenario_from_toml
+from pipeodo.services.sim.simulate import ALL_SENSORS, parse_sensors, simulate
+from pipeodo.services.sim.world import PipeWorld
+from pipeodo.core.types import CanFrame, GpsFix, ImuSample, Pose
 
 SCENARIO = """
 name = "test-elbow"

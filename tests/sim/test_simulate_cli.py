@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from pipeodo.cli import main
-from pipeodo.config import TopicMap
-from pipeodo.io import open_log
+from pipeodo.app.cli import main
+from pipeodo.core.config import TopicMap
+from pipeodo.services.io import open_log
 
 # every DESIGN.md run-log topic a simulated log carries (/odometry/fallback is the estimator's output
 # and /wheel/odometry a foreign-bag input, neither is a raw sensor)
@@ -26,7 +26,7 @@ def test_simulate_elbows_lists_every_design_topic(tmp_path, capsys):
     assert log.topics["/camera/visual/compressed"].count == pytest.approx(3.0 * cam.rate_hz, abs=1)
     assert log.topics["/camera/profile/compressed"].count == pytest.approx(3.0 * cam.rate_hz, abs=1)
     assert log.topics["/lidar/points"].count == pytest.approx(3.0 * log.robot.lidar.rate_hz, abs=1)
-    from pipeodo.types import ImageFrame
+    from pipeodo.core.types import ImageFrame
 
     img = next(m for m in log.messages(types={ImageFrame}))
     assert img.decode().shape == (cam.height, cam.width, 3)
@@ -62,7 +62,7 @@ def test_unknown_scenario_and_sensor_are_clear_errors(tmp_path, capsys):
 
 
 def test_scenario_from_a_toml_path_and_seed(tmp_path, capsys):
-    from pipeodo.sim.scenario import SCENARIO_DIR
+    from pipeodo.services.sim.scenario import SCENARIO_DIR
 
     toml = tmp_path / "mine.toml"
     toml.write_text((SCENARIO_DIR / "straight-12in.toml").read_text().replace('name = "straight-12in"', 'name = "mine"'))

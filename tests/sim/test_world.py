@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from pipeodo.sim.scenario import load_scenario, scenario_from_toml
-from pipeodo.sim.world import PipeWorld
+from pipeodo.services.sim.scenario import load_scenario, scenario_from_toml
+from pipeodo.services.sim.world import PipeWorld
 
 STRAIGHT = """
 name = "s"
@@ -133,7 +133,7 @@ def test_defect_and_ovality_radii():
     base = PipeWorld.from_environment(no_bump)
     assert base.radius(102.47, bump) - w.radius(102.47, bump) == pytest.approx(0.019, abs=1e-9)
     # dislocated section (round pipe): a circle 18 mm wider, its centre 4 mm toward phi = -90 deg
-    from pipeodo.sim.scenario import Ovality
+    from pipeodo.services.sim.scenario import Ovality
 
     rnd = PipeWorld.from_environment(no_bump.model_copy(update={"ovality": Ovality()}))
     phis = np.linspace(-np.pi, np.pi, 721)[:-1]
@@ -279,8 +279,8 @@ def test_cracks_are_grooves_with_lips_and_dark_in_the_texture():
 def test_prismatic_shortcuts_agree_with_the_general_marcher(name, s_list):
     """Closed-form straight hits, sphere-traced bends and analytic normals (prismatic zones)
     give the same hits as the general marcher with every zone marked non-prismatic."""
-    from pipeodo.sim import raycast as rc
-    from pipeodo.sim.scenario import load_scenario
+    from pipeodo.services.sim import raycast as rc
+    from pipeodo.services.sim.scenario import load_scenario
 
     w = PipeWorld.from_scenario(load_scenario(name))
     assert np.isfinite(w.zone_prism[:, 0]).any()

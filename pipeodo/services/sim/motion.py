@@ -1,0 +1,371 @@
+"""The true crawler trajectory: speed profile along the pipe plus ride, roll and vibration.
+
+Construction (every number from the scenario's [mission] and [crawler] tables):
+
+1. Travel u(t) along the centreline: rest, then legs between stops, each leg a cosine
+   acceleration ramp (peak acceleration pi/4 * accel_limit), cruise and a mirrored ramp;
+   speed ripple and short jerks (surges/stalls) multiply/add while moving. Chainage
+   s(t) = start +- u(t).
+2. Path: a rigid crawler does not follow the centreline's curvature steps at elbow ends; its
+   body spans its wheelbase L (``crawler.wheelbase_m``, default 0.2 m), so
+   the reference pose is the centreline averaged over the wheelbase with a Hann kernel
+   (support [-L/2, L/2]): c~(s) = int c(s + x) k(x) dx, and the frame R~(s) with column 0 along
+   c~'(s) (the averaged tangent) and column 2 the averaged column 2 made orthogonal. The
+   curvature then ramps smoothly (C1) over L around each elbow end instead of jumping; on
+   straights c~ = c, inside a bend the path cuts the corner by sigma^2 / (2 rb) (1.4 mm for
+   L = 0.2 m, rb = 0.457 m), and by symmetry an elbow's midpoint keeps its chainage and
+   frame. The average is exact to rounding: Gauss-Legendre on each segment's part of the
+   window (the centreline is analytic within a segment).
+3. Pose: the body B rides at ``axis_offset_m`` from the axis toward the pipe angle
+   phi_b(t) = invert angle(s) + slow wander(u); its z axis points from the wall to the axis
+   (so it rolls with phi_b), plus roll wobble, pitch/yaw and vertical vibration that scale
+   with speed (a parked crawler is exactly still):
+   R_WB = R~(s) Rx(phi_b + pi/2 + wobble) Ry(pitch) Rz(yaw) [Rz(pi) when reversing],
+   p_WB = c~(s) + R~(s) (0, e cos phi_b, e sin phi_b) + R_WB (0, 0, z_vib).
+4. p_WB(t) and the (sign-continuous) quaternion of R_WB(t), sampled at the IMU rate, are
+   interpolated by quintic splines; v_W, a_W are the position spline's derivatives and
+   w_B = 2 vec(q* dq/dt) of the normalised quaternion spline, so pose, velocity,
+   acceleration and rate are exact derivatives of one another (and ``pose_at`` evaluates
+   the same splines at any time, e.g. camera frames).
+5. ``wheel_distance_m`` integrates the body's forward speed times (1 + slip_fraction) during
+   slip bursts of robot.encoders[0].sim (Poisson in distance); the encoder scale error is
+   applied by the encoder model, not here.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+from scipy.interpolate import make_interp_spline
+
+from pipeodo.core.errors import ConfigError
+from pipeodo.core.lie import R_to_quat_wxyz, quat_wxyz_to_R, se3_from_Rp
+from pipeodo.services.sim import raycast as rc
+from pipeodo.services.sim.scenario import Scenario
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class CrawlerTruth:
+    """Ground truth at the sample times ``t_s`` (s, from 0), frames as in DESIGN.md."""
+
+    t_s: np.ndarray  # (N,)
+    R_WB: np.ndarray  # (N, 3, 3)
+    p_WB: np.ndarray  # (N, 3)
+    v_W: np.ndarray  # (N, 3)
+    a_W: np.ndarray  # (N, 3) kinematic acceleration (gravity not included)
+    w_B: np.ndarray  # (N, 3) angular rate of B in B
+    s_m: np.ndarray  # (N,) chainage of the nearest centreline point of the path
+    wheel_distance_m: np.ndarray  # (N,) signed distance the wheel rolled (slip included)
+    slipping: np.ndarray  # (N,) bool, inside a slip burst
+    _p_spline: object = field(repr=False, default=None)
+    _q_spline: object = field(repr=False, default=None)
+    _s_spline: object = field(repr=False, default=None)
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t_s[-1] - self.t_s[0])
+
+    @property
+    def quat_wxyz(self) -> np.ndarray:
+        return R_to_quat_wxyz(self.R_WB)
+
+    @property
+    def T_WB(self) -> np.ndarray:
+        return se3_from_Rp(self.R_WB, self.p_WB)
+
+    def _clip(self, t) -> np.ndarray:
+        return np.clip(np.asarray(t, dtype=np.float64), self.t_s[0], self.t_s[-1])
+
+    def pose_at(self, t_s) -> np.ndarray:
+        """(..., 4, 4) T_WB at arbitrary times (the same splines as the samples)."""
+        t = self._clip(t_s)
+        q = self._q_spline(t)
+        q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+        return se3_from_Rp(quat_wxyz_to_R(q), self._p_spline(t))
+
+    def chainage_at(self, t_s) -> np.ndarray:
+        return self._s_spline(self._clip(t_s))
+
+    def state_at(self, t_s) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(R_WB, p_WB, v_W, a_W, w_B) at arbitrary times."""
+        t = self._clip(t_s)
+        R, w = _rotation_and_rate(self._q_spline, t)
+        return R, self._p_spline(t), self._p_spline(t, 1), self._p_spline(t, 2), w
+
+
+# --------------------------------------------------------------------------------------
+# the wheelbase-averaged centreline
+# --------------------------------------------------------------------------------------
+WHEELBASE_DEFAULT_M = 0.2  # the scenario default of crawler.wheelbase_m
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(8)
+
+
+@njit(cache=True)
+def _wheelbase_average(S, seg, L, xg, wg, out_c, out_M):
+    """Hann-weighted averages over [s - L/2, s + L/2] of the centre c and of R_WP (row-major 9)."""
+    fr = np.empty(12)
+    n = seg.shape[0]
+    for i in range(S.shape[0]):
+        s = S[i]
+        a = s - 0.5 * L
+        b = s + 0.5 * L
+        for j in range(3):
+            out_c[i, j] = 0.0
+        for j in range(9):
+            out_M[i, j] = 0.0
+        k = rc.seg_index(seg, a)
+        lo = a
+        while True:
+            hi = b
+            if k < n - 1 and seg[k + 1, 0] < b:
+                hi = seg[k + 1, 0]
+            if hi > lo:
+                half = 0.5 * (hi - lo)
+                mid = 0.5 * (hi + lo)
+                for q in range(xg.shape[0]):
+                    x = mid + half * xg[q]
+                    wk = half * wg[q] * (1.0 + math.cos(2.0 * math.pi * (x - s) / L)) / L
+                    rc.frame_at(seg, k, x, fr)
+                    for j in range(3):
+                        out_c[i, j] += wk * fr[j]
+                    for j in range(9):
+                        out_M[i, j] += wk * fr[3 + j]
+            if hi >= b or k >= n - 1:
+                break
+            lo = hi
+            k += 1
+
+
+def wheelbase_centreline(world, s, wheelbase_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) chainage -> ((N, 3) c~, (N, 3, 3) R~): the centreline and pipe frame averaged over
+    the wheelbase (module docstring, step 2); ``wheelbase_m`` 0 gives the centreline itself."""
+    S = np.ascontiguousarray(np.asarray(s, dtype=np.float64).ravel())
+    if wheelbase_m <= 0.0:
+        return world.centreline(S)
+    c = np.empty((S.size, 3))
+    M = np.empty((S.size, 9))
+    _wheelbase_average(S, world.seg, float(wheelbase_m), _GL_X, _GL_W, c, M)
+    M = M.reshape(-1, 3, 3)
+    t = M[:, :, 0] / np.linalg.norm(M[:, :, 0], axis=1, keepdims=True)
+    z = M[:, :, 2] - np.einsum("ni,ni->n", M[:, :, 2], t)[:, None] * t
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    R = np.stack([t, np.cross(z, t), z], axis=-1)
+    return c, R
+
+
+# --------------------------------------------------------------------------------------
+# speed profile
+# --------------------------------------------------------------------------------------
+def _leg_phases(dist: float, vc: float, amax: float) -> list[tuple[str, float, float]]:
+    """(kind, duration, peak speed) phases of one leg from rest to rest."""
+    vp = vc
+    if 2.0 * vc * vc / amax > dist:
+        vp = math.sqrt(dist * amax / 2.0)
+    tr = 2.0 * vp / amax
+    cruise = (dist - vp * tr) / vp
+    return [("up", tr, vp), ("cruise", max(cruise, 0.0), vp), ("down", tr, vp)]
+
+
+def _profile(t: np.ndarray, phases: list[tuple[str, float, float]]) -> tuple[np.ndarray, np.ndarray]:
+    """Travel u(t) and speed du/dt of a list of (kind, duration, vp) phases (analytic)."""
+    u = np.zeros_like(t)
+    v = np.zeros_like(t)
+    t0, u0 = 0.0, 0.0
+    for kind, dur, vp in phases:
+        m = (t >= t0) & (t < t0 + dur)
+        tau = t[m] - t0
+        if kind == "rest":
+            u[m], v[m] = u0, 0.0
+            du = 0.0
+        elif kind == "cruise":
+            u[m], v[m] = u0 + vp * tau, vp
+            du = vp * dur
+        elif kind == "up":
+            w = math.pi / dur
+            u[m] = u0 + 0.5 * vp * (tau - np.sin(w * tau) / w)
+            v[m] = 0.5 * vp * (1.0 - np.cos(w * tau))
+            du = 0.5 * vp * dur
+        else:  # down
+            w = math.pi / dur
+            u[m] = u0 + 0.5 * vp * (tau + np.sin(w * tau) / w)
+            v[m] = 0.5 * vp * (1.0 + np.cos(w * tau))
+            du = 0.5 * vp * dur
+        t0 += dur
+        u0 += du
+    m = t >= t0
+    u[m], v[m] = u0, 0.0
+    return u, v
+
+
+def _phases(scenario: Scenario, length_m: float) -> tuple[list, float, float]:
+    m = scenario.mission
+    s0 = m.start_chainage_m
+    sign = 1.0 if m.direction == "forward" else -1.0
+    if m.distance_m is not None:
+        dist = m.distance_m
+    else:
+        dist = (length_m - 1.0 - s0) if sign > 0 else (s0 - 1.0)
+    s_end = s0 + sign * dist
+    if not (0.0 <= s_end <= length_m) or not (0.0 <= s0 <= length_m):
+        raise ConfigError(
+            f"{scenario.source}: mission from chainage {s0} m over {dist} m ({m.direction}) leaves the "
+            f"network [0, {length_m:.3f}] m; check mission.distance_m and mission.start_chainage_m"
+        )
+    stops = sorted((abs(st.at_m - s0), st.duration_s) for st in m.stops)
+    phases: list[tuple[str, float, float]] = [("rest", m.start_rest_s, 0.0)]
+    done = 0.0
+    for d, dur in stops:
+        if d <= done + 1e-6 or d >= dist - 1e-6:
+            raise ConfigError(f"{scenario.source}: mission stop at {s0 + sign * d} m is outside the driven range")
+        phases += _leg_phases(d - done, m.cruise_speed_m_s, m.accel_limit_m_s2)
+        phases.append(("rest", dur, 0.0))
+        done = d
+    phases += _leg_phases(dist - done, m.cruise_speed_m_s, m.accel_limit_m_s2)
+    phases.append(("rest", m.end_rest_s, 0.0))
+    return phases, s0, sign
+
+
+def _rx(a: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    R = np.zeros(a.shape + (3, 3))
+    R[..., 0, 0] = 1.0
+    R[..., 1, 1], R[..., 1, 2], R[..., 2, 1], R[..., 2, 2] = c, -s, s, c
+    return R
+
+
+def _ry(a: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    R = np.zeros(a.shape + (3, 3))
+    R[..., 1, 1] = 1.0
+    R[..., 0, 0], R[..., 0, 2], R[..., 2, 0], R[..., 2, 2] = c, s, -s, c
+    return R
+
+
+def _rz(a: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    R = np.zeros(a.shape + (3, 3))
+    R[..., 2, 2] = 1.0
+    R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1] = c, -s, s, c
+    return R
+
+
+def _multisine(t: np.ndarray, f0: float, rng: np.random.Generator, n: int = 3) -> np.ndarray:
+    """Unit-RMS sum of n sinusoids around f0 (0.7 f0 .. 1.4 f0) with random phases."""
+    freqs = f0 * rng.uniform(0.7, 1.4, n)
+    ph = rng.uniform(0, 2 * np.pi, n)
+    out = np.zeros_like(t)
+    for f, p in zip(freqs, ph):
+        out += np.sin(2 * np.pi * f * t + p)
+    return out * math.sqrt(2.0 / n)
+
+
+def _rotation_and_rate(q_spline, t) -> tuple[np.ndarray, np.ndarray]:
+    q = q_spline(t)
+    dq = q_spline(t, 1)
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    qh = q / n
+    dqh = dq / n - q * (np.sum(q * dq, axis=-1, keepdims=True) / n**3)
+    # w_B = 2 vec(conj(qh) * dqh)
+    w0, v = qh[..., :1], qh[..., 1:]
+    dw0, dv = dqh[..., :1], dqh[..., 1:]
+    w_B = 2.0 * (w0 * dv - dw0 * v - np.cross(v, dv))
+    return quat_wxyz_to_R(qh), w_B
+
+
+def simulate_motion(
+    scenario: Scenario,
+    world,
+    rate_hz: float | None = None,
+    rng: np.random.Generator | None = None,
+    duration_s: float | None = None,
+) -> CrawlerTruth:
+    """True trajectory sampled at ``rate_hz`` (default robot.imu.rate_hz) from t = 0."""
+    rate = float(rate_hz if rate_hz is not None else scenario.robot.imu.rate_hz)
+    if rate < 50.0:
+        raise ConfigError(f"simulate_motion: rate_hz {rate} is below 50 Hz; use at least the IMU rate")
+    rng = rng if rng is not None else np.random.default_rng(scenario.seed)
+    cr = scenario.crawler
+    m = scenario.mission
+    phases, s0, sign = _phases(scenario, world.length_m)
+    total = sum(p[1] for p in phases)
+    if m.duration_s is not None:
+        total = m.duration_s
+    if duration_s is not None:
+        total = min(total, float(duration_s))
+    n = int(math.floor(total * rate + 1e-9)) + 1
+    if n < 8:
+        raise ConfigError(f"simulate_motion: duration {total} s is too short (need at least 8 samples)")
+    t = np.arange(n) / rate
+    u_base, v_base = _profile(t, phases)
+    moving = v_base / m.cruise_speed_m_s  # 0 at rest, ~1 cruising
+
+    # speed ripple and jerks, integrated (trapezoid at the sample rate; the spline follows)
+    dv = m.cruise_speed_m_s * cr.speed_ripple * _multisine(t, 1.0 / cr.speed_ripple_period_s, rng) * moving
+    n_jerk = rng.poisson(cr.jerks_per_min * total / 60.0)
+    tj = rng.uniform(0.0, total, n_jerk)
+    aj = cr.jerk_speed_m_s * rng.choice([-1.0, 1.0], n_jerk) * rng.uniform(0.5, 1.0, n_jerk)
+    for tc, a in zip(tj, aj):
+        x = (t - tc) / cr.jerk_duration_s
+        win = np.where(np.abs(x) < 0.5, np.cos(np.pi * x) ** 2, 0.0)
+        dv += a * win * np.clip(moving, 0.0, 1.0)
+    speed = np.maximum(v_base + dv, 0.0)
+    u = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) / rate)])
+    s = s0 + sign * u
+
+    wheelbase = float(cr.wheelbase_m)
+    c, R_WP = wheelbase_centreline(world, s, wheelbase)
+    g_P = -R_WP[:, 2, :]  # gravity direction in the (averaged) pipe frame, as PipeWorld.invert_angle
+    phi_inv = np.unwrap(np.arctan2(g_P[:, 2], g_P[:, 1]))
+    cruise_dist = m.cruise_speed_m_s * cr.roll_wander_period_s
+    wander = math.radians(cr.roll_wander_deg) * _multisine(u / cruise_dist, 1.0, rng, 2)
+    phi_b = phi_inv + wander
+    wobble = math.radians(cr.roll_wobble_deg) * _multisine(t, cr.roll_wobble_hz, rng) * moving
+    pitch = cr.vibration_rad * _multisine(t, cr.vibration_hz, rng) * moving
+    yaw = cr.vibration_rad * _multisine(t, cr.vibration_hz, rng) * moving
+    z_vib = cr.vibration_m * _multisine(t, cr.vibration_hz, rng) * moving
+
+    R_PB = _rx(phi_b + 0.5 * np.pi + wobble) @ _ry(pitch) @ _rz(yaw)
+    if sign < 0:
+        R_PB = R_PB @ _rz(np.full_like(t, np.pi))
+    R_WB = R_WP @ R_PB
+    e = cr.axis_offset_m
+    off_P = np.stack([np.zeros_like(t), e * np.cos(phi_b), e * np.sin(phi_b)], axis=-1)
+    p = c + (R_WP @ off_P[..., None])[..., 0] + R_WB[..., :, 2] * z_vib[:, None]
+
+    q = R_to_quat_wxyz(R_WB)
+    flip = np.concatenate([[1.0], np.sign(np.sum(q[1:] * q[:-1], axis=1))])
+    q = q * np.cumprod(np.where(flip == 0, 1.0, flip))[:, None]
+    p_spl = make_interp_spline(t, p, k=5)
+    q_spl = make_interp_spline(t, q, k=5)
+    s_spl = make_interp_spline(t, s, k=3)
+    R_s, w_B = _rotation_and_rate(q_spl, t)
+    v_W = p_spl(t, 1)
+    a_W = p_spl(t, 2)
+
+    # wheel distance with slip bursts (encoder 0)
+    slip_w = np.zeros(n)
+    if scenario.robot.encoders:
+        es = scenario.robot.encoders[0].sim
+        n_slip = rng.poisson(es.slip_bursts_per_100m * abs(u[-1]) / 100.0)
+        if n_slip and es.slip_burst_duration_s > 0:
+            u_c = rng.uniform(0.0, u[-1], n_slip)
+            t_c = np.interp(u_c, u, t)
+            for tc in t_c:
+                x = (t - tc) / es.slip_burst_duration_s
+                slip_w = np.maximum(slip_w, np.where(np.abs(x) < 0.5, np.cos(np.pi * x) ** 2, 0.0))
+        slip_frac = es.slip_fraction
+    else:
+        slip_frac = 0.0
+    v_fwd = np.einsum("ni,ni->n", v_W, R_s[:, :, 0])
+    wheel_rate = v_fwd * (1.0 + slip_frac * slip_w)
+    wheel = np.concatenate([[0.0], np.cumsum(0.5 * (wheel_rate[1:] + wheel_rate[:-1]) / rate)])
+    slipping = (slip_w > 0.05) & (np.abs(v_fwd) > 1e-4)
+
+    log.debug("crawler truth: %d samples at %.0f Hz, %.2f m travelled", n, rate, u[-1])
+    return CrawlerTruth(t, R_s, p_spl(t), v_W, a_W, w_B, s, wheel, slipping, p_spl, q_spl, s_spl)
