@@ -30,6 +30,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
+from drivers.i2c.common import ImuDriver
 from pipeodo.core.errors import ConfigError, DeviceError
 from pipeodo.core.types import ImuSample
 
@@ -95,7 +96,7 @@ class ImuSource:
 
     def __init__(
         self,
-        driver: Any,
+        driver: ImuDriver,
         *,
         poll_interval_s: float | None = None,
         max_consecutive_errors: int = 3,
@@ -111,8 +112,8 @@ class ImuSource:
         self.dither = float(dither)
         self._rng = random.Random(seed)
         self.max_consecutive_errors = int(max_consecutive_errors)
-        self.sleep = sleep or getattr(driver, "sleep", time.sleep)
-        now_ns = getattr(driver, "now_ns", time.time_ns)
+        self.sleep = sleep or driver.sleep
+        now_ns = driver.now_ns
         # schedule on the monotonic clock unless the driver runs on a simulated one
         self.monotonic = monotonic or (time.monotonic if now_ns is time.time_ns else (lambda: now_ns() * 1e-9))
         self.health = ImuHealth()
@@ -123,7 +124,7 @@ class ImuSource:
     def poll_interval_s(self) -> float:
         if self._interval is not None:
             return self._interval
-        odr = getattr(self.driver, "odr_hz", 200.0) or 200.0
+        odr = self.driver.odr_hz or 200.0
         return min(0.02, 0.25 * 100.0 / odr)
 
     def open(self) -> "ImuSource":
@@ -173,9 +174,7 @@ class ImuSource:
         if out:
             h.samples += len(out)
             h.last_sample_ns = out[-1].t_ns
-        ts = getattr(self.driver, "timestamper", None)
-        if ts is not None:
-            h.rate_hz = float(ts.rate_hz)
+        h.rate_hz = float(self.driver.timestamper.rate_hz)
         return out
 
     def frames(self, stop: Any | None = None) -> Iterator[ImuSample]:
@@ -185,15 +184,9 @@ class ImuSource:
     def health_dict(self) -> dict[str, Any]:
         """Loop, driver, bus and timestamper counters in one flat dict (for status displays)."""
         d = self.health.as_dict()
-        stats = getattr(self.driver, "stats", None)
-        if stats is not None:
-            d.update({f"driver_{k}": v for k, v in stats.as_dict().items()})
-        bus = getattr(self.driver, "bus", None)
-        if bus is not None and hasattr(bus, "stats"):
-            d.update({f"i2c_{k}": v for k, v in bus.stats.as_dict().items()})
-        ts = getattr(self.driver, "timestamper", None)
-        if ts is not None:
-            d["timestamp_residual_median_s"] = ts.stats.residual_median_s
+        d.update({f"driver_{k}": v for k, v in self.driver.stats.as_dict().items()})
+        d.update({f"i2c_{k}": v for k, v in self.driver.bus.stats.as_dict().items()})
+        d["timestamp_residual_median_s"] = self.driver.timestamper.stats.residual_median_s
         return d
 
     def samples(self, stop: Any | None = None, duration_s: float | None = None) -> Iterator[ImuSample]:

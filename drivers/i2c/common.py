@@ -18,7 +18,9 @@ are aligned to (default ``time.time_ns``, the clock of the other pipeodo sources
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -26,6 +28,23 @@ from pipeodo.core.errors import DeviceError
 from pipeodo.core.types import ImuSample
 
 G = 9.80665
+
+
+class ImuDriver(Protocol):
+    """What :class:`drivers.imu_source.ImuSource` needs of a driver (the interface above)."""
+
+    odr_hz: float
+    stats: "DriverStats"
+    bus: object  # drivers.i2c.bus.I2CBus: has .stats
+    timestamper: object  # drivers.i2c.timestamps.FifoTimestamper: has .rate_hz and .stats
+    now_ns: Callable[[], int]
+    sleep: Callable[[float], None]
+
+    def open(self) -> None: ...
+
+    def read(self) -> "ImuBatch": ...
+
+    def close(self) -> None: ...
 
 
 @dataclass
