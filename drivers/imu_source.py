@@ -13,7 +13,8 @@ A driver does not know the filter; this loop does not know the queue. The loop r
 fixed schedule (``poll_interval_s``; deadlines advance by the interval, a late poll does
 not shift the following ones, and a loop that falls more than one interval behind skips
 ahead instead of bursting), dithered by +-``dither`` of the interval so that readouts
-sample every phase of the sensor's clock (see :mod:`drivers.i2c.timestamps`). Pick the interval so that the FIFO never fills: the default is
+sample every phase of the sensor's clock (see :mod:`drivers.i2c.timestamps`). Pick the interval so
+that the FIFO never fills: the default is
 a quarter of the time the smallest FIFO of the supported parts (BMI088 gyro, 100 frames)
 takes to fill at the configured rate, at most 20 ms.
 

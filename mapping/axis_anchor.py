@@ -75,7 +75,10 @@ class AnchorParams:
             if not (np.isfinite(v) and v > 0):
                 raise AxisAnchorError(f"AnchorParams.{name}: expected a positive number of metres, got {v}")
         if self.min_rings < 3 or self.robust_iterations < 0:
-            raise AxisAnchorError(f"AnchorParams: min_rings >= 3 and robust_iterations >= 0 (got {self.min_rings}, {self.robust_iterations})")
+            raise AxisAnchorError(
+                "AnchorParams: min_rings >= 3 and robust_iterations >= 0 (got "
+                f"{self.min_rings}, {self.robust_iterations})"
+            )
 
 
 @dataclass(frozen=True, eq=False)
@@ -101,7 +104,12 @@ class AxisAnchor:
         return _interp3(s, self.chainage_m, self.delta_W)
 
     def summary(self) -> dict:
-        return {"pieces": self.pieces, "rings_moved": self.rings_moved, "rms_correction_mm": self.rms_m * 1e3, "max_correction_mm": self.max_m * 1e3}
+        return {
+            "pieces": self.pieces,
+            "rings_moved": self.rings_moved,
+            "rms_correction_mm": self.rms_m * 1e3,
+            "max_correction_mm": self.max_m * 1e3,
+        }
 
 
 def _local_linear(s: np.ndarray, c: np.ndarray, w_robust: np.ndarray, grid: np.ndarray, h: float) -> np.ndarray:
@@ -124,7 +132,9 @@ def _local_linear(s: np.ndarray, c: np.ndarray, w_robust: np.ndarray, grid: np.n
     return out
 
 
-def _lateral_steps(s: np.ndarray, v: np.ndarray, ax: np.ndarray, w: float, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _lateral_steps(
+    s: np.ndarray, v: np.ndarray, ax: np.ndarray, w: float, grid: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """(grid points kept, (G, 3) step across the pipe of the mean of v over [g, g + w) minus the
     mean over [g - w, g)) for the grid points with rings on both sides."""
     cs = np.vstack([np.zeros(3), np.cumsum(v, axis=0)])
@@ -137,7 +147,9 @@ def _lateral_steps(s: np.ndarray, v: np.ndarray, ax: np.ndarray, w: float, grid:
     return grid[ok], d - np.sum(d * a, axis=1, keepdims=True) * a
 
 
-def _step_spans(s: np.ndarray, c: np.ndarray, q: np.ndarray | None, ax: np.ndarray, params: AnchorParams) -> list[tuple[float, float, str]]:
+def _step_spans(
+    s: np.ndarray, c: np.ndarray, q: np.ndarray | None, ax: np.ndarray, params: AnchorParams
+) -> list[tuple[float, float, str]]:
     """Spans (lo, hi, kind) of steps across the pipe between adjacent ``jump_window_m`` windows,
     widened by ``jump_margin_m`` and merged:
 
@@ -157,7 +169,9 @@ def _step_spans(s: np.ndarray, c: np.ndarray, q: np.ndarray | None, ax: np.ndarr
         kind = np.where(size_c > params.jump_step_m, 2, 0)
     else:
         size_q = np.linalg.norm(_lateral_steps(s, q, ax, w, g)[1], axis=1)
-        kind = np.where(size_q > params.max_step_m, 2, np.where((size_c > params.jump_step_m) & (size_q < 0.5 * size_c), 1, 0))
+        kind = np.where(
+            size_q > params.max_step_m, 2, np.where((size_c > params.jump_step_m) & (size_q < 0.5 * size_c), 1, 0)
+        )
     out: list[list] = []
     for k in np.flatnonzero(kind):
         lo, hi = g[k] - w - params.jump_margin_m, g[k] + w + params.jump_margin_m
@@ -209,7 +223,9 @@ def _extrapolate(grid: np.ndarray, fit: np.ndarray, x: float, end: bool, span_m:
     return fit[ref] + slope * (x - grid[ref])
 
 
-def fit_axis_anchor(chainage_m, centre_W, axis_W, body_W=None, breaks_m=(), skip_spans_m=(), params: AnchorParams = AnchorParams()) -> AxisAnchor:
+def fit_axis_anchor(
+    chainage_m, centre_W, axis_W, body_W=None, breaks_m=(), skip_spans_m=(), params: AnchorParams = AnchorParams()
+) -> AxisAnchor:
     """Fit the correction from M rings: chainage (M,), centre in W (M, 3), unit pipe axis in W
     (M, 3), body position at the ring time in W (M, 3) or None. ``breaks_m``: chainages where the
     axis steps (confirmed dislocations); ``skip_spans_m``: (start, end) chainage spans left to
@@ -222,9 +238,17 @@ def fit_axis_anchor(chainage_m, centre_W, axis_W, body_W=None, breaks_m=(), skip
     M = s.size
     b = None if body_W is None else np.asarray(body_W, dtype=np.float64)
     if c.shape != (M, 3) or ax.shape != (M, 3) or (b is not None and b.shape != (M, 3)):
-        raise AxisAnchorError(f"fit_axis_anchor: expected chainage (M,), centre_W, axis_W and body_W (M, 3); got {s.shape}, {c.shape}, {ax.shape}, "
-                              f"{None if b is None else b.shape}")
-    ok = np.isfinite(s) & np.isfinite(c).all(axis=1) & np.isfinite(ax).all(axis=1) & (np.isfinite(b).all(axis=1) if b is not None else True)
+        raise AxisAnchorError(
+            "fit_axis_anchor: expected chainage (M,), centre_W, axis_W and body_W "
+            f"(M, 3); got {s.shape}, {c.shape}, {ax.shape}, "
+            f"{None if b is None else b.shape}"
+        )
+    ok = (
+        np.isfinite(s)
+        & np.isfinite(c).all(axis=1)
+        & np.isfinite(ax).all(axis=1)
+        & (np.isfinite(b).all(axis=1) if b is not None else True)
+    )
     order = np.argsort(s[ok], kind="stable")
     s, c, ax = s[ok][order], c[ok][order], ax[ok][order]
     q = None if b is None else c - b[ok][order]
@@ -297,4 +321,6 @@ def fit_axis_anchor(chainage_m, centre_W, axis_W, body_W=None, breaks_m=(), skip
     knot_d = np.stack([np.bincount(inv, weights=dm[:, k]) / n for k in range(3)], axis=1)
     o = np.argsort(knot_s, kind="stable")
     norms = np.linalg.norm(dm, axis=1)
-    return AxisAnchor(knot_s[o], knot_d[o], n_groups, int(moved.sum()), float(np.sqrt(np.mean(norms ** 2))), float(norms.max()))
+    return AxisAnchor(
+        knot_s[o], knot_d[o], n_groups, int(moved.sum()), float(np.sqrt(np.mean(norms**2))), float(norms.max())
+    )

@@ -167,7 +167,9 @@ class GNResult:
     iterations: int
 
 
-def gauss_newton(fun, x0, jac=None, f_scale: float | None = None, max_iter: int = 20, xtol: float = 1e-9, ftol: float = 1e-10) -> GNResult:
+def gauss_newton(
+    fun, x0, jac=None, f_scale: float | None = None, max_iter: int = 20, xtol: float = 1e-9, ftol: float = 1e-10
+) -> GNResult:
     """Small dense Levenberg-damped Gauss-Newton with Huber IRLS weights (``f_scale``; None: L2).
 
     Cheaper than ``scipy.optimize.least_squares`` for the 3-6 parameter fits here (no per-call
@@ -197,7 +199,7 @@ def gauss_newton(fun, x0, jac=None, f_scale: float | None = None, max_iter: int 
     c = cost(r)
     lam = 1e-6
     it = 0
-    for it in range(1, max_iter + 1):
+    for _it in range(1, max_iter + 1):
         J = J_of(x, r)
         w = np.ones_like(r) if f_scale is None else np.minimum(1.0, f_scale / np.maximum(np.abs(r), 1e-300))
         JW = J * w[:, None]
@@ -293,7 +295,9 @@ def ransac_circle(
         if counts[j] > best:
             best, best_c = int(counts[j]), (ux[j], uy[j], r[j])
             w = best / len(score_pts)
-            needed = iterations if w <= 0 else (0 if w >= 1 else int(np.ceil(np.log(1 - confidence) / np.log(1 - w**3))))
+            needed = (
+                iterations if w <= 0 else (0 if w >= 1 else int(np.ceil(np.log(1 - confidence) / np.log(1 - w**3))))
+            )
         drawn += k
     ux, uy, r = best_c
     return np.abs(np.hypot(xy[:, 0] - ux, xy[:, 1] - uy) - r) < threshold
@@ -438,7 +442,9 @@ def fit_ring(
             if new.sum() < min_points:
                 break
             inl = new
-            ell = fit_ellipse_geometric(xy[inl], init=(ell.centre, ell.semi_major, ell.semi_minor, ell.angle), f_scale=f_scale)
+            ell = fit_ellipse_geometric(
+                xy[inl], init=(ell.centre, ell.semi_major, ell.semi_minor, ell.angle), f_scale=f_scale
+            )
         circ = fit_circle_geometric(xy[inl], f_scale=f_scale)
     except FitError as exc:
         log.debug("ring fit failed: %s", exc)

@@ -359,7 +359,14 @@ def fit_cylinder(
     Nrm = estimate_normals(V, k_normals, at=S)
     V = S
     cnt, a, c, r = _ransac_cylinder(
-        V, Nrm, iterations, threshold_m, np.cos(np.radians(normal_tol_deg)), radius_bounds_m[0], radius_bounds_m[1], seed
+        V,
+        Nrm,
+        iterations,
+        threshold_m,
+        np.cos(np.radians(normal_tol_deg)),
+        radius_bounds_m[0],
+        radius_bounds_m[1],
+        seed,
     )
     if cnt < 10:
         log.debug("cylinder fit: RANSAC found no cylinder (best %d voxels)", cnt)
@@ -389,7 +396,9 @@ def fit_cylinder(
             u = w / np.maximum(np.linalg.norm(w, axis=1, keepdims=True), 1e-12)
             ue = u @ E.T  # (M, 2)
             scale = 1.0 / np.linalg.norm(a + x[0] * E[0] + x[1] * E[1])
-            return np.column_stack([-qa * ue[:, 0] * scale, -qa * ue[:, 1] * scale, -ue[:, 0], -ue[:, 1], -np.ones(len(Q))])
+            return np.column_stack(
+                [-qa * ue[:, 0] * scale, -qa * ue[:, 1] * scale, -ue[:, 0], -ue[:, 1], -np.ones(len(Q))]
+            )
 
         return fun, jac
 

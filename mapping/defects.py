@@ -259,7 +259,11 @@ def detect_dislocations(profile: Profile, params: DefectParams = DefectParams())
         s_split = float(g.s_m[j] - 0.5 * g.step_m)
         r = int(ring_idx[np.argmin(np.abs(profile.chainage_m - s_split))])
         off_mag = float(np.linalg.norm(off)) if straight[j] else float("nan")
-        ang = float(np.degrees(np.arctan2(off @ profile.right_W[r], off @ profile.up_W[r])) % 360.0) if off_mag > 0 else None
+        ang = (
+            float(np.degrees(np.arctan2(off @ profile.right_W[r], off @ profile.up_W[r])) % 360.0)
+            if off_mag > 0
+            else None
+        )
         zz = max(z_d[j] - thr_d, (z_l[j] - thr_l) if np.isfinite(z_l[j]) else -np.inf)
         out.append(
             Defect(
@@ -339,7 +343,11 @@ def detect_local_deviations(profile: Profile, params: DefectParams = DefectParam
             a_c = float(np.degrees(np.angle(np.sum(w * np.exp(1j * ang[cols])))) % 360.0)
             width = float(np.unique(cols).size * 360.0 / K)
             z = height / sig
-            if direction == "inward" and length < params.bump_max_length_D * D and height >= params.bump_min_slope * length:
+            if (
+                direction == "inward"
+                and length < params.bump_max_length_D * D
+                and height >= params.bump_min_slope * length
+            ):
                 kind = "bump"
             else:
                 kind = "dent"
@@ -369,7 +377,9 @@ def detect_defects(profile: Profile, params: DefectParams = DefectParams()) -> l
 
 
 # ------------------------------------------------------------------------------ coarse-to-fine
-def refinement_windows(profile: Profile, defects: list[Defect], params: DefectParams = DefectParams(), pad_s: float = 0.2) -> list[tuple[int, int]]:
+def refinement_windows(
+    profile: Profile, defects: list[Defect], params: DefectParams = DefectParams(), pad_s: float = 0.2
+) -> list[tuple[int, int]]:
     """Time windows (t0_ns, t1_ns), merged, around each defect found on a coarse (decimated)
     profile: every ring within the change-point scan's reach (``max(scan_window_D D, 0.2 m)``
     plus half a diameter) of the defect, padded by ``pad_s`` seconds. A full-rate pass over
@@ -394,7 +404,9 @@ def refinement_windows(profile: Profile, defects: list[Defect], params: DefectPa
     return [(a, b) for a, b in merged]
 
 
-def refine_defects(profile: Profile, coarse: list[Defect], windows: list[tuple[int, int]], params: DefectParams = DefectParams()) -> list[Defect]:
+def refine_defects(
+    profile: Profile, coarse: list[Defect], windows: list[tuple[int, int]], params: DefectParams = DefectParams()
+) -> list[Defect]:
     """Coarse-to-fine: re-measure each coarse defect on the full-rate rings of its window.
 
     ``profile`` holds the coarse rings plus the full-rate rings of ``windows`` (from

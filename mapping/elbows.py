@@ -96,7 +96,9 @@ def detect_elbows(traj: Trajectory, start_chainage_m: float = 0.0, params: Elbow
     return detect_elbows_on_path(s, p, params, _unit(x))
 
 
-def detect_elbows_on_path(s: np.ndarray, p_W: np.ndarray, params: ElbowParams = ElbowParams(), forward_W: np.ndarray | None = None) -> list[Elbow]:
+def detect_elbows_on_path(
+    s: np.ndarray, p_W: np.ndarray, params: ElbowParams = ElbowParams(), forward_W: np.ndarray | None = None
+) -> list[Elbow]:
     """Elbows of a path sampled on the uniform chainage grid ``s`` (n,) with positions (n, 3);
     ``forward_W`` (n, 3): the body's forward axis on the same grid, for the bend's midpoint."""
     s = np.asarray(s, dtype=np.float64)

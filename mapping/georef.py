@@ -97,8 +97,23 @@ def fit_georef(p_W, fixes: Sequence, yaw_rad: float | None = None) -> Georef:
     if K == 0 or p_W.shape[0] != K:
         raise GeorefError(f"georef: expected one W position per GPS fix, got {p_W.shape[0]} positions for {K} fixes")
     o = fixes[_origin_index(fixes)]
-    enu = np.stack([geodetic_to_enu(f.latitude_deg, f.longitude_deg, f.altitude_m, o.latitude_deg, o.longitude_deg, o.altitude_m) for f in fixes])
-    var_h = np.array([max(0.5 * (float(np.asarray(f.position_covariance)[0, 0]) + float(np.asarray(f.position_covariance)[1, 1])), 1e-6) for f in fixes])
+    enu = np.stack(
+        [
+            geodetic_to_enu(
+                f.latitude_deg, f.longitude_deg, f.altitude_m, o.latitude_deg, o.longitude_deg, o.altitude_m
+            )
+            for f in fixes
+        ]
+    )
+    var_h = np.array(
+        [
+            max(
+                0.5 * (float(np.asarray(f.position_covariance)[0, 0]) + float(np.asarray(f.position_covariance)[1, 1])),
+                1e-6,
+            )
+            for f in fixes
+        ]
+    )
     var_v = np.array([max(float(np.asarray(f.position_covariance)[2, 2]), 1e-6) for f in fixes])
     w = (1.0 / var_h) / np.sum(1.0 / var_h)
     a, b = p_W[:, :2], enu[:, :2]
@@ -113,7 +128,9 @@ def fit_georef(p_W, fixes: Sequence, yaw_rad: float | None = None) -> Georef:
                 "(or a surveyed azimuth of the first straight)"
             )
         if base_W < 1.0:
-            raise GeorefError(f"georef: the GPS markers are {base_W:.2f} m apart along the trajectory; expected at least 1 m")
+            raise GeorefError(
+                f"georef: the GPS markers are {base_W:.2f} m apart along the trajectory; expected at least 1 m"
+            )
         H = (w[:, None] * A).T @ B  # 2x2 cross-covariance
         yaw = math.atan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
     else:
@@ -125,8 +142,14 @@ def fit_georef(p_W, fixes: Sequence, yaw_rad: float | None = None) -> Georef:
     tz = float(wv @ (enu[:, 2] - p_W[:, 2]))
     res = b - (a @ R2.T + t2)
     rms = float(np.sqrt(np.mean(np.sum(res * res, axis=1))))
-    scale = float(np.sqrt(np.sum(w * np.sum(B * B, axis=1)) / np.sum(w * np.sum(A * A, axis=1)))) if K > 1 and base_W > 0 else float("nan")
-    g = Georef(o.latitude_deg, o.longitude_deg, o.altitude_m, yaw, (float(t2[0]), float(t2[1]), tz), scale, rms, K, source)
+    scale = (
+        float(np.sqrt(np.sum(w * np.sum(B * B, axis=1)) / np.sum(w * np.sum(A * A, axis=1))))
+        if K > 1 and base_W > 0
+        else float("nan")
+    )
+    g = Georef(
+        o.latitude_deg, o.longitude_deg, o.altitude_m, yaw, (float(t2[0]), float(t2[1]), tz), scale, rms, K, source
+    )
     logger.info("georef: %d markers, yaw %.2f deg, scale check %.4f, rms %.2f m", K, math.degrees(yaw), scale, rms)
     return g
 
@@ -205,7 +228,10 @@ def to_geojson(
 
     def coords(p_W):
         lat, lon, h = georef.W_to_geodetic(p_W)
-        return [[round(float(x), 9), round(float(y), 9), round(float(z), 3)] for x, y, z in zip(np.atleast_1d(lon), np.atleast_1d(lat), np.atleast_1d(h))]
+        return [
+            [round(float(x), 9), round(float(y), 9), round(float(z), 3)]
+            for x, y, z in zip(np.atleast_1d(lon), np.atleast_1d(lat), np.atleast_1d(h))
+        ]
 
     feats = []
     if path_s.size >= 2:
@@ -233,7 +259,11 @@ def to_geojson(
             props["feature"] = kind
             props["chainage_ft"] = s / M_PER_FT
             feats.append(
-                {"type": "Feature", "geometry": {"type": "Point", "coordinates": coords(point_at_chainage([s], path_s, path_W))[0]}, "properties": props}
+                {
+                    "type": "Feature",
+                    "geometry": {"type": "Point", "coordinates": coords(point_at_chainage([s], path_s, path_W))[0]},
+                    "properties": props,
+                }
             )
     return {"type": "FeatureCollection", "features": feats}
 
@@ -244,7 +274,17 @@ def write_geojson(path, collection: dict) -> Path:
     return path
 
 
-CSV_COLUMNS = ("time", "chainage_m", "chainage_ft", "oor_pct", "diameter_mm", "latitude", "longitude", "ovality_pct", "t_ns")
+CSV_COLUMNS = (
+    "time",
+    "chainage_m",
+    "chainage_ft",
+    "oor_pct",
+    "diameter_mm",
+    "latitude",
+    "longitude",
+    "ovality_pct",
+    "t_ns",
+)
 
 
 def write_frames_csv(
@@ -282,5 +322,17 @@ def write_frames_csv(
             iso = _dt.datetime.fromtimestamp(t // 1_000_000_000, tz=_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S")
             iso += f".{(t % 1_000_000_000) // 1000:06d}Z"
             s = cols[0][i]
-            w.writerow([iso, f(s, 4), f(s / M_PER_FT, 4), f(cols[1][i], 4), f(cols[2][i], 3), f(lat[i], 9), f(lon[i], 9), f(ova[i], 4), t])
+            w.writerow(
+                [
+                    iso,
+                    f(s, 4),
+                    f(s / M_PER_FT, 4),
+                    f(cols[1][i], 4),
+                    f(cols[2][i], 3),
+                    f(lat[i], 9),
+                    f(lon[i], 9),
+                    f(ova[i], 4),
+                    t,
+                ]
+            )
     return path

@@ -20,7 +20,8 @@ the normals are radial: translation along the axis and rotation about it get (ne
 information (normals from 30 neighbours: with 4 mm range noise, 8 neighbours leave normal
 errors whose squares alone give the axis ~3 % of the radial information). A torus (elbow) has
 its own near-symmetry, sliding round the bend (a rotation about the bend axis with a
-translation), but the pure axial translation is constrained there. The eigen-analysis is done on the information with rotations scaled to arc
+translation), but the pure axial translation is constrained there. The eigen-analysis is done on the
+information with rotations scaled to arc
 length at the mean point range (so metres and radians compare), and the covariance is the
 inverse of ``Lambda`` plus a weak prior (``prior_sigma_rad``, ``prior_sigma_m``), so degenerate
 directions come out with prior-sized variance instead of inf, and ``degenerate`` lists them.
@@ -189,8 +190,12 @@ class IcpOdometry:
         self.remap_degenerate = remap_degenerate
         self.min_points = min_points
         self._prior = np.diag([prior_sigma_rad**-2] * 3 + [prior_sigma_m**-2] * 3)
-        self._map = VoxelHashMap(voxel_size=voxel_m, max_distance=max_range_m, max_points_per_voxel=max_points_per_voxel)
-        self._reg = Registration(max_num_iterations=max_iterations, convergence_criterion=convergence, max_num_threads=1)
+        self._map = VoxelHashMap(
+            voxel_size=voxel_m, max_distance=max_range_m, max_points_per_voxel=max_points_per_voxel
+        )
+        self._reg = Registration(
+            max_num_iterations=max_iterations, convergence_criterion=convergence, max_num_threads=1
+        )
         self._fixed = fixed_threshold_m
         self._adaptive = kiss_icp_pybind._AdaptiveThreshold(
             initial_threshold=initial_threshold_m, min_motion_th=min_motion_m, max_range=max_range_m

@@ -57,7 +57,9 @@ def to_gray(img: np.ndarray) -> np.ndarray:
     raise PipeodoError(f"KLT: expected an (H, W) grey or (H, W, 3) BGR visual frame, got shape {img.shape}")
 
 
-def detect_corners(gray: np.ndarray, params: KltParams = KltParams(), mask: np.ndarray | None = None, n: int | None = None) -> np.ndarray:
+def detect_corners(
+    gray: np.ndarray, params: KltParams = KltParams(), mask: np.ndarray | None = None, n: int | None = None
+) -> np.ndarray:
     """Shi-Tomasi corners (N, 2) float32 (``n`` at most, default ``params.max_corners``)."""
     import cv2
 
@@ -72,7 +74,9 @@ def detect_corners(gray: np.ndarray, params: KltParams = KltParams(), mask: np.n
     return np.zeros((0, 2), np.float32) if pts is None else pts.reshape(-1, 2).astype(np.float32)
 
 
-def track(gray0: np.ndarray, gray1: np.ndarray, pts0: np.ndarray, params: KltParams = KltParams()) -> tuple[np.ndarray, np.ndarray]:
+def track(
+    gray0: np.ndarray, gray1: np.ndarray, pts0: np.ndarray, params: KltParams = KltParams()
+) -> tuple[np.ndarray, np.ndarray]:
     """Track (N, 2) points from gray0 into gray1 -> ((N, 2) positions, (N,) bool ok after the FB check)."""
     import cv2
 
@@ -153,7 +157,11 @@ def refine_photometric(
     xs, ys = wx / half, wy / half
     # columns [Gx, Gy | -T, -x T, -y T, -1, -x, -y] times (dx, dy | a, a_x, a_y, b, b_x, b_y) = -I;
     # the photometric block of the normal equations is the same in every iteration
-    cols = [-T, -T * xs, -T * ys, -np.ones_like(T), -np.broadcast_to(xs, T.shape), -np.broadcast_to(ys, T.shape)] if gradients else [-T, -np.ones_like(T)]
+    cols = (
+        [-T, -T * xs, -T * ys, -np.ones_like(T), -np.broadcast_to(xs, T.shape), -np.broadcast_to(ys, T.shape)]
+        if gradients
+        else [-T, -np.ones_like(T)]
+    )
     P = np.stack(cols, axis=2).astype(np.float32)
     k = 2 + P.shape[2]
     PwT = (P * w[None, :, None]).transpose(0, 2, 1).copy()

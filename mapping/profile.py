@@ -412,7 +412,9 @@ def compute_profile(
             f"([{traj.t_s[0]:.3f}, {traj.t_s[-1]:.3f}] s; rings [{t_s.min():.3f}, {t_s.max():.3f}] s)"
         )
     if not inside.all():
-        logger.warning("profile: %d of %d rings lie outside the trajectory's time span; dropped", int((~inside).sum()), len(rings))
+        logger.warning(
+            "profile: %d of %d rings lie outside the trajectory's time span; dropped", int((~inside).sum()), len(rings)
+        )
     idx = np.flatnonzero(inside)
     order = idx[np.argsort(t_s[idx], kind="stable")]
     t_sorted = t_s[order]

@@ -41,7 +41,9 @@ def red_dominance(img_bgr: np.ndarray) -> np.ndarray:
 
     img = np.asarray(img_bgr)
     if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-        raise PipeodoError(f"ring extraction: expected an (H, W, 3) uint8 BGR profiling frame, got shape {img.shape} {img.dtype}")
+        raise PipeodoError(
+            f"ring extraction: expected an (H, W, 3) uint8 BGR profiling frame, got shape {img.shape} {img.dtype}"
+        )
     b, g, r = cv2.split(img)
     return cv2.subtract(r, cv2.max(b, g))
 

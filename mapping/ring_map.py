@@ -129,7 +129,11 @@ class RingMapWriter:
             col = np.asarray(rgb, dtype=np.float64)
             if col.shape != (n, 3):
                 raise RingMapError(f"ring map {self.path}: rgb must be (N, 3) = ({n}, 3), got {col.shape}")
-        dev = np.full(n, np.nan) if deviation_m is None else np.broadcast_to(np.asarray(deviation_m, dtype=np.float64) * 1e3, (n,))
+        dev = (
+            np.full(n, np.nan)
+            if deviation_m is None
+            else np.broadcast_to(np.asarray(deviation_m, dtype=np.float64) * 1e3, (n,))
+        )
         ok = np.isfinite(p).all(axis=1) & np.isfinite(ch)
         if not ok.all():
             p, ch, col, dev = p[ok], ch[ok], col[ok], dev[ok]
@@ -205,7 +209,13 @@ class RingMapWriter:
         self._f.seek(self._count_offset)
         self._f.write(f"{self.count:0{_COUNT_WIDTH}d}".encode("ascii"))
         self._f.close()
-        logger.info("ring map %s: %d points in, %d voxels written (peak %d active)", self.path, self.points_in, self.count, self.peak_active)
+        logger.info(
+            "ring map %s: %d points in, %d voxels written (peak %d active)",
+            self.path,
+            self.points_in,
+            self.count,
+            self.peak_active,
+        )
         return self.count
 
     def __enter__(self) -> RingMapWriter:
@@ -240,7 +250,9 @@ def _ply_layout(path: Path) -> tuple[np.dtype, int, int]:
                 count = int(words[2])
             elif words[0] == "property":
                 if words[1] not in _PLY_TYPES:
-                    raise RingMapError(f"PLY {path}: property type {words[1]!r} not supported (expected float/uchar/double)")
+                    raise RingMapError(
+                        f"PLY {path}: property type {words[1]!r} not supported (expected float/uchar/double)"
+                    )
                 fields.append((words[2], _PLY_TYPES[words[1]]))
             elif words[0] == "end_header":
                 break
@@ -252,7 +264,9 @@ def _ply_layout(path: Path) -> tuple[np.dtype, int, int]:
         offset = f.tell()
     size = os.path.getsize(path) - offset
     if size < count * dt.itemsize:
-        raise RingMapError(f"PLY {path}: truncated: header says {count} vertices ({count * dt.itemsize} bytes), {size} bytes follow")
+        raise RingMapError(
+            f"PLY {path}: truncated: header says {count} vertices ({count * dt.itemsize} bytes), {size} bytes follow"
+        )
     return dt, count, offset
 
 
@@ -271,7 +285,9 @@ def shift_ply(path, shift_at, chunk: int = 1 << 18) -> int:
     dt, count, offset = _ply_layout(path)
     missing = [k for k in ("x", "y", "z", "chainage") if k not in dt.names]
     if missing:
-        raise RingMapError(f"PLY {path}: no {', '.join(missing)} propert{'y' if len(missing) == 1 else 'ies'} to shift by chainage")
+        raise RingMapError(
+            f"PLY {path}: no {', '.join(missing)} propert{'y' if len(missing) == 1 else 'ies'} to shift by chainage"
+        )
     if count == 0:
         return 0
     mm = np.memmap(path, dtype=dt, mode="r+", offset=offset, shape=(count,))

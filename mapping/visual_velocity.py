@@ -48,7 +48,9 @@ class WallCylinder:
         a = np.asarray(axis, np.float64).reshape(3)
         n = float(np.linalg.norm(a))
         if not n > 1e-9 or not radius > 0:
-            raise PipeodoError(f"wall model: need a non-zero axis and a positive radius (got axis {a}, radius {radius})")
+            raise PipeodoError(
+                f"wall model: need a non-zero axis and a positive radius (got axis {a}, radius {radius})"
+            )
         return cls(np.asarray(point, np.float64).reshape(3), a / n, float(radius))
 
     def transformed(self, T_CB: np.ndarray) -> "WallCylinder":
@@ -90,7 +92,9 @@ def wall_from_ring(ring_fit, plane, T_BC: np.ndarray, axis_hint_B=(1.0, 0.0, 0.0
     return WallCylinder.make(point, axis, ring_fit.diameter_m / 2)
 
 
-def axis_from_ring_chord(centre_B0, centre_B1, T_B0B1: np.ndarray, axis_hint_B1, min_chord_m: float) -> np.ndarray | None:
+def axis_from_ring_chord(
+    centre_B0, centre_B1, T_B0B1: np.ndarray, axis_hint_B1, min_chord_m: float
+) -> np.ndarray | None:
     """Pipe-axis direction in B1 through two ring centres (the axis points in the laser plane).
 
     ``centre_B0`` was measured at an earlier ring, in that body frame B0; ``T_B0B1`` (the filter's

@@ -326,7 +326,9 @@ class CameraSource:
                 yield self._out.get(timeout=0.05)
             except queue.Empty:
                 if self._stop.is_set() or (
-                    self._capture_done.is_set() and self._raw.empty() and all(not t.is_alive() for t in self._threads[1:])
+                    self._capture_done.is_set()
+                    and self._raw.empty()
+                    and all(not t.is_alive() for t in self._threads[1:])
                 ):
                     while not self._out.empty():
                         yield self._out.get_nowait()

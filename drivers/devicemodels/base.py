@@ -100,7 +100,9 @@ class RegisterDevice:
 class SimI2CBus:
     """The smbus2 subset over simulated devices, with wire time and NACK injection."""
 
-    def __init__(self, clock: SimClock, *, bus_hz: float = 400_000.0, nack_probability: float = 0.0, seed: int = 0) -> None:
+    def __init__(
+        self, clock: SimClock, *, bus_hz: float = 400_000.0, nack_probability: float = 0.0, seed: int = 0
+    ) -> None:
         self.clock = clock
         self.bus_hz = float(bus_hz)
         self.devices: dict[int, RegisterDevice] = {}

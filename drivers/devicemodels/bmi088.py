@@ -89,7 +89,16 @@ GYRO_FIFO_CONFIG_0 = 0x3D
 GYRO_FIFO_CONFIG_1 = 0x3E
 GYRO_FIFO_DATA = 0x3F
 GYRO_RANGE_DPS = {0: 2000.0, 1: 1000.0, 2: 500.0, 3: 250.0, 4: 125.0}
-GYRO_BW = {0: (2000.0, 532.0), 1: (2000.0, 230.0), 2: (1000.0, 116.0), 3: (400.0, 47.0), 4: (200.0, 23.0), 5: (100.0, 12.0), 6: (200.0, 64.0), 7: (100.0, 32.0)}
+GYRO_BW = {
+    0: (2000.0, 532.0),
+    1: (2000.0, 230.0),
+    2: (1000.0, 116.0),
+    3: (400.0, 47.0),
+    4: (200.0, 23.0),
+    5: (100.0, 12.0),
+    6: (200.0, 64.0),
+    7: (100.0, 32.0),
+}
 
 ACC_FRAME_HEADER = 0x84
 SKIP_FRAME_HEADER = 0x40
@@ -151,7 +160,11 @@ class Bmi088AccelModel(SampledDevice):
             if self.truth is not None:
                 self.truth.add(t, np.zeros_like(accel), accel)
             frames = np.concatenate(
-                [np.full((t.size, 1), ACC_FRAME_HEADER, dtype=np.uint8), raw.astype("<i2").view(np.uint8).reshape(t.size, 6)], axis=1
+                [
+                    np.full((t.size, 1), ACC_FRAME_HEADER, dtype=np.uint8),
+                    raw.astype("<i2").view(np.uint8).reshape(t.size, 6),
+                ],
+                axis=1,
             ).tobytes()
             self.fifo.policy = "stop" if self.regs[ACC_FIFO_CONFIG_0] & 0x01 else "overwrite_frames"
             lost0 = self.fifo.frames_lost
@@ -190,7 +203,10 @@ class Bmi088AccelModel(SampledDevice):
 
     def write_reg(self, reg: int, value: int) -> None:
         value &= 0xFF
-        if reg in (ACC_CHIP_ID, ACC_STATUS, FIFO_LENGTH_0, FIFO_LENGTH_1, ACC_FIFO_DATA) or ACC_X_LSB <= reg < ACC_X_LSB + 6:
+        if (
+            reg in (ACC_CHIP_ID, ACC_STATUS, FIFO_LENGTH_0, FIFO_LENGTH_1, ACC_FIFO_DATA)
+            or ACC_X_LSB <= reg < ACC_X_LSB + 6
+        ):
             return
         if reg == ACC_SOFTRESET:
             if value == 0xB6:

@@ -179,7 +179,12 @@ class Lsm6dsoxModel(SampledDevice):
         if reg == FIFO_STATUS2:
             full = len(self.fifo) + 7 > self.fifo.capacity
             ovr = full and self.fifo.overflowed
-            v = (0x40 if ovr else 0) | (0x20 if full else 0) | (0x08 if self._ovr_latched else 0) | ((self._diff_latch >> 8) & 0x03)
+            v = (
+                (0x40 if ovr else 0)
+                | (0x20 if full else 0)
+                | (0x08 if self._ovr_latched else 0)
+                | ((self._diff_latch >> 8) & 0x03)
+            )
             self._ovr_latched = False
             if not full:
                 self.fifo.overflowed = False
@@ -192,7 +197,11 @@ class Lsm6dsoxModel(SampledDevice):
 
     def write_reg(self, reg: int, value: int) -> None:
         value &= 0xFF
-        if reg in (WHO_AM_I, STATUS_REG, FIFO_STATUS1, FIFO_STATUS2) or OUTX_L_G <= reg < OUTX_L_A + 6 or reg >= FIFO_DATA_OUT_TAG:
+        if (
+            reg in (WHO_AM_I, STATUS_REG, FIFO_STATUS1, FIFO_STATUS2)
+            or OUTX_L_G <= reg < OUTX_L_A + 6
+            or reg >= FIFO_DATA_OUT_TAG
+        ):
             return
         if reg == CTRL3_C and value & 0x01:
             self._reset()

@@ -125,8 +125,19 @@ class Mpu6050Model(SampledDevice):
             return
         graw = quantise(gyro, self.gyro_lsb_rad_s)
         araw = quantise(accel, self.accel_lsb_m_s2)
-        traw = np.full((t.size, 1), int(round((25.0 - 36.53) * 340.0)) if self.variant == "mpu6050" else int(round((25.0 - 21.0) * 333.87)))
-        cols = {"ax": araw[:, 0], "ay": araw[:, 1], "az": araw[:, 2], "t": traw[:, 0], "gx": graw[:, 0], "gy": graw[:, 1], "gz": graw[:, 2]}
+        traw = np.full(
+            (t.size, 1),
+            int(round((25.0 - 36.53) * 340.0)) if self.variant == "mpu6050" else int(round((25.0 - 21.0) * 333.87)),
+        )
+        cols = {
+            "ax": araw[:, 0],
+            "ay": araw[:, 1],
+            "az": araw[:, 2],
+            "t": traw[:, 0],
+            "gx": graw[:, 0],
+            "gy": graw[:, 1],
+            "gz": graw[:, 2],
+        }
         # output registers: the latest sample
         last = np.concatenate([araw[-1], traw[-1], graw[-1]]).astype(">i2").tobytes()
         self.regs[ACCEL_XOUT_H : ACCEL_XOUT_H + 14] = last

@@ -112,8 +112,12 @@ class Bmi088:
     # -- set-up ---------------------------------------------------------------------------
     def open(self) -> None:
         b, aa, ga = self.bus, self.accel_address, self.gyro_address
-        check_identity(b.name, aa, ACC_CHIP_ID, b.read_byte(aa, ACC_CHIP_ID), {0x1E: "BMI088 accelerometer"}, "BMI088 ACC_CHIP_ID")
-        check_identity(b.name, ga, GYRO_CHIP_ID, b.read_byte(ga, GYRO_CHIP_ID), {0x0F: "BMI088 gyroscope"}, "BMI088 GYRO_CHIP_ID")
+        check_identity(
+            b.name, aa, ACC_CHIP_ID, b.read_byte(aa, ACC_CHIP_ID), {0x1E: "BMI088 accelerometer"}, "BMI088 ACC_CHIP_ID"
+        )
+        check_identity(
+            b.name, ga, GYRO_CHIP_ID, b.read_byte(ga, GYRO_CHIP_ID), {0x0F: "BMI088 gyroscope"}, "BMI088 GYRO_CHIP_ID"
+        )
         # rates
         godr = next((r for r in sorted(GYRO_ODR_CODE) if r >= self.requested_rate_hz * (1 - 1e-9)), 2000.0)
         bw = GYRO_ODR_CODE[godr]
@@ -140,7 +144,10 @@ class Bmi088:
         b.write_byte(aa, ACC_CONF, 0xA0 | acode)
         err = b.read_byte(aa, ACC_ERR_REG)
         if err & 0x1D:
-            raise DeviceError(f"I2C bus {b.name}, device 0x{aa:02X}: BMI088 ACC_ERR_REG reads 0x{err:02X} after ACC_CONF = 0x{0xA0 | acode:02X}")
+            raise DeviceError(
+                f"I2C bus {b.name}, device 0x{aa:02X}: BMI088 ACC_ERR_REG reads "
+                f"0x{err:02X} after ACC_CONF = 0x{0xA0 | acode:02X}"
+            )
         for reg, val, name in (
             (ACC_CONF, 0xA0 | acode, "ACC_CONF"),
             (ACC_RANGE, arc, "ACC_RANGE"),

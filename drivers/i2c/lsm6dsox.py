@@ -214,7 +214,9 @@ class Lsm6dsox:
         self.stats.lost_samples += n_lost
         if n == 0:
             return ImuBatch.empty(lost=n_lost, overflow=overrun)
-        sat = np.any((g_raw == 32767) | (g_raw == -32768), axis=1) | np.any((a_raw == 32767) | (a_raw == -32768), axis=1)
+        sat = np.any((g_raw == 32767) | (g_raw == -32768), axis=1) | np.any(
+            (a_raw == 32767) | (a_raw == -32768), axis=1
+        )
         self.stats.saturated_samples += int(np.count_nonzero(sat))
         self.stats.samples += n
         return ImuBatch(

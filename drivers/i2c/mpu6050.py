@@ -79,7 +79,9 @@ class Mpu6050:
         sleep: Callable[[float], None] = time.sleep,
     ) -> None:
         if not 4.0 <= rate_hz <= 1000.0:
-            raise DeviceError(f"I2C bus {bus.name}, device 0x{address:02X}: MPU-6050 rate {rate_hz} Hz outside 4..1000 Hz")
+            raise DeviceError(
+                f"I2C bus {bus.name}, device 0x{address:02X}: MPU-6050 rate {rate_hz} Hz outside 4..1000 Hz"
+            )
         self.bus = bus
         self.address = int(address)
         self.requested_rate_hz = float(rate_hz)

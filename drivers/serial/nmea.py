@@ -97,7 +97,9 @@ def _angle(v: str, hemi: str, deg_digits: int, name: str, line: str) -> float | 
         deg = int(v[:deg_digits])
         minutes = float(v[deg_digits:])
     except ValueError:
-        raise NmeaError(f"NMEA {line!r}: {name} {v!r} is not {'ddmm.mmmm' if deg_digits == 2 else 'dddmm.mmmm'}") from None
+        raise NmeaError(
+            f"NMEA {line!r}: {name} {v!r} is not {'ddmm.mmmm' if deg_digits == 2 else 'dddmm.mmmm'}"
+        ) from None
     if minutes >= 60.0 or deg > (90 if deg_digits == 2 else 180):
         raise NmeaError(f"NMEA {line!r}: {name} {v!r} out of range")
     out = deg + minutes / 60.0

@@ -95,7 +95,9 @@ def test_overflow_of_both_fifos_detected_and_gap_accounted():
     assert len(at) > 0
 
 
-@pytest.mark.parametrize("which,reg,expected", [("acc", 0x18, "0x1E (BMI088 accelerometer)"), ("gyr", 0x68, "0x0F (BMI088 gyroscope)")])
+@pytest.mark.parametrize(
+    "which,reg,expected", [("acc", 0x18, "0x1E (BMI088 accelerometer)"), ("gyr", 0x68, "0x0F (BMI088 gyroscope)")]
+)
 def test_wrong_chip_id_names_address_expected_and_found(which, reg, expected):
     clock, sim, bus, acc, gyr, drv, _ = make()
     dev = acc if which == "acc" else gyr

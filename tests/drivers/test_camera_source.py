@@ -121,7 +121,9 @@ def test_realsense_missing_extra_is_clear():
         pass
     from drivers.camera.realsense_source import RealSenseSource
 
-    with pytest.raises(DeviceError, match=r"pyrealsense2 is not installed; install the extra with 'pip install pipeodo\[realsense\]'"):
+    with pytest.raises(
+        DeviceError, match=r"pyrealsense2 is not installed; install the extra with 'pip install pipeodo\[realsense\]'"
+    ):
         RealSenseSource()
 
 

@@ -175,7 +175,10 @@ def test_from_arrays_is_exact_on_a_linear_signal_and_rejects_bad_tables():
     np.testing.assert_array_equal(a, np.ones((3, 3)))
     g1, _ = stimulus.from_arrays(t[:1], g_tab[:1], np.ones((1, 3)))(np.array([-1.0, 5.0]))
     np.testing.assert_array_equal(g1, np.zeros((2, 3)))
-    with pytest.raises(ValueError, match=r"from_arrays needs t \(N,\), gyro \(N, 3\), accel \(N, 3\); got \(11,\), \(11, 2\), \(11, 3\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"from_arrays needs t \(N,\), gyro \(N, 3\), accel \(N, 3\); got \(11,\), \(11, 2\), \(11, 3\)",
+    ):
         stimulus.from_arrays(t, g_tab[:, :2], np.ones((11, 3)))
 
 
@@ -183,7 +186,9 @@ def test_sampled_device_samples_the_stimulus_on_its_own_oscillator():
     from drivers.devicemodels.base import SampledDevice
 
     clock = SimClock()
-    dev = SampledDevice(0x10, clock, stimulus.sinusoid(), clock_ppm=100.0, fifo_bytes=64, fifo_policy="stop", record=True)
+    dev = SampledDevice(
+        0x10, clock, stimulus.sinusoid(), clock_ppm=100.0, fifo_bytes=64, fifo_policy="stop", record=True
+    )
     t, g, a = dev.due_samples(clock.now_ns() + 10**9)  # not started: nothing due
     assert t.size == 0 and g.shape == a.shape == (0, 3)
     t_start = clock.now_ns()

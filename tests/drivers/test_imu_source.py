@@ -51,7 +51,9 @@ def test_transient_nack_storm_reopens_and_continues():
 
 def test_factory_from_robot_description():
     clock, sim, bus = rig()
-    drv = driver_from_config(ImuConfig(model="mpu6050", rate_hz=100, gyro_range_rad_s=math.radians(400)), bus, now_ns=clock.now_ns)
+    drv = driver_from_config(
+        ImuConfig(model="mpu6050", rate_hz=100, gyro_range_rad_s=math.radians(400)), bus, now_ns=clock.now_ns
+    )
     assert isinstance(drv, Mpu6050) and drv.requested_rate_hz == 100 and drv.address == 0x68
     with pytest.raises(ConfigError, match=r"imu.model = 'adxl345': no driver"):
         make_imu_driver("adxl345", bus)

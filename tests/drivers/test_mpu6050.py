@@ -102,7 +102,9 @@ def test_wrong_who_am_i_names_address_expected_and_found():
 def test_absent_device_is_a_nack_storm():
     clock, sim, bus, model, drv = make()
     drv.address = 0x69
-    with pytest.raises(DeviceError, match=r"device 0x69: NACK storm, read register 0x75 failed 5 times in a row \(EREMOTEIO\)"):
+    with pytest.raises(
+        DeviceError, match=r"device 0x69: NACK storm, read register 0x75 failed 5 times in a row \(EREMOTEIO\)"
+    ):
         drv.open()
     assert bus.stats.nacks == 5 and bus.stats.failures == 1
 

@@ -64,7 +64,10 @@ def test_checksum_mismatch_message():
     [
         ("GPGGA,1*00", "must start with '\\$'"),
         ("$GPGGA,123519,4807.038,N", "missing '\\*HH' checksum"),
-        (nmea.with_checksum("GPGGA,123519,4807.038,X,01131.000,E,1,08,0.9,545.4,M,46.9,M,,"), "latitude hemisphere 'X'"),
+        (
+            nmea.with_checksum("GPGGA,123519,4807.038,X,01131.000,E,1,08,0.9,545.4,M,46.9,M,,"),
+            "latitude hemisphere 'X'",
+        ),
         (nmea.with_checksum("GPGGA,123519,4807.038,N,01131.000,E,1,08,abc,545.4,M,46.9,M,,"), "field hdop = 'abc'"),
         (nmea.with_checksum("GPGGA,123519,4807.038,N"), "GGA needs 14 fields, got 3"),
     ],

@@ -137,7 +137,9 @@ class _BrokenPort:
 def test_a_failed_read_names_the_port_and_is_quiet_once_closed(make):
     src = make(_BrokenPort())
     assert src.port == "/dev/ttyFAKE"
-    with pytest.raises(DeviceError, match=r"^serial port /dev/ttyFAKE: read failed \(\[Errno 5\] Input/output error\)$"):
+    with pytest.raises(
+        DeviceError, match=r"^serial port /dev/ttyFAKE: read failed \(\[Errno 5\] Input/output error\)$"
+    ):
         src.poll()
     src.close()  # a close that fails is swallowed
     assert src.poll() == [] and list(src) == []

@@ -11,7 +11,9 @@ from drivers.serial import trigger_protocol as tp
 
 def _frames(n, start_seq=0):
     return [
-        tp.TriggerMessage((start_seq + i) & 0xFFFF, 10_000_000 + 16_667 * i, "visual" if i % 2 == 0 else "profile", 2000)
+        tp.TriggerMessage(
+            (start_seq + i) & 0xFFFF, 10_000_000 + 16_667 * i, "visual" if i % 2 == 0 else "profile", 2000
+        )
         for i in range(n)
     ]
 

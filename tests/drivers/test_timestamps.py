@@ -122,7 +122,7 @@ def test_phase_bias_needs_phase_diversity(dither):
     rng = np.random.default_rng(9)
     t0 = 7.0  # sample k is produced at t0 + (k + 1) T
     t, k_next, errs = t0 + 0.7 * T, 0, []
-    for i in range(600):
+    for _i in range(600):
         t += 4 * T * (1 + dither * rng.uniform(-1, 1))
         k_latest = int(np.floor((t - t0) / T)) - 1
         out = ts.update(int(round(t * 1e9)), k_latest - k_next + 1)

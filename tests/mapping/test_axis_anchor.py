@@ -17,7 +17,9 @@ def _run(length_m=60.0, step_m=0.025):
 
 def _wander(s):
     """The estimate's error across the pipe: millimetres over metres (y and z)."""
-    return np.stack([np.zeros_like(s), 3e-3 * np.sin(2 * np.pi * s / 6.5), 2e-3 * np.sin(2 * np.pi * s / 9.0 + 1.0)], axis=1)
+    return np.stack(
+        [np.zeros_like(s), 3e-3 * np.sin(2 * np.pi * s / 6.5), 2e-3 * np.sin(2 * np.pi * s / 9.0 + 1.0)], axis=1
+    )
 
 
 def _corrected(s, c, ax, body, **kw):

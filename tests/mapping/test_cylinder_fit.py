@@ -20,7 +20,11 @@ def _straight(rng, n=7000, outlier_frac=0.3, tilt_deg=3.0):
     # outliers: returns from dust, spray and fog inside the pipe (5/6) and multipath beyond the wall
     # (1/6), in the pipe's own coordinates, then placed around the true axis
     _, u, w = orthonormal(d)
-    rho = np.where(rng.random(n_out) < 5 / 6, R_PIPE * np.sqrt(rng.random(n_out)) * 0.85, rng.uniform(R_PIPE + 0.03, R_PIPE + 0.3, n_out))
+    rho = np.where(
+        rng.random(n_out) < 5 / 6,
+        R_PIPE * np.sqrt(rng.random(n_out)) * 0.85,
+        rng.uniform(R_PIPE + 0.03, R_PIPE + 0.3, n_out),
+    )
     phi = rng.uniform(0, 2 * np.pi, n_out)
     s = rng.uniform(0.4, 5.0, n_out)
     out = c + s[:, None] * d + rho[:, None] * (np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * w)

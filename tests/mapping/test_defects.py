@@ -27,7 +27,9 @@ def _profile(**kw):
 def gas_main_defects():
     # as in gas-main-500ft: the section from 102.41 m is 18 mm wider and shifted 4 mm; the bump
     # (19 mm, 50 deg wide, 8 cm long) sits 6 cm after the joint; noisy rings and poses
-    return detect_defects(_profile(bump_at_m=102.47, pose_noise_m=1e-3, radial_noise_m=5e-4, centre_noise_m=2e-3, seed=4))
+    return detect_defects(
+        _profile(bump_at_m=102.47, pose_noise_m=1e-3, radial_noise_m=5e-4, centre_noise_m=2e-3, seed=4)
+    )
 
 
 def test_dislocation_at_the_right_chainage_with_its_step(gas_main_defects):
@@ -57,7 +59,9 @@ def test_bump_height_position_and_length(gas_main_defects):
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_no_false_defects_on_a_clean_noisy_pipe(seed):
-    prof = _profile(step_at_m=None, bump_at_m=None, pose_noise_m=1e-3, radial_noise_m=5e-4, centre_noise_m=2e-3, seed=seed)
+    prof = _profile(
+        step_at_m=None, bump_at_m=None, pose_noise_m=1e-3, radial_noise_m=5e-4, centre_noise_m=2e-3, seed=seed
+    )
     assert detect_defects(prof) == []
 
 
@@ -70,7 +74,9 @@ def test_no_false_defects_through_an_elbow():
 
 def test_smooth_outward_dent_is_a_dent_not_a_bump():
     # a 6 mm deep, 0.4 m long outward deformation: negative "bump height" in the generator
-    prof = _profile(step_at_m=None, bump_at_m=104.0, bump_height_m=-0.006, bump_length_m=0.4, bump_width_deg=80.0, seed=2)
+    prof = _profile(
+        step_at_m=None, bump_at_m=104.0, bump_height_m=-0.006, bump_length_m=0.4, bump_width_deg=80.0, seed=2
+    )
     found = detect_defects(prof)
     assert len(found) == 1
     d = found[0]

@@ -9,7 +9,17 @@ from mapping.profile import compute_profile
 
 
 def _run(**kw):
-    spec = PipeSpec(**{"start_m": 105.0, "end_m": 128.0, "points_per_ring": 8, "step_at_m": None, "bump_at_m": None, "stop_at_m": None, **kw})
+    spec = PipeSpec(
+        **{
+            "start_m": 105.0,
+            "end_m": 128.0,
+            "points_per_ring": 8,
+            "step_at_m": None,
+            "bump_at_m": None,
+            "stop_at_m": None,
+            **kw,
+        }
+    )
     return make_pipe_run(spec)
 
 

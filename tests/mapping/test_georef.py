@@ -153,12 +153,23 @@ def test_too_few_markers_say_what_is_needed():
     with pytest.raises(GeorefError, match="0.00 m apart"):
         fit_georef(p_W[[0, 0]], [_fix(0, p_ENU[0], "entry"), _fix(1, p_ENU[0], "marker")])
     with pytest.raises(GeorefError, match="no GPS fixes"):
-        georef_from_trajectory(Trajectory([0.0, 1.0], np.zeros((2, 3)) + [[0, 0, 0], [1, 0, 0]], np.tile([1.0, 0, 0, 0], (2, 1))), [])
+        georef_from_trajectory(
+            Trajectory([0.0, 1.0], np.zeros((2, 3)) + [[0, 0, 0], [1, 0, 0]], np.tile([1.0, 0, 0, 0], (2, 1))), []
+        )
 
 
 def test_frames_csv_loads_with_units_and_blank_coordinates(tmp_path):
     t_ns = np.array([1_700_000_000_123_456_789, 1_700_000_000_223_456_789])
-    path = write_frames_csv(tmp_path / "f.csv", t_ns, [102.41, 102.42], [1.5, 1.6], [304.8, 322.8], [40.7, 40.71], [-74.0, -74.01], [2.0, 2.1])
+    path = write_frames_csv(
+        tmp_path / "f.csv",
+        t_ns,
+        [102.41, 102.42],
+        [1.5, 1.6],
+        [304.8, 322.8],
+        [40.7, 40.71],
+        [-74.0, -74.01],
+        [2.0, 2.1],
+    )
     rows = list(csv.DictReader(open(path)))
     assert tuple(rows[0].keys()) == CSV_COLUMNS
     assert rows[0]["time"] == "2023-11-14T22:13:20.123456Z"

@@ -54,7 +54,9 @@ def test_coarse_extraction_scan_gives_the_same_ring():
 @pytest.fixture(scope="module")
 def run():
     # rings at 30 Hz through the gas-main joint: +18 mm step at 102.41 m, 19 mm bump 8 cm long at 102.47 m
-    return make_pipe_run(PipeSpec(start_m=100.5, end_m=104.5, stop_at_m=None, elbow_at_m=None, bump_at_m=102.47, ring_hz=30.0))
+    return make_pipe_run(
+        PipeSpec(start_m=100.5, end_m=104.5, stop_at_m=None, elbow_at_m=None, bump_at_m=102.47, ring_hz=30.0)
+    )
 
 
 def test_coarse_to_fine_sizes_the_bump_and_reads_only_the_windows(run):

@@ -113,7 +113,9 @@ def wall_radius(spec: PipeSpec, s, phi):
     if spec.bump_at_m is not None:
         ds = (s - spec.bump_at_m) / (0.5 * spec.bump_length_m)
         dphi = np.angle(np.exp(1j * (phi - np.radians(spec.bump_angle_deg)))) / np.radians(0.5 * spec.bump_width_deg)
-        shape = np.where((np.abs(ds) < 1) & (np.abs(dphi) < 1), 0.25 * (1 + np.cos(np.pi * ds)) * (1 + np.cos(np.pi * dphi)), 0.0)
+        shape = np.where(
+            (np.abs(ds) < 1) & (np.abs(dphi) < 1), 0.25 * (1 + np.cos(np.pi * ds)) * (1 + np.cos(np.pi * dphi)), 0.0
+        )
         r = r - spec.bump_height_m * shape
     return r
 
@@ -134,7 +136,11 @@ def body_chainage(spec: PipeSpec, t):
     s = spec.start_m + spec.speed_m_s * t
     if spec.stop_at_m is not None:
         t_stop = (spec.stop_at_m - spec.start_m) / spec.speed_m_s
-        s = np.where(t < t_stop, s, np.where(t < t_stop + spec.stop_s, spec.stop_at_m, spec.start_m + spec.speed_m_s * (t - spec.stop_s)))
+        s = np.where(
+            t < t_stop,
+            s,
+            np.where(t < t_stop + spec.stop_s, spec.stop_at_m, spec.start_m + spec.speed_m_s * (t - spec.stop_s)),
+        )
     return s
 
 
@@ -151,7 +157,9 @@ def make_pipe_run(spec: PipeSpec | None = None, **kw) -> PipeRun:
     spec = spec or PipeSpec(**kw)
     rng = np.random.default_rng(spec.seed)
     cl = Centreline(spec)
-    duration = (spec.end_m - spec.start_m - spec.ring_ahead_m - 0.05) / spec.speed_m_s + (spec.stop_s if spec.stop_at_m else 0.0)
+    duration = (spec.end_m - spec.start_m - spec.ring_ahead_m - 0.05) / spec.speed_m_s + (
+        spec.stop_s if spec.stop_at_m else 0.0
+    )
     t_pose = np.arange(0.0, duration, 1.0 / spec.pose_hz)
     s_body = body_chainage(spec, t_pose)
     p, tang, up, right = cl.frame(s_body)

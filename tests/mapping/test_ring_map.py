@@ -80,7 +80,9 @@ def test_ring_map_of_a_synthetic_pipe_is_on_the_true_wall(tmp_path):
     with RingMapWriter(tmp_path / "pipe.ply", voxel_m=0.004) as w:
         for k, ring in enumerate(run.rings):
             rp = b.add(ring, T[k], spec.start_m + spec.speed_m_s * (t[k] - 1.0))
-            w.add(rp.points_W, run.ring_chainage_m[k], np.full((rp.points_W.shape[0], 3), 128, np.uint8), rp.deviation_m)
+            w.add(
+                rp.points_W, run.ring_chainage_m[k], np.full((rp.points_W.shape[0], 3), 128, np.uint8), rp.deviation_m
+            )
     out = read_ply(tmp_path / "pipe.ply")
     # distance of each map point from the true wall: radius about the (shifted) axis vs wall radius
     ch = out["chainage"].astype(float)

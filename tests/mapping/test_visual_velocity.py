@@ -42,7 +42,13 @@ def render_visual(cam, tex, T_WC):
         hit = o + np.where(np.isfinite(t), t, 0)[..., None] * rays
         s = hit[..., 0]
         arc = R_PIPE * (np.arctan2(hit[..., 2], hit[..., 1]) + np.pi)
-        val = cv2.remap(tex, (arc / TEX_RES).astype(np.float32), (s / TEX_RES).astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        val = cv2.remap(
+            tex,
+            (arc / TEX_RES).astype(np.float32),
+            (s / TEX_RES).astype(np.float32),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_WRAP,
+        )
         led = np.clip((0.25 / np.where(np.isfinite(t), t, 1e9)) ** 2, 0, 1.0)
         acc += np.where(np.isfinite(t) & (s < tex.shape[0] * TEX_RES), val * led, 0.0)
     return np.clip(acc / 4, 0, 255).astype(np.uint8)
@@ -101,7 +107,9 @@ def test_velocity_from_rendered_frames_within_3pct():
     assert np.linalg.norm(z) < 4 * np.sqrt(3)
     assert vv.translation.n_used > 50
     # a 1 % wall-scale uncertainty adds (0.01 v)^2 along the motion
-    vv2 = estimate_body_velocity(pair.uv0, pair.uv1, dt, cam, _wall_B(T_WB0), T_BC, T_B0B1[:3, :3], depth_scale_sigma=0.01)
+    vv2 = estimate_body_velocity(
+        pair.uv0, pair.uv1, dt, cam, _wall_B(T_WB0), T_BC, T_B0B1[:3, :3], depth_scale_sigma=0.01
+    )
     v_cam_B = T_BC[:3, :3] @ vv.translation.t_C0 / dt  # the part of v_B that scales with depth
     assert np.allclose(vv2.cov - vv.cov, 1e-4 * np.outer(v_cam_B, v_cam_B), atol=1e-12)
 

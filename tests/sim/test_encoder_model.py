@@ -56,7 +56,10 @@ def test_cia406_decoded_distance_matches_wheel_distance_and_path(bits, offset, d
     ts = (t_ns - 10**18) * 1e-9
     # with the true scale, the wheel distance comes back to one tick
     wheel_at = np.interp(ts, t, wheel)
-    assert np.max(np.abs(d_meas * (1 + sim.scale_error) - wheel_at)) <= 0.51 * cfg.metres_per_tick * (1 + sim.scale_error) + 1e-3 * 0.2 * 0.01
+    assert (
+        np.max(np.abs(d_meas * (1 + sim.scale_error) - wheel_at))
+        <= 0.51 * cfg.metres_per_tick * (1 + sim.scale_error) + 1e-3 * 0.2 * 0.01
+    )
     # against the true path: within the scale error plus the slip accumulated (1 s at 30 %)
     path_at = np.interp(ts, t, path)
     slip_m = 0.2 * 1.0 * 0.3

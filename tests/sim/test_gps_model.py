@@ -42,7 +42,10 @@ def _independent_enu(lat, lon, h, lat0, lon0, h0):
         la, lo = np.radians(la), np.radians(lo)
         e2 = F * (2 - F)
         N = A / np.sqrt(1 - e2 * np.sin(la) ** 2)
-        return np.array([(N + hh) * np.cos(la) * np.cos(lo), (N + hh) * np.cos(la) * np.sin(lo), (N * (1 - e2) + hh) * np.sin(la)])
+        return np.array(
+            [(N + hh) * np.cos(la) * np.cos(lo), (N + hh) * np.cos(la) * np.sin(lo), (N * (1 - e2) + hh) * np.sin(la)]
+        )
+
     d = ecef(lat, lon, h) - ecef(lat0, lon0, h0)
     la, lo = np.radians(lat0), np.radians(lon0)
     e = np.array([-np.sin(lo), np.cos(lo), 0])

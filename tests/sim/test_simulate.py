@@ -153,7 +153,9 @@ def _encoder_distance(msgs, enc):
     frames = [m for m in msgs if isinstance(m, CanFrame) and not m.is_error and m.arbitration_id == enc.cob_id]
     t = np.array([f.t_ns for f in frames], dtype=np.int64)
     nb = enc.bits // 8
-    raw = np.array([int.from_bytes(f.data[enc.byte_offset : enc.byte_offset + nb], "little") for f in frames], dtype=np.int64)
+    raw = np.array(
+        [int.from_bytes(f.data[enc.byte_offset : enc.byte_offset + nb], "little") for f in frames], dtype=np.int64
+    )
     m = 1 << enc.bits
     d = (np.diff(raw) + m // 2) % m - m // 2
     ticks = np.concatenate([[0], np.cumsum(d)])
@@ -214,7 +216,9 @@ def _enu(lat, lon, h, lat0, lon0, h0):
     def ecef(la, lo, hh):
         la, lo = np.radians(la), np.radians(lo)
         N = a / np.sqrt(1 - e2 * np.sin(la) ** 2)
-        return np.array([(N + hh) * np.cos(la) * np.cos(lo), (N + hh) * np.cos(la) * np.sin(lo), (N * (1 - e2) + hh) * np.sin(la)])
+        return np.array(
+            [(N + hh) * np.cos(la) * np.cos(lo), (N + hh) * np.cos(la) * np.sin(lo), (N * (1 - e2) + hh) * np.sin(la)]
+        )
 
     d = ecef(lat, lon, h) - ecef(lat0, lon0, h0)
     la, lo = np.radians(lat0), np.radians(lon0)

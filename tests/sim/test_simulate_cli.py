@@ -65,9 +65,13 @@ def test_scenario_from_a_toml_path_and_seed(tmp_path, capsys):
     from pipeodo.services.sim.scenario import SCENARIO_DIR
 
     toml = tmp_path / "mine.toml"
-    toml.write_text((SCENARIO_DIR / "straight-12in.toml").read_text().replace('name = "straight-12in"', 'name = "mine"'))
+    toml.write_text(
+        (SCENARIO_DIR / "straight-12in.toml").read_text().replace('name = "straight-12in"', 'name = "mine"')
+    )
     out = tmp_path / "log"
-    assert main(["simulate", str(toml), "-o", str(out), "--duration", "1.5", "--sensors", "imu,gps", "--seed", "5"]) == 0
+    assert (
+        main(["simulate", str(toml), "-o", str(out), "--duration", "1.5", "--sensors", "imu,gps", "--seed", "5"]) == 0
+    )
     said = capsys.readouterr().out
     assert "1.5 s of mine (seed 5, sensors imu,gps)" in said
     log = open_log(out)

@@ -144,7 +144,9 @@ def can_to_ros(m: pt.CanFrame, frame_id: str = "can"):
     data = np.zeros(8, dtype=np.uint8)
     payload = np.frombuffer(bytes(m.data), dtype=np.uint8)
     if len(payload) > 8:
-        raise LogError(f"CAN frame at t={m.t_ns} ns id=0x{m.arbitration_id:X}: {len(payload)} data bytes, expected at most 8")
+        raise LogError(
+            f"CAN frame at t={m.t_ns} ns id=0x{m.arbitration_id:X}: {len(payload)} data bytes, expected at most 8"
+        )
     data[: len(payload)] = payload
     return _types()["can_msgs/msg/Frame"](
         header=_header(m.t_ns, frame_id),
@@ -178,7 +180,9 @@ def _pose_msg(q_wxyz, p):
 
 
 def pose_to_ros(m: pt.Pose, frame_id: str = rt.FRAME_WORLD):
-    return _types()["geometry_msgs/msg/PoseStamped"](header=_header(m.t_ns, frame_id), pose=_pose_msg(m.quat_wxyz, m.p_WB))
+    return _types()["geometry_msgs/msg/PoseStamped"](
+        header=_header(m.t_ns, frame_id), pose=_pose_msg(m.quat_wxyz, m.p_WB)
+    )
 
 
 def odometry_to_ros(m: pt.Odometry, frame_id: str = rt.FRAME_WORLD, child_frame_id: str = rt.FRAME_BODY):
@@ -242,7 +246,9 @@ def imu_from_ros(msg) -> pt.ImuSample:
 
 
 def image_from_ros(msg, kind: pt.ImageKind) -> pt.ImageFrame:
-    return pt.ImageFrame(stamp_ns(msg.header.stamp), kind, bytes(np.asarray(msg.data, dtype=np.uint8)), image_format(msg.format))
+    return pt.ImageFrame(
+        stamp_ns(msg.header.stamp), kind, bytes(np.asarray(msg.data, dtype=np.uint8)), image_format(msg.format)
+    )
 
 
 def camera_info_from_ros(msg) -> pt.CameraIntrinsics:
@@ -270,13 +276,18 @@ def pointcloud_xyz(msg, topic: str = "point cloud") -> np.ndarray:
     fields = {f.name: f for f in msg.fields}
     missing = [n for n in "xyz" if n not in fields]
     if missing:
-        raise LogError(f"{topic}: PointCloud2 lacks field(s) {', '.join(missing)} (has {', '.join(fields) or 'none'}); expected x, y, z")
+        raise LogError(
+            f"{topic}: PointCloud2 lacks field(s) {', '.join(missing)} (has "
+            f"{', '.join(fields) or 'none'}); expected x, y, z"
+        )
     bo = ">" if msg.is_bigendian else "<"
     names, formats, offsets = [], [], []
     for n in "xyz":
         f = fields[n]
         if f.datatype not in (7, 8):
-            raise LogError(f"{topic}: PointCloud2 field {n} has datatype {f.datatype}, expected FLOAT32 (7) or FLOAT64 (8)")
+            raise LogError(
+                f"{topic}: PointCloud2 field {n} has datatype {f.datatype}, expected FLOAT32 (7) or FLOAT64 (8)"
+            )
         names.append(n)
         formats.append(bo + _PF_DTYPES[f.datatype])
         offsets.append(int(f.offset))
@@ -288,7 +299,8 @@ def pointcloud_xyz(msg, topic: str = "point cloud") -> np.ndarray:
         return np.zeros((0, 3), dtype=np.float32)
     if row_step < width * step or len(data) < (height - 1) * row_step + width * step:
         raise LogError(
-            f"{topic}: PointCloud2 data has {len(data)} bytes, too few for {height}x{width} points of {step} bytes (row_step {row_step})"
+            f"{topic}: PointCloud2 data has {len(data)} bytes, too few for "
+            f"{height}x{width} points of {step} bytes (row_step {row_step})"
         )
     rows = np.lib.stride_tricks.as_strided(data, shape=(height, width * step), strides=(row_step, 1))
     rec = np.ascontiguousarray(rows).reshape(-1).view(dt)
@@ -404,12 +416,16 @@ class CdrTemplates:
 
     def __init__(self, store) -> None:
         self.store = store
-        self.imu = bytes(store.serialize_cdr(imu_to_ros(pt.ImuSample(0, np.zeros(3), np.zeros(3))), "sensor_msgs/msg/Imu"))
+        self.imu = bytes(
+            store.serialize_cdr(imu_to_ros(pt.ImuSample(0, np.zeros(3), np.zeros(3))), "sensor_msgs/msg/Imu")
+        )
         self.pose = bytes(store.serialize_cdr(pose_to_ros(pt.Pose(0, np.array([1.0, 0, 0, 0]), np.zeros(3))),
                                               "geometry_msgs/msg/PoseStamped"))
         self.can = bytes(store.serialize_cdr(can_to_ros(pt.CanFrame(0, 0, b"")), "can_msgs/msg/Frame"))
         n = len(self.imu)
-        self._imu_gyro = n - 8 * (3 + 9 + 3 + 9)  # angular_velocity, its covariance, linear_acceleration, its covariance
+        self._imu_gyro = n - 8 * (
+            3 + 9 + 3 + 9
+        )  # angular_velocity, its covariance, linear_acceleration, its covariance
         self._imu_acc = n - 8 * (3 + 9)
         self._pose_off = len(self.pose) - 8 * 7
         self._can_off = len(self.can) - 16
@@ -435,7 +451,9 @@ class CdrTemplates:
     def can_cdr(self, m: pt.CanFrame) -> bytearray:
         payload = bytes(m.data)
         if len(payload) > 8:
-            raise LogError(f"CAN frame at t={m.t_ns} ns id=0x{m.arbitration_id:X}: {len(payload)} data bytes, expected at most 8")
+            raise LogError(
+                f"CAN frame at t={m.t_ns} ns id=0x{m.arbitration_id:X}: {len(payload)} data bytes, expected at most 8"
+            )
         buf = bytearray(self.can)
         self._stamp(buf, m.t_ns)
         self._CAN.pack_into(buf, self._can_off, int(m.arbitration_id), bool(m.is_remote), bool(m.is_extended),
@@ -448,13 +466,23 @@ class CdrTemplates:
         ser = self.store.serialize_cdr
         try:
             for t in (0, 1_700_000_000_123_456_789, 2**31 * _NS - 1):
-                g, a, q, p = rng.standard_normal(3), rng.standard_normal(3), rng.standard_normal(4), rng.standard_normal(3)
+                g, a, q, p = (
+                    rng.standard_normal(3),
+                    rng.standard_normal(3),
+                    rng.standard_normal(4),
+                    rng.standard_normal(3),
+                )
                 if bytes(self.imu_cdr(t, g, a)) != bytes(ser(imu_to_ros(pt.ImuSample(t, g, a)), "sensor_msgs/msg/Imu")):
                     return False
-                if bytes(self.pose_cdr(t, q, p)) != bytes(ser(pose_to_ros(pt.Pose(t, q, p)), "geometry_msgs/msg/PoseStamped")):
+                if bytes(self.pose_cdr(t, q, p)) != bytes(
+                    ser(pose_to_ros(pt.Pose(t, q, p)), "geometry_msgs/msg/PoseStamped")
+                ):
                     return False
-                for f in (pt.CanFrame(t, 0x1A5, b"\x01\x02\x03"), pt.CanFrame(t, 0x1ABCDEF, bytes(range(8)), True, False, True),
-                          pt.CanFrame(t, 0x80, b"")):
+                for f in (
+                    pt.CanFrame(t, 0x1A5, b"\x01\x02\x03"),
+                    pt.CanFrame(t, 0x1ABCDEF, bytes(range(8)), True, False, True),
+                    pt.CanFrame(t, 0x80, b""),
+                ):
                     if bytes(self.can_cdr(f)) != bytes(ser(can_to_ros(f), "can_msgs/msg/Frame")):
                         return False
         except (struct.error, ValueError, OverflowError):

@@ -117,7 +117,9 @@ class IndexedMcap:
         return t[order], o[order], c[order]
 
     # ------------------------------------------------------------ reading
-    def messages(self, cids: Iterable[int], start: int | None = None, stop: int | None = None) -> Iterator[tuple[int, int, bytes]]:
+    def messages(
+        self, cids: Iterable[int], start: int | None = None, stop: int | None = None
+    ) -> Iterator[tuple[int, int, bytes]]:
         """(channel id, log time, raw CDR) of the wanted channels in log-time order; ``stop`` exclusive."""
         cids = sorted(set(cids))
         lo = -(2**63) if start is None else int(start)
@@ -150,8 +152,11 @@ class IndexedMcap:
                 raise DamagedMcap(f"MCAP chunk at byte {cso}: message index points past the chunk")
             op, length, ch, _, lt = _MSG_HDR.unpack_from(data, off)
             if op != 0x05 or ch != cid or lt != t or length < _MSG_FIXED or off + _REC + length > len(data):
-                raise DamagedMcap(f"MCAP chunk at byte {cso}: the record at offset {off} is not the indexed message "
-                               f"(opcode {op:#x}, channel {ch}, log time {lt}, length {length}; expected a message of channel {cid} at {t})")
+                raise DamagedMcap(
+                    f"MCAP chunk at byte {cso}: the record at offset {off} is not the indexed message "
+                    f"(opcode {op:#x}, channel {ch}, log time {lt}, length {length}; "
+                    f"expected a message of channel {cid} at {t})"
+                )
             yield cid, t, data[off + _REC + _MSG_FIXED : off + _REC + length]
             nx = next(it, None)
             if nx is None:
@@ -180,11 +185,20 @@ class IndexedMcap:
                     length = _gather_u64(buf, o + 1)
                     oc = np.where(inside, o, 0)
                     chan = buf[oc + 9].astype(np.int64) | (buf[oc + 10].astype(np.int64) << 8)
-                    good = inside & (buf[oc] == 0x05) & (chan == c) & (_gather_u64(buf, oc + 15) == t) & (oc + _REC + length <= buf.size)
+                    good = (
+                        inside
+                        & (buf[oc] == 0x05)
+                        & (chan == c)
+                        & (_gather_u64(buf, oc + 15) == t)
+                        & (oc + _REC + length <= buf.size)
+                    )
                     if not good.all():
                         k = int(np.argmin(good))
-                        raise DamagedMcap(f"MCAP chunk at byte {ch.chunk_start_offset}: the record at offset {int(o[k])} is not the indexed "
-                                          f"message of channel {c} at {int(t[k])}")
+                        raise DamagedMcap(
+                            f"MCAP chunk at byte {ch.chunk_start_offset}: the record at offset "
+                            f"{int(o[k])} is not the indexed "
+                            f"message of channel {c} at {int(t[k])}"
+                        )
                 if header.get(c) and t.size:
                     ok = length >= _MSG_FIXED + 12
                     d0 = o + _REC + _MSG_FIXED  # CDR start: encapsulation header, then stamp

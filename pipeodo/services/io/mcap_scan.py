@@ -25,7 +25,15 @@ from pathlib import Path
 from pipeodo.core.errors import LogError
 
 MAGIC = b"\x89MCAP0\r\n"
-OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_DATA_END = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06, 0x0F
+OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_DATA_END = (
+    0x01,
+    0x02,
+    0x03,
+    0x04,
+    0x05,
+    0x06,
+    0x0F,
+)
 
 _U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
@@ -224,7 +232,9 @@ class McapScan:
         if p + csize > length:
             return None
         if comp not in ("", "lz4", "zstd"):
-            raise LogError(f"{self.path}: unsupported MCAP chunk compression {comp!r} at byte {pos}; expected '', 'lz4' or 'zstd'")
+            raise LogError(
+                f"{self.path}: unsupported MCAP chunk compression {comp!r} at byte {pos}; expected '', 'lz4' or 'zstd'"
+            )
         ref = ChunkRef(pos + 9 + p, csize, comp, usize, 2**63 - 1, -1)
         try:
             raw = _decompress(body[p : p + csize], comp, usize)
@@ -263,7 +273,9 @@ class McapScan:
         out.sort(key=lambda m: (m[0], m[2]))
         yield from out
 
-    def messages(self, channel_ids=None, start_ns: int | None = None, stop_ns: int | None = None) -> Iterator[tuple[int, int, bytes]]:
+    def messages(
+        self, channel_ids=None, start_ns: int | None = None, stop_ns: int | None = None
+    ) -> Iterator[tuple[int, int, bytes]]:
         """(channel_id, log_time_ns, cdr_bytes), ordered by log time; stop is exclusive."""
         wanted = set(self.channels) if channel_ids is None else set(channel_ids)
         start = 0 if start_ns is None else start_ns

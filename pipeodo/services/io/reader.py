@@ -230,7 +230,9 @@ class RunLog:
             (k, t) for k, t in self.robot.topics.model_dump().items() if t not in self.topics
         ]
         if self.missing:
-            log.info("%s: topics of the topic map not in the log: %s", path, ", ".join(f"{k}={t}" for k, t in self.missing))
+            log.info(
+                "%s: topics of the topic map not in the log: %s", path, ", ".join(f"{k}={t}" for k, t in self.missing)
+            )
         self._warned: set[tuple[str, str]] = set()
         self.fast_decode = True  # False: every message through the generic deserialiser (tests, benchmarks)
 
@@ -260,7 +262,9 @@ class RunLog:
         if meta is not None and "message_count" in meta:
             expected = int(meta["message_count"])
             end = int(meta["starting_time"]["nanoseconds_since_epoch"]) + int(meta["duration"]["nanoseconds"])
-            lost_s = (end - self.end_ns) * 1e-9 if self.end_ns is not None else int(meta["duration"]["nanoseconds"]) * 1e-9
+            lost_s = (
+                (end - self.end_ns) * 1e-9 if self.end_ns is not None else int(meta["duration"]["nanoseconds"]) * 1e-9
+            )
             self.lost = (
                 f"{self.path}: log is cut off (MCAP file without footer); read {n} of {expected} messages {tail}: "
                 f"lost {expected - n} messages ({lost_s:.3f} s) after the last complete chunk{damaged}"
@@ -268,7 +272,8 @@ class RunLog:
         else:
             lost_bytes = scan.lost_bytes if scan is not None else 0
             self.lost = (
-                f"{self.path}: log is cut off mid-write (MCAP file without footer, e.g. a power cut); read {n} messages "
+                f"{self.path}: log is cut off mid-write (MCAP file without footer, e.g. "
+                f"a power cut); read {n} messages "
                 f"{tail}, up to the last complete chunk; lost the incomplete tail of {lost_bytes} bytes "
                 f"(at most one flush interval of data){damaged}"
             )
@@ -375,7 +380,10 @@ class RunLog:
                 hdrt[topic].append(sec * 1_000_000_000 + nsec)
             else:
                 hdrt[topic].append(t)
-        return {t: (np.frombuffer(logt[t], dtype=np.int64).copy(), np.frombuffer(hdrt[t], dtype=np.int64).copy()) for t in ts}
+        return {
+            t: (np.frombuffer(logt[t], dtype=np.int64).copy(), np.frombuffer(hdrt[t], dtype=np.int64).copy())
+            for t in ts
+        }
 
     def _warn_once(self, topic: str, what: str, msg: str) -> None:
         if (topic, what) not in self._warned:

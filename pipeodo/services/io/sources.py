@@ -118,7 +118,8 @@ def _sqlite_first_last(paths: list[Path]) -> dict[str, tuple[int, int]]:
         con = sqlite3.connect(f"file:{p}?mode=ro", uri=True)
         try:
             rows = con.execute(
-                "SELECT t.name, MIN(m.timestamp), MAX(m.timestamp) FROM messages m JOIN topics t ON m.topic_id = t.id GROUP BY t.name"
+                "SELECT t.name, MIN(m.timestamp), MAX(m.timestamp) FROM messages m "
+                "JOIN topics t ON m.topic_id = t.id GROUP BY t.name"
             ).fetchall()
         finally:
             con.close()
@@ -213,7 +214,9 @@ class AnyReaderSource:
         for topic, conns in self._conns.items():
             fl = first_last.get(topic, (None, None))
             count = sum(c.msgcount for c in conns)
-            self.topics[topic] = TopicInfo(rt.normalize_msgtype(conns[0].msgtype), count, fl[0] if count else None, fl[1] if count else None)
+            self.topics[topic] = TopicInfo(
+                rt.normalize_msgtype(conns[0].msgtype), count, fl[0] if count else None, fl[1] if count else None
+            )
 
     def _first_last(self) -> dict[str, tuple[int, int]]:
         r = self._reader
@@ -236,7 +239,11 @@ class AnyReaderSource:
             if files and all(p.suffix == ".mcap" for p in files):
                 for k, p in enumerate(files):
                     st = storages[k] if storages else None
-                    fl = _mcap_reader_first_last(st, p) if st is not None and hasattr(st, "chunks") else _mcap_first_last(p)
+                    fl = (
+                        _mcap_reader_first_last(st, p)
+                        if st is not None and hasattr(st, "chunks")
+                        else _mcap_first_last(p)
+                    )
                     for topic, (a, b) in fl.items():
                         prev = out.get(topic)
                         out[topic] = (min(a, prev[0]), max(b, prev[1])) if prev else (a, b)
@@ -253,7 +260,13 @@ class AnyReaderSource:
         return out
 
     def raw(self, topics, start_ns=None, stop_ns=None):
-        yield from _raw(self, topics, start_ns, stop_ns, lambda conns: self._reader.messages(connections=conns, start=start_ns, stop=stop_ns))
+        yield from _raw(
+            self,
+            topics,
+            start_ns,
+            stop_ns,
+            lambda conns: self._reader.messages(connections=conns, start=start_ns, stop=stop_ns),
+        )
 
     def stamps(self, topics, has_header):
         """{topic: (log_ns, header_ns)} from the message indexes (vectorised), or None: read the messages."""
@@ -345,7 +358,12 @@ class RecoveredMcapSource:
         self._by_topic: dict[str, list[int]] = {}
         for cid, c in s.channels.items():
             if c.message_encoding != "cdr":
-                log.warning("%s: topic %s has message encoding %r, expected 'cdr' (ROS 2); skipped", path, c.topic, c.message_encoding)
+                log.warning(
+                    "%s: topic %s has message encoding %r, expected 'cdr' (ROS 2); skipped",
+                    path,
+                    c.topic,
+                    c.message_encoding,
+                )
                 continue
             self._by_topic.setdefault(c.topic, []).append(cid)
         self.topics = {}

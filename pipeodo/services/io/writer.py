@@ -118,7 +118,9 @@ class LogWriter:
             raise LogError(f"{self.path}: cannot create run log: {exc}") from None
         storage = self._writer.storage
         if not (hasattr(storage, "close_chunk") and hasattr(storage, "chunk") and hasattr(storage, "bio")):
-            raise LogError("rosbags' MCAP writer lacks close_chunk(); pipeodo needs rosbags 0.10-0.11 for crash-safe logs")
+            raise LogError(
+                "rosbags' MCAP writer lacks close_chunk(); pipeodo needs rosbags 0.10-0.11 for crash-safe logs"
+            )
         self._storage = storage
         # fast path (IMU, ground-truth poses, CAN: ~90 % of the messages): CDR from byte templates
         # and the MCAP message record written as rosbags' McapWriter.write does, without its
@@ -279,7 +281,9 @@ class LogWriter:
         T = self._topics
         if self._fast:
             if isinstance(msg, pt.ImuSample):
-                self._put_cdr(T.imu, "sensor_msgs/msg/Imu", msg.t_ns, self._cdr.imu_cdr(msg.t_ns, msg.gyro_B, msg.accel_B))
+                self._put_cdr(
+                    T.imu, "sensor_msgs/msg/Imu", msg.t_ns, self._cdr.imu_cdr(msg.t_ns, msg.gyro_B, msg.accel_B)
+                )
                 return
             if isinstance(msg, pt.Pose):
                 self._put_cdr(T.ground_truth, "geometry_msgs/msg/PoseStamped", msg.t_ns,

@@ -286,7 +286,9 @@ class CameraRenderer:
 
     # ------------------------------------------------------------------ helpers
     def _rng(self, t_s: float, kind: str) -> np.random.Generator:
-        return np.random.default_rng([self._seed, zlib.crc32(kind.encode()), int(round(t_s * 1e9)) & 0x7FFFFFFFFFFFFFFF])
+        return np.random.default_rng(
+            [self._seed, zlib.crc32(kind.encode()), int(round(t_s * 1e9)) & 0x7FFFFFFFFFFFFFFF]
+        )
 
     def T_WC(self, T_WB: np.ndarray) -> np.ndarray:
         return np.asarray(T_WB, dtype=np.float64) @ self.T_BC
@@ -383,7 +385,9 @@ class CameraRenderer:
         ok = valid & (h.surface > 0)
         n = len(ok)
         speck = np.exp(0.25 * np.convolve(rng.standard_normal(n + 8), np.ones(9) / 3.0, mode="valid")[:n])
-        gain = np.where(h.surface == 2, 0.35, 1.0) * np.clip(R_REF_M / np.maximum(np.nan_to_num(h.range_m, nan=1.0), 1e-3), 0.4, 1.5)
+        gain = np.where(h.surface == 2, 0.35, 1.0) * np.clip(
+            R_REF_M / np.maximum(np.nan_to_num(h.range_m, nan=1.0), 1e-3), 0.4, 1.5
+        )
         inten = self.laser_peak_dn * np.clip(speck * gain, 0.2, 1.6)
         stripe = np.zeros((self.H, self.W), dtype=np.float32)
         _splat_stripe(np.ascontiguousarray(uv), ok, inten, self.stripe_sigma_px, stripe)

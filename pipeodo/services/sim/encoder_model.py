@@ -67,7 +67,8 @@ def encode_cia406(position: int, cfg: EncoderConfig) -> bytes:
     dlc = max(4, cfg.byte_offset + nbytes)
     if dlc > 8:
         raise ConfigError(
-            f"encoder '{cfg.name}': byte_offset {cfg.byte_offset} + {nbytes} position bytes exceed the 8-byte CAN payload"
+            f"encoder '{cfg.name}': byte_offset {cfg.byte_offset} + {nbytes} "
+            "position bytes exceed the 8-byte CAN payload"
         )
     payload = bytearray(dlc)
     payload[cfg.byte_offset : cfg.byte_offset + nbytes] = value.to_bytes(nbytes, "little", signed=False)
@@ -103,7 +104,10 @@ class _DbcEncoder:
             raise ConfigError(f"{path}: no message {cfg.dbc_message!r} (messages: {', '.join(names)})") from None
         sig_names = [s.name for s in self.msg.signals]
         if cfg.dbc_signal not in sig_names:
-            raise ConfigError(f"{path}: message {cfg.dbc_message!r} has no signal {cfg.dbc_signal!r} (signals: {', '.join(sig_names)})")
+            raise ConfigError(
+                f"{path}: message {cfg.dbc_message!r} has no signal {cfg.dbc_signal!r} "
+                f"(signals: {', '.join(sig_names)})"
+            )
         self.signal = cfg.dbc_signal
         self.bits = next(s.length for s in self.msg.signals if s.name == cfg.dbc_signal)
         self.others = {s.name: 0 for s in self.msg.signals if s.name != cfg.dbc_signal}
@@ -140,7 +144,9 @@ class EncoderModel:
         self.error_frame_probability = float(error_frame_probability)
         self.true_metres_per_tick = cfg.metres_per_tick * (1.0 + cfg.sim.scale_error)
         if self.true_metres_per_tick <= 0:
-            raise ConfigError(f"encoder '{cfg.name}': sim.scale_error {cfg.sim.scale_error} gives a non-positive metres per tick")
+            raise ConfigError(
+                f"encoder '{cfg.name}': sim.scale_error {cfg.sim.scale_error} gives a non-positive metres per tick"
+            )
         self.period_s = 1.0 / cfg.rate_hz
         self._next_k = 0
         self._dbc = _DbcEncoder(cfg) if cfg.protocol == "dbc" else None
@@ -203,5 +209,7 @@ class EncoderModel:
                 dbc = self._dbc
                 assert dbc is not None
                 data = dbc.encode(int(ticks[i]))
-                out.append(CanFrame(t_ns=ti, arbitration_id=dbc.msg.frame_id, data=data, is_extended=dbc.msg.is_extended_frame))
+                out.append(
+                    CanFrame(t_ns=ti, arbitration_id=dbc.msg.frame_id, data=data, is_extended=dbc.msg.is_extended_frame)
+                )
         return out, EncoderTruth(t_ns, d, ticks, dropped)

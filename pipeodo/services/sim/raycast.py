@@ -395,7 +395,7 @@ def cast_rays(O, D, seg, ov, dfx, wat, wramp, zone_s, zone_cap, zone_drin, zone_
         g_prev = g
         found = False
         n_march = 0
-        for it in range(500):
+        for _it in range(500):
             n_march += 1
             # local cylinder jump
             tx, ty, tz = fr[3], fr[6], fr[9]
@@ -501,7 +501,9 @@ def cast_rays(O, D, seg, ov, dfx, wat, wramp, zone_s, zone_cap, zone_drin, zone_
             t_new = t + tau
             if t_new > t_max:
                 break
-            s, k, rho, phi, f1, f2 = _eval(seg, ov, dfx, wat, wramp, ox + t_new * dx, oy + t_new * dy, oz + t_new * dz, fr)
+            s, k, rho, phi, f1, f2 = _eval(
+                seg, ov, dfx, wat, wramp, ox + t_new * dx, oy + t_new * dy, oz + t_new * dz, fr
+            )
             g = min(f1, f2) if use_water else f1
             if close and abs(g) < 1e-9:
                 t_prev = t_new  # on the wall: a zero-width bracket
@@ -529,7 +531,7 @@ def cast_rays(O, D, seg, ov, dfx, wat, wramp, zone_s, zone_cap, zone_drin, zone_
         side = 0
         n_ref = 0
         fresh = True  # s, k, rho, phi, f1, f2 and fr still hold the evaluation at t
-        for it in range(60):
+        for _it in range(60):
             n_ref += 1
             if tb - ta < 1e-7:
                 break

@@ -84,7 +84,9 @@ def parse_sensors(sensors: str | Iterable[str]) -> tuple[str, ...]:
     items = [s for s in items if s]
     unknown = [s for s in items if s not in ALL_SENSORS]
     if unknown:
-        raise ConfigError(f"--sensors: unknown sensor(s) {', '.join(repr(u) for u in unknown)}; valid: {','.join(ALL_SENSORS)}")
+        raise ConfigError(
+            f"--sensors: unknown sensor(s) {', '.join(repr(u) for u in unknown)}; valid: {','.join(ALL_SENSORS)}"
+        )
     return tuple(s for s in ALL_SENSORS if s in items)  # canonical order, no duplicates
 
 
@@ -244,7 +246,13 @@ def simulate(
                         if a <= te < b:
                             tf_ns = t0_ns + int(round(te * 1e9))
                             msgs.append((tf_ns, 5, gps.fix(tf_ns, p_enu, label)))
-                            msgs.append((tf_ns, 9, (TOPIC_GPS_TRUTH, json.dumps({"label": label, "p_W": [float(x) for x in p_enu]}))))
+                            msgs.append(
+                                (
+                                    tf_ns,
+                                    9,
+                                    (TOPIC_GPS_TRUTH, json.dumps({"label": label, "p_W": [float(x) for x in p_enu]})),
+                                )
+                            )
                 msgs.sort(key=lambda m: (m[0], m[1]))
                 for t_msg, _, m in msgs:
                     if isinstance(m, tuple):

@@ -1,6 +1,7 @@
 """Procedural wall texture in pipe coordinates (chainage s, pipe angle phi), per material.
 
-A periodic tile (1 m of chainage x the full circumference, 768 x 768 texels, stored as uint8) is synthesised once per world from the seed with FFT-filtered noise, so it wraps
+A periodic tile (1 m of chainage x the full circumference, 768 x 768 texels, stored as uint8) is
+synthesised once per world from the seed with FFT-filtered noise, so it wraps
 seamlessly around the pipe. Each pipe section (``joint_spacing_m`` long) reads the tile with
 its own random chainage/angle offset, and joints are dark rings, so neighbouring sections
 differ and joints are visible as in real pipe. Materials:

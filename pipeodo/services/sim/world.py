@@ -140,7 +140,12 @@ class PipeWorld:
         self.length_m = float(s0)
         ov = env.ovality
         self.ov = np.array(
-            [ov.percent / 200.0, math.radians(ov.orientation_deg), ov.start_m, ov.end_m if ov.end_m is not None else 1e9]
+            [
+                ov.percent / 200.0,
+                math.radians(ov.orientation_deg),
+                ov.start_m,
+                ov.end_m if ov.end_m is not None else 1e9,
+            ]
         )
         w = env.water
         self.wat = np.array([[iv.start_m, iv.end_m, iv.depth_m] for iv in w.intervals], dtype=np.float64).reshape(-1, 3)
@@ -155,7 +160,15 @@ class PipeWorld:
             if df.kind == "dislocation":
                 if df.offset_m >= r:
                     raise ConfigError(f"environment.defects.{i}: offset_m {df.offset_m} must be below the pipe radius")
-                row[:7] = [0, df.at_m, df.length_m, 0.5 * df.diameter_step_m, df.offset_m, math.radians(df.offset_angle_deg), df.edge_m]
+                row[:7] = [
+                    0,
+                    df.at_m,
+                    df.length_m,
+                    0.5 * df.diameter_step_m,
+                    df.offset_m,
+                    math.radians(df.offset_angle_deg),
+                    df.edge_m,
+                ]
                 drin = max(0.0, -0.5 * df.diameter_step_m) + df.offset_m + 5e-4
                 for c in (df.at_m, df.at_m + df.length_m):
                     zones.append((c - df.edge_m, c + df.edge_m, df.edge_m / 4.0, drin))
@@ -282,7 +295,9 @@ class PipeWorld:
         """True wall radius at chainage s and pipe angle phi (broadcast), defects included."""
         S, PHI = np.broadcast_arrays(np.asarray(s, dtype=np.float64), np.asarray(phi, dtype=np.float64))
         out = np.empty(S.size)
-        rc.radius_kernel(np.ascontiguousarray(S.ravel()), np.ascontiguousarray(PHI.ravel()), self.seg, self.ov, self.dfx, out)
+        rc.radius_kernel(
+            np.ascontiguousarray(S.ravel()), np.ascontiguousarray(PHI.ravel()), self.seg, self.ov, self.dfx, out
+        )
         return out.reshape(S.shape) if S.ndim else float(out[0])
 
     def wall_point(self, s, phi) -> np.ndarray:
