@@ -10,7 +10,8 @@ import typer
 def command(
     log_path: Path = typer.Argument(..., metavar="LOG", help="Run log: rosbag2 directory, .mcap file or ROS 1 .bag."),
     robot_path: Path = typer.Option(None, "--robot", "-c", help="Robot TOML (topic map) for a foreign bag."),
-    gap_factor: float = typer.Option(3.0, help="A gap is an interval longer than this many median periods."),
+    gap_factor: float = typer.Option(
+        None, help="A gap is an interval longer than this many median periods (default: the robot's health.info)."),
 ) -> None:
     """Show topics, types, counts, rates, gaps and time jumps of a run log."""
     from rich.console import Console
@@ -26,13 +27,15 @@ def command(
         console = Console(width=160)
     with open_log(log_path, robot) as log:
         stamps = log.stamps()
+        cfg = log.robot.health.info
+        gap_factor = cfg.gap_periods if gap_factor is None else gap_factor
         mapped = {t: k for k, t in log.robot.topics.model_dump().items()}
         table = Table(title=f"{log_path}  ({log.kind})")
         for col, just in (("topic", "left"), ("type", "left"), ("map", "left"), ("count", "right"), ("rate Hz", "right"),
                           ("duration s", "right"), ("max gap s", "right"), ("gaps", "right"), ("jumps", "right")):
             table.add_column(col, justify=just, no_wrap=col in ("topic", "type"))
         for topic, info in log.topics.items():
-            tm = timing(*stamps[topic], gap_factor=gap_factor)
+            tm = timing(*stamps[topic], gap_factor=gap_factor, config=cfg)
             table.add_row(
                 topic,
                 info.msgtype,
