@@ -294,7 +294,7 @@ class SourceMonitorConfig(_Strict):
     merge_s: _finite(0.0, 60.0) = 0.5
 
     @model_validator(mode="after")
-    def _jump_beyond_gap(self) -> "SourceMonitorConfig":
+    def _jump_beyond_gap(self) -> SourceMonitorConfig:
         if self.clock_jump_s <= self.gap_min_s:
             raise ValueError(f"clock_jump_s ({self.clock_jump_s}) must exceed gap_min_s ({self.gap_min_s})")
         return self

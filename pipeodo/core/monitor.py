@@ -11,8 +11,8 @@ one source and reports :class:`MonitorInterval` s with a cause:
 * ``rate_low`` / ``rate_high``: the count of samples in a window of ``rate_window_s`` (windows laid
   end to end from the first sample, on the clock of the latest stamp) outside
   ``[rate_min_fraction, rate_max_fraction]`` times the nominal rate (only with a nominal period);
-* ``nonfinite``: a NaN or inf in any channel; ``saturated``: a channel at or beyond
-  ``saturation_fraction`` of its full scale (only with a full scale);
+* ``nonfinite``: a NaN or inf in any channel; ``saturated``: a finite sample with a channel at or
+  beyond ``saturation_fraction`` of its full scale (only with a full scale);
 * ``stuck``: all channels repeat the previous sample's values exactly ``stuck_repeats`` times or
   more in a row; ``stuck_channel``: one channel (``channel``) repeats its value
   ``stuck_channel_repeats`` times or more. Values are compared between *accepted* samples only:
@@ -35,7 +35,9 @@ flags, counters and, after :meth:`SourceMonitor.finish`, the same intervals.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from itertools import pairwise
 
 import numpy as np
 
@@ -116,10 +118,12 @@ class SourceMonitor:
         self.gap_ns = None if self.period_ns is None else max(config.gap_periods * self.period_ns, config.gap_min_s * 1e9)
         self.jump_ns = config.clock_jump_s * 1e9
         self.merge_ns = config.merge_s * 1e9
-        self.win_ns = int(round(config.rate_window_s * 1e9))
+        self.win_ns = round(config.rate_window_s * 1e9)
         self.sat = None
         if full_scale is not None and self.k:
             self.sat = config.saturation_fraction * np.broadcast_to(np.asarray(full_scale, dtype=np.float64), (self.k,))
+        self._sat_l = None if self.sat is None else self.sat.tolist()
+        self._fwd_lim = self.jump_ns if self.gap_ns is None else max(self.jump_ns, self.gap_ns)
         self.count = 0
         self.min_ns: int | None = None
         self.max_ns: int | None = None
@@ -130,9 +134,9 @@ class SourceMonitor:
         self.intervals: list[MonitorInterval] = []  # closed intervals, in the order they closed
         self._prev: int | None = None  # stamp of the previous sample
         self._ref: int | None = None  # latest stamp since the last clock reset
-        self._last_v: np.ndarray | None = None  # values of the last accepted sample
+        self._last_v: tuple[float, ...] | None = None  # values of the last accepted sample
         self._run_all = 0
-        self._run_c = np.zeros(self.k, dtype=np.int64)
+        self._run_c = [0] * self.k
         self._open: dict[tuple[str, int], _Run] = {}
         self._bin: tuple[int, int, int] | None = None  # (origin ns, open window index, its count)
         self._rate_open: _Run | None = None
@@ -140,9 +144,110 @@ class SourceMonitor:
 
     # -- input ---------------------------------------------------------------------------
     def update(self, t_ns: int, values=None) -> int:
-        """One sample; returns its flag word."""
-        v = None if values is None else np.asarray(values, dtype=np.float64).reshape(1, -1)
-        return int(self.feed(np.array([t_ns], dtype=np.int64), v)[0])
+        """One sample; returns its flag word. A scalar path (no numpy per sample) with the same
+        result as :meth:`feed` of a block of one."""
+        t = int(t_ns)
+        vals = self._check_one(values)
+        ref = self._ref
+        start = ref is None or t < ref - self.jump_ns
+        step = 0 if ref is None else t - ref
+        self._ref = t if start else max(ref, t)
+        f = 0
+        if start:
+            if step < 0:
+                f = FLAG_CLOCK_JUMP_BACK
+                self._step_interval("clock_jump_back", t, t, step)
+        elif step > self._fwd_lim:
+            f = FLAG_CLOCK_JUMP_FORWARD
+            self._step_interval("clock_jump_forward", t - step, t, step)
+        elif self.gap_ns is not None and step > self.gap_ns:
+            f = FLAG_GAP
+            self._step_interval("gap", t - step, t, step)
+        elif step < 0:
+            f = FLAG_REORDERED
+        elif step == 0:
+            f = FLAG_DUPLICATE
+        if self.period_ns is not None:
+            self._rate_one(self._ref, start or f == FLAG_CLOCK_JUMP_FORWARD)
+        if vals is not None:
+            f = self._value_one(t, vals, f)
+        for cause, bit in _SAMPLE_CAUSES:
+            if f & bit:
+                self.counts[cause] += 1
+                self._run_one(cause, t, -1)
+        self.count += 1
+        self.min_ns = t if self.min_ns is None else min(self.min_ns, t)
+        self.max_ns = t if self.max_ns is None else max(self.max_ns, t)
+        if not start:
+            self.max_step_ns = step if self.max_step_ns is None else max(self.max_step_ns, step)
+        if self._prev is not None and t < self._prev:
+            self.n_steps_back += 1
+            self.max_step_back_ns = max(self.max_step_back_ns, self._prev - t)
+        self._prev = t
+        return f
+
+    def _check_one(self, values) -> tuple[float, ...] | None:
+        if values is None:
+            if self.k:
+                raise MonitorError(f"{self.source}: values missing (the monitor watches {self.k} channel(s))")
+            return None
+        if isinstance(values, np.ndarray):
+            vals = tuple(values.astype(np.float64, copy=False).reshape(-1).tolist())
+        else:
+            vals = tuple(float(x) for x in values)
+        if len(vals) != self.k:
+            raise MonitorError(f"{self.source}: a sample of {len(vals)} value(s), expected {self.k}")
+        return vals
+
+    def _step_interval(self, cause: str, t0: int, t1: int, step: int) -> None:
+        self.counts[cause] += 1
+        self.intervals.append(MonitorInterval(self.source, cause, t0, t1, 1, value=step * 1e-9))
+
+    def _rate_one(self, clock: int, restart: bool) -> None:
+        if restart or self._bin is None:
+            self._close_rate()
+            self._bin = (clock, 0, 1)
+            return
+        origin, b0, c0 = self._bin
+        if (clock - origin) // self.win_ns == b0:
+            self._bin = (origin, b0, c0 + 1)
+        else:
+            self._rate_windows(np.array([clock], dtype=np.int64))
+
+    def _value_one(self, t: int, vals: tuple[float, ...], f: int) -> int:
+        if not all(math.isfinite(x) for x in vals):
+            return f | FLAG_NONFINITE
+        if self._sat_l is not None and any(abs(x) >= s for x, s in zip(vals, self._sat_l)):
+            f |= FLAG_SATURATED
+        if f & (FLAG_REORDERED | FLAG_DUPLICATE):
+            return f
+        last = self._last_v
+        if last is None:
+            self._run_c, self._run_all = [0] * self.k, 0
+        else:
+            eq = [a == b for a, b in zip(vals, last)]
+            self._run_c = [r + 1 if e else 0 for r, e in zip(self._run_c, eq)]
+            self._run_all = self._run_all + 1 if all(eq) else 0
+        self._last_v = vals
+        if self._run_all >= self.cfg.stuck_repeats:
+            f |= FLAG_STUCK
+        rep = self.cfg.stuck_channel_repeats
+        for ch, r in enumerate(self._run_c):
+            if r >= rep:
+                f |= FLAG_STUCK_CHANNEL
+                self.counts["stuck_channel"] += 1
+                self._run_one("stuck_channel", t, ch)
+        return f
+
+    def _run_one(self, cause: str, t: int, ch: int) -> None:
+        key = (cause, ch)
+        run = self._open.get(key)
+        if run is not None and abs(t - run.last) <= self.merge_ns:
+            run.t0, run.t1, run.n, run.last = min(run.t0, t), max(run.t1, t), run.n + 1, t
+            return
+        if run is not None:
+            self._close(cause, run, ch)
+        self._open[key] = _Run(t, t, 1, t)
 
     def feed(self, t_ns: np.ndarray, values: np.ndarray | None = None) -> np.ndarray:
         """A block of samples in arrival order: stamps (n,) and values (n, n_channels) or None;
@@ -171,7 +276,7 @@ class SourceMonitor:
         self._open.clear()
         self._close_rate()
         self._bin = None
-        return sorted(self.intervals, key=lambda iv: (iv.t0_ns, iv.cause, iv.channel, iv.t1_ns))
+        return sorted(self.intervals, key=lambda iv: (iv.t0_ns, iv.cause, iv.channel, iv.t1_ns, iv.n_samples, iv.value))
 
     def _check_values(self, values, n: int) -> np.ndarray | None:
         if values is None:
@@ -215,8 +320,7 @@ class SourceMonitor:
         later = ~start
         back = start & (step < 0)
         back[0] &= self._prev is not None
-        fwd_lim = self.jump_ns if self.gap_ns is None else max(self.jump_ns, self.gap_ns)
-        jump = later & (step > fwd_lim)
+        jump = later & (step > self._fwd_lim)
         flags[back] |= FLAG_CLOCK_JUMP_BACK
         flags[jump] |= FLAG_CLOCK_JUMP_FORWARD
         flags[later & (step < 0)] |= FLAG_REORDERED
@@ -252,21 +356,21 @@ class SourceMonitor:
         flags[~finite] |= FLAG_NONFINITE
         if self.sat is not None:
             with np.errstate(invalid="ignore"):
-                flags[(np.abs(v) >= self.sat).any(axis=1)] |= FLAG_SATURATED
+                flags[finite & (np.abs(v) >= self.sat).any(axis=1)] |= FLAG_SATURATED
         acc = np.flatnonzero(finite & ((flags & (FLAG_REORDERED | FLAG_DUPLICATE)) == 0))
         if acc.size == 0:
             return
         u = v[acc]
-        prev = u[:-1] if self._last_v is None else np.concatenate((self._last_v[None, :], u[:-1]))
+        prev = u[:-1] if self._last_v is None else np.concatenate((np.asarray(self._last_v)[None, :], u[:-1]))
         eq = u[1:] == prev if self._last_v is None else u == prev
         if self._last_v is None:
             eq = np.concatenate((np.zeros((1, self.k), dtype=bool), eq))
-        run_c = _run_lengths(eq, self._run_c)
+        run_c = _run_lengths(eq, np.asarray(self._run_c, dtype=np.int64))
         run_all = _run_lengths(eq.all(axis=1), self._run_all)
         flags[acc[run_all >= self.cfg.stuck_repeats]] |= FLAG_STUCK
         stuck_c = run_c >= self.cfg.stuck_channel_repeats
         flags[acc[stuck_c.any(axis=1)]] |= FLAG_STUCK_CHANNEL
-        self._run_c, self._run_all, self._last_v = run_c[-1].copy(), int(run_all[-1]), u[-1].copy()
+        self._run_c, self._run_all, self._last_v = run_c[-1].tolist(), int(run_all[-1]), tuple(u[-1].tolist())
         for ch in np.flatnonzero(stuck_c.any(axis=0)).tolist():
             self.counts["stuck_channel"] += int(stuck_c[:, ch].sum())
             self._runs("stuck_channel", t[acc[stuck_c[:, ch]]], ch)
@@ -312,7 +416,7 @@ class SourceMonitor:
         clock = np.where(start, t, np.maximum(rb, t))
         cuts = np.flatnonzero(start | ((flags & FLAG_CLOCK_JUMP_FORWARD) > 0)).tolist()
         bounds = [0, *[c for c in cuts if c > 0], t.shape[0]]
-        for a, b in zip(bounds[:-1], bounds[1:]):
+        for a, b in pairwise(bounds):
             if a in cuts or self._bin is None:
                 self._close_rate()
                 self._bin = (int(clock[a]), 0, 0)
