@@ -266,7 +266,8 @@ class FilterConfig(_Strict):
 
 def _finite(lo: float, hi: float, *, lo_open: bool = False, hi_open: bool = False) -> Any:
     """A finite float bounded to [lo, hi] (either end open on request)."""
-    return Annotated[float, Field(allow_inf_nan=False, **{"gt" if lo_open else "ge": lo, "lt" if hi_open else "le": hi})]
+    bounds = {"gt" if lo_open else "ge": lo, "lt" if hi_open else "le": hi}
+    return Annotated[float, Field(allow_inf_nan=False, **bounds)]
 
 
 class SourceMonitorConfig(_Strict):
@@ -300,6 +301,15 @@ class SourceMonitorConfig(_Strict):
         return self
 
 
+#: where a user's thresholds differ from SourceMonitorConfig's defaults today (HealthConfig)
+_HEALTH_USER_DEFAULTS: dict[str, dict[str, Any]] = {
+    "estimator": {"gap_periods": 5.0, "gap_min_s": 0.05},
+    "live": {"gap_min_s": 0.0, "stuck_repeats": 50, "rate_min_fraction": 0.5},
+    "check": {"gap_min_s": 0.5},
+    "info": {"gap_min_s": 0.0},
+}
+
+
 class HealthConfig(_Strict):
     """Source-monitor thresholds per user. Each default keeps what that user does today:
 
@@ -317,10 +327,19 @@ class HealthConfig(_Strict):
     50 repeats integrate 0.25 s of a dead IMU at 200 Hz), a rate band of 0.8-1.25 over 2 s.
     """
 
-    estimator: SourceMonitorConfig = SourceMonitorConfig(gap_periods=5.0, gap_min_s=0.05)
-    live: SourceMonitorConfig = SourceMonitorConfig(gap_min_s=0.0, stuck_repeats=50, rate_min_fraction=0.5)
-    check: SourceMonitorConfig = SourceMonitorConfig(gap_min_s=0.5)
-    info: SourceMonitorConfig = SourceMonitorConfig(gap_min_s=0.0)
+    estimator: SourceMonitorConfig = SourceMonitorConfig(**_HEALTH_USER_DEFAULTS["estimator"])
+    live: SourceMonitorConfig = SourceMonitorConfig(**_HEALTH_USER_DEFAULTS["live"])
+    check: SourceMonitorConfig = SourceMonitorConfig(**_HEALTH_USER_DEFAULTS["check"])
+    info: SourceMonitorConfig = SourceMonitorConfig(**_HEALTH_USER_DEFAULTS["info"])
+
+    @model_validator(mode="before")
+    @classmethod
+    def _user_defaults(cls, data: Any) -> Any:
+        """A partial user section (``[health.check]`` with one key) keeps that user's other defaults."""
+        if not isinstance(data, dict):
+            return data
+        return {k: {**_HEALTH_USER_DEFAULTS[k], **v} if k in _HEALTH_USER_DEFAULTS and isinstance(v, dict) else v
+                for k, v in data.items()}
 
 
 class TopicMap(_Strict):

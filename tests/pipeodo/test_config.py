@@ -87,3 +87,38 @@ def test_overrides_apply_and_validate():
 def test_topic_names_must_be_absolute():
     with pytest.raises(ConfigError, match="topics.imu"):
         config.robot_from_toml('[topics]\nimu = "imu/data"\n')
+
+
+def test_health_defaults_keep_each_users_thresholds():
+    h = config.RobotDescription().health
+    assert (h.estimator.gap_periods, h.estimator.gap_min_s, h.estimator.clock_jump_s) == (5.0, 0.05, 10.0)
+    assert (h.estimator.stuck_repeats, h.estimator.saturation_fraction) == (2, 0.999)
+    assert (h.live.gap_periods, h.live.gap_min_s, h.live.stuck_repeats, h.live.rate_min_fraction) == (3.0, 0.0, 50, 0.5)
+    assert (h.check.gap_periods, h.check.gap_min_s, h.check.rate_min_fraction, h.check.merge_s) == (3.0, 0.5, 0.8, 0.5)
+    assert (h.info.gap_periods, h.info.gap_min_s) == (3.0, 0.0)
+
+
+def test_health_round_trips_and_overrides():
+    robot = config.apply_overrides(config.RobotDescription(), ["health.live.stuck_repeats=10", "health.info.gap_periods=4.5"])
+    assert robot.health.live.stuck_repeats == 10 and robot.health.info.gap_periods == 4.5
+    back = config.robot_from_toml(config.robot_to_toml(robot))
+    assert back == robot and back.health.live.stuck_repeats == 10
+    part = config.robot_from_toml("[health.check]\nmerge_s = 1.0\n")  # a partial section keeps the other defaults
+    assert part.health.check.merge_s == 1.0 and part.health.check.gap_min_s == 0.5 and part.health.live.stuck_repeats == 50
+
+
+@pytest.mark.parametrize(("text", "expect"), [
+    ("[health.live]\nstuck_repeats = 0\n", "'health.live.stuck_repeats' = 0: Input should be greater than or equal to 1"),
+    ("[health.check]\ngap_min_s = inf\n", "'health.check.gap_min_s' = inf: Input should be a finite number"),
+    ("[health.info]\nrate_window_s = nan\n", "'health.info.rate_window_s' = nan: Input should be a finite number"),
+    ("[health.estimator]\nsaturation_fraction = 1.5\n", "'health.estimator.saturation_fraction' = 1.5"),
+    ("[health.estimator]\nrate_min_fraction = 1.0\n",
+     "'health.estimator.rate_min_fraction' = 1.0: Input should be less than 1"),
+    ("[health.info]\ngap_factor = 3\n", "unknown key 'health.info.gap_factor'"),
+    ("[health.monitor]\ngap_periods = 3\n", "unknown key 'health.monitor'"),
+    ("[health.live]\ngap_min_s = 20.0\nclock_jump_s = 10.0\n", "'health.live'"),
+])
+def test_health_validation_names_the_key(text, expect):
+    with pytest.raises(ConfigError) as exc:
+        config.robot_from_toml(text, "robot.toml")
+    assert expect in str(exc.value)

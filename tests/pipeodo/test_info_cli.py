@@ -64,6 +64,20 @@ def test_info_flags_gaps_and_backward_stamps(tmp_path, robot):
     assert _row(run_info(path2), "/can/rx")[8] == "2 (max 0.005 s)"
 
 
+def test_info_gap_factor_comes_from_the_robot_health_info(tmp_path, robot):
+    path = tmp_path / "run"
+    t = [1_000_000_000 + i * 5_000_000 for i in range(100)]
+    with LogWriter(path, robot) as w:
+        for k in t[:40] + t[60:]:  # a 0.105 s hole = 21 periods
+            w.write(pt.ImuSample(k, np.zeros(3), np.zeros(3)))
+    toml = tmp_path / "robot.toml"
+    toml.write_text("[health.info]\ngap_periods = 25.0\n")
+    out = run_info(path, "--robot", str(toml))
+    assert _row(out, "/imu/data")[7] == "0" and "intervals > 25x the median period" in out
+    out = run_info(path, "--robot", str(toml), "--gap-factor", "3")  # the option still wins
+    assert _row(out, "/imu/data")[7] == "1" and "intervals > 3x the median period" in out
+
+
 def test_info_error_message(tmp_path):
     from pipeodo.app.cli import main
 

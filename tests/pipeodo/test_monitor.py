@@ -37,7 +37,8 @@ def imu_stream(n: int = 4000, seed: int = 0, jitter_ns: int = 0):
     return t, v
 
 
-def full_scale(imu: ImuConfig = ImuConfig()) -> np.ndarray:
+def full_scale(imu: ImuConfig | None = None) -> np.ndarray:
+    imu = ImuConfig() if imu is None else imu
     return np.array([imu.gyro_range_rad_s] * 3 + [imu.accel_range_m_s2] * 3)
 
 

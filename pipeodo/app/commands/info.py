@@ -31,9 +31,9 @@ def command(
         gap_factor = cfg.gap_periods if gap_factor is None else gap_factor
         mapped = {t: k for k, t in log.robot.topics.model_dump().items()}
         table = Table(title=f"{log_path}  ({log.kind})")
-        for col, just in (("topic", "left"), ("type", "left"), ("map", "left"), ("count", "right"), ("rate Hz", "right"),
-                          ("duration s", "right"), ("max gap s", "right"), ("gaps", "right"), ("jumps", "right")):
-            table.add_column(col, justify=just, no_wrap=col in ("topic", "type"))
+        for col in ("topic", "type", "map", "count", "rate Hz", "duration s", "max gap s", "gaps", "jumps"):
+            left = col in ("topic", "type", "map")
+            table.add_column(col, justify="left" if left else "right", no_wrap=col in ("topic", "type"))
         for topic, info in log.topics.items():
             tm = timing(*stamps[topic], gap_factor=gap_factor, config=cfg)
             table.add_row(
@@ -45,7 +45,8 @@ def command(
                 f"{tm.duration_s:.3f}",
                 f"{tm.max_gap_s:.3f}" if tm.max_gap_s is not None else "-",
                 str(tm.n_gaps) if tm.n_gaps == 0 else f"[yellow]{tm.n_gaps}[/]",
-                str(tm.n_backwards) if tm.n_backwards == 0 else f"[red]{tm.n_backwards}[/] (max {tm.max_backwards_s:.3f} s)",
+                str(tm.n_backwards) if tm.n_backwards == 0
+                else f"[red]{tm.n_backwards}[/] (max {tm.max_backwards_s:.3f} s)",
             )
         console.print(table)
         console.print(f"robot: {log.robot.name}")
