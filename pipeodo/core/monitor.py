@@ -142,6 +142,16 @@ class SourceMonitor:
         self._rate_open: _Run | None = None
         self._rate_cause = ""
 
+    @property
+    def repeats(self) -> int:
+        """How many times in a row the last accepted sample repeated all its channels (0: it did not)."""
+        return self._run_all
+
+    @property
+    def channel_repeats(self) -> tuple[int, ...]:
+        """The same, per channel."""
+        return tuple(self._run_c)
+
     # -- input ---------------------------------------------------------------------------
     def update(self, t_ns: int, values=None) -> int:
         """One sample; returns its flag word. A scalar path (no numpy per sample) with the same

@@ -87,6 +87,10 @@ def test_stuck_after_two_repeats_like_the_estimator():
     v[5:9] = v[5]  # sample 5 and three repeats: the estimator drops repeats 2 and 3
     _, flags = monitor_array("imu", HealthConfig().estimator, t, v, P_NS)
     assert np.flatnonzero(flags & FLAG_STUCK).tolist() == [7, 8]
+    mon = SourceMonitor("imu", HealthConfig().live, P_NS, n_channels=6)  # live: stuck from 50 repeats
+    for a, b in zip(t[:9], v[:9]):
+        mon.update(int(a), b)
+    assert mon.repeats == 3 and mon.channel_repeats == (3,) * 6 and mon.counts["stuck"] == 0
 
 
 def test_nan_burst_neither_breaks_nor_extends_a_frozen_stretch():
