@@ -2,14 +2,13 @@
 
 Public API (see docs/window.md):
 :class:`KeyframeWindow` (``add_imu``, ``add_encoder``, ``add_body_velocity``,
-``add_relative_pose``, ``add_relative_pose_lidar``, ``add_cylinder``, ``offer_keyframe``, ``refine() -> Refinement``),
+``add_relative_pose``, ``add_cylinder``, ``offer_keyframe``, ``refine() -> Refinement``),
 :func:`apply_to_filter` (the refined last keyframe replaces the filter's core state),
 :class:`RefinementScheduler` (budget and real-time margin), :func:`preintegrate`.
 """
 
-from fusion.window.factors import relative_pose_to_body
 from fusion.window.preintegration import Preintegrated, preintegrate
 from fusion.window.scheduler import Decision, RefinementScheduler
 from fusion.window.window import KeyframeWindow, Refinement, apply_to_filter
 
-__all__ = ["Decision", "KeyframeWindow", "Preintegrated", "Refinement", "RefinementScheduler", "apply_to_filter", "preintegrate", "relative_pose_to_body"]
+__all__ = ["Decision", "KeyframeWindow", "Preintegrated", "Refinement", "RefinementScheduler", "apply_to_filter", "preintegrate"]

@@ -51,7 +51,6 @@ def linearise(batches, st: WindowState):
     Robust factors (``huber``) are reweighted (IRLS: rows scaled by sqrt(weight)); cost is the
     robust cost (sum of Huber terms, 1/2 |r|^2 for plain least squares).
     """
-    K = st.n_keyframes
     N = st.dim
     rs, rows, cols, vals = [], [], [], []
     m0 = 0
@@ -83,15 +82,6 @@ def linearise(batches, st: WindowState):
     else:
         J = sp.csc_matrix((m0, N))
     return r, J, total
-
-
-def cost(factors: list[Factor], st: WindowState) -> float:
-    """Robust cost summed per factor (for checks)."""
-    c = 0.0
-    for f in factors:
-        r, _ = f.evaluate(st)
-        c += float(huber_weights((f.sqrt_info @ r)[None, :], f.huber)[1][0])
-    return c
 
 
 def _solve(H: sp.csc_matrix, b: np.ndarray) -> np.ndarray:

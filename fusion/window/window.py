@@ -40,7 +40,6 @@ import numpy as np
 from fusion.propagation import noise_densities
 from fusion.state import Layout, plus, state_minus
 from fusion.window.factors import (
-    KF_DIM,
     BiasWalkFactor,
     BodyVelocityAtFactor,
     BodyVelocityFactor,
@@ -52,11 +51,10 @@ from fusion.window.factors import (
     NonholonomicFactor,
     PriorFactor,
     RelativePoseFactor,
-    WindowState,
-    relative_pose_to_body,
 )
 from fusion.window.preintegration import preintegrate
 from fusion.window.solver import marginal_covariance, solve
+from fusion.window.variables import KF_DIM, WindowState
 from pipeodo.core.errors import PipeodoError
 
 log = logging.getLogger(__name__)
@@ -123,8 +121,8 @@ class KeyframeWindow:
         self.every_m = keyframe_every_m
         self.max_keyframes = int(max_keyframes)
         self.max_iterations = int(max_iterations)
-        self.tol_ns = int(round(assoc_tol_s * 1e9))
-        self.cyl_tol_ns = int(round(cylinder_tol_s * 1e9))
+        self.tol_ns = round(assoc_tol_s * 1e9)
+        self.cyl_tol_ns = round(cylinder_tol_s * 1e9)
         self.gap_s = max(5.0 / robot.imu.rate_hz, 0.05)  # as the filter's IMU gap
         self.keyframes: list[_Keyframe] = []
         # IMU ring: preallocated, grown by doubling, compacted when keyframes drop out
@@ -185,11 +183,6 @@ class KeyframeWindow:
             raise WindowError(f"relative pose: expected t1 > t0, got t0={t0_ns} ns, t1={t1_ns} ns")
         self._rel.append((int(t0_ns), int(t1_ns), np.asarray(R_B0B1, dtype=float), np.asarray(p_B0B1, dtype=float), np.asarray(cov, dtype=float)))
 
-    def add_relative_pose_lidar(self, t0_ns: int, t1_ns: int, R_L0L1, p_L0L1, cov_L, R_BL, p_BL) -> None:
-        """An ICP increment in the LiDAR frame, moved into the body frame with the extrinsic T_BL."""
-        R, p, C = relative_pose_to_body(R_L0L1, p_L0L1, cov_L, R_BL, p_BL)
-        self.add_relative_pose(t0_ns, t1_ns, R, p, C)
-
     def add_cylinder(self, t_ns: int, axis_B, offset_B, cov, axis_W=None, point_W=None, axis_id: int = 0) -> None:
         """A cylinder fit: pipe axis direction axis_B and the body's offset from it offset_B, cov (4, 4).
 
@@ -204,7 +197,7 @@ class KeyframeWindow:
         if not self.keyframes:
             return True
         last = self.keyframes[-1]
-        if t_ns - last.t_ns >= int(round(self.every_s * 1e9)):
+        if t_ns - last.t_ns >= round(self.every_s * 1e9):
             return True
         if self.every_m is not None and p_WB is not None:
             return float(np.linalg.norm(np.asarray(p_WB) - last.x[9:12])) >= self.every_m
@@ -338,7 +331,7 @@ class KeyframeWindow:
         """A WindowState whose keyframe i is the current linearisation point (others copies)."""
         x = self.keyframes[i].x_lin
         K = i + 1
-        rep = lambda v: np.tile(v, (K, 1))  # noqa: E731
+        rep = lambda v: np.tile(v, (K, 1))
         return WindowState(np.tile(x[0:9].reshape(1, 3, 3), (K, 1, 1)), rep(x[9:12]), rep(x[12:15]), rep(x[15:18]), rep(x[18:21]), x[21:21 + self.E].copy())
 
     def _axis_ids(self) -> dict:

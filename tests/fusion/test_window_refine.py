@@ -10,7 +10,7 @@ from scipy.stats import chi2
 
 from fusion.state import Layout, new_nominal, plus
 from fusion.window import KeyframeWindow, Refinement, apply_to_filter
-from fusion.window.factors import KF_DIM
+from fusion.window.variables import KF_DIM
 from fusion.window.solver import marginal_covariance_last, solve
 from fusion.window.window import WindowError
 from pipeodo.core.config import RobotDescription
@@ -185,8 +185,8 @@ def test_imu_buffer_grows_and_compacts_without_losing_samples():
         assert win.offer_keyframe(tk, x, np.eye(16) * 1e-2)
     assert win._imu_t.size < 1000 and win._imu_t[0] <= 98_500_000_000 - 200_000_000
     assert np.all(np.diff(win._imu_t) == 5_000_000) and win._imu_t[-1] == t[-1]
-    pre = win.factors()[1].pre  # IMU factor between the two keyframes: 0.5 s of 0.01 rad/s yaw
-    np.testing.assert_allclose(pre.dR, so3_exp(np.array([0, 0, 0.005])), atol=1e-12)
+    imu = win.factors()[1]  # IMU factor between the two keyframes: 0.5 s of 0.01 rad/s yaw
+    np.testing.assert_allclose(imu.dR[0], so3_exp(np.array([0, 0, 0.005])), atol=1e-12)
 
 
 @pytest.mark.parametrize("encoders", [[], [{"name": "left"}, {"name": "right", "node_id": 6}]])

@@ -21,7 +21,7 @@ import numpy as np
 
 from fusion.propagation import noise_densities
 from fusion.state import GRAVITY_W
-from fusion.window.factors import WindowState
+from fusion.window.variables import WindowState
 from pipeodo.core.lie import so3_exp, so3_log
 
 
@@ -265,7 +265,7 @@ def make_problem(robot, rng, kind="curve", K=10, dt_kf=0.5, t_start=None, icp=Tr
         for k in range(K):
             aB = R[k].T @ aW
             oB = R[k].T @ truth.o_W
-            from fusion.window.factors import perpendicular_basis
+            from fusion.window.variables import perpendicular_basis
 
             Bm = perpendicular_basis(aB)
             aBn = aB + Bm @ (rng.normal(size=2) * 1e-3)
