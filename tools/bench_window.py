@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import importlib
 import os
 import platform
 import sys
@@ -19,13 +20,15 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests", "fusion"))
+from fusion.window.factors import make_batches
+from fusion.window.solver import linearise, marginal_covariance_last, solve
+from pipeodo.core.config import RobotDescription
 
-from test_window_synthetic import core_error, make_problem  # noqa: E402
 
-from fusion.window.factors import make_batches  # noqa: E402
-from fusion.window.solver import linearise, marginal_covariance_last, solve  # noqa: E402
-from pipeodo.core.config import RobotDescription  # noqa: E402
+def _synthetic():
+    """tests/fusion/test_window_synthetic.py, where the synthetic windows are made."""
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests", "fusion"))
+    return importlib.import_module("test_window_synthetic")
 
 
 def main(argv=None) -> int:
@@ -33,6 +36,8 @@ def main(argv=None) -> int:
     ap.add_argument("--windows", type=int, default=20)
     a = ap.parse_args(argv)
     robot = RobotDescription()
+    syn = _synthetic()
+    make_problem, core_error = syn.make_problem, syn.core_error
     make_problem(robot, np.random.default_rng(0)).window.refine()  # warm numba cache
     walls, cpus, iters, lin, solves, marg = [], [], [], [], [], []
     e_dr, e_one, e_ref = [], [], []
@@ -55,7 +60,7 @@ def main(argv=None) -> int:
         st = pr.window.initial_state()
         b = make_batches(fs)
         t0 = time.perf_counter()
-        r, J, _ = linearise(b, st)
+        linearise(b, st)
         lin.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         res = solve(fs, st, max_iterations=1)
@@ -66,12 +71,19 @@ def main(argv=None) -> int:
     walls = np.array(walls)
     machine = f"{platform.machine()} {os.cpu_count()} cores (shared)"
     date = datetime.date.today().isoformat()
-    print(f"| machine | date | figure |")
-    print(f"|---|---|---|")
-    print(f"| {machine} | {date} | window refinement, 10 keyframes / 5 s, {len(fs)} factors: median {np.median(walls) * 1e3:.0f} ms wall ({np.median(cpus) * 1e3:.0f} ms CPU), p90 {np.percentile(walls, 90) * 1e3:.0f} ms, {np.mean(iters):.1f} LM iterations, load average {os.getloadavg()[0]:.1f} |")
-    print(f"| {machine} | {date} | share of one core when refined every 2 s: {np.median(cpus) / 2.0 * 100:.1f} % CPU (every 5 s: {np.median(cpus) / 5.0 * 100:.1f} %) |")
-    print(f"| {machine} | {date} | parts: linearisation {np.median(lin) * 1e3:.1f} ms, one LM iteration incl. relinearisation {np.median(solves) * 1e3:.1f} ms, Schur marginal {np.median(marg) * 1e3:.1f} ms |")
-    print(f"| {machine} | {date} | last-keyframe position error vs truth: dead reckoning {np.mean(e_dr):.3f} m, one linearised step {np.mean(e_one):.3f} m, refined {np.mean(e_ref):.3f} m ({np.mean(e_ref) / np.mean(e_one):.2f}x of the linearised) |")
+    print("| machine | date | figure |")
+    print("|---|---|---|")
+    row = f"| {machine} | {date} |"
+    print(f"{row} window refinement, 10 keyframes / 5 s, {len(fs)} factors: median {np.median(walls) * 1e3:.0f} ms "
+          f"wall ({np.median(cpus) * 1e3:.0f} ms CPU), p90 {np.percentile(walls, 90) * 1e3:.0f} ms, "
+          f"{np.mean(iters):.1f} LM iterations, load average {os.getloadavg()[0]:.1f} |")
+    print(f"{row} share of one core when refined every 2 s: {np.median(cpus) / 2.0 * 100:.1f} % CPU "
+          f"(every 5 s: {np.median(cpus) / 5.0 * 100:.1f} %) |")
+    print(f"{row} parts: linearisation {np.median(lin) * 1e3:.1f} ms, one LM iteration incl. relinearisation "
+          f"{np.median(solves) * 1e3:.1f} ms, Schur marginal {np.median(marg) * 1e3:.1f} ms |")
+    print(f"{row} last-keyframe position error vs truth: dead reckoning {np.mean(e_dr):.3f} m, one linearised step "
+          f"{np.mean(e_one):.3f} m, refined {np.mean(e_ref):.3f} m ({np.mean(e_ref) / np.mean(e_one):.2f}x of the "
+          f"linearised) |")
     return 0
 
 

@@ -11,4 +11,5 @@ from fusion.window.preintegration import Preintegrated, preintegrate
 from fusion.window.scheduler import Decision, RefinementScheduler
 from fusion.window.window import KeyframeWindow, Refinement, apply_to_filter
 
-__all__ = ["Decision", "KeyframeWindow", "Preintegrated", "Refinement", "RefinementScheduler", "apply_to_filter", "preintegrate"]
+__all__ = ["Decision", "KeyframeWindow", "Preintegrated", "Refinement", "RefinementScheduler", "apply_to_filter",
+           "preintegrate"]

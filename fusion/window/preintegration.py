@@ -197,7 +197,8 @@ class Preintegrated:
         return dR, dv, dp
 
 
-def preintegrate(t_s, gyro_B, accel_B, t0_s: float, t1_s: float, b_g, b_a, sigma_g: float, sigma_a: float) -> Preintegrated:
+def preintegrate(t_s, gyro_B, accel_B, t0_s: float, t1_s: float, b_g, b_a, sigma_g: float,
+                 sigma_a: float) -> Preintegrated:
     """Preintegrate IMU samples (t_s (N,), gyro_B (N, 3) rad/s, accel_B (N, 3) m/s^2) over [t0_s, t1_s].
 
     sigma_g, sigma_a: white-noise densities (rad/s/sqrt(Hz), m/s^2/sqrt(Hz)).
@@ -207,7 +208,8 @@ def preintegrate(t_s, gyro_B, accel_B, t0_s: float, t1_s: float, b_g, b_a, sigma
     a = np.ascontiguousarray(accel_B, dtype=np.float64).reshape(-1, 3)
     if t.shape[0] == 0 or g.shape[0] != t.shape[0] or a.shape[0] != t.shape[0]:
         raise PreintegrationError(
-            f"IMU samples: expected matching non-empty t (N,), gyro (N, 3), accel (N, 3); got {t.shape}, {g.shape}, {a.shape}"
+            f"IMU samples: expected matching non-empty t (N,), gyro (N, 3), accel (N, 3); "
+            f"got {t.shape}, {g.shape}, {a.shape}"
         )
     if not t1_s > t0_s:
         raise PreintegrationError(f"keyframe interval: expected t1 > t0, got t0={t0_s!r} s, t1={t1_s!r} s")
@@ -219,4 +221,5 @@ def preintegrate(t_s, gyro_B, accel_B, t0_s: float, t1_s: float, b_g, b_a, sigma
     J = np.empty((5, 3, 3))
     cov = np.empty((9, 9))
     _preintegrate(t, g, a, float(t0_s), float(t1_s), bg, ba, sigma_g ** 2, sigma_a ** 2, dR, dv, dp, J, cov)
-    return Preintegrated(float(t1_s - t0_s), dR, dv, dp, J[0].copy(), J[1].copy(), J[2].copy(), J[3].copy(), J[4].copy(), cov, bg, ba)
+    return Preintegrated(float(t1_s - t0_s), dR, dv, dp, J[0].copy(), J[1].copy(), J[2].copy(), J[3].copy(),
+                         J[4].copy(), cov, bg, ba)

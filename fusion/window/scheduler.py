@@ -41,7 +41,8 @@ class Decision:
 
 
 class RefinementScheduler:
-    def __init__(self, budget_fraction: float = 0.3, every_s: float = 2.0, max_lag_s: float = 0.25, min_realtime_factor: float = 1.0, clock=time.perf_counter, ema: float = 0.3):
+    def __init__(self, budget_fraction: float = 0.3, every_s: float = 2.0, max_lag_s: float = 0.25,
+                 min_realtime_factor: float = 1.0, clock=time.perf_counter, ema: float = 0.3):
         if not 0.0 < budget_fraction <= 1.0:
             raise SchedulerError(f"budget_fraction: expected a fraction of one core in (0, 1], got {budget_fraction!r}")
         if not every_s > 0:
@@ -83,7 +84,8 @@ class RefinementScheduler:
         elapsed = float(log_t_s) - self.t_start
         if self.spent_s + self.expected_s > self.budget_fraction * elapsed:
             self.skipped["budget"] += 1
-            log.debug("refinement skipped at %.3f s: budget %.3f s of %.3f s used", log_t_s, self.spent_s, self.budget_fraction * elapsed)
+            log.debug("refinement skipped at %.3f s: budget %.3f s of %.3f s used", log_t_s, self.spent_s,
+                      self.budget_fraction * elapsed)
             return Decision(False, "budget")
         return Decision(True, "ok")
 

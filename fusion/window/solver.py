@@ -88,7 +88,8 @@ def _solve(H: sp.csc_matrix, b: np.ndarray) -> np.ndarray:
     try:
         return spla.splu(H, permc_spec="COLAMD").solve(b)
     except RuntimeError as e:  # "Factor is exactly singular"
-        raise SolverError(f"window normal equations: expected a non-singular information matrix ({H.shape[0]} unknowns), got {e}") from e
+        raise SolverError(f"window normal equations: expected a non-singular information matrix "
+                          f"({H.shape[0]} unknowns), got {e}") from e
 
 
 def solve(
@@ -162,6 +163,7 @@ def marginal_covariance_last(H: sp.spmatrix, n_last: int) -> np.ndarray:
     try:
         L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError as e:
-        raise SolverError(f"marginal of the last keyframe: expected a positive definite Schur complement ({n_last}x{n_last}), got {e}") from e
+        raise SolverError(f"marginal of the last keyframe: expected a positive definite Schur complement "
+                          f"({n_last}x{n_last}), got {e}") from e
     Li = np.linalg.solve(L, np.eye(n_last))
     return Li.T @ Li

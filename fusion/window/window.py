@@ -143,7 +143,8 @@ class KeyframeWindow:
         g = np.asarray(gyro_B, dtype=float).reshape(-1, 3)
         a = np.asarray(accel_B, dtype=float).reshape(-1, 3)
         if not (t.shape[0] == g.shape[0] == a.shape[0]):
-            raise WindowError(f"IMU samples: expected equal counts of stamps, gyro and accel rows, got {t.shape[0]}, {g.shape[0]}, {a.shape[0]}")
+            raise WindowError(f"IMU samples: expected equal counts of stamps, gyro and accel rows, "
+                              f"got {t.shape[0]}, {g.shape[0]}, {a.shape[0]}")
         n, m = self._n, t.shape[0]
         if n + m > self._it.shape[0]:
             cap = max(2 * self._it.shape[0], n + m)
@@ -176,12 +177,14 @@ class KeyframeWindow:
         self._enc[e].append((int(t_ns), float(distance_nominal_m)))
 
     def add_body_velocity(self, t_ns: int, v_B, cov) -> None:
-        self._vel.append((int(t_ns), np.asarray(v_B, dtype=float).reshape(3), np.asarray(cov, dtype=float).reshape(3, 3)))
+        self._vel.append((int(t_ns), np.asarray(v_B, dtype=float).reshape(3),
+                          np.asarray(cov, dtype=float).reshape(3, 3)))
 
     def add_relative_pose(self, t0_ns: int, t1_ns: int, R_B0B1, p_B0B1, cov) -> None:
         if not t1_ns > t0_ns:
             raise WindowError(f"relative pose: expected t1 > t0, got t0={t0_ns} ns, t1={t1_ns} ns")
-        self._rel.append((int(t0_ns), int(t1_ns), np.asarray(R_B0B1, dtype=float), np.asarray(p_B0B1, dtype=float), np.asarray(cov, dtype=float)))
+        self._rel.append((int(t0_ns), int(t1_ns), np.asarray(R_B0B1, dtype=float), np.asarray(p_B0B1, dtype=float),
+                          np.asarray(cov, dtype=float)))
 
     def add_cylinder(self, t_ns: int, axis_B, offset_B, cov, axis_W=None, point_W=None, axis_id: int = 0) -> None:
         """A cylinder fit: pipe axis direction axis_B and the body's offset from it offset_B, cov (4, 4).
@@ -190,7 +193,8 @@ class KeyframeWindow:
         straight section, held constant over the reference window) is a variable of the window.
         """
         if (axis_W is None) != (point_W is None):
-            raise WindowError("cylinder axis: expected both axis_W and point_W (a known axis) or neither (an estimated axis)")
+            raise WindowError("cylinder axis: expected both axis_W and point_W (a known axis) "
+                              "or neither (an estimated axis)")
         self._cyl.append((int(t_ns), axis_B, offset_B, cov, axis_W, point_W, int(axis_id)))
 
     def keyframe_due(self, t_ns: int, p_WB=None) -> bool:
@@ -209,7 +213,8 @@ class KeyframeWindow:
         P = np.asarray(P, dtype=float)
         if x.shape[0] < self.core_nominal or P.shape[0] < self.core_dim or P.shape[0] != P.shape[1]:
             raise WindowError(
-                f"keyframe at {t_ns} ns: expected a nominal state of >= {self.core_nominal} values and a square covariance of >= {self.core_dim}, got {x.shape} and {P.shape}"
+                f"keyframe at {t_ns} ns: expected a nominal state of >= {self.core_nominal} values and a square "
+                f"covariance of >= {self.core_dim}, got {x.shape} and {P.shape}"
             )
         if self.keyframes and t_ns <= self.keyframes[-1].t_ns:
             return False
@@ -262,7 +267,8 @@ class KeyframeWindow:
     def initial_state(self) -> WindowState:
         xs = np.stack([k.x_lin for k in self.keyframes])
         a, c = self._axis_init()
-        return WindowState(xs[:, 0:9].reshape(-1, 3, 3).copy(), xs[:, 9:12].copy(), xs[:, 12:15].copy(), xs[:, 15:18].copy(), xs[:, 18:21].copy(), xs[-1, 21:21 + self.E].copy(), a, c)
+        return WindowState(xs[:, 0:9].reshape(-1, 3, 3).copy(), xs[:, 9:12].copy(), xs[:, 12:15].copy(),
+                           xs[:, 15:18].copy(), xs[:, 18:21].copy(), xs[-1, 21:21 + self.E].copy(), a, c)
 
     def factors(self) -> list[Factor]:
         kfs = self.keyframes
@@ -275,14 +281,17 @@ class KeyframeWindow:
             key = (a.t_ns, b.t_ns)
             pre = self._pre.get(key)
             if pre is None:
-                if self._imu_t.shape[0] == 0 or self._imu_t[0] > a.t_ns + self.tol_ns or self._imu_t[-1] < b.t_ns - self.tol_ns:
+                it = self._imu_t
+                if it.shape[0] == 0 or it[0] > a.t_ns + self.tol_ns or it[-1] < b.t_ns - self.tol_ns:
                     raise WindowError(f"IMU samples: expected samples covering keyframes {a.t_ns}..{b.t_ns} ns")
                 i0 = max(int(np.searchsorted(self._imu_t, a.t_ns)) - 1, 0)
                 i1 = min(int(np.searchsorted(self._imu_t, b.t_ns)) + 1, self._imu_t.shape[0])
                 gap = float(np.max(np.diff(self._imu_t[i0:i1]))) * 1e-9 if i1 - i0 > 1 else np.inf
                 if gap > self.gap_s:
-                    raise WindowError(f"IMU samples: expected no gap longer than {self.gap_s:.3f} s between keyframes {a.t_ns}..{b.t_ns} ns, got {gap:.3f} s")
-                pre = preintegrate(ts, self._imu_g, self._imu_a, a.t_ns * 1e-9, b.t_ns * 1e-9, a.x[15:18], a.x[18:21], self.sigma_g, self.sigma_a)
+                    raise WindowError(f"IMU samples: expected no gap longer than {self.gap_s:.3f} s between keyframes "
+                                      f"{a.t_ns}..{b.t_ns} ns, got {gap:.3f} s")
+                pre = preintegrate(ts, self._imu_g, self._imu_a, a.t_ns * 1e-9, b.t_ns * 1e-9, a.x[15:18], a.x[18:21],
+                                   self.sigma_g, self.sigma_a)
                 self._pre[key] = pre
             out.append(ImuFactor(i, i + 1, pre))
             out.append(BiasWalkFactor(i, i + 1, pre.dt, self.sigma_bg, self.sigma_ba))
@@ -304,7 +313,8 @@ class KeyframeWindow:
                 continue
             # between keyframes: through the IMU preintegrated from keyframe i to t
             a = kfs[i]
-            pre = preintegrate(ts, self._imu_g, self._imu_a, a.t_ns * 1e-9, t * 1e-9, a.x[15:18], a.x[18:21], self.sigma_g, self.sigma_a)
+            pre = preintegrate(ts, self._imu_g, self._imu_a, a.t_ns * 1e-9, t * 1e-9, a.x[15:18], a.x[18:21],
+                               self.sigma_g, self.sigma_a)
             f = BodyVelocityAtFactor(i, pre, v, C)
             st = self._lin_state_of(i)
             f.set_noise(st)
@@ -331,8 +341,8 @@ class KeyframeWindow:
         """A WindowState whose keyframe i is the current linearisation point (others copies)."""
         x = self.keyframes[i].x_lin
         K = i + 1
-        rep = lambda v: np.tile(v, (K, 1))
-        return WindowState(np.tile(x[0:9].reshape(1, 3, 3), (K, 1, 1)), rep(x[9:12]), rep(x[12:15]), rep(x[15:18]), rep(x[18:21]), x[21:21 + self.E].copy())
+        p, v, b_g, b_a = (np.tile(x[a:a + 3], (K, 1)) for a in (9, 12, 15, 18))
+        return WindowState(np.tile(x[0:9].reshape(1, 3, 3), (K, 1, 1)), p, v, b_g, b_a, x[21:21 + self.E].copy())
 
     def _axis_ids(self) -> dict:
         """Estimated axes seen in the window -> contiguous indices, in order of first use."""
@@ -377,7 +387,8 @@ class KeyframeWindow:
         for k in range(K):
             self.keyframes[k].x_lin = st.keyframe_vector(k)
         x_last = st.keyframe_vector(K - 1)
-        return Refinement(self.keyframes[-1].t_ns, x_last, P, res.cost_initial, res.cost_final, res.iterations, res.converged, K, len(fs))
+        return Refinement(self.keyframes[-1].t_ns, x_last, P, res.cost_initial, res.cost_final, res.iterations,
+                          res.converged, K, len(fs))
 
 
 def apply_to_filter(x, P, refinement: Refinement, layout: Layout):

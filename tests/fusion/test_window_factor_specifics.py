@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_window_factors import T_KF, imu_pre, jacobian_errors, random_state, truth_state
 
 from fusion.state import GRAVITY_W
 from fusion.window.factors import (
@@ -24,8 +25,6 @@ from fusion.window.factors import (
     sqrt_information,
 )
 from pipeodo.core.lie import so3_exp
-
-from test_window_factors import T_KF, imu_pre, jacobian_errors, random_state, truth_state
 
 
 def test_encoder_chord_against_the_arc_of_a_rolling_helix():
@@ -98,7 +97,8 @@ def test_sqrt_information_keeps_the_range_of_a_singular_covariance():
         (lambda: sqrt_information(np.full((2, 2), np.nan), "vel"), "vel: expected finite values"),
         (lambda: RelativePoseFactor(0, 1, np.eye(3), np.zeros(3), np.eye(3)),
          r"relative pose 0->1: expected a \(6, 6\) covariance over \[dtheta, dp\], got \(3, 3\)"),
-        (lambda: PriorFactor(0, np.zeros(22), np.eye(3), 1), r"prior covariance: expected shape \(16, 16\), got \(3, 3\)"),
+        (lambda: PriorFactor(0, np.zeros(22), np.eye(3), 1),
+         r"prior covariance: expected shape \(16, 16\), got \(3, 3\)"),
         (lambda: EncoderFactor(0, 1, 0.1, 0.0, 0, 1), "encoder increment 0->1: expected sigma > 0 m, got 0.0"),
         (lambda: EncoderFactor(0, 1, np.nan, 1e-3, 0, 1), r"encoder increment 0->1 \(m\): expected finite values"),
         (lambda: RelativePoseFactor(0, 1, np.eye(3), [0.0, 1.0], np.eye(6)),
@@ -135,7 +135,7 @@ def test_body_velocity_between_keyframes_adds_the_preintegration_noise():
     tr, st = truth_state()
     tm = T_KF[0] + 0.237
     pre = imu_pre(tr, st, tm, dbg=(2e-4, -1e-4, 0.0), dba=(0.003, 0.0, -0.002))
-    R, p, v, _, _ = tr.at(np.array([tm]))
+    R, _p, v, _, _ = tr.at(np.array([tm]))
     f = BodyVelocityAtFactor(0, pre, R[0].T @ v[0], np.eye(3) * 1e-4)
     assert np.max(np.abs(f.evaluate(st)[0])) < 1e-6
     W0 = f.W.copy()

@@ -7,12 +7,13 @@ test checks that every concrete factor class has one."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Callable
 
 import numpy as np
 import pytest
 from scipy import stats
+from test_window_synthetic import Truth, imu_samples, sample_psd
 
 import fusion.window.factors as F
 from fusion.window.factors import (
@@ -36,8 +37,6 @@ from fusion.window.factors import (
 )
 from fusion.window.preintegration import preintegrate
 from pipeodo.core.lie import so3_exp
-
-from test_window_synthetic import Truth, imu_samples, sample_psd
 
 T_KF = np.array([1.0, 1.5, 2.0])
 NAN3 = [np.nan, 0.0, 0.0]
@@ -89,9 +88,10 @@ class Case:
 def _imu_case():
     tr, st = truth_state()
     pre = imu_pre(tr, st, T_KF[1])
-    return Case("imu", ImuFactor, dict(i=0, j=1, pre=pre), st, lambda rng: (ImuFactor(0, 1, perturbed_pre(pre, rng)), st),
-                {"nan delta": dict(pre=replace(pre, dv=np.array(NAN3))), "dR shape": dict(pre=replace(pre, dR=np.eye(2))),
-                 "cov shape": dict(pre=replace(pre, cov=np.eye(6)))}, zero_tol=1e-6)
+    return Case("imu", ImuFactor, {"i": 0, "j": 1, "pre": pre}, st,
+                lambda rng: (ImuFactor(0, 1, perturbed_pre(pre, rng)), st),
+                {"nan delta": {"pre": replace(pre, dv=np.array(NAN3))}, "dR shape": {"pre": replace(pre, dR=np.eye(2))},
+                 "cov shape": {"pre": replace(pre, cov=np.eye(6))}}, zero_tol=1e-6)
 
 
 def _bias_walk_case():
@@ -105,8 +105,8 @@ def _bias_walk_case():
         return BiasWalkFactor(0, 1, dt, sg, sa), s
 
     st.b_g[1], st.b_a[1] = st.b_g[0], st.b_a[0]
-    return Case("bias_walk", BiasWalkFactor, dict(i=0, j=1, dt=dt, sigma_bg=sg, sigma_ba=sa), st, sample,
-                {"nan dt": dict(dt=np.nan), "nan sigma": dict(sigma_bg=np.nan), "zero sigma": dict(sigma_ba=0.0)})
+    return Case("bias_walk", BiasWalkFactor, {"i": 0, "j": 1, "dt": dt, "sigma_bg": sg, "sigma_ba": sa}, st, sample,
+                {"nan dt": {"dt": np.nan}, "nan sigma": {"sigma_bg": np.nan}, "zero sigma": {"sigma_ba": 0.0}})
 
 
 def _prior_case():
@@ -121,9 +121,9 @@ def _prior_case():
 
     bad_x = x0.copy()
     bad_x[10] = np.nan
-    return Case("prior", PriorFactor, dict(k=0, x_prior=x0, cov=C, n_encoders=1), st, sample,
-                {"nan mean": dict(x_prior=bad_x), "short mean": dict(x_prior=x0[:20]), "cov shape": dict(cov=np.eye(15)),
-                 "nan cov": dict(cov=np.full((16, 16), np.nan))})
+    return Case("prior", PriorFactor, {"k": 0, "x_prior": x0, "cov": C, "n_encoders": 1}, st, sample,
+                {"nan mean": {"x_prior": bad_x}, "short mean": {"x_prior": x0[:20]}, "cov shape": {"cov": np.eye(15)},
+                 "nan cov": {"cov": np.full((16, 16), np.nan)}})
 
 
 def _chord(st, i, j):
@@ -135,19 +135,20 @@ def _chord(st, i, j):
 def _encoder_case():
     _, st = truth_state()
     d, sigma = _chord(st, 0, 2), 7e-4
-    return Case("encoder", EncoderFactor, dict(i=0, j=2, d_nominal_m=d, sigma_m=sigma, encoder=0, n_encoders=1), st,
+    kw = {"i": 0, "j": 2, "d_nominal_m": d, "sigma_m": sigma, "encoder": 0, "n_encoders": 1}
+    return Case("encoder", EncoderFactor, kw, st,
                 lambda rng: (EncoderFactor(0, 2, d + rng.normal() * sigma / st.s[0], sigma, 0, 1), st),
-                {"nan distance": dict(d_nominal_m=np.nan), "distance shape": dict(d_nominal_m=[0.1, 0.2]),
-                 "nan sigma": dict(sigma_m=np.nan), "encoder index": dict(encoder=1)})
+                {"nan distance": {"d_nominal_m": np.nan}, "distance shape": {"d_nominal_m": [0.1, 0.2]},
+                 "nan sigma": {"sigma_m": np.nan}, "encoder index": {"encoder": 1}})
 
 
 def _body_velocity_case():
     _, st = truth_state()
     v_B, C = st.R[1].T @ st.v[1], np.array([[1e-4, 2e-5, 0], [2e-5, 4e-4, 0], [0, 0, 2e-4]])
-    return Case("body_velocity", BodyVelocityFactor, dict(k=1, v_B=v_B, cov=C), st,
+    return Case("body_velocity", BodyVelocityFactor, {"k": 1, "v_B": v_B, "cov": C}, st,
                 lambda rng: (BodyVelocityFactor(1, v_B + sample_psd(rng, C), C), st),
-                {"nan velocity": dict(v_B=NAN3), "velocity shape": dict(v_B=[1.0, 2.0]), "cov shape": dict(cov=np.eye(2)),
-                 "nan cov": dict(cov=np.full((3, 3), np.nan))})
+                {"nan velocity": {"v_B": NAN3}, "velocity shape": {"v_B": [1.0, 2.0]}, "cov shape": {"cov": np.eye(2)},
+                 "nan cov": {"cov": np.full((3, 3), np.nan)}})
 
 
 def _nonholonomic_case():
@@ -159,8 +160,8 @@ def _nonholonomic_case():
         s.v[2] = s.v[2] + s.R[2] @ np.r_[0.0, rng.normal(size=2) * sigma]
         return NonholonomicFactor(2, sigma), s
 
-    return Case("nonholonomic", NonholonomicFactor, dict(k=2, sigma_m_s=sigma), st, sample,
-                {"nan sigma": dict(sigma_m_s=np.nan), "zero sigma": dict(sigma_m_s=0.0)})
+    return Case("nonholonomic", NonholonomicFactor, {"k": 2, "sigma_m_s": sigma}, st, sample,
+                {"nan sigma": {"sigma_m_s": np.nan}, "zero sigma": {"sigma_m_s": 0.0}})
 
 
 def _body_velocity_at_case():
@@ -175,10 +176,10 @@ def _body_velocity_at_case():
         f.set_noise(st)
         return f
 
-    return Case("body_velocity_at", made, dict(pre_=pre, v_=v_B), st,
+    return Case("body_velocity_at", made, {"pre_": pre, "v_": v_B}, st,
                 lambda rng: (made(perturbed_pre(pre, rng, 6), v_B + sample_psd(rng, C)), st),
-                {"nan velocity": dict(v_=NAN3), "velocity shape": dict(v_=np.zeros(4)),
-                 "nan delta": dict(pre_=replace(pre, dR=np.full((3, 3), np.nan)))}, zero_tol=1e-6)
+                {"nan velocity": {"v_": NAN3}, "velocity shape": {"v_": np.zeros(4)},
+                 "nan delta": {"pre_": replace(pre, dR=np.full((3, 3), np.nan))}}, zero_tol=1e-6)
 
 
 def _relative_pose_case():
@@ -193,9 +194,9 @@ def _relative_pose_case():
         xi = sample_psd(rng, C)
         return RelativePoseFactor(0, 2, Rz @ so3_exp(xi[0:3]), pz + xi[3:6], C), st
 
-    return Case("relative_pose", RelativePoseFactor, dict(i=0, j=2, R_ij=Rz, p_ij=pz, cov=C), st, sample,
-                {"nan rotation": dict(R_ij=np.full((3, 3), np.nan)), "rotation shape": dict(R_ij=np.eye(2)),
-                 "nan translation": dict(p_ij=NAN3), "cov shape": dict(cov=np.eye(3))})
+    return Case("relative_pose", RelativePoseFactor, {"i": 0, "j": 2, "R_ij": Rz, "p_ij": pz, "cov": C}, st, sample,
+                {"nan rotation": {"R_ij": np.full((3, 3), np.nan)}, "rotation shape": {"R_ij": np.eye(2)},
+                 "nan translation": {"p_ij": NAN3}, "cov shape": {"cov": np.eye(3)}})
 
 
 def _cylinder_sample(ctor, aB, oB, C):
@@ -212,11 +213,12 @@ def _cylinder_case():
     tr, st = truth_state("straight")
     aB, oB = st.R[1].T @ tr.axis_W, st.R[1].T @ tr.o_W
     C = np.diag([1e-6, 2e-6, 4e-6, 3e-6])
-    kw = dict(k=1, axis_B=aB, offset_B=oB, cov=C, axis_W=tr.axis_W, point_W=tr.c_W)
+    kw = {"k": 1, "axis_B": aB, "offset_B": oB, "cov": C, "axis_W": tr.axis_W, "point_W": tr.c_W}
     sample = _cylinder_sample(lambda **o: CylinderAxisFactor(**{**kw, **o}), aB, oB, C)
     return Case("cylinder_axis", CylinderAxisFactor, kw, st, lambda rng: (sample(rng), st),
-                {"nan axis": dict(axis_B=NAN3), "zero axis": dict(axis_W=np.zeros(3)), "offset shape": dict(offset_B=[0.0]),
-                 "nan point": dict(point_W=NAN3), "cov shape": dict(cov=np.eye(3))})
+                {"nan axis": {"axis_B": NAN3}, "zero axis": {"axis_W": np.zeros(3)},
+                 "offset shape": {"offset_B": [0.0]},
+                 "nan point": {"point_W": NAN3}, "cov shape": {"cov": np.eye(3)}})
 
 
 def _cylinder_variable_case():
@@ -225,11 +227,11 @@ def _cylinder_variable_case():
     st = WindowState(st.R, st.p, st.v, st.b_g, st.b_a, st.s, aW[None, :].copy(), tr.c_W[None, :] + 0.7 * aW)
     aB, oB = st.R[2].T @ aW, st.R[2].T @ tr.o_W
     C = np.diag([1e-6, 2e-6, 4e-6, 3e-6])
-    kw = dict(k=2, axis_B=aB, offset_B=oB, cov=C, axis_id=0)
+    kw = {"k": 2, "axis_B": aB, "offset_B": oB, "cov": C, "axis_id": 0}
     sample = _cylinder_sample(lambda **o: CylinderAxisVariableFactor(**{**kw, **o}), aB, oB, C)
     return Case("cylinder_axis_variable", CylinderAxisVariableFactor, kw, st, lambda rng: (sample(rng), st),
-                {"nan axis": dict(axis_B=NAN3), "axis shape": dict(axis_B=np.ones(2)), "nan offset": dict(offset_B=NAN3),
-                 "nan cov": dict(cov=np.full((4, 4), np.nan))})
+                {"nan axis": {"axis_B": NAN3}, "axis shape": {"axis_B": np.ones(2)}, "nan offset": {"offset_B": NAN3},
+                 "nan cov": {"cov": np.full((4, 4), np.nan)}})
 
 
 CASES = [_imu_case(), _bias_walk_case(), _prior_case(), _encoder_case(), _body_velocity_case(), _nonholonomic_case(),

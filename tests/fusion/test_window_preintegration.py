@@ -6,13 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy.stats import chi2
+from test_window_synthetic import Truth, imu_samples, true_deltas
 
 from fusion.window.preintegration import PreintegrationError, preintegrate
 from pipeodo.core.lie import so3_log
 
-from test_window_synthetic import Truth, imu_samples, true_deltas
 
-ZERO = lambda t: np.zeros((np.size(t), 3))  # noqa: E731
+def ZERO(t):
+    return np.zeros((np.size(t), 3))
 
 
 @pytest.mark.parametrize("kind", ["curve", "straight"])
@@ -38,9 +39,10 @@ def test_biases_are_removed():
     tr = Truth(kind="curve", phase=1.0)
     bg = np.array([2e-3, -1e-3, 3e-3])
     ba = np.array([0.05, -0.02, 0.03])
-    t, g, a = imu_samples(tr, 0.0, 3.0, 1000.0, lambda t: np.tile(bg, (np.size(t), 1)), lambda t: np.tile(ba, (np.size(t), 1)))
+    t, g, a = imu_samples(tr, 0.0, 3.0, 1000.0, lambda t: np.tile(bg, (np.size(t), 1)),
+                          lambda t: np.tile(ba, (np.size(t), 1)))
     pre = preintegrate(t, g, a, 0.5, 2.5, bg, ba, 1e-4, 1e-3)
-    dR, dv, dp = true_deltas(tr, 0.5, 2.5)
+    dR, _dv, dp = true_deltas(tr, 0.5, 2.5)
     assert np.linalg.norm(so3_log(dR.T @ pre.dR)) < 1e-6
     assert np.max(np.abs(pre.dp - dp)) < 1e-5
 
@@ -66,7 +68,7 @@ def test_bias_jacobians_match_finite_differences():
     dbg = np.array([3e-4, -2e-4, 1e-4])
     dba = np.array([0.01, -0.005, 0.004])
     re = preintegrate(t, g, a, 0.3, 2.3, bg0 + dbg, ba0 + dba, 1e-4, 1e-3)
-    dR, dv, dp = pre.corrected(bg0 + dbg, ba0 + dba)
+    dR, _dv, dp = pre.corrected(bg0 + dbg, ba0 + dba)
     assert np.linalg.norm(so3_log(re.dR.T @ dR)) < 1e-7
     assert np.max(np.abs(re.dp - dp)) < 1e-6
 

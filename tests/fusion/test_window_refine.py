@@ -7,16 +7,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy.stats import chi2
+from test_window_synthetic import core_error, make_problem
 
 from fusion.state import Layout, new_nominal, plus
 from fusion.window import KeyframeWindow, Refinement, apply_to_filter
-from fusion.window.variables import KF_DIM
 from fusion.window.solver import marginal_covariance_last, solve
+from fusion.window.variables import KF_DIM
 from fusion.window.window import WindowError
 from pipeodo.core.config import RobotDescription
 from pipeodo.core.lie import so3_exp, so3_log
-
-from test_window_synthetic import core_error, make_problem
 
 ROBOT = RobotDescription()
 N_MC = 30
@@ -141,7 +140,8 @@ def test_window_bookkeeping_and_errors():
     assert not win.offer_keyframe(2_100_000_000, x2, P, force=True)  # older than the last one
     with pytest.raises(WindowError, match="expected samples covering keyframes 1200000000..1700000000 ns"):
         win.refine()
-    with pytest.raises(WindowError, match=r"keyframe at 5 ns: expected a nominal state of >= 22 values and a square covariance of >= 16"):
+    with pytest.raises(WindowError, match=r"keyframe at 5 ns: expected a nominal state of >= 22 values "
+                                          r"and a square covariance of >= 16"):
         win.offer_keyframe(5, x[:10], P)
     with pytest.raises(WindowError, match="encoder 'tether': expected one of \\['wheel'\\]"):
         win.add_encoder(0, "tether", 1.0)
@@ -163,7 +163,7 @@ def test_a_wheel_slip_is_down_weighted_by_the_huber_loss():
     """5 cm of slip in one encoder increment: the robust window keeps the last keyframe, plain LS is pulled."""
     e_rob, e_ls = [], []
     for seed in range(4):
-        kw = dict(icp=False, velocity=False, slip=(5, 0.05))
+        kw = {"icp": False, "velocity": False, "slip": (5, 0.05)}
         pr = make_problem(ROBOT, np.random.default_rng(300 + seed), **kw)
         pl = make_problem(ROBOT, np.random.default_rng(300 + seed), encoder_huber=None, **kw)
         ref, rel = pr.window.refine(), pl.window.refine()
@@ -205,7 +205,7 @@ def test_estimated_pipe_axis_ties_the_keyframes_together():
     """Straight pipe, axis unknown: the cylinder fits still cut the relative tilt drift of the window."""
     tilt, tilt_none = [], []
     for seed in range(8):
-        kw = dict(kind="straight", icp=False, velocity=False)
+        kw = {"kind": "straight", "icp": False, "velocity": False}
         pc = make_problem(ROBOT, np.random.default_rng(400 + seed), cylinder=True, cylinder_axis="estimated", **kw)
         pn = make_problem(ROBOT, np.random.default_rng(400 + seed), cylinder=False, **kw)
         assert [f.name for f in pc.window.factors()].count("cylinder_axis_variable") == 10
@@ -235,7 +235,8 @@ def test_an_imu_gap_inside_the_window_is_reported_not_integrated():
     win._it[:n], win._ig[:n], win._ia[:n] = win._it[: win._n][keep], win._ig[: win._n][keep], win._ia[: win._n][keep]
     win._n = n
     win._pre.clear()
-    with pytest.raises(WindowError, match=r"IMU samples: expected no gap longer than 0.050 s between keyframes \d+..\d+ ns, got 0.3\d\d s"):
+    with pytest.raises(WindowError, match=r"IMU samples: expected no gap longer than 0.050 s between keyframes "
+                                          r"\d+..\d+ ns, got 0.3\d\d s"):
         win.refine()
 
 
@@ -246,7 +247,8 @@ def test_velocity_between_keyframes_is_as_consistent_as_at_keyframes():
         for off, out in ((0.0, n_at), (0.23, n_between)):
             pr = make_problem(ROBOT, np.random.default_rng(500 + seed), velocity_offset_s=off)
             if off:
-                assert [f.name for f in pr.window.factors()].count("body_velocity_at") == 4  # 5th after the last keyframe
+                # the 5th is after the last keyframe
+                assert [f.name for f in pr.window.factors()].count("body_velocity_at") == 4
             ref = pr.window.refine()
             e = core_error(ref.x, pr.truth_last)
             out.append(e @ np.linalg.solve(ref.P, e))

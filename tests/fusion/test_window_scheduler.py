@@ -23,7 +23,8 @@ def test_skips_when_told_the_pipeline_is_behind():
     assert s.run(4.0, lambda: "b", lag_s=1.0) is None  # lag above max_lag_s
     assert s.run(6.0, lambda: "c", lag_s=0.01) == "c"
     st = s.stats()
-    assert (st["refinements_done"], st["refinements_skipped"], st["skipped_behind"], st["skipped_budget"]) == (1, 2, 2, 0)
+    counts = (st["refinements_done"], st["refinements_skipped"], st["skipped_behind"], st["skipped_budget"])
+    assert counts == (1, 2, 2, 0)
     assert calls == []
 
 
@@ -62,7 +63,10 @@ def test_cheap_refinements_are_never_skipped():
     assert s.stats()["refinements_done"] == 30 and s.stats()["refinements_skipped"] == 0
 
 
-@pytest.mark.parametrize("kw, msg", [({"budget_fraction": 0.0}, "budget_fraction: expected a fraction of one core in \\(0, 1\\], got 0.0"), ({"every_s": -1.0}, "every_s: expected > 0 s, got -1.0")])
+@pytest.mark.parametrize("kw, msg", [
+    ({"budget_fraction": 0.0}, "budget_fraction: expected a fraction of one core in \\(0, 1\\], got 0.0"),
+    ({"every_s": -1.0}, "every_s: expected > 0 s, got -1.0"),
+])
 def test_bad_settings(kw, msg):
     with pytest.raises(SchedulerError, match=msg):
         RefinementScheduler(**kw)

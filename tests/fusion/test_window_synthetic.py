@@ -84,7 +84,8 @@ class Truth:
         return self.R0[:, 0].copy()
 
     def psi(self, t):
-        return self.w * t + self.A * np.sin(self.W * t), self.w + self.A * self.W * np.cos(self.W * t), -self.A * self.W ** 2 * np.sin(self.W * t)
+        s, c = np.sin(self.W * t), np.cos(self.W * t)
+        return self.w * t + self.A * s, self.w + self.A * self.W * c, -self.A * self.W ** 2 * s
 
     def at(self, t):
         """(R_WB, p_WB, v_W, a_W, w_B) at times t (N,)."""
@@ -101,7 +102,8 @@ class Truth:
             tang = np.stack([r * np.cos(ps), r * np.sin(ps), np.full_like(t, c)], axis=1)
             p = np.stack([r * np.sin(ps), r * (1 - np.cos(ps)), c * ps], axis=1)
             v = ps1[:, None] * tang
-            a = ps2[:, None] * tang + (ps1 ** 2)[:, None] * np.stack([-r * np.sin(ps), r * np.cos(ps), np.zeros_like(t)], axis=1)
+            normal = np.stack([-r * np.sin(ps), r * np.cos(ps), np.zeros_like(t)], axis=1)
+            a = ps2[:, None] * tang + (ps1 ** 2)[:, None] * normal
             ez = np.array([0.0, 0.0, 1.0])
             wB = (np.swapaxes(_Rx(g), -1, -2) @ (_Ry(beta).T @ ez))[..., :] * ps1[:, None] + g1[:, None] * ex
         else:
@@ -121,7 +123,7 @@ class Truth:
 
 def imu_samples(truth: Truth, t0: float, t1: float, rate_hz: float, bg_fn, ba_fn, sigma_g=0.0, sigma_a=0.0, rng=None):
     """(t, gyro_B, accel_B) from truth on [t0, t1] at rate_hz; bias functions of t (N,) -> (N, 3)."""
-    n = int(round((t1 - t0) * rate_hz)) + 1
+    n = round((t1 - t0) * rate_hz) + 1
     t = t0 + np.arange(n) / rate_hz
     R, _, _, a, wB = truth.at(t)
     f = (np.swapaxes(R, -1, -2) @ (a - GRAVITY_W)[..., None])[..., 0]
@@ -150,7 +152,8 @@ def sample_psd(rng, C):
 
 
 def prior_cov(E=1):
-    return np.diag(np.r_[[0.01 ** 2, 0.01 ** 2, 0.03 ** 2], [0.05 ** 2] * 3, [0.02 ** 2] * 3, [5e-4 ** 2] * 3, [0.02 ** 2] * 3, [0.02 ** 2] * E])
+    return np.diag(np.r_[[0.01 ** 2, 0.01 ** 2, 0.03 ** 2], [0.05 ** 2] * 3, [0.02 ** 2] * 3, [5e-4 ** 2] * 3,
+                         [0.02 ** 2] * 3, [0.02 ** 2] * E])
 
 
 def icp_cov(R_B0W=None, degenerate=True):
@@ -170,7 +173,9 @@ class Problem:
     t_kf: np.ndarray
 
 
-def make_problem(robot, rng, kind="curve", K=10, dt_kf=0.5, t_start=None, icp=True, icp_degenerate=True, velocity=True, encoder=True, cylinder=False, max_iterations=10, nonholonomic=True, phase=None, slip=None, encoder_huber=3.0, cylinder_axis="known", velocity_offset_s=0.0):
+def make_problem(robot, rng, kind="curve", K=10, dt_kf=0.5, t_start=None, icp=True, icp_degenerate=True, velocity=True,
+                 encoder=True, cylinder=False, max_iterations=10, nonholonomic=True, phase=None, slip=None,
+                 encoder_huber=3.0, cylinder_axis="known", velocity_offset_s=0.0):
     """A window of K keyframes with noisy IMU (robot noise densities), encoder, ICP, body velocity.
 
     slip: (keyframe interval k, extra metres) the wheel turns beyond the travel in that interval.
@@ -203,7 +208,7 @@ def make_problem(robot, rng, kind="curve", K=10, dt_kf=0.5, t_start=None, icp=Tr
 
     rate = robot.imu.rate_hz
     it, ig, ia = imu_samples(truth, t0 - 0.05, t_kf[-1] + 0.05, rate, bias_at(bg), bias_at(ba), sg, sa, rng)
-    R, p, v, _, wB = truth.at(t_kf)
+    R, p, v, _, _wB = truth.at(t_kf)
     xs_true = np.concatenate([R.reshape(K, 9), p, v, bg, ba, np.tile(s_true, (K, 1))], axis=1)
     # prior: x_true (+) e
     e = sample_psd(rng, P0)
@@ -211,7 +216,8 @@ def make_problem(robot, rng, kind="curve", K=10, dt_kf=0.5, t_start=None, icp=Tr
     x_prior[0:9] = (R[0] @ so3_exp(e[0:3])).ravel()
     x_prior[9:21] += e[3:15]
     x_prior[21:21 + E] += e[15:15 + E]
-    win = KeyframeWindow(robot, keyframe_every_s=dt_kf * 0.99, max_keyframes=K, max_iterations=max_iterations, nonholonomic=nonholonomic, encoder_huber=encoder_huber)
+    win = KeyframeWindow(robot, keyframe_every_s=dt_kf * 0.99, max_keyframes=K, max_iterations=max_iterations,
+                         nonholonomic=nonholonomic, encoder_huber=encoder_huber)
     win.add_imu(np.round(it * 1e9).astype(np.int64), ig, ia)
     # dead reckoning from the prior
     x = x_prior.copy()
@@ -245,7 +251,7 @@ def make_problem(robot, rng, kind="curve", K=10, dt_kf=0.5, t_start=None, icp=Tr
         Rv, _, vv, _, _ = truth.at(tv)
         for k in range(tv.shape[0]):
             vB = Rv[k].T @ vv[k]
-            win.add_body_velocity(int(round(tv[k] * 1e9)), vB + rng.normal(size=3) * 0.01, Cv)
+            win.add_body_velocity(round(tv[k] * 1e9), vB + rng.normal(size=3) * 0.01, Cv)
     if icp:
         C = icp_cov(degenerate=icp_degenerate)
         for k in range(1, K):
