@@ -127,12 +127,16 @@ class _Preintegrations(Factor):
 
     def _set_preintegration(self, pre: Preintegrated, what: str) -> None:
         positive(pre.dt, f"{what} interval (s)")
-        for x, n, part in ((pre.dR, 9, "dR"), (pre.dv, 3, "dv"), (pre.dp, 3, "dp"), (pre.b_g0, 3, "b_g0"),
-                           (pre.b_a0, 3, "b_a0")):
-            as_vector(x, n, f"{what} {part}")
-        for x, part in ((pre.J_R_bg, "J_R_bg"), (pre.J_v_bg, "J_v_bg"), (pre.J_v_ba, "J_v_ba"),
-                        (pre.J_p_bg, "J_p_bg"), (pre.J_p_ba, "J_p_ba")):
-            as_vector(x, 9, f"{what} {part}")
+        parts = {"dR": pre.dR, "dv": pre.dv, "dp": pre.dp, "J_R_bg": pre.J_R_bg, "J_v_bg": pre.J_v_bg,
+                 "J_v_ba": pre.J_v_ba, "J_p_bg": pre.J_p_bg, "J_p_ba": pre.J_p_ba, "b_g0": pre.b_g0, "b_a0": pre.b_a0}
+        for part, x in parts.items():
+            shape = (3,) if part in ("dv", "dp", "b_g0", "b_a0") else (3, 3)
+            if np.shape(x) != shape:
+                raise FactorError(f"{what} {part}: expected shape {shape}, got {np.shape(x)}")
+        # one finiteness check of all values: this runs for every IMU factor of every build
+        if not np.isfinite(np.concatenate([np.ravel(x) for x in parts.values()])).all():
+            bad = [part for part, x in parts.items() if not np.isfinite(x).all()]
+            raise FactorError(f"{what}: expected finite deltas, Jacobians and biases, got non-finite {bad}")
         self.dt = np.array([float(pre.dt)])
         self.dR, self.dv, self.dp = pre.dR[None], pre.dv[None], pre.dp[None]
         self.J_R_bg, self.J_v_bg, self.J_v_ba = pre.J_R_bg[None], pre.J_v_bg[None], pre.J_v_ba[None]

@@ -21,7 +21,7 @@ def as_vector(x, n: int, what: str) -> np.ndarray:
     if v.size != n:
         raise FactorError(f"{what}: expected {n} values, got shape {v.shape}")
     v = v.reshape(n)
-    if not np.all(np.isfinite(v)):
+    if not np.isfinite(v).all():
         raise FactorError(f"{what}: expected finite values, got {v.tolist()}")
     return v
 
