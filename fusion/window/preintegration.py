@@ -65,6 +65,7 @@ def _jr(px, py, pz, out):
     out[2, 1] = -B * px + C * py * pz
 
 
+# numba kernel over 80 lines: one loop over the pieces; split, its parts would pass state arrays by the dozen
 @njit(cache=True)
 def _preintegrate(it, ig, ia, t0, t1, bg, ba, sg2, sa2, out_R, out_v, out_p, J, cov):
     """Kernel: fills out_R (3,3), out_v, out_p (3,), J (5,3,3) = [R_bg, v_bg, v_ba, p_bg, p_ba],
