@@ -51,7 +51,6 @@ def linearise(batches, st: WindowState):
     Robust factors (``huber``) are reweighted (IRLS: rows scaled by sqrt(weight)); cost is the
     robust cost (sum of Huber terms, 1/2 |r|^2 for plain least squares).
     """
-    K = st.n_keyframes
     N = st.dim
     rs, rows, cols, vals = [], [], [], []
     m0 = 0
@@ -85,20 +84,12 @@ def linearise(batches, st: WindowState):
     return r, J, total
 
 
-def cost(factors: list[Factor], st: WindowState) -> float:
-    """Robust cost summed per factor (for checks)."""
-    c = 0.0
-    for f in factors:
-        r, _ = f.evaluate(st)
-        c += float(huber_weights((f.sqrt_info @ r)[None, :], f.huber)[1][0])
-    return c
-
-
 def _solve(H: sp.csc_matrix, b: np.ndarray) -> np.ndarray:
     try:
         return spla.splu(H, permc_spec="COLAMD").solve(b)
     except RuntimeError as e:  # "Factor is exactly singular"
-        raise SolverError(f"window normal equations: expected a non-singular information matrix ({H.shape[0]} unknowns), got {e}") from e
+        raise SolverError(f"window normal equations: expected a non-singular information matrix "
+                          f"({H.shape[0]} unknowns), got {e}") from e
 
 
 def solve(
@@ -172,6 +163,7 @@ def marginal_covariance_last(H: sp.spmatrix, n_last: int) -> np.ndarray:
     try:
         L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError as e:
-        raise SolverError(f"marginal of the last keyframe: expected a positive definite Schur complement ({n_last}x{n_last}), got {e}") from e
+        raise SolverError(f"marginal of the last keyframe: expected a positive definite Schur complement "
+                          f"({n_last}x{n_last}), got {e}") from e
     Li = np.linalg.solve(L, np.eye(n_last))
     return Li.T @ Li
