@@ -11,11 +11,15 @@ tilt error it induces is put into P as a correlation: with R = R_hat Exp(dtheta)
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
 from fusion.state import NBA, NBG, NP, NR, NV, Layout, new_nominal
 from pipeodo.core.errors import PipeodoError
 from pipeodo.core.lie import hat, quat_wxyz_to_R
+
+log = logging.getLogger(__name__)
 
 # priors the robot description does not carry (turn-on biases of a BMI088-class IMU)
 ACCEL_BIAS_PRIOR_M_S2 = 0.08
@@ -97,5 +101,47 @@ def pose_init(quat_wxyz, p_WB, cov6, layout: Layout, encoder_scale_sigmas, v_W=N
         x[NBA:NBA + 3] = b_a
     P = initial_covariance(layout, encoder_scale_sigmas, vel_sigma=v_sigma)
     C = np.asarray(cov6, dtype=float)
-    P[0:6, 0:6] = 0.5 * (C + C.T)
+    P[layout.pose, layout.pose] = 0.5 * (C + C.T)
     return x, P
+
+
+class Initialiser:
+    """When and from what the filter starts: an external pose (once the IMU reaches its time), or
+    the static window [first sample, first + ``static_init_s``] once the lag has passed beyond it,
+    so that late samples are in (initialisation independent of arrival order). A window that is
+    not static slides: its oldest half is dropped from the buffer."""
+
+    def __init__(self, robot, layout: Layout, init_pose=None, init_velocity_W=None, max_lag_ns: int = 0):
+        self.layout = layout
+        self.scale_sigmas = [e.scale_prior_sigma for e in robot.encoders]
+        self.static_s = robot.filter.static_init_s
+        self.gyro_density = robot.imu.gyro_noise_density_rad_s_sqrt_hz
+        self.rate_hz = robot.imu.rate_hz
+        self.pose = init_pose
+        self.velocity_W = init_velocity_W
+        self.max_lag_ns = max_lag_ns
+
+    def attempt(self, imu, t0_ns: int, health):
+        """(x, P, t_s) to start from, or None while the buffer (``fusion.imu_buffer.ImuBuffer``)
+        does not allow it yet."""
+        n = imu.n
+        if self.pose is not None:
+            p = self.pose
+            t_init = max((int(p.t_ns) - t0_ns) * 1e-9, imu.t[0])
+            if imu.t[n - 1] < t_init:
+                return None
+            x, P = pose_init(p.quat_wxyz, p.p_WB, p.covariance, self.layout, self.scale_sigmas, v_W=self.velocity_W,
+                             v_sigma=0.01)
+            return x, P, t_init
+        t_end = imu.t[0] + self.static_s
+        if imu.t[n - 1] < t_end + self.max_lag_ns * 1e-9 - 1e-9:
+            return None
+        n_win = int(np.searchsorted(imu.t[:n], t_end + 1e-9))
+        try:
+            x, P = static_init(imu.g[:n_win], imu.a[:n_win], self.layout, self.scale_sigmas, self.gyro_density, self.rate_hz)
+        except InitialisationError as exc:
+            health.reject_input("imu", "init_not_static", imu.t[n - 1])
+            log.debug("static init deferred: %s", exc)
+            imu.drop_front(n // 2)
+            return None
+        return x, P, imu.t[n_win - 1]

@@ -36,6 +36,7 @@ import numpy as np
 from numba import njit
 
 from fusion._so3 import exp3, mat_to_quat_wxyz, orthonormalise
+from fusion.state import NBA, NBG, NP, NR, NV
 
 G_Z = -9.80665
 
@@ -144,7 +145,7 @@ def propagate(x, P, t0, t1, it, ig, ia, k, n_imu, q, gap_s, gap_q, per_sample, r
     time is reached, (t, p_WB, quat_wxyz) is written to rec_t/rec_x[n_rec] (if capacity allows).
     Returns (k, n_rec).
     """
-    R = x[0:9].reshape(3, 3).copy()
+    R = x[NR:NR + 9].reshape(3, 3).copy()
     Rm = np.empty((3, 3))
     dR = np.empty((3, 3))
     qtmp = np.empty(4)
@@ -198,7 +199,7 @@ def propagate(x, P, t0, t1, it, ig, ia, k, n_imu, q, gap_s, gap_q, per_sample, r
         dt = tb - t
         if gap:
             for j in range(3):
-                x[9 + j] += x[12 + j] * dt
+                x[NP + j] += x[NV + j] * dt
             if not per_sample and acc_dt > 0:
                 _flush(P, acc_dt, aw, af, R0, q, gap_q, eka)
                 acc_dt = 0.0
@@ -207,12 +208,12 @@ def propagate(x, P, t0, t1, it, ig, ia, k, n_imu, q, gap_s, gap_q, per_sample, r
             _cov_step(P, dt, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, R, q, True, gap_q, eka)
             R0[:, :] = R
         else:
-            wx -= x[15]
-            wy -= x[16]
-            wz -= x[17]
-            fx -= x[18]
-            fy -= x[19]
-            fz -= x[20]
+            wx -= x[NBG]
+            wy -= x[NBG + 1]
+            wz -= x[NBG + 2]
+            fx -= x[NBA]
+            fy -= x[NBA + 1]
+            fz -= x[NBA + 2]
             if ika >= 0:
                 fx /= 1.0 + x[ika]
                 fy /= 1.0 + x[ika + 1]
@@ -223,12 +224,12 @@ def propagate(x, P, t0, t1, it, ig, ia, k, n_imu, q, gap_s, gap_q, per_sample, r
             awy = Rm[1, 0] * fx + Rm[1, 1] * fy + Rm[1, 2] * fz
             awz = Rm[2, 0] * fx + Rm[2, 1] * fy + Rm[2, 2] * fz + G_Z
             h = 0.5 * dt * dt
-            x[9] += x[12] * dt + h * awx
-            x[10] += x[13] * dt + h * awy
-            x[11] += x[14] * dt + h * awz
-            x[12] += awx * dt
-            x[13] += awy * dt
-            x[14] += awz * dt
+            x[NP] += x[NV] * dt + h * awx
+            x[NP + 1] += x[NV + 1] * dt + h * awy
+            x[NP + 2] += x[NV + 2] * dt + h * awz
+            x[NV] += awx * dt
+            x[NV + 1] += awy * dt
+            x[NV + 2] += awz * dt
             if per_sample:
                 _cov_step(P, dt, wx, wy, wz, fx, fy, fz, Rm, q, False, gap_q, eka)
             else:
@@ -246,16 +247,16 @@ def propagate(x, P, t0, t1, it, ig, ia, k, n_imu, q, gap_s, gap_q, per_sample, r
                 k = kk
             if n_rec < cap:
                 rec_t[n_rec] = t
-                rec_x[n_rec, 0] = x[9]
-                rec_x[n_rec, 1] = x[10]
-                rec_x[n_rec, 2] = x[11]
+                rec_x[n_rec, 0] = x[NP]
+                rec_x[n_rec, 1] = x[NP + 1]
+                rec_x[n_rec, 2] = x[NP + 2]
                 mat_to_quat_wxyz(R, qtmp)
                 rec_x[n_rec, 3:7] = qtmp
                 n_rec += 1
     if not per_sample and acc_dt > 0:
         _flush(P, acc_dt, aw, af, R0, q, gap_q, eka)
     orthonormalise(R)
-    x[0:9] = R.ravel()
+    x[NR:NR + 9] = R.ravel()
     return k, n_rec
 
 

@@ -35,7 +35,13 @@ class MeasurementQueue:
         return True
 
     def peek_time(self) -> int | None:
+        """Stamp (ns) of the next item to come out, None if nothing waits."""
         return self._heap[0][0][0] if self._heap else None
+
+    def has_due(self, limit_ns: int | None) -> bool:
+        """True if an item waits with a stamp at or before ``limit_ns`` (None: any item)."""
+        h = self._heap
+        return bool(h) and (limit_ns is None or h[0][0][0] <= limit_ns)
 
     def pop(self):
         key, item = heapq.heappop(self._heap)

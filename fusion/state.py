@@ -68,6 +68,18 @@ class Layout:
     v = slice(EV, EV + 3)
     b_g = slice(EBG, EBG + 3)
     b_a = slice(EBA, EBA + 3)
+    pose = slice(ETH, EP + 3)  # [dtheta, dp], the pose block of P
+    # nominal-state slices
+    nominal_R = slice(NR, NR + 9)  # R_WB, row-major
+    nominal_p = slice(NP, NP + 3)
+    nominal_v = slice(NV, NV + 3)
+    nominal_b_g = slice(NBG, NBG + 3)
+    nominal_b_a = slice(NBA, NBA + 3)
+    nominal_scale_start = NS  # nominal index of encoder 0's scale
+
+    @property
+    def nominal_scale(self) -> slice:
+        return slice(NS, NS + self.n_encoders)
 
     @property
     def scale(self) -> slice:
@@ -103,24 +115,31 @@ def new_nominal(layout: Layout) -> np.ndarray:
     return x
 
 
-def R_of(x: np.ndarray) -> np.ndarray:
-    return x[NR:NR + 9].reshape(3, 3)
+def clone_pose(x: np.ndarray, P: np.ndarray, xa: int, ea: int) -> None:
+    """Stochastic cloning: copy the pose (R_WB, p_WB) into the clone slot at nominal offset ``xa``
+    and error offset ``ea``, with its covariance and its cross-covariances with the whole state."""
+    x[xa:xa + 12] = x[NR:NP + 3]
+    c = slice(ea, ea + 6)
+    pose = Layout.pose
+    P[c, :] = P[pose, :]
+    P[:, c] = P[:, pose]
+    P[c, c] = P[pose, pose]
 
 
 @njit(cache=True)
 def plus_inplace(x, dx, n_enc, n_clones):
     """x <- x (+) dx, for one nominal state."""
     E = np.empty((3, 3))
-    R = x[0:9].reshape(3, 3)
-    exp3(dx[0], dx[1], dx[2], E)
+    R = x[NR:NR + 9].reshape(3, 3)
+    exp3(dx[ETH], dx[ETH + 1], dx[ETH + 2], E)
     Rn = R @ E
     orthonormalise(Rn)
-    x[0:9] = Rn.ravel()
-    for j in range(3, 15 + n_enc):
-        x[j + 6] += dx[j]  # p, v, bg, ba, scales are contiguous in both layouts (offset 6)
+    x[NR:NR + 9] = Rn.ravel()
+    for j in range(EP, ES + n_enc):
+        x[j + NP - EP] += dx[j]  # p, v, bg, ba, scales are contiguous in both layouts (offset 6)
     for c in range(n_clones):
-        xa = 21 + n_enc + 12 * c
-        ea = 15 + n_enc + 6 * c
+        xa = NS + n_enc + 12 * c
+        ea = ES + n_enc + 6 * c
         Rc = x[xa:xa + 9].reshape(3, 3)
         exp3(dx[ea], dx[ea + 1], dx[ea + 2], E)
         Rcn = Rc @ E
@@ -128,8 +147,8 @@ def plus_inplace(x, dx, n_enc, n_clones):
         x[xa:xa + 9] = Rcn.ravel()
         for j in range(3):
             x[xa + 9 + j] += dx[ea + 3 + j]
-    xt = 21 + n_enc + 12 * n_clones
-    et = 15 + n_enc + 6 * n_clones
+    xt = NS + n_enc + 12 * n_clones
+    et = ES + n_enc + 6 * n_clones
     for j in range(dx.shape[0] - et):
         x[xt + j] += dx[et + j]
 
@@ -137,20 +156,20 @@ def plus_inplace(x, dx, n_enc, n_clones):
 @njit(cache=True)
 def minus(x1, x2, n_enc, n_clones):
     """dx with x2 (+) dx == x1."""
-    xt = 21 + n_enc + 12 * n_clones
-    et = 15 + n_enc + 6 * n_clones
+    xt = NS + n_enc + 12 * n_clones
+    et = ES + n_enc + 6 * n_clones
     n = et + (x1.shape[0] - xt)
     dx = np.empty(n)
-    R1 = x1[0:9].reshape(3, 3)
-    R2 = x2[0:9].reshape(3, 3)
+    R1 = x1[NR:NR + 9].reshape(3, 3)
+    R2 = x2[NR:NR + 9].reshape(3, 3)
     th = np.empty(3)
     log3(R2.T @ R1, th)
-    dx[0:3] = th
-    for j in range(3, 15 + n_enc):
-        dx[j] = x1[j + 6] - x2[j + 6]
+    dx[ETH:ETH + 3] = th
+    for j in range(EP, ES + n_enc):
+        dx[j] = x1[j + NP - EP] - x2[j + NP - EP]
     for c in range(n_clones):
-        xa = 21 + n_enc + 12 * c
-        ea = 15 + n_enc + 6 * c
+        xa = NS + n_enc + 12 * c
+        ea = ES + n_enc + 6 * c
         log3(x2[xa:xa + 9].reshape(3, 3).T @ x1[xa:xa + 9].reshape(3, 3), th)
         dx[ea:ea + 3] = th
         for j in range(3):

@@ -36,6 +36,8 @@ import numpy as np
 from numba import njit
 
 from fusion._so3 import exp3
+from fusion.models.measurement import Measurement, ModelOutput, Rejection
+from fusion.state import EP, ETH, NP, NR, Layout, clone_pose
 
 
 @njit(cache=True)
@@ -49,22 +51,22 @@ def residual(x, X, z, params):
     Em = params[8:14].reshape(3, 2)
     Y = np.empty((N, 4))
     Ex = np.empty((3, 3))
-    R = x[0:9].reshape(3, 3)
+    R = x[NR:NR + 9].reshape(3, 3)
     Rc = x[xa:xa + 9].reshape(3, 3)
     aW = np.empty(3)
     qW = np.empty(3)
     for i in range(N):
         Xi = X[i]
-        exp3(Xi[0], Xi[1], Xi[2], Ex)
+        exp3(Xi[ETH], Xi[ETH + 1], Xi[ETH + 2], Ex)
         Ri = R @ Ex
         exp3(Xi[ea], Xi[ea + 1], Xi[ea + 2], Ex)
         Rci = Rc @ Ex
         for a in range(3):
             aW[a] = Rci[a, 0] * ar[0] + Rci[a, 1] * ar[1] + Rci[a, 2] * ar[2]
             qW[a] = x[xa + 9 + a] + Xi[ea + 3 + a] - (Rci[a, 0] * orr[0] + Rci[a, 1] * orr[1] + Rci[a, 2] * orr[2])
-        p0 = x[9] + Xi[3]
-        p1 = x[10] + Xi[4]
-        p2 = x[11] + Xi[5]
+        p0 = x[NP] + Xi[EP]
+        p1 = x[NP + 1] + Xi[EP + 1]
+        p2 = x[NP + 2] + Xi[EP + 2]
         d0 = qW[0] - p0
         d1 = qW[1] - p1
         d2 = qW[2] - p2
@@ -119,16 +121,8 @@ class CylinderAxisModel:
         """True while this model fuses (the straight-pipe update then stands aside)."""
         return self.ref is not None and t - self.last_fused_t <= self.max_silence_s
 
-    def end_window(self) -> None:
-        self.ref = None
-
     def _take_reference(self, t: float, m, x: np.ndarray, P: np.ndarray) -> None:
-        xa, ea = self.xa, self.ea
-        x[xa:xa + 12] = x[0:12]
-        c = slice(ea, ea + 6)
-        P[c, :] = P[0:6, :]
-        P[:, c] = P[:, 0:6]
-        P[c, c] = P[0:6, 0:6]
+        clone_pose(x, P, self.xa, self.ea)
         a = np.asarray(m.axis_B, dtype=np.float64)
         a = a / np.linalg.norm(a)
         o = np.asarray(m.offset_B, dtype=np.float64)
@@ -138,26 +132,27 @@ class CylinderAxisModel:
         self.references += 1
         self.last_fused_t = t
 
-    def measurement(self, t: float, m, x: np.ndarray, P: np.ndarray):
-        """(z, R, params) for an update, or (None, reason): 'reference' when a new window starts."""
+    def measurement(self, t: float, m, x: np.ndarray, P: np.ndarray) -> ModelOutput:
+        """The measurement against the reference, or a rejection: 'reference' when a new window
+        starts (the pose is cloned), 'nonfinite' for an unusable fit."""
         a = np.asarray(m.axis_B, dtype=np.float64)
         na = float(np.linalg.norm(a))
         if not (np.isfinite(a).all() and na > 0.5 and np.isfinite(m.offset_B).all() and np.isfinite(m.covariance).all()):
-            return None, "nonfinite"
+            return Rejection("nonfinite")
         a = a / na
         if self.ref is not None and (t - self.ref[0] > self.window_s or t - self.last_fused_t > self.max_silence_s):
             self.ref = None
         if self.ref is None:
             self._take_reference(t, m, x, P)
-            return None, "reference"
+            return Rejection("reference")
         t_r, a_r, o_r, E_r, C_r = self.ref
-        R = x[0:9].reshape(3, 3)
+        R = x[Layout.nominal_R].reshape(3, 3)
         Rc = x[self.xa:self.xa + 9].reshape(3, 3)
         a_hat = R.T @ Rc @ a_r
         if float(np.arccos(np.clip(abs(a_hat @ a), -1.0, 1.0))) > self.exit_angle:
             # the axis turned (elbow) or the fit is another pipe: start a new window
             self._take_reference(t, m, x, P)
-            return None, "reference"
+            return Rejection("reference")
         if a @ a_hat < 0:
             a = -a
         E = np.asarray(m.basis_B, dtype=np.float64).reshape(3, 2)
@@ -165,7 +160,7 @@ class CylinderAxisModel:
         E = E / np.linalg.norm(E, axis=0)
         o = np.asarray(m.offset_B, dtype=np.float64)
         qW = x[self.xa + 9:self.xa + 12] - Rc @ o_r
-        d = float((x[9:12] - qW) @ (Rc @ a_r))
+        d = float((x[Layout.nominal_p] - qW) @ (Rc @ a_r))
         M = E.T @ (R.T @ Rc) @ E_r
         J = np.zeros((4, 4))
         J[:2, :2] = M
@@ -180,7 +175,7 @@ class CylinderAxisModel:
         Rn = Jm @ (np.asarray(m.covariance, dtype=np.float64).reshape(4, 4) + self.floor) @ Jm.T + J @ C_r @ J.T
         z = np.array([0.0, 0.0, float(E[:, 0] @ o), float(E[:, 1] @ o)])
         params = np.concatenate([[float(self.xa), float(self.ea)], a_r, o_r, E.ravel()])
-        return (z, 0.5 * (Rn + Rn.T), params), None
+        return Measurement(residual, z, 0.5 * (Rn + Rn.T), params)
 
     def accepted(self, t: float) -> None:
         self.last_fused_t = t

@@ -28,6 +28,8 @@ import numpy as np
 from numba import njit
 
 from fusion.models._kinematics import body_velocity
+from fusion.models.measurement import Measurement, ModelOutput, Rejection
+from fusion.state import ES, NS, Layout
 
 
 @njit(cache=True)
@@ -40,7 +42,7 @@ def residual(x, X, z, params):
     vb = np.empty(3)
     for i in range(N):
         body_velocity(x, X[i], E, vb)
-        s = x[21 + j] + X[i, 15 + j]
+        s = x[NS + j] + X[i, ES + j]
         Y[i, 0] = z[0] - vb[0] / s
     return Y
 
@@ -111,23 +113,24 @@ class EncoderModel:
             self.last_ticks, self.last_t = int(ticks), t
             self.last_motion_t = t
 
-    def measurement(self, t: float, ticks: int, bits: int):
-        """(z, R, params, force) for an update, or (None, reason) when no increment is fused."""
+    def measurement(self, t: float, ticks: int, bits: int) -> ModelOutput:
+        """The speed measurement of the increment since the last reading, or a rejection
+        ('first', 'duplicate', 'gap', 'jump') when no increment is fused."""
         if self.last_ticks is None:
             self.last_ticks, self.last_t = int(ticks), t
             self.last_motion_t = t
-            return None, "first"
+            return Rejection("first")
         dt = t - self.last_t
         if dt <= 0.0:
-            return None, "duplicate"
+            return Rejection("duplicate")
         d = self.unwrap(int(ticks), bits)
         self.last_ticks, self.last_t = int(ticks), t
         if dt > self.max_gap_s:
-            return None, "gap"
+            return Rejection("gap")
         dd = d * self.metres_per_tick
         z = dd / dt
         if not np.isfinite(z) or abs(z) > self.max_speed:
-            return None, "jump"
+            return Rejection("jump")
         if d != 0:
             self.last_motion_t = t
         self.total_distance_nominal_m += dd
@@ -138,11 +141,11 @@ class EncoderModel:
         if self.consecutive_rejects >= self.max_rejects:
             var *= self.slip_inflation
             force = True
-        return (np.array([z]), np.array([[var]]), self.params, force), None
+        return Measurement(residual, np.array([z]), np.array([[var]]), self.params, force)
 
     def predicted_speed(self, x: np.ndarray) -> float:
-        R = x[0:9].reshape(3, 3)
-        return float((R.T @ x[12:15])[0] / x[21 + self.index])
+        R = x[Layout.nominal_R].reshape(3, 3)
+        return float((R.T @ x[Layout.nominal_v])[0] / x[Layout.nominal_scale_start + self.index])
 
     def after_update(self, t: float, accepted: bool, z: float, z_hat: float) -> bool:
         """Slip bookkeeping; returns True if this reading opened a new slip burst."""

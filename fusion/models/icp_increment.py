@@ -32,6 +32,8 @@ import numpy as np
 from numba import njit
 
 from fusion._so3 import exp3, log3
+from fusion.models.measurement import Measurement, ModelOutput, Rejection
+from fusion.state import EP, ETH, NP, NR, clone_pose
 
 
 @njit(cache=True)
@@ -47,19 +49,19 @@ def residual(x, X, z, params):
     E = np.empty((3, 3))
     th = np.empty(3)
     r = np.empty(6)
-    R = x[0:9].reshape(3, 3)
+    R = x[NR:NR + 9].reshape(3, 3)
     Rc = x[xa:xa + 9].reshape(3, 3)
     for i in range(N):
         Xi = X[i]
-        exp3(Xi[0], Xi[1], Xi[2], E)
+        exp3(Xi[ETH], Xi[ETH + 1], Xi[ETH + 2], E)
         Ri = R @ E
         exp3(Xi[ea], Xi[ea + 1], Xi[ea + 2], E)
         Rci = Rc @ E
         hR = Rci.T @ Ri
         log3(hR.T @ ZR, th)
-        dp0 = x[9] + Xi[3] - x[xa + 9] - Xi[ea + 3]
-        dp1 = x[10] + Xi[4] - x[xa + 10] - Xi[ea + 4]
-        dp2 = x[11] + Xi[5] - x[xa + 11] - Xi[ea + 5]
+        dp0 = x[NP] + Xi[EP] - x[xa + 9] - Xi[ea + 3]
+        dp1 = x[NP + 1] + Xi[EP + 1] - x[xa + 10] - Xi[ea + 4]
+        dp2 = x[NP + 2] + Xi[EP + 2] - x[xa + 11] - Xi[ea + 5]
         r[0], r[1], r[2] = th[0], th[1], th[2]
         for a in range(3):
             r[3 + a] = z[9 + a] - (Rci[0, a] * dp0 + Rci[1, a] * dp1 + Rci[2, a] * dp2)
@@ -110,29 +112,26 @@ class IcpIncrementModel:
 
     def clone(self, t_ns: int, x: np.ndarray, P: np.ndarray) -> None:
         """Copy the current pose into this model's clone slot (cross-covariances included)."""
-        xa, ea = self.xa, self.ea
-        x[xa:xa + 12] = x[0:12]
-        c = slice(ea, ea + 6)
-        P[c, :] = P[0:6, :]
-        P[:, c] = P[:, 0:6]
-        P[c, c] = P[0:6, 0:6]
+        clone_pose(x, P, self.xa, self.ea)
         self.clone_t_ns = int(t_ns)
 
-    def measurement(self, m):
-        """(z, R, params, k) for a :class:`pipeodo.core.types.RelativePose` that matches the clone, or (None, reason)."""
+    def measurement(self, m) -> ModelOutput:
+        """The projected increment of a :class:`pipeodo.core.types.RelativePose` that matches the clone
+        (dimension k = the observed directions), or a rejection: 'not_converged', 'no_clone',
+        'nonfinite', 'no_information'."""
         if not m.converged:
-            return None, "not_converged"
+            return Rejection("not_converged")
         if self.clone_t_ns is None or int(m.t0_ns) != self.clone_t_ns:
-            return None, "no_clone"
+            return Rejection("no_clone")
         T = np.asarray(m.T_B0B1, dtype=np.float64)
         I = np.asarray(m.information, dtype=np.float64)
         if not (np.isfinite(T).all() and np.isfinite(I).all()):
-            return None, "nonfinite"
+            return Rejection("nonfinite")
         U, R = observable_projection(I, self.length_m, self.ratio)
         k = U.shape[0]
         if k < self.min_dims:
-            return None, "no_information"
+            return Rejection("no_information")
         self.dims_used[k] = self.dims_used.get(k, 0) + 1
         z = np.concatenate([T[:3, :3].ravel(), T[:3, 3], np.zeros(k)])
         params = np.concatenate([[float(self.xa), float(self.ea), float(k)], U.ravel()])
-        return (z, R * self.inflate, params, k), None
+        return Measurement(residual, z, R * self.inflate, params)

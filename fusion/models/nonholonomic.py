@@ -19,6 +19,7 @@ import numpy as np
 from numba import njit
 
 from fusion.models._kinematics import body_velocity
+from fusion.models.measurement import Measurement
 
 
 @njit(cache=True)
@@ -46,6 +47,6 @@ class NonholonomicModel:
         self.R = np.eye(2) * sigma_m_s ** 2
         self.params = np.zeros(1)
 
-    def measurement(self, roll_rate_rad_s: float = 0.0):
-        """(z, R, params) for a roll rate about the pipe axis (body x), rad/s."""
-        return np.array([self.axis_offset_m * float(roll_rate_rad_s), 0.0]), self.R, self.params
+    def measurement(self, roll_rate_rad_s: float = 0.0) -> Measurement:
+        """The constraint for a roll rate about the pipe axis (body x), rad/s."""
+        return Measurement(residual, np.array([self.axis_offset_m * float(roll_rate_rad_s), 0.0]), self.R, self.params)

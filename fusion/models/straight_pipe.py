@@ -27,6 +27,8 @@ import numpy as np
 from numba import njit
 
 from fusion._so3 import exp3
+from fusion.models.measurement import Measurement
+from fusion.state import EP, ETH, NP, NR, Layout, clone_pose
 
 
 @njit(cache=True)
@@ -38,17 +40,17 @@ def residual(x, X, z, params):
     d = params[2]
     Y = np.empty((N, 4))
     E = np.empty((3, 3))
-    R = x[0:9].reshape(3, 3)
+    R = x[NR:NR + 9].reshape(3, 3)
     Rc = x[xa:xa + 9].reshape(3, 3)
     for i in range(N):
         Xi = X[i]
-        exp3(Xi[0], Xi[1], Xi[2], E)
+        exp3(Xi[ETH], Xi[ETH + 1], Xi[ETH + 2], E)
         Ri = R @ E
         exp3(Xi[ea], Xi[ea + 1], Xi[ea + 2], E)
         Rci = Rc @ E
-        dpx = x[9] + Xi[3] - x[xa + 9] - Xi[ea + 3] + d * (Ri[0, 2] - Rci[0, 2])
-        dpy = x[10] + Xi[4] - x[xa + 10] - Xi[ea + 4] + d * (Ri[1, 2] - Rci[1, 2])
-        dpz = x[11] + Xi[5] - x[xa + 11] - Xi[ea + 5] + d * (Ri[2, 2] - Rci[2, 2])
+        dpx = x[NP] + Xi[EP] - x[xa + 9] - Xi[ea + 3] + d * (Ri[0, 2] - Rci[0, 2])
+        dpy = x[NP + 1] + Xi[EP + 1] - x[xa + 10] - Xi[ea + 4] + d * (Ri[1, 2] - Rci[1, 2])
+        dpz = x[NP + 2] + Xi[EP + 2] - x[xa + 11] - Xi[ea + 5] + d * (Ri[2, 2] - Rci[2, 2])
         Y[i, 0] = z[0] - (Ri[0, 0] * Rci[0, 1] + Ri[1, 0] * Rci[1, 1] + Ri[2, 0] * Rci[2, 1])
         Y[i, 1] = z[1] - (Ri[0, 0] * Rci[0, 2] + Ri[1, 0] * Rci[1, 2] + Ri[2, 0] * Rci[2, 2])
         Y[i, 2] = z[2] - (dpx * Rci[0, 1] + dpy * Rci[1, 1] + dpz * Rci[2, 1])
@@ -99,14 +101,7 @@ class StraightPipeModel:
 
     def clone(self, x: np.ndarray, P: np.ndarray) -> None:
         """Copy the current pose into the clone slot, with its covariance and cross-covariances."""
-        xa, ea = self.xa, self.ea
-        x[xa:xa + 12] = np.concatenate([x[0:9], x[9:12]])
-        c = slice(ea, ea + 6)
-        P[c, :] = 0.0
-        P[:, c] = 0.0
-        P[c, :] = P[0:6, :]
-        P[:, c] = P[:, 0:6]
-        P[c, c] = P[0:6, 0:6]
+        clone_pose(x, P, self.xa, self.ea)
 
     def release(self, P: np.ndarray) -> None:
         c = slice(self.ea, self.ea + 6)
@@ -115,7 +110,7 @@ class StraightPipeModel:
         P[c, c] = np.eye(6) * 1e-10
 
     def direction_residual(self, x: np.ndarray) -> float:
-        R = x[0:9].reshape(3, 3)
+        R = x[Layout.nominal_R].reshape(3, 3)
         Rc = x[self.xa:self.xa + 9].reshape(3, 3)
         return float(np.hypot(R[:, 0] @ Rc[:, 1], R[:, 0] @ Rc[:, 2]))
 
@@ -144,5 +139,6 @@ class StraightPipeModel:
             self.quiet_since = np.inf
         return False
 
-    def measurement(self):
-        return self.z, self.R, self.params
+    def measurement(self) -> Measurement:
+        """The constraint h(x) = 0 against the clone."""
+        return Measurement(residual, self.z, self.R, self.params)

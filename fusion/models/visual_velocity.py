@@ -28,6 +28,7 @@ import numpy as np
 from numba import njit
 
 from fusion.models._kinematics import body_velocity
+from fusion.models.measurement import Measurement, ModelOutput, Rejection
 
 
 @njit(cache=True)
@@ -56,13 +57,13 @@ class VisualVelocityModel:
         self.max_speed = max_speed_m_s
         self.params = np.zeros(1)
 
-    def measurement(self, m):
-        """(z, R, params) for a :class:`pipeodo.core.types.BodyVelocity`, or None if unusable."""
+    def measurement(self, m) -> ModelOutput:
+        """The measurement of a :class:`pipeodo.core.types.BodyVelocity`, or Rejection('nonfinite') if unusable."""
         z = np.asarray(m.v_B, dtype=np.float64).reshape(3)
         C = np.asarray(m.covariance, dtype=np.float64).reshape(3, 3)
         if not (np.isfinite(z).all() and np.isfinite(C).all()) or float(np.linalg.norm(z)) > self.max_speed:
-            return None
+            return Rejection("nonfinite")
         dt = max((int(m.t1_ns) - int(m.t0_ns)) * 1e-9, 0.0)
         R = 0.5 * (C + C.T) + np.eye(3) * (self.sigma_floor ** 2 + (self.accel_max * dt) ** 2 / 12.0)
         R += self.sigma_scale ** 2 * np.outer(z, z)
-        return z.copy(), R, self.params
+        return Measurement(residual, z.copy(), R, self.params)

@@ -11,6 +11,7 @@ import numpy as np
 from numba import njit
 
 from fusion.models._kinematics import body_velocity
+from fusion.models.measurement import Measurement, ModelOutput, Rejection
 from pipeodo.core.types import TwistMeasurement
 
 
@@ -35,11 +36,12 @@ class WheelOdometryModel:
         self.floor = floor_sigma_m_s ** 2
         self.params = np.zeros(1)
 
-    def measurement(self, m: TwistMeasurement):
+    def measurement(self, m: TwistMeasurement) -> ModelOutput:
+        """The linear twist as a body-velocity measurement, or Rejection('nonfinite')."""
         z = np.asarray(m.v_B, dtype=np.float64).reshape(3)
         C = np.asarray(m.covariance, dtype=np.float64)
         R = 0.5 * (C[:3, :3] + C[:3, :3].T) if C.shape == (6, 6) else np.zeros((3, 3))
         R = R + np.eye(3) * self.floor
         if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))):
-            return None
-        return z, R, self.params
+            return Rejection("nonfinite")
+        return Measurement(residual, z, R, self.params)

@@ -17,6 +17,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from fusion.models.measurement import Measurement
+from fusion.state import EBG, EV, NBG, NV
+
 
 @njit(cache=True)
 def residual(x, X, z, params):
@@ -24,7 +27,7 @@ def residual(x, X, z, params):
     Y = np.empty((N, 3))
     for i in range(N):
         for a in range(3):
-            Y[i, a] = z[a] - (x[12 + a] + X[i, 6 + a])
+            Y[i, a] = z[a] - (x[NV + a] + X[i, EV + a])
     return Y
 
 
@@ -35,7 +38,7 @@ def residual_rate(x, X, z, params):
     Y = np.empty((N, 3))
     for i in range(N):
         for a in range(3):
-            Y[i, a] = z[a] - (x[15 + a] + X[i, 9 + a])
+            Y[i, a] = z[a] - (x[NBG + a] + X[i, EBG + a])
     return Y
 
 
@@ -63,12 +66,13 @@ class ZuptModel:
             return False
         return imu_is_static(gyro_B, accel_B, self.sigma_g, self.sigma_a)
 
-    def measurement(self):
-        return self.z, self.R, self.params
+    def measurement(self) -> Measurement:
+        """v_W = 0."""
+        return Measurement(residual, self.z, self.R, self.params)
 
     def rate_measurement(self, gyro_B: np.ndarray, floor_rad_s: float = 2e-5):
-        """(z, R, params) of the zero-rate update from N fresh gyro samples."""
+        """The zero-rate update (b_g = mean gyro) from N fresh gyro samples."""
         n = gyro_B.shape[0]
         z = gyro_B.mean(axis=0)
         R = np.eye(3) * (self.sigma_g ** 2 / n + floor_rad_s ** 2)
-        return z, R, self.params
+        return Measurement(residual_rate, z, R, self.params)

@@ -5,6 +5,7 @@ import pytest
 
 from fusion.models import encoder, nonholonomic, wheel_odometry, zupt
 from fusion.models.encoder import EncoderModel
+from fusion.models.measurement import Measurement, Rejection
 from fusion.sigma_points import merwe_weights, sigma_points
 from fusion.state import Layout, new_nominal
 from pipeodo.core.config import RobotDescription
@@ -62,12 +63,13 @@ def test_encoder_noise_model_consistent():
     X0 = np.zeros((2 * lay.dim + 1, lay.dim))
     nis = []
     for ti, k in zip(t, ticks % (1 << 32)):
-        out, reason = m.measurement(float(ti), int(k), 32)
-        if out is None:
-            assert reason == "first"
+        out = m.measurement(float(ti), int(k), 32)
+        if isinstance(out, Rejection):
+            assert out.reason == "first"
             continue
-        z, R, params, force = out
-        r = encoder.residual(x, X0, z, params)[0, 0]
+        assert out.dim == 1 and out.residual is encoder.residual
+        z, R, params = out.z, out.R, out.params
+        r = out.residual(x, X0, z, params)[0, 0]
         nis.append(r * r / R[0, 0])
     # consecutive increments share a reading (correlated), but each has the stated variance
     assert 0.8 < np.mean(nis) < 1.1
@@ -77,20 +79,20 @@ def test_encoder_unwrap_jump_and_duplicate():
     cfg = RobotDescription().encoders[0]
     m = EncoderModel(cfg, 0)
     top = (1 << 32) - 10
-    assert m.measurement(0.0, top, 32) == (None, "first")
-    out, _ = m.measurement(0.02, 20, 32)  # wrapped: +30 ticks
-    assert out is not None and np.isclose(out[0][0], 30 * cfg.metres_per_tick / 0.02)
-    assert m.measurement(0.02, 25, 32) == (None, "duplicate")
-    assert m.measurement(0.04, 20 + 1_000_000, 32) == (None, "jump")
-    out, _ = m.measurement(0.06, 20 + 1_000_010, 32)  # re-based after the jump
-    assert out is not None and np.isclose(out[0][0], 10 * cfg.metres_per_tick / 0.02)
+    assert m.measurement(0.0, top, 32) == Rejection("first")
+    out = m.measurement(0.02, 20, 32)  # wrapped: +30 ticks
+    assert isinstance(out, Measurement) and np.isclose(out.z[0], 30 * cfg.metres_per_tick / 0.02)
+    assert m.measurement(0.02, 25, 32) == Rejection("duplicate")
+    assert m.measurement(0.04, 20 + 1_000_000, 32) == Rejection("jump")
+    out = m.measurement(0.06, 20 + 1_000_010, 32)  # re-based after the jump
+    assert isinstance(out, Measurement) and np.isclose(out.z[0], 10 * cfg.metres_per_tick / 0.02)
 
 
 def test_wheel_odometry_zero_covariance_is_floored():
     m = wheel_odometry.WheelOdometryModel()
-    z, R, _ = m.measurement(TwistMeasurement(0, np.array([0.2, 0, 0]), np.zeros(3), np.zeros((6, 6))))
-    assert np.all(np.linalg.eigvalsh(R) > 0)
-    assert m.measurement(TwistMeasurement(0, np.array([np.nan, 0, 0]), np.zeros(3), np.eye(6))) is None
+    out = m.measurement(TwistMeasurement(0, np.array([0.2, 0, 0]), np.zeros(3), np.zeros((6, 6))))
+    assert out.dim == 3 and np.all(np.linalg.eigvalsh(out.R) > 0)
+    assert m.measurement(TwistMeasurement(0, np.array([np.nan, 0, 0]), np.zeros(3), np.eye(6))) == Rejection("nonfinite")
 
 
 def test_zupt_detector_needs_both_witnesses():
@@ -114,8 +116,8 @@ def test_velocity_models_noise_consistent():
     R_WB = x[0:9].reshape(3, 3)
     cases = [
         (nonholonomic.residual, np.zeros(2), np.eye(2) * 0.02 ** 2),
-        (wheel_odometry.residual, R_WB.T @ x[12:15], np.diag([1e-4, 4e-4, 9e-4])),
-        (zupt.residual_rate, x[15:18], np.eye(3) * 1e-8),
+        (wheel_odometry.residual, R_WB.T @ x[Layout.nominal_v], np.diag([1e-4, 4e-4, 9e-4])),
+        (zupt.residual_rate, x[Layout.nominal_b_g], np.eye(3) * 1e-8),
     ]
     for fn, h_true, R in cases:
         L = np.linalg.cholesky(R)
@@ -189,9 +191,11 @@ def test_nonholonomic_expects_the_sideways_speed_of_rolling_about_the_axis():
     lay, x = _state(v_B)
     X0 = np.zeros((2 * lay.dim + 1, lay.dim))
     model = nonholonomic.NonholonomicModel(0.02, axis_offset_m=d)
-    z, R, params = model.measurement(w_x)
-    np.testing.assert_allclose(nonholonomic.residual(x, X0, z, params), 0.0, atol=1e-15)
-    z0, _, _ = model.measurement(0.0)
+    meas = model.measurement(w_x)
+    assert meas.dim == 2
+    z, params = meas.z, meas.params
+    np.testing.assert_allclose(meas.residual(x, X0, z, params), 0.0, atol=1e-15)
+    z0 = model.measurement(0.0).z
     assert nonholonomic.residual(x, X0, z0, params)[0, 0] == pytest.approx(-d * w_x, rel=1e-9)
     with pytest.raises(ValueError, match="axis_offset_m"):
         nonholonomic.NonholonomicModel(0.02, axis_offset_m=float("nan"))

@@ -8,6 +8,7 @@ from fusion.factor_selection import FactorSelector
 from fusion.models import cylinder_axis, icp_increment, visual_velocity
 from fusion.models.cylinder_axis import CylinderAxisModel, perp_basis
 from fusion.models.icp_increment import IcpIncrementModel, observable_projection
+from fusion.models.measurement import Rejection
 from fusion.models.visual_velocity import VisualVelocityModel
 from fusion.sigma_points import merwe_weights
 from fusion.state import Layout, new_nominal, plus
@@ -90,7 +91,9 @@ def test_visual_velocity_nis_consistent():
     def trial(rng):
         x, P = _prior(rng)
         xt = _sample(x, P, rng)
-        z, R, prm = model.measurement(_vv_meas(xt, rng))
+        meas = model.measurement(_vv_meas(xt, rng))
+        assert meas.dim == 3
+        z, R, prm = meas.z, meas.R, meas.params
         return unscented_update(x, P, W, 1, 2, visual_velocity.residual, z, R, 1e9, prm).nis
 
     m, n = _nis_mean(trial)
@@ -100,7 +103,7 @@ def test_visual_velocity_nis_consistent():
 
 def test_visual_velocity_rejects_nonfinite():
     m = BodyVelocity(t_ns=0, v_B=np.array([np.nan, 0, 0]), covariance=np.eye(3))
-    assert VisualVelocityModel().measurement(m) is None
+    assert VisualVelocityModel().measurement(m) == Rejection("nonfinite")
 
 
 # ---------------------------------------------------------------- cylinder axis
@@ -146,11 +149,11 @@ def test_cylinder_axis_residual_zero_at_true_state():
     rng = np.random.default_rng(2)
     x, P = _on_axis_state(rng)
     model = CylinderAxisModel(LAYOUT, 0, sigma_floor_rad=1e-9, sigma_floor_m=1e-9)
-    out, why = model.measurement(0.0, _cyl_obs(x), x, P)
-    assert out is None and why == "reference"
+    assert model.measurement(0.0, _cyl_obs(x), x, P) == Rejection("reference")
     _grow(x, P, rng, np.array([1.5, 0.01, -0.005]))
-    out, why = model.measurement(1.0, _cyl_obs(x), x, P)
-    z, R, prm = out
+    out = model.measurement(1.0, _cyl_obs(x), x, P)
+    assert out.dim == 4
+    z, R, prm = out.z, out.R, out.params
     Y = cylinder_axis.residual(x, np.zeros((3, LAYOUT.dim)), z, prm)
     assert np.abs(Y).max() < 1e-10
     # the reference's tilt error grows into offset with the distance travelled (1.5 m)
@@ -177,8 +180,8 @@ def test_cylinder_axis_nis_consistent():
         model.measurement(0.0, _cyl_obs(xt, rng), x, P)  # reference: the estimate's pose is cloned
         xt[LAYOUT.nominal_clone(0)] = xt[0:12]  # the true clone is the true pose at that time
         xt = _move_both(x, P, xt, rng, 1.0 * a_W)
-        out, why = model.measurement(1.0, _cyl_obs(xt, rng), x, P)
-        z, R, prm = out
+        out = model.measurement(1.0, _cyl_obs(xt, rng), x, P)
+        z, R, prm = out.z, out.R, out.params
         return unscented_update(x, P, W, 1, 2, cylinder_axis.residual, z, R, 1e9, prm).nis
 
     m, n = _nis_mean(trial, n=200)
@@ -194,8 +197,8 @@ def test_cylinder_axis_new_window_after_elbow():
     # past an elbow the fitted axis is 0.2 rad off the reference's: a new reference, no update
     xr = x.copy()
     xr[0:9] = (x[0:9].reshape(3, 3) @ so3_exp([0, 0, 0.2])).ravel()
-    out, why = model.measurement(0.5, _cyl_obs(xr), x, P)
-    assert out is None and why == "reference" and model.references == 2
+    out = model.measurement(0.5, _cyl_obs(xr), x, P)
+    assert out == Rejection("reference") and model.references == 2
     assert model.active(0.6) and not model.active(3.0)
 
 
@@ -221,7 +224,8 @@ def test_icp_residual_zero_at_true_state():
     xc = x.copy()
     _grow(x, P, rng, np.array([0.05, 0.001, 0.0]))
     m = RelativePose(t_ns=200, t0_ns=100, T_B0B1=_rel(x, xc), information=np.eye(6) * 1e4, covariance=np.eye(6) * 1e-4)
-    (z, R, prm, k), why = model.measurement(m)
+    out = model.measurement(m)
+    z, R, prm, k = out.z, out.R, out.params, out.dim
     assert k == 6
     Y = icp_increment.residual(x, np.zeros((3, LAYOUT.dim)), z, prm)
     assert np.abs(Y).max() < 1e-10
@@ -253,7 +257,8 @@ def test_icp_rank_deficient_update_leaves_axial_covariance_untouched():
     lat[4], lat[ce.start + 4] = 1.0, -1.0
     var_ax0, var_lat0, P_ax_v0 = a @ P @ a, lat @ P @ lat, P[3, 6:9].copy()
     m = RelativePose(t_ns=200, t0_ns=100, T_B0B1=_rel(x, xc), information=_straight_info(), covariance=np.eye(6))
-    (z, R, prm, k), _ = model.measurement(m)
+    out = model.measurement(m)
+    z, R, prm, k = out.z, out.R, out.params, out.dim
     assert k == 4
     res = unscented_update(x, P, W, 1, 2, icp_increment.residual, z, R, 1e9, prm)
     assert res.accepted
@@ -276,7 +281,8 @@ def test_icp_nis_consistent():
         e = rng.multivariate_normal(np.zeros(6), np.linalg.inv(info))
         T[:3, :3] = T[:3, :3] @ so3_exp(e[:3])
         T[:3, 3] += e[3:]
-        (z, R, prm, k), _ = model.measurement(RelativePose(t_ns=200, t0_ns=100, T_B0B1=T, information=info, covariance=np.linalg.inv(info)))
+        out = model.measurement(RelativePose(t_ns=200, t0_ns=100, T_B0B1=T, information=info, covariance=np.linalg.inv(info)))
+        z, R, prm = out.z, out.R, out.params
         return unscented_update(x, P, W, 1, 2, icp_increment.residual, z, R, 1e9, prm).nis
 
     m, n = _nis_mean(trial, n=200)
@@ -289,11 +295,11 @@ def test_icp_needs_matching_clone():
     x, P = _prior(rng)
     model = IcpIncrementModel(LAYOUT, 1)
     m = RelativePose(t_ns=200, t0_ns=100, T_B0B1=np.eye(4), information=np.eye(6), covariance=np.eye(6))
-    assert model.measurement(m) == (None, "no_clone")
+    assert model.measurement(m) == Rejection("no_clone")
     model.clone(150, x, P)
-    assert model.measurement(m) == (None, "no_clone")
+    assert model.measurement(m) == Rejection("no_clone")
     first = RelativePose(t_ns=200, t0_ns=200, T_B0B1=np.eye(4), information=np.zeros((6, 6)), covariance=np.eye(6), converged=False)
-    assert model.measurement(first) == (None, "not_converged")
+    assert model.measurement(first) == Rejection("not_converged")
 
 
 # ---------------------------------------------------------------- factor selection

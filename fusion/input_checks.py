@@ -1,0 +1,98 @@
+"""The estimator's checks of its IMU input: non-finite values, repeated stamps (a stalled clock),
+out-of-order samples, a stuck sensor, saturation, gaps and clock jumps.
+
+The estimator talks to them through :class:`ImuInputMonitor` only, so that the shared source
+monitor (``pipeodo.core.monitor``) can be plugged in in their place. Thresholds are today's:
+stuck after 2 exact repeats of all six values, a stalled clock after 3 repeated stamps, a gap
+after ``max(5 / rate, 0.05)`` s, a clock jump after 10 s, saturation at 0.999 of the range.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Protocol
+
+# verdicts of a check
+ACCEPT = 0  # store and integrate
+ACCEPT_AFTER_JUMP = 1  # store; the interval before it is a clock jump, not a journey
+LATE = 2  # older than the newest sample: insert it in time order (if still within the lag)
+DROP = 3  # unusable (reported)
+
+STUCK_REPEATS = 2
+STALL_REPEATS = 3
+TIME_JUMP_S = 10.0  # longer IMU silences are clock jumps (a crawler gap is bridged)
+SATURATION_FRACTION = 0.999
+
+
+class ImuInputMonitor(Protocol):
+    """What the estimator needs from an IMU input check."""
+
+    last_ns: int | None  # stamp of the newest sample accepted in order
+
+    def check(self, t_ns: int, t0_ns: int, vals: tuple[float, float, float, float, float, float]) -> int:
+        """Verdict (ACCEPT, ACCEPT_AFTER_JUMP, LATE or DROP) for one sample (gyro xyz, accel xyz)."""
+        ...
+
+
+class ImuInputChecks:
+    """Today's IMU checks; they report to :class:`fusion.health.Health` (rejections, intervals)."""
+
+    def __init__(self, imu, health, gap_s: float):
+        self.health = health
+        self.dt = 1.0 / imu.rate_hz
+        self.gap_s = gap_s
+        self.time_jump_s = TIME_JUMP_S
+        self.gyro_limit = SATURATION_FRACTION * imu.gyro_range_rad_s
+        self.accel_limit = SATURATION_FRACTION * imu.accel_range_m_s2
+        self.last_ns: int | None = None
+        self._stall = 0
+        self._stall_t0 = 0.0
+        self._stuck = 0
+        self._last_vals = None
+
+    def check(self, t_ns: int, t0_ns: int, vals) -> int:
+        h = self.health
+        t = (t_ns - t0_ns) * 1e-9
+        g0, g1, g2, a0, a1, a2 = vals
+        if not (math.isfinite(g0 + g1 + g2 + a0 + a1 + a2)):
+            h.reject_input("imu", "nonfinite", t)
+            return DROP
+        last = self.last_ns
+        if last is not None and t_ns <= last:
+            if t_ns < last:
+                return LATE
+            self._stall += 1
+            if self._stall == 1:
+                self._stall_t0 = t
+            h.reject_input("imu", "duplicate_stamp", t)
+            if self._stall >= STALL_REPEATS:
+                h.interval("imu", "stalled_clock", self._stall_t0, t + self._stall * self.dt)
+            return DROP
+        self._stall = 0
+        # stuck sensor: a noisy MEMS IMU never repeats all six values exactly
+        if vals == self._last_vals:
+            self._stuck += 1
+            if self._stuck >= STUCK_REPEATS:
+                h.reject_input("imu", "stuck", t)
+                h.interval("imu", "stuck", t - self._stuck * self.dt, t, input=True)
+                return DROP  # the propagation bridges it as a gap
+        else:
+            self._stuck = 0
+        self._last_vals = vals
+        if max(abs(g0), abs(g1), abs(g2)) >= self.gyro_limit or max(abs(a0), abs(a1), abs(a2)) >= self.accel_limit:
+            # clipped: still the best rate available; reported with its interval
+            h.reject_input("imu", "saturated", t)
+            h.interval("imu", "saturated", t - self.dt, t, input=True)
+        self.last_ns = t_ns
+        if last is None:
+            return ACCEPT
+        dt = (t_ns - last) * 1e-9
+        if dt > self.time_jump_s:
+            # a clock jump, not a journey: the filter skips the interval without motion
+            h.interval("imu", "time_jump", (last - t0_ns) * 1e-9, t, input=True)
+            h.reject_input("imu", "time_jump", t)
+            return ACCEPT_AFTER_JUMP
+        if dt > self.gap_s:
+            h.interval("imu", "gap", (last - t0_ns) * 1e-9, t, input=True)
+            h.reject_input("imu", "gap", t)  # reported; the gap is bridged, not integrated
+        return ACCEPT

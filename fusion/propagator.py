@@ -1,0 +1,73 @@
+"""IMU propagation: owns the IMU buffer, integrates it with the compiled
+:func:`fusion.propagation.propagate`, and prunes what no snapshot can need any more.
+
+As OpenVINS's Propagator: the estimator hands it samples and asks for the state at a time; the
+index ``k`` of the last sample integrated is part of every rewind snapshot.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fusion import propagation
+from fusion.imu_buffer import ImuBuffer
+from fusion.state import Layout
+
+_EMPTY_T = np.empty(0)
+_EMPTY_X = np.empty((0, 7))
+KEEP_BEFORE_SNAPSHOT_S = 1.0  # samples kept before the oldest snapshot when the buffer compacts
+
+
+def imu_gap_s(rate_hz: float) -> float:
+    """An interval between samples longer than this is a gap (bridged, not integrated)."""
+    return max(5.0 * (1.0 / rate_hz), 0.05)
+
+
+class Propagator:
+    """IMU buffer + integration for one filter. imu: :class:`pipeodo.core.config` IMU section."""
+
+    def __init__(self, imu, layout: Layout, *, per_sample: bool):
+        self.buffer = ImuBuffer()
+        self.dt = 1.0 / imu.rate_hz
+        self.gap_s = imu_gap_s(imu.rate_hz)
+        self.q = propagation.noise_densities(imu)
+        # crawler motion across an IMU gap: 0.5 rad/s/sqrt(s) turn, 0.5 m/s^2/sqrt(s) accel
+        self.gap_q = np.array([0.5 ** 2, 0.5 ** 2])
+        self.per_sample = per_sample
+        self.ika = layout.nominal_k_a
+        self.eka = layout.k_a.start if layout.accel_scale else -1
+        self.k = 0  # index of the last sample integrated
+
+    def propagate(self, x, P, t0: float, t1: float, rec_t=_EMPTY_T, rec_x=_EMPTY_X, n_rec: int = 0) -> int:
+        """Integrate (x, P) in place from t0 to t1, writing trajectory rows from n_rec; new n_rec."""
+        b = self.buffer
+        self.k, n_rec = propagation.propagate(
+            x, P, t0, t1, b.t, b.g, b.a, self.k, b.n, self.q, self.gap_s, self.gap_q, self.per_sample,
+            rec_t, rec_x, n_rec, self.ika, self.eka,
+        )
+        return n_rec
+
+    def predict(self, x, P, t0: float, t1: float):
+        """(x, P) at t1 >= t0, by propagating copies (the filter itself is not touched)."""
+        x, P = x.copy(), P.copy()
+        if t1 > t0:
+            b = self.buffer
+            propagation.propagate(x, P, t0, t1, b.t, b.g, b.a, self.k, b.n, self.q, self.gap_s, self.gap_q,
+                                  self.per_sample, _EMPTY_T, _EMPTY_X, 0, self.ika, self.eka)
+        return x, P
+
+    def make_room(self, t_oldest_needed: float) -> None:
+        """The buffer is full: drop the samples older than ``t_oldest_needed`` minus a margin if
+        that frees more than half of it, else double it."""
+        b = self.buffer
+        n = b.n
+        drop = int(np.searchsorted(b.t[:n], t_oldest_needed - KEEP_BEFORE_SNAPSHOT_S)) - 2
+        if drop > n // 2:
+            b.drop_front(drop)
+            self.k = max(0, self.k - drop)
+            return
+        b.grow()
+
+    def window_start(self, t: float, i1: int) -> int:
+        """Index of the first sample at or after t among the first i1."""
+        return int(np.searchsorted(self.buffer.t[:i1], t))
