@@ -16,26 +16,33 @@ Times: int64 ns at the API; inside, float64 seconds since the first measurement 
 from __future__ import annotations
 
 import logging
-from dataclasses import replace
 
 import numpy as np
 
 from fusion import input_checks as checks
 from fusion.errors import EstimatorError
 from fusion.health import Health
-from fusion.init import Initialiser
+from fusion.init import Initialiser, reanchor_state
 from fusion.propagator import Propagator
 from fusion.queue import MeasurementQueue
-from fusion.records import ODO_COLS, Records, relative_motion
+from fusion.queries import EstimateQueries
+from fusion.records import ODO_COLS, Records, state_summary
 from fusion.snapshot import Snapshot
 from fusion.state import Layout
 from fusion.updaters.kinematics import KinematicUpdater
 from fusion.updaters.perception import PerceptionUpdater
 from fusion.updaters.shared import SharedUpdate
 from fusion.updaters.straight_pipe import StraightPipeUpdater
-from pipeodo.core.lie import R_to_quat_wxyz, quat_wxyz_to_R
-from pipeodo.core.types import (BodyVelocity, CylinderAxisObservation, EncoderReading, ImuSample, PoseWithCovariance,
-                                RelativePose, RingProfile, TwistMeasurement)
+from pipeodo.core.types import (
+    BodyVelocity,
+    CylinderAxisObservation,
+    EncoderReading,
+    ImuSample,
+    PoseWithCovariance,
+    RelativePose,
+    RingProfile,
+    TwistMeasurement,
+)
 
 __all__ = ["ALL_SENSORS", "BASE_SENSORS", "ODO_COLS", "PERCEPTION", "Estimator", "EstimatorError"]
 log = logging.getLogger(__name__)
@@ -44,13 +51,17 @@ BASE_SENSORS = ("imu", "encoder", "wheel_odometry", "zupt", "nonholonomic", "str
 PERCEPTION = ("visual_velocity", "cylinder_axis", "icp")
 ALL_SENSORS = BASE_SENSORS + PERCEPTION
 # queue: (health source, rank among equal stamps, sensor that must be on, source in the key?)
-_ROUTES = {EncoderReading: ("encoder", 0, ("encoder", "zupt"), True), TwistMeasurement: ("wheel_odometry", 1, ("wheel_odometry",), False),
-           BodyVelocity: ("visual_velocity", 2, ("visual_velocity",), True),
-           CylinderAxisObservation: ("cylinder_axis", 3, ("cylinder_axis",), True), RelativePose: ("icp", 4, ("icp",), True)}
+_ROUTES = {
+    EncoderReading: ("encoder", 0, ("encoder", "zupt"), True),
+    TwistMeasurement: ("wheel_odometry", 1, ("wheel_odometry",), False),
+    BodyVelocity: ("visual_velocity", 2, ("visual_velocity",), True),
+    CylinderAxisObservation: ("cylinder_axis", 3, ("cylinder_axis",), True),
+    RelativePose: ("icp", 4, ("icp",), True),
+}
 _TICK = -1  # queue rank of propagation ticks
 
 
-class Estimator:
+class Estimator(EstimateQueries):
     """Error-state UKF over IMU, CAN encoders, wheel odometry, ZUPT and the crawler constraints.
 
     robot: :class:`pipeodo.core.config.RobotDescription`. sensors: subset of :data:`ALL_SENSORS`
@@ -75,7 +86,7 @@ class Estimator:
         # clone slots: straight pipe (slot 0, as StraightPipeModel expects), cylinder reference, ICP scan
         slots = [s for s in ("straight_pipe", "cylinder_axis", "icp") if s in self.sensors]
         self.layout = Layout(n_encoders=len(robot.encoders), n_clones=len(slots), accel_scale=estimate_accel_scale)
-        self.max_lag_ns = int(round(fc.max_lag_s * 1e9))
+        self.max_lag_ns = round(fc.max_lag_s * 1e9)
         self.health = Health()
         self.queue = MeasurementQueue(self.max_lag_ns)
         self.propagator = Propagator(robot.imu, self.layout, per_sample=fc.covariance_propagation == "per_sample")
@@ -96,7 +107,7 @@ class Estimator:
             self.link = WindowLink(robot, refine_budget_fraction)
         self.initialiser = Initialiser(robot, self.layout, init_pose, init_velocity_W, self.max_lag_ns)
         # propagation ticks on a fixed absolute time grid (deterministic under reordering)
-        self.tick_ns = int(round(chunk / robot.imu.rate_hz * 1e9))
+        self.tick_ns = round(chunk / robot.imu.rate_hz * 1e9)
         self._next_tick_ns = 0
         self.init_ns = -1
         self.t0_ns: int | None = None
@@ -121,12 +132,6 @@ class Estimator:
     rec_base = property(lambda self: self.records.rec_base)
     odo_base = property(lambda self: self.records.odo_base)
     imu_t = property(lambda self: self.propagator.buffer.t)
-
-    def _ts(self, t_ns: int) -> float:
-        return (int(t_ns) - self.t0_ns) * 1e-9
-
-    def _ns(self, t_s: float) -> int:
-        return self.t0_ns + int(round(t_s * 1e9))
 
     # ------------------------------------------------------------------ feeding
     def feed(self, m) -> None:
@@ -160,16 +165,17 @@ class Estimator:
     def _queue(self, src: str, key: tuple, m) -> None:
         """Queue a measurement; one older than the filter time rewinds and replays (within the lag)."""
         t_ns = key[0]
+        t_lag = self._ns(self.t_s) - self.max_lag_ns
         late = self.initialised and t_ns < self._ns(self.t_s)
-        if late and not (t_ns <= self.init_ns and t_ns >= self._ns(self.t_s) - self.max_lag_ns):
-            if t_ns < self._ns(self.t_s) - self.max_lag_ns or self.queue.is_known(key):
-                self.health.reject_input(src, "too_late" if not self.queue.is_known(key) else "duplicate", self._ts(t_ns))
-                return
+        before_start = t_ns <= self.init_ns and t_ns >= t_lag  # a reference reading: replay from the start
+        if late and not before_start and (t_ns < t_lag or self.queue.is_known(key)):
+            self.health.reject_input(src, "too_late" if not self.queue.is_known(key) else "duplicate", self._ts(t_ns))
+            return
         if not self.queue.push(key, m):
             self.health.reject_input(src, "duplicate", self._ts(t_ns))
             return
         if late:
-            if t_ns <= self.init_ns:  # a reference reading from before the start: replay from the start
+            if before_start:
                 self._rewind(self.init_ns + 1)
             elif not self._rewind(t_ns):
                 self.health.reject_input(src, "too_late", self._ts(t_ns))
@@ -188,10 +194,8 @@ class Estimator:
         if verdict == checks.LATE:
             self._insert_late_imu(t_ns, vals)
             return
+        n = self.propagator.append((t_ns - self.t0_ns) * 1e-9, vals, self._oldest_needed_s)
         b = self.imu
-        if b.full:
-            self._make_room()
-        n = b.append((t_ns - self.t0_ns) * 1e-9, *vals)
         if self.link is not None:
             self.link.window.add_imu(t_ns, vals[:3], vals[3:])
         if not self.initialised:
@@ -213,15 +217,9 @@ class Estimator:
         if self.initialised and t_ns < self._ns(self.t_s) - self.max_lag_ns:
             self.health.reject_input("imu", "too_late", t)
             return
-        b = self.imu
-        i = b.position(t)
-        if b.has_stamp_at(i, t):
+        if not self.propagator.insert(t, vals, self._oldest_needed_s):
             self.health.reject_input("imu", "duplicate_stamp", t)
             return
-        if b.full:
-            self._make_room()
-            i = b.position(t)
-        b.insert(i, t, *vals)
         if not self.initialised:
             self._try_init()
             return
@@ -229,10 +227,10 @@ class Estimator:
             self.health.reject_input("imu", "too_late", t)
         self._advance()
 
-    def _make_room(self) -> None:
-        """Compact (drop samples no snapshot can need) or grow the full IMU buffer."""
+    def _oldest_needed_s(self) -> float:
+        """The oldest time a snapshot or the filter can still need IMU samples from."""
         oldest = self.queue.oldest_snapshot_ns()
-        self.propagator.make_room(min(self.t_s, self._ts(oldest) if oldest is not None else self.t_s))
+        return min(self.t_s, self._ts(oldest) if oldest is not None else self.t_s)
 
     def _skip_time_jump(self, n: int) -> None:
         """Bring the filter across a clock jump between samples n-1 and n without integrating it.
@@ -379,83 +377,15 @@ class Estimator:
         self.rewinds += 1
         return True
 
-    def forget_history(self, keep_s: float, min_rows: int = 4096, on_drop=None) -> None:
-        """Drop trajectory and odometry rows older than ``keep_s`` before the filter time, for
-        flat memory in long live runs (``pipeodo live``); a replay keeps everything.
-
-        Rows a rewind may still return to (those after the oldest saved snapshot) are always
-        kept. Row numbers stay absolute through ``rec_base``/``odo_base``; ``pose_at`` and
-        ``relative_motion`` answer within the kept history only. Amortised: nothing happens
-        until at least ``min_rows`` trajectory rows can go. ``on_drop(t_ns, p_WB, quat_wxyz, odometry)``
-        receives the rows about to go (as :meth:`trajectory_arrays` and :meth:`odometry_arrays`
-        give them): final rows, which no rewind can change, e.g. to stream them to disk."""
-        r = self.records
-        if not r.enabled or r.n_rec == 0:
-            return
-        snaps = [s for _, _, s in self.queue.snapshots()]
-        max_rec = min((s.n_rec for s in snaps), default=r.n_rec)
-        max_odo = min((s.n_odo for s in snaps), default=r.n_odo)
-        dropped = r.forget(self.t_s - keep_s, max_rec, max_odo, min_rows, self.t0_ns, on_drop)
-        if dropped is not None:
-            dr, do = dropped
-            self.queue.map_snapshots(lambda s: replace(s, n_rec=s.n_rec - dr, n_odo=s.n_odo - do))
-
-    # ------------------------------------------------------------------ outputs
-    def _require(self) -> None:
-        if not self.initialised:
-            raise EstimatorError("estimator has no state yet (static initialisation needs robot.filter.static_init_s of IMU samples)")
-
-    def trajectory_arrays(self):
-        """(t_ns (N,), p_WB (N, 3), quat_wxyz (N, 4)) of every IMU sample time since the start."""
-        self._require()
-        return self.records.trajectory_arrays(self.t0_ns)
-
-    def odometry_arrays(self) -> dict:
-        """Odometry rows at fused measurement times: t_ns, p_WB, quat_wxyz, cov6, v_W, v_cov."""
-        return self.records.odometry_arrays(self.t0_ns or 0)
-
-    def _pose_cov_at(self, t: float):
-        """(R, p, cov6) at time t (s): predicted if t is ahead of the filter, else from the records."""
-        if t >= self.t_s - 1e-12:
-            x, P = self.propagator.predict(self.x, self.P, self.t_s, t)
-            pose = self.layout.pose
-            return x[self.layout.nominal_R].reshape(3, 3).copy(), x[self.layout.nominal_p].copy(), P[pose, pose].copy()
-        return self.records.pose_cov_at(t, self.P)
-
-    def pose_at(self, t_ns: int) -> PoseWithCovariance:
-        """T_WB at t_ns with its 6x6 covariance over [dtheta, dp] (right perturbation)."""
-        self._require()
-        R, p, cov = self._pose_cov_at(self._ts(t_ns))
-        return PoseWithCovariance(t_ns=int(t_ns), quat_wxyz=R_to_quat_wxyz(R), p_WB=p, covariance=cov)
-
-    def relative_motion(self, t0_ns: int, t1_ns: int):
-        """(T_B0B1 (4, 4), cov6 over [dtheta, dp] of the relative pose, dp in B0): see
-        :func:`fusion.records.relative_motion` for the covariance."""
-        self._require()
-        return relative_motion(*self._pose_cov_at(self._ts(t0_ns)), *self._pose_cov_at(self._ts(t1_ns)))
-
     def reanchor(self, pose: PoseWithCovariance) -> None:
-        """Replace the pose by an external one (e.g. from SLAM) and its covariance.
-
-        Velocity, biases and encoder scales are kept (velocity rotated with the attitude change, as
-        it is known in the body frame); cross-covariances of the pose with them are dropped, and
-        nothing before the re-anchor can be replayed any more.
-        """
+        """Replace the pose by an external one (e.g. from SLAM) and its covariance: see
+        :func:`fusion.init.reanchor_state`. Nothing before the re-anchor can be replayed any more."""
         self._require()
         t = self._ts(pose.t_ns)
         if t > self.t_s:
             b = self.imu
             self._propagate_to(min(t, b.t[b.n - 1]) if b.n else t)
-        L = self.layout
-        R_new = quat_wxyz_to_R(np.asarray(pose.quat_wxyz, dtype=float))
-        v_B = self.x[L.nominal_R].reshape(3, 3).T @ self.x[L.nominal_v]
-        self.x[L.nominal_R] = R_new.ravel()
-        self.x[L.nominal_p] = np.asarray(pose.p_WB, dtype=float)
-        self.x[L.nominal_v] = R_new @ v_B
-        C = np.asarray(pose.covariance, dtype=float)
-        self.P[L.pose, :] = 0.0
-        self.P[:, L.pose] = 0.0
-        self.P[L.pose, L.pose] = 0.5 * (C + C.T)
+        reanchor_state(self.x, self.P, pose)
         self.queue.clear()
         self.records.trajectory_row(self.t_s, self.x)
         self._save()
@@ -467,15 +397,5 @@ class Estimator:
             s["refinement"] = self.link.stats()
         s["initialised"] = self.initialised
         if self.initialised:
-            L = self.layout
-            s["state"] = {
-                "b_g": self.x[L.nominal_b_g].tolist(),
-                "b_a": self.x[L.nominal_b_a].tolist(),
-                "encoder_scale": self.x[L.nominal_scale].tolist(),
-                "sigma_encoder_scale": np.sqrt(np.diag(self.P)[L.scale]).tolist(),
-            }
+            s["state"] = state_summary(self.x, self.P, self.layout)
         return s
-
-    def state_time_ns(self) -> int:
-        self._require()
-        return self._ns(self.t_s)

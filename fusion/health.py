@@ -64,14 +64,6 @@ def _band(dim: int) -> tuple[float, float]:
     return nis_band(dim)
 
 
-def _nis_bin(v: float) -> int:
-    """Histogram bin of a finite NIS value: 0 underflow, 1.._NB log bins, _NB + 1 overflow."""
-    if v <= 0.0:
-        return 0
-    b = math.floor((math.log10(v) - NIS_LOG_MIN) * NIS_BINS_PER_DECADE)
-    return 0 if b < 0 else (_NB + 1 if b >= _NB else b + 1)
-
-
 class NisStats:
     """Running NIS statistics of one model (bounded: a fixed histogram and a ring of the last
     ``NIS_WINDOW`` values, whatever the number of updates)."""
@@ -100,7 +92,7 @@ class NisStats:
                 self.n_in_band += 1
             if v <= 0.0:
                 self.hist[0] += 1
-            else:  # _nis_bin, inline (one call per update less)
+            else:  # log bin 1.._NB, _NB + 1 overflow (inline: one call per update less)
                 b = math.floor((math.log10(v) - NIS_LOG_MIN) * NIS_BINS_PER_DECADE)
                 self.hist[0 if b < 0 else (_NB + 1 if b >= _NB else b + 1)] += 1
 

@@ -145,3 +145,20 @@ class Initialiser:
             imu.drop_front(n // 2)
             return None
         return x, P, imu.t[n_win - 1]
+
+
+def reanchor_state(x: np.ndarray, P: np.ndarray, pose) -> None:
+    """Replace the pose in (x, P) in place by an external one (``PoseWithCovariance``, e.g. from SLAM).
+
+    Velocity, biases and encoder scales are kept (velocity rotated with the attitude change, as
+    it is known in the body frame); cross-covariances of the pose with them are dropped.
+    """
+    R_new = quat_wxyz_to_R(np.asarray(pose.quat_wxyz, dtype=float))
+    v_B = x[Layout.nominal_R].reshape(3, 3).T @ x[Layout.nominal_v]
+    x[Layout.nominal_R] = R_new.ravel()
+    x[Layout.nominal_p] = np.asarray(pose.p_WB, dtype=float)
+    x[Layout.nominal_v] = R_new @ v_B
+    C = np.asarray(pose.covariance, dtype=float)
+    P[Layout.pose, :] = 0.0
+    P[:, Layout.pose] = 0.0
+    P[Layout.pose, Layout.pose] = 0.5 * (C + C.T)

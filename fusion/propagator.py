@@ -56,6 +56,30 @@ class Propagator:
                                   self.per_sample, _EMPTY_T, _EMPTY_X, 0, self.ika, self.eka)
         return x, P
 
+    def pose_ahead(self, x, P, t0: float, t1: float):
+        """(R_WB, p_WB, cov6 over [dtheta, dp]) predicted at t1 >= t0 (copies)."""
+        x, P = self.predict(x, P, t0, t1)
+        return x[Layout.nominal_R].reshape(3, 3).copy(), x[Layout.nominal_p].copy(), P[Layout.pose, Layout.pose].copy()
+
+    def append(self, t: float, vals, oldest_needed_s) -> int:
+        """Store a sample after the newest (vals: gyro xyz, accel xyz); its index. A full buffer
+        first makes room (``oldest_needed_s()``: the oldest time still needed)."""
+        if self.buffer.full:
+            self.make_room(oldest_needed_s())
+        return self.buffer.append(t, *vals)
+
+    def insert(self, t: float, vals, oldest_needed_s) -> bool:
+        """Store a late sample in time order; False if a sample with its stamp is buffered."""
+        b = self.buffer
+        i = b.position(t)
+        if b.has_stamp_at(i, t):
+            return False
+        if b.full:
+            self.make_room(oldest_needed_s())
+            i = b.position(t)
+        b.insert(i, t, *vals)
+        return True
+
     def make_room(self, t_oldest_needed: float) -> None:
         """The buffer is full: drop the samples older than ``t_oldest_needed`` minus a margin if
         that frees more than half of it, else double it."""

@@ -61,7 +61,7 @@ class MeasurementQueue:
             self._snaps.pop()
         if not self._snaps:
             return None
-        t_snap, hidx, snap = self._snaps[-1]
+        _, hidx, snap = self._snaps[-1]
         keep = hidx - self._hist_base
         while len(self._history) > keep:
             key, item = self._history.pop()

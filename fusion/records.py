@@ -8,6 +8,8 @@ rows for flat memory in long live runs.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from fusion._so3 import mat_to_quat_wxyz
@@ -80,14 +82,18 @@ class Records:
         """Back to at most these row counts (a rewind rewrites the rows after its snapshot)."""
         self.n_rec, self.n_odo = min(n_rec, self.n_rec), min(n_odo, self.n_odo)
 
-    def forget(self, cut_s: float, max_rec: int, max_odo: int, min_rows: int, t0_ns: int, on_drop=None):
-        """Drop the rows before ``cut_s`` (at most ``max_rec`` / ``max_odo`` of them) once at least
-        ``min_rows`` trajectory rows can go; ``on_drop(t_ns, p_WB, quat_wxyz, odometry)`` sees them
-        first. Returns the rows dropped (trajectory, odometry), or None."""
-        dr = min(int(np.searchsorted(self.rec_t[: self.n_rec], cut_s)), max_rec)
-        do = min(int(np.searchsorted(self.odo[: self.n_odo, 0], cut_s)), max_odo)
+    def forget(self, cut_s: float, queue, min_rows: int, t0_ns: int, on_drop=None) -> None:
+        """Drop the rows before ``cut_s``, but none that a snapshot in ``queue``
+        (:class:`fusion.queue.MeasurementQueue`) can return to, once at least ``min_rows``
+        trajectory rows can go (amortised). ``on_drop(t_ns, p_WB, quat_wxyz, odometry)`` first
+        receives the rows about to go (as :meth:`trajectory_arrays` and :meth:`odometry_arrays`
+        give them): final rows, which no rewind can change, e.g. to stream them to disk. The
+        snapshots' row numbers are shifted with the rows."""
+        snaps = [s for _, _, s in queue.snapshots()]
+        dr = min([int(np.searchsorted(self.rec_t[: self.n_rec], cut_s))] + [s.n_rec for s in snaps])
+        do = min([int(np.searchsorted(self.odo[: self.n_odo, 0], cut_s))] + [s.n_odo for s in snaps])
         if dr < min_rows:
-            return None
+            return
         if on_drop is not None:
             t_ns, p, q = self.trajectory_arrays(t0_ns)
             odo = self.odometry_arrays(t0_ns)
@@ -99,7 +105,7 @@ class Records:
         self.n_rec, self.n_odo = n_r, n_o
         self.rec_base += dr
         self.odo_base += do
-        return dr, do
+        queue.map_snapshots(lambda s: replace(s, n_rec=s.n_rec - dr, n_odo=s.n_odo - do))
 
     # -- reading ------------------------------------------------------------------------------
     def trajectory_arrays(self, t0_ns: int):
@@ -167,3 +173,13 @@ def relative_motion(R0, p0, S0, R1, p1, S1):
     Ci[3:, 3:] = R0.T
     S = Ci @ (S1 - B @ S0 @ B.T) @ Ci.T
     return T, make_spd(S, floor=1e-12)
+
+
+def state_summary(x: np.ndarray, P: np.ndarray, layout: Layout) -> dict:
+    """Biases and encoder scales (with the scales' sigmas) of a state, as lists for JSON."""
+    return {
+        "b_g": x[layout.nominal_b_g].tolist(),
+        "b_a": x[layout.nominal_b_a].tolist(),
+        "encoder_scale": x[layout.nominal_scale].tolist(),
+        "sigma_encoder_scale": np.sqrt(np.diag(P)[layout.scale]).tolist(),
+    }

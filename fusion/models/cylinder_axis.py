@@ -145,7 +145,7 @@ class CylinderAxisModel:
         if self.ref is None:
             self._take_reference(t, m, x, P)
             return Rejection("reference")
-        t_r, a_r, o_r, E_r, C_r = self.ref
+        _, a_r, o_r, E_r, C_r = self.ref
         R = x[Layout.nominal_R].reshape(3, 3)
         Rc = x[self.xa:self.xa + 9].reshape(3, 3)
         a_hat = R.T @ Rc @ a_r

@@ -225,7 +225,7 @@ def test_icp_residual_zero_at_true_state():
     _grow(x, P, rng, np.array([0.05, 0.001, 0.0]))
     m = RelativePose(t_ns=200, t0_ns=100, T_B0B1=_rel(x, xc), information=np.eye(6) * 1e4, covariance=np.eye(6) * 1e-4)
     out = model.measurement(m)
-    z, R, prm, k = out.z, out.R, out.params, out.dim
+    z, prm, k = out.z, out.params, out.dim
     assert k == 6
     Y = icp_increment.residual(x, np.zeros((3, LAYOUT.dim)), z, prm)
     assert np.abs(Y).max() < 1e-10
