@@ -1,0 +1,143 @@
+"""The estimator's parts on their own: IMU buffer, propagator room-making, input checks, queue,
+model return type, and the estimator with another input monitor plugged in."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fusion import input_checks as checks
+from fusion.estimator import Estimator
+from fusion.health import Health
+from fusion.imu_buffer import ImuBuffer
+from fusion.models.measurement import Measurement, Rejection
+from fusion.models.zupt import residual as zupt_residual
+from fusion.propagator import Propagator, imu_gap_s
+from fusion.queue import MeasurementQueue
+from fusion.snapshot import Snapshot
+from fusion.state import Layout
+from fusion.synthetic import make_run
+from pipeodo.core.config import RobotDescription
+
+
+def _sample(i: int) -> tuple:
+    return (float(i), 0.0, 0.0, 0.0, 0.0, 9.8 + i)
+
+
+def test_imu_buffer_keeps_time_order_through_insert_drop_and_grow():
+    b = ImuBuffer(capacity=4)
+    for i in (0, 1, 3):
+        b.append(float(i), *_sample(i))
+    i = b.position(2.0)
+    assert i == 2 and not b.has_stamp_at(i, 2.0) and b.has_stamp_at(b.position(3.0), 3.0)
+    b.insert(i, 2.0, *_sample(2))
+    assert b.full and list(b.t[: b.n]) == [0.0, 1.0, 2.0, 3.0]
+    np.testing.assert_array_equal(b.a[: b.n, 2], [9.8, 10.8, 11.8, 12.8])
+    b.grow()
+    assert b.capacity == 8 and list(b.t[: b.n]) == [0.0, 1.0, 2.0, 3.0]
+    b.append(4.0, *_sample(4))
+    b.drop_front(2)
+    assert len(b) == 3 and list(b.t[:3]) == [2.0, 3.0, 4.0]
+    np.testing.assert_array_equal(b.g[:3, 0], [2.0, 3.0, 4.0])
+
+
+def test_propagator_compacts_when_more_than_half_can_go_else_grows():
+    robot = RobotDescription()
+    pr = Propagator(robot.imu, Layout(), per_sample=False)
+    b = pr.buffer
+    cap = b.capacity
+    for i in range(cap):
+        b.append(i * 0.005, *_sample(0))
+    pr.k = cap - 1
+    pr.make_room(t_oldest_needed=0.005 * cap)  # everything older than 1 s before the end can go
+    drop = cap - len(b)
+    assert b.capacity == cap and drop > cap // 2 and pr.k == cap - 1 - drop
+    assert b.t[0] == pytest.approx(0.005 * cap - 1.0, abs=0.011)
+    while not b.full:
+        b.append(b.t[b.n - 1] + 0.005, *_sample(0))
+    pr.make_room(t_oldest_needed=0.0)  # a snapshot needs everything: the buffer doubles
+    assert b.capacity == 2 * cap and b.full is False
+
+
+def _checks():
+    robot = RobotDescription()
+    h = Health()
+    return checks.ImuInputChecks(robot.imu, h, imu_gap_s(robot.imu.rate_hz)), h, robot
+
+
+def test_input_checks_verdicts():
+    c, h, robot = _checks()
+    dt_ns = round(1e9 / robot.imu.rate_hz)
+    rng = np.random.default_rng(0)
+
+    def vals():
+        return tuple(rng.normal(0.0, 0.01, 6).tolist())
+
+    assert c.check(0, 0, vals()) == checks.ACCEPT and c.last_ns == 0
+    assert c.check(dt_ns, 0, (np.nan, 0, 0, 0, 0, 9.8)) == checks.DROP
+    assert h.input_rejected["imu:nonfinite"] == 1 and c.last_ns == 0
+    assert c.check(dt_ns, 0, vals()) == checks.ACCEPT
+    assert c.check(dt_ns // 2, 0, vals()) == checks.LATE  # older than the newest: inserted by the caller
+    for _ in range(checks.STALL_REPEATS):
+        assert c.check(dt_ns, 0, vals()) == checks.DROP
+    assert h.input_rejected["imu:duplicate_stamp"] == checks.STALL_REPEATS
+    assert any(iv["cause"] == "stalled_clock" for iv in h.intervals)
+    v = vals()
+    t = 2 * dt_ns
+    assert c.check(t, 0, v) == checks.ACCEPT
+    for r in range(1, checks.STUCK_REPEATS + 1):
+        t += dt_ns
+        assert c.check(t, 0, v) == (checks.DROP if r >= checks.STUCK_REPEATS else checks.ACCEPT)
+    assert h.input_rejected["imu:stuck"] == 1
+    t += dt_ns
+    assert c.check(t, 0, (robot.imu.gyro_range_rad_s, 0, 0, 0, 0, 9.8)) == checks.ACCEPT  # clipped, still used
+    assert h.input_rejected["imu:saturated"] == 1
+    t += round(0.2e9)
+    assert c.check(t, 0, vals()) == checks.ACCEPT and h.input_rejected["imu:gap"] == 1
+    t += round((checks.TIME_JUMP_S + 1.0) * 1e9)
+    assert c.check(t, 0, vals()) == checks.ACCEPT_AFTER_JUMP and h.input_rejected["imu:time_jump"] == 1
+
+
+class _DropAll:
+    """An input monitor of another kind: the estimator takes its verdicts as they are."""
+
+    last_ns = None
+
+    def __init__(self):
+        self.seen = 0
+
+    def check(self, t_ns, t0_ns, vals):
+        self.seen += 1
+        return checks.DROP
+
+
+def test_estimator_takes_any_input_monitor():
+    robot = RobotDescription()
+    run = make_run(robot, 3.0, seed=0)
+    est = Estimator(robot)
+    mon = _DropAll()
+    est.input_checks = mon
+    for m in run.measurements():
+        est.feed(m)
+    est.flush()
+    assert mon.seen > 0 and len(est.imu) == 0 and not est.initialised
+
+
+def test_queue_has_due_and_named_snapshots():
+    q = MeasurementQueue(max_lag_ns=10)
+    assert not q.has_due(None) and q.peek_time() is None
+    q.push((5, 0, ""), "a")
+    assert q.has_due(None) and q.has_due(5) and not q.has_due(4) and q.peek_time() == 5
+    robot = RobotDescription()
+    est = Estimator(robot)
+    for m in make_run(robot, 4.0, seed=1).measurements():
+        est.feed(m)
+    snaps = [s for _, _, s in est.queue.snapshots()]
+    assert snaps and all(isinstance(s, Snapshot) for s in snaps)
+    assert all(s.x.shape == (est.layout.nominal_dim,) and s.n_rec <= est.n_rec for s in snaps)
+
+
+def test_measurement_dimension_is_that_of_its_noise():
+    m = Measurement(zupt_residual, np.zeros(3), np.eye(3), np.zeros(1))
+    assert m.dim == 3 and not m.force
+    assert Rejection("gap") == Rejection("gap") != Rejection("jump")
