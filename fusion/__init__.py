@@ -1,10 +1,14 @@
 """The estimator: an error-state unscented Kalman filter (ES-UKF) for in-pipe crawlers.
 
 One job per module: :mod:`fusion.state` (nominal state and error-state layout),
-:mod:`fusion.sigma_points`, :mod:`fusion.propagation` (IMU integration, numba),
+:mod:`fusion.sigma_points`, :mod:`fusion.imu_buffer` and :mod:`fusion.propagator` (IMU buffer and
+integration; the numba kernel in :mod:`fusion.propagation`), :mod:`fusion.input_checks`,
 :mod:`fusion.update` (the one shared unscented update), :mod:`fusion.models` (one file per
-measurement model), :mod:`fusion.queue` (time-ordered queue with rewind/replay),
-:mod:`fusion.init`, :mod:`fusion.health` and :mod:`fusion.estimator` (the library API).
+measurement model), :mod:`fusion.updaters` (detector and update per measurement family),
+:mod:`fusion.queue` and :mod:`fusion.snapshot` (time-ordered queue with rewind/replay),
+:mod:`fusion.init`, :mod:`fusion.records` and :mod:`fusion.queries`, :mod:`fusion.health`,
+:mod:`fusion.window_link` (to the keyframe window, :mod:`fusion.window`) and
+:mod:`fusion.estimator` (the library API, which routes data between them).
 Imports only :mod:`pipeodo` core modules (types, lie, config, errors).
 """
 
