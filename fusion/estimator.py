@@ -24,8 +24,8 @@ from fusion.errors import EstimatorError
 from fusion.health import Health
 from fusion.init import Initialiser, reanchor_state
 from fusion.propagator import Propagator
-from fusion.queue import MeasurementQueue
 from fusion.queries import EstimateQueries
+from fusion.queue import MeasurementQueue
 from fusion.records import ODO_COLS, Records, state_summary
 from fusion.snapshot import Snapshot
 from fusion.state import Layout

@@ -68,7 +68,7 @@ class NisStats:
     """Running NIS statistics of one model (bounded: a fixed histogram and a ring of the last
     ``NIS_WINDOW`` values, whatever the number of updates)."""
 
-    __slots__ = ("dim", "lo", "hi", "count", "n_finite", "sum_finite", "n_in_band", "hist", "last")
+    __slots__ = ("count", "dim", "hi", "hist", "last", "lo", "n_finite", "n_in_band", "sum_finite")
 
     def __init__(self, dim: int) -> None:
         self.dim = int(dim)
@@ -241,7 +241,8 @@ class Health:
             key = f"{iv['source']}:{iv['cause']}"
             tot = self.intervals_retired.get(key)
             if tot is None:
-                tot = self.intervals_retired[key] = {"count": 0, "total_s": 0.0, "first_t0_s": iv["t0_s"], "last_t1_s": iv["t1_s"]}
+                tot = self.intervals_retired[key] = {"count": 0, "total_s": 0.0, "first_t0_s": iv["t0_s"],
+                                                     "last_t1_s": iv["t1_s"]}
             tot["count"] += 1
             tot["total_s"] += iv["t1_s"] - iv["t0_s"]
             tot["first_t0_s"] = min(tot["first_t0_s"], iv["t0_s"])

@@ -45,7 +45,8 @@ def rotation_from_gravity(f_B: np.ndarray) -> np.ndarray:
     return Ry @ Rx
 
 
-def initial_covariance(layout: Layout, encoder_scale_sigmas, theta_sigma=(1e-3, 1e-3, YAW_PRIOR_RAD), pos_sigma=1e-4, vel_sigma=1e-3, bg_sigma=GYRO_BIAS_PRIOR_RAD_S, ba_sigma=ACCEL_BIAS_PRIOR_M_S2) -> np.ndarray:
+def initial_covariance(layout: Layout, encoder_scale_sigmas, theta_sigma=(1e-3, 1e-3, YAW_PRIOR_RAD), pos_sigma=1e-4,
+                       vel_sigma=1e-3, bg_sigma=GYRO_BIAS_PRIOR_RAD_S, ba_sigma=ACCEL_BIAS_PRIOR_M_S2) -> np.ndarray:
     n = layout.dim
     P = np.zeros((n, n))
     P[layout.theta, layout.theta] = np.diag(np.asarray(theta_sigma, dtype=float) ** 2)
@@ -61,7 +62,8 @@ def initial_covariance(layout: Layout, encoder_scale_sigmas, theta_sigma=(1e-3, 
     return P
 
 
-def static_init(gyro_B: np.ndarray, accel_B: np.ndarray, layout: Layout, encoder_scale_sigmas, gyro_density: float, rate_hz: float):
+def static_init(gyro_B: np.ndarray, accel_B: np.ndarray, layout: Layout, encoder_scale_sigmas, gyro_density: float,
+                rate_hz: float):
     """(x, P) from IMU samples of a static interval ((N, 3) gyro, (N, 3) accel)."""
     gyro_B = np.asarray(gyro_B, dtype=np.float64)
     accel_B = np.asarray(accel_B, dtype=np.float64)
@@ -72,7 +74,8 @@ def static_init(gyro_B: np.ndarray, accel_B: np.ndarray, layout: Layout, encoder
     f = accel_B.mean(axis=0)
     fn = np.linalg.norm(f)
     if not (7.0 < fn < 12.5):
-        raise InitialisationError(f"static initialisation: mean specific force {fn:.2f} m/s^2 is not gravity (moving or saturated?)")
+        raise InitialisationError(
+            f"static initialisation: mean specific force {fn:.2f} m/s^2 is not gravity (moving or saturated?)")
     x = new_nominal(layout)
     R = rotation_from_gravity(f)
     x[NR:NR + 9] = R.ravel()
@@ -88,7 +91,8 @@ def static_init(gyro_B: np.ndarray, accel_B: np.ndarray, layout: Layout, encoder
     return x, P
 
 
-def pose_init(quat_wxyz, p_WB, cov6, layout: Layout, encoder_scale_sigmas, v_W=None, v_sigma: float = VELOCITY_PRIOR_M_S, b_g=None, b_a=None):
+def pose_init(quat_wxyz, p_WB, cov6, layout: Layout, encoder_scale_sigmas, v_W=None, v_sigma: float = VELOCITY_PRIOR_M_S,
+              b_g=None, b_a=None):
     """(x, P) from an external pose T_WB with a 6x6 covariance over [dtheta, dp]."""
     x = new_nominal(layout)
     x[NR:NR + 9] = quat_wxyz_to_R(np.asarray(quat_wxyz, dtype=float)).ravel()
@@ -138,7 +142,8 @@ class Initialiser:
             return None
         n_win = int(np.searchsorted(imu.t[:n], t_end + 1e-9))
         try:
-            x, P = static_init(imu.g[:n_win], imu.a[:n_win], self.layout, self.scale_sigmas, self.gyro_density, self.rate_hz)
+            x, P = static_init(imu.g[:n_win], imu.a[:n_win], self.layout, self.scale_sigmas, self.gyro_density,
+                               self.rate_hz)
         except InitialisationError as exc:
             health.reject_input("imu", "init_not_static", imu.t[n - 1])
             log.debug("static init deferred: %s", exc)

@@ -151,8 +151,7 @@ def propagate(x, P, t0, t1, it, ig, ia, k, n_imu, q, gap_s, gap_q, per_sample, r
     qtmp = np.empty(4)
     if n_imu == 0:
         return k, n_rec
-    if k < 0:
-        k = 0
+    k = max(k, 0)
     while k + 1 < n_imu and it[k + 1] <= t0:
         k += 1
     while k > 0 and it[k] > t0:

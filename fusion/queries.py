@@ -30,7 +30,8 @@ class EstimateQueries:
 
     def _require(self) -> None:
         if not self.initialised:
-            raise EstimatorError("estimator has no state yet (static initialisation needs robot.filter.static_init_s of IMU samples)")
+            raise EstimatorError("estimator has no state yet "
+                                 "(static initialisation needs robot.filter.static_init_s of IMU samples)")
 
     def trajectory_arrays(self):
         """(t_ns (N,), p_WB (N, 3), quat_wxyz (N, 4)) of every IMU sample time since the start."""

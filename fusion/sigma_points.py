@@ -88,7 +88,6 @@ def sigma_points(P: np.ndarray, weights: MerweWeights) -> np.ndarray:
     n = P.shape[0]
     X = np.empty((2 * n + 1, n))
     spread = weights.n + weights.lam
-    if not sigma_offsets(P, spread, X):
-        if not sigma_offsets(make_spd(P), spread, X):
-            raise np.linalg.LinAlgError("covariance is not positive definite even after repair")
+    if not sigma_offsets(P, spread, X) and not sigma_offsets(make_spd(P), spread, X):
+        raise np.linalg.LinAlgError("covariance is not positive definite even after repair")
     return X

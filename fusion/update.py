@@ -160,7 +160,6 @@ def ukf_correct_blocks(x, P, X, Y, Wm, Wc, Rm, blocks, gates, n_enc, n_clones, d
     """
     y, S, Pxz = _innovation(X, Y, Wm, Wc, Rm)
     n = X.shape[1]
-    m = Y.shape[1]
     ok = True
     for k in range(blocks.shape[0] - 1):
         a0, a1 = blocks[k], blocks[k + 1]

@@ -137,7 +137,8 @@ class CylinderAxisModel:
         starts (the pose is cloned), 'nonfinite' for an unusable fit."""
         a = np.asarray(m.axis_B, dtype=np.float64)
         na = float(np.linalg.norm(a))
-        if not (np.isfinite(a).all() and na > 0.5 and np.isfinite(m.offset_B).all() and np.isfinite(m.covariance).all()):
+        finite = np.isfinite(a).all() and np.isfinite(m.offset_B).all() and np.isfinite(m.covariance).all()
+        if not (finite and na > 0.5):
             return Rejection("nonfinite")
         a = a / na
         if self.ref is not None and (t - self.ref[0] > self.window_s or t - self.last_fused_t > self.max_silence_s):

@@ -88,10 +88,12 @@ class EncoderModel:
 
     # -- rewind support ------------------------------------------------------------------
     def snapshot(self):
-        return (self.last_ticks, self.last_t, self.last_motion_t, self.slip_until, self.consecutive_rejects, self.bursts, self.total_distance_nominal_m)
+        return (self.last_ticks, self.last_t, self.last_motion_t, self.slip_until, self.consecutive_rejects, self.bursts,
+                self.total_distance_nominal_m)
 
     def restore(self, s) -> None:
-        (self.last_ticks, self.last_t, self.last_motion_t, self.slip_until, self.consecutive_rejects, self.bursts, self.total_distance_nominal_m) = s
+        (self.last_ticks, self.last_t, self.last_motion_t, self.slip_until, self.consecutive_rejects, self.bursts,
+         self.total_distance_nominal_m) = s
 
     # -- measurement ---------------------------------------------------------------------
     def unwrap(self, ticks: int, bits: int) -> int:

@@ -95,7 +95,8 @@ def observable_projection(information: np.ndarray, length_m: float = 1.0, ratio:
 class IcpIncrementModel:
     name = "icp"
 
-    def __init__(self, layout, clone_slot: int, *, ratio: float = 1e-3, length_m: float = 1.5, inflate: float = 25.0, min_dims: int = 1):
+    def __init__(self, layout, clone_slot: int, *, ratio: float = 1e-3, length_m: float = 1.5, inflate: float = 25.0,
+                 min_dims: int = 1):
         self.layout = layout
         cn = layout.nominal_clone(clone_slot)
         ce = layout.clone(clone_slot)

@@ -62,7 +62,8 @@ class StraightPipeModel:
     name = "straight_pipe"
     dim = 4
 
-    def __init__(self, layout, *, axis_offset_m: float = 0.0, sigma_dir_rad: float = 4e-3, sigma_lat_m: float = 0.01, window_s: float = 0.5,
+    def __init__(self, layout, *, axis_offset_m: float = 0.0, sigma_dir_rad: float = 4e-3, sigma_lat_m: float = 0.01,
+                 window_s: float = 0.5,
                  short_window_s: float = 0.25, enter_rad_s: float = 0.02, exit_rad_s: float = 0.05,
                  exit_angle_rad: float = 0.02, settle_s: float = 1.0, period_s: float = 0.2):
         self.layout = layout

@@ -50,7 +50,8 @@ class VisualVelocityModel:
     name = "visual_velocity"
     dim = 3
 
-    def __init__(self, *, sigma_floor_m_s: float = 2e-3, sigma_scale: float = 0.01, accel_max_m_s2: float = 0.2, max_speed_m_s: float = 3.0):
+    def __init__(self, *, sigma_floor_m_s: float = 2e-3, sigma_scale: float = 0.01, accel_max_m_s2: float = 0.2,
+                 max_speed_m_s: float = 3.0):
         self.sigma_floor = sigma_floor_m_s
         self.sigma_scale = sigma_scale
         self.accel_max = accel_max_m_s2

@@ -53,7 +53,8 @@ class ZuptModel:
     name = "zupt"
     dim = 3
 
-    def __init__(self, sigma_m_s: float, imu_rate_hz: float, gyro_density: float, accel_density: float, window_s: float = 0.25):
+    def __init__(self, sigma_m_s: float, imu_rate_hz: float, gyro_density: float, accel_density: float,
+                 window_s: float = 0.25):
         self.z = np.zeros(3)
         self.R = np.eye(3) * sigma_m_s ** 2
         self.params = np.zeros(1)

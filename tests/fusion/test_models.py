@@ -92,7 +92,8 @@ def test_wheel_odometry_zero_covariance_is_floored():
     m = wheel_odometry.WheelOdometryModel()
     out = m.measurement(TwistMeasurement(0, np.array([0.2, 0, 0]), np.zeros(3), np.zeros((6, 6))))
     assert out.dim == 3 and np.all(np.linalg.eigvalsh(out.R) > 0)
-    assert m.measurement(TwistMeasurement(0, np.array([np.nan, 0, 0]), np.zeros(3), np.eye(6))) == Rejection("nonfinite")
+    bad = TwistMeasurement(0, np.array([np.nan, 0, 0]), np.zeros(3), np.eye(6))
+    assert m.measurement(bad) == Rejection("nonfinite")
 
 
 def test_zupt_detector_needs_both_witnesses():

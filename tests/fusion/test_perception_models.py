@@ -79,7 +79,7 @@ def _vv_meas(xt, rng, sig=0.003, t0=0, t1=0):
 
 def test_visual_velocity_residual_zero_at_true_state():
     rng = np.random.default_rng(1)
-    x, P = _prior(rng)
+    x, _P = _prior(rng)
     v_B = x[0:9].reshape(3, 3).T @ x[12:15]
     Y = visual_velocity.residual(x, np.zeros((3, LAYOUT.dim)), v_B, np.zeros(1))
     assert np.abs(Y).max() < 1e-12
@@ -171,7 +171,7 @@ def _move_both(x, P, xt, rng, step_W, sig_th=2e-3, sig_p=0.01):
 
 
 def test_cylinder_axis_nis_consistent():
-    q_W, a_W = _pipe()
+    _q_W, a_W = _pipe()
 
     def trial(rng):
         x, P = _on_axis_state(rng)
