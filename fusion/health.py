@@ -64,19 +64,11 @@ def _band(dim: int) -> tuple[float, float]:
     return nis_band(dim)
 
 
-def _nis_bin(v: float) -> int:
-    """Histogram bin of a finite NIS value: 0 underflow, 1.._NB log bins, _NB + 1 overflow."""
-    if v <= 0.0:
-        return 0
-    b = math.floor((math.log10(v) - NIS_LOG_MIN) * NIS_BINS_PER_DECADE)
-    return 0 if b < 0 else (_NB + 1 if b >= _NB else b + 1)
-
-
 class NisStats:
     """Running NIS statistics of one model (bounded: a fixed histogram and a ring of the last
     ``NIS_WINDOW`` values, whatever the number of updates)."""
 
-    __slots__ = ("dim", "lo", "hi", "count", "n_finite", "sum_finite", "n_in_band", "hist", "last")
+    __slots__ = ("count", "dim", "hi", "hist", "last", "lo", "n_finite", "n_in_band", "sum_finite")
 
     def __init__(self, dim: int) -> None:
         self.dim = int(dim)
@@ -100,7 +92,7 @@ class NisStats:
                 self.n_in_band += 1
             if v <= 0.0:
                 self.hist[0] += 1
-            else:  # _nis_bin, inline (one call per update less)
+            else:  # log bin 1.._NB, _NB + 1 overflow (inline: one call per update less)
                 b = math.floor((math.log10(v) - NIS_LOG_MIN) * NIS_BINS_PER_DECADE)
                 self.hist[0 if b < 0 else (_NB + 1 if b >= _NB else b + 1)] += 1
 
@@ -249,7 +241,8 @@ class Health:
             key = f"{iv['source']}:{iv['cause']}"
             tot = self.intervals_retired.get(key)
             if tot is None:
-                tot = self.intervals_retired[key] = {"count": 0, "total_s": 0.0, "first_t0_s": iv["t0_s"], "last_t1_s": iv["t1_s"]}
+                tot = self.intervals_retired[key] = {"count": 0, "total_s": 0.0, "first_t0_s": iv["t0_s"],
+                                                     "last_t1_s": iv["t1_s"]}
             tot["count"] += 1
             tot["total_s"] += iv["t1_s"] - iv["t0_s"]
             tot["first_t0_s"] = min(tot["first_t0_s"], iv["t0_s"])

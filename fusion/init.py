@@ -11,11 +11,15 @@ tilt error it induces is put into P as a correlation: with R = R_hat Exp(dtheta)
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
 from fusion.state import NBA, NBG, NP, NR, NV, Layout, new_nominal
 from pipeodo.core.errors import PipeodoError
 from pipeodo.core.lie import hat, quat_wxyz_to_R
+
+log = logging.getLogger(__name__)
 
 # priors the robot description does not carry (turn-on biases of a BMI088-class IMU)
 ACCEL_BIAS_PRIOR_M_S2 = 0.08
@@ -41,7 +45,8 @@ def rotation_from_gravity(f_B: np.ndarray) -> np.ndarray:
     return Ry @ Rx
 
 
-def initial_covariance(layout: Layout, encoder_scale_sigmas, theta_sigma=(1e-3, 1e-3, YAW_PRIOR_RAD), pos_sigma=1e-4, vel_sigma=1e-3, bg_sigma=GYRO_BIAS_PRIOR_RAD_S, ba_sigma=ACCEL_BIAS_PRIOR_M_S2) -> np.ndarray:
+def initial_covariance(layout: Layout, encoder_scale_sigmas, theta_sigma=(1e-3, 1e-3, YAW_PRIOR_RAD), pos_sigma=1e-4,
+                       vel_sigma=1e-3, bg_sigma=GYRO_BIAS_PRIOR_RAD_S, ba_sigma=ACCEL_BIAS_PRIOR_M_S2) -> np.ndarray:
     n = layout.dim
     P = np.zeros((n, n))
     P[layout.theta, layout.theta] = np.diag(np.asarray(theta_sigma, dtype=float) ** 2)
@@ -57,7 +62,8 @@ def initial_covariance(layout: Layout, encoder_scale_sigmas, theta_sigma=(1e-3, 
     return P
 
 
-def static_init(gyro_B: np.ndarray, accel_B: np.ndarray, layout: Layout, encoder_scale_sigmas, gyro_density: float, rate_hz: float):
+def static_init(gyro_B: np.ndarray, accel_B: np.ndarray, layout: Layout, encoder_scale_sigmas, gyro_density: float,
+                rate_hz: float):
     """(x, P) from IMU samples of a static interval ((N, 3) gyro, (N, 3) accel)."""
     gyro_B = np.asarray(gyro_B, dtype=np.float64)
     accel_B = np.asarray(accel_B, dtype=np.float64)
@@ -68,7 +74,8 @@ def static_init(gyro_B: np.ndarray, accel_B: np.ndarray, layout: Layout, encoder
     f = accel_B.mean(axis=0)
     fn = np.linalg.norm(f)
     if not (7.0 < fn < 12.5):
-        raise InitialisationError(f"static initialisation: mean specific force {fn:.2f} m/s^2 is not gravity (moving or saturated?)")
+        raise InitialisationError(
+            f"static initialisation: mean specific force {fn:.2f} m/s^2 is not gravity (moving or saturated?)")
     x = new_nominal(layout)
     R = rotation_from_gravity(f)
     x[NR:NR + 9] = R.ravel()
@@ -84,7 +91,8 @@ def static_init(gyro_B: np.ndarray, accel_B: np.ndarray, layout: Layout, encoder
     return x, P
 
 
-def pose_init(quat_wxyz, p_WB, cov6, layout: Layout, encoder_scale_sigmas, v_W=None, v_sigma: float = VELOCITY_PRIOR_M_S, b_g=None, b_a=None):
+def pose_init(quat_wxyz, p_WB, cov6, layout: Layout, encoder_scale_sigmas, v_W=None, v_sigma: float = VELOCITY_PRIOR_M_S,
+              b_g=None, b_a=None):
     """(x, P) from an external pose T_WB with a 6x6 covariance over [dtheta, dp]."""
     x = new_nominal(layout)
     x[NR:NR + 9] = quat_wxyz_to_R(np.asarray(quat_wxyz, dtype=float)).ravel()
@@ -97,5 +105,65 @@ def pose_init(quat_wxyz, p_WB, cov6, layout: Layout, encoder_scale_sigmas, v_W=N
         x[NBA:NBA + 3] = b_a
     P = initial_covariance(layout, encoder_scale_sigmas, vel_sigma=v_sigma)
     C = np.asarray(cov6, dtype=float)
-    P[0:6, 0:6] = 0.5 * (C + C.T)
+    P[layout.pose, layout.pose] = 0.5 * (C + C.T)
     return x, P
+
+
+class Initialiser:
+    """When and from what the filter starts: an external pose (once the IMU reaches its time), or
+    the static window [first sample, first + ``static_init_s``] once the lag has passed beyond it,
+    so that late samples are in (initialisation independent of arrival order). A window that is
+    not static slides: its oldest half is dropped from the buffer."""
+
+    def __init__(self, robot, layout: Layout, init_pose=None, init_velocity_W=None, max_lag_ns: int = 0):
+        self.layout = layout
+        self.scale_sigmas = [e.scale_prior_sigma for e in robot.encoders]
+        self.static_s = robot.filter.static_init_s
+        self.gyro_density = robot.imu.gyro_noise_density_rad_s_sqrt_hz
+        self.rate_hz = robot.imu.rate_hz
+        self.pose = init_pose
+        self.velocity_W = init_velocity_W
+        self.max_lag_ns = max_lag_ns
+
+    def attempt(self, imu, t0_ns: int, health):
+        """(x, P, t_s) to start from, or None while the buffer (``fusion.imu_buffer.ImuBuffer``)
+        does not allow it yet."""
+        n = imu.n
+        if self.pose is not None:
+            p = self.pose
+            t_init = max((int(p.t_ns) - t0_ns) * 1e-9, imu.t[0])
+            if imu.t[n - 1] < t_init:
+                return None
+            x, P = pose_init(p.quat_wxyz, p.p_WB, p.covariance, self.layout, self.scale_sigmas, v_W=self.velocity_W,
+                             v_sigma=0.01)
+            return x, P, t_init
+        t_end = imu.t[0] + self.static_s
+        if imu.t[n - 1] < t_end + self.max_lag_ns * 1e-9 - 1e-9:
+            return None
+        n_win = int(np.searchsorted(imu.t[:n], t_end + 1e-9))
+        try:
+            x, P = static_init(imu.g[:n_win], imu.a[:n_win], self.layout, self.scale_sigmas, self.gyro_density,
+                               self.rate_hz)
+        except InitialisationError as exc:
+            health.reject_input("imu", "init_not_static", imu.t[n - 1])
+            log.debug("static init deferred: %s", exc)
+            imu.drop_front(n // 2)
+            return None
+        return x, P, imu.t[n_win - 1]
+
+
+def reanchor_state(x: np.ndarray, P: np.ndarray, pose) -> None:
+    """Replace the pose in (x, P) in place by an external one (``PoseWithCovariance``, e.g. from SLAM).
+
+    Velocity, biases and encoder scales are kept (velocity rotated with the attitude change, as
+    it is known in the body frame); cross-covariances of the pose with them are dropped.
+    """
+    R_new = quat_wxyz_to_R(np.asarray(pose.quat_wxyz, dtype=float))
+    v_B = x[Layout.nominal_R].reshape(3, 3).T @ x[Layout.nominal_v]
+    x[Layout.nominal_R] = R_new.ravel()
+    x[Layout.nominal_p] = np.asarray(pose.p_WB, dtype=float)
+    x[Layout.nominal_v] = R_new @ v_B
+    C = np.asarray(pose.covariance, dtype=float)
+    P[Layout.pose, :] = 0.0
+    P[:, Layout.pose] = 0.0
+    P[Layout.pose, Layout.pose] = 0.5 * (C + C.T)

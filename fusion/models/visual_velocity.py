@@ -28,6 +28,7 @@ import numpy as np
 from numba import njit
 
 from fusion.models._kinematics import body_velocity
+from fusion.models.measurement import Measurement, ModelOutput, Rejection
 
 
 @njit(cache=True)
@@ -49,20 +50,21 @@ class VisualVelocityModel:
     name = "visual_velocity"
     dim = 3
 
-    def __init__(self, *, sigma_floor_m_s: float = 2e-3, sigma_scale: float = 0.01, accel_max_m_s2: float = 0.2, max_speed_m_s: float = 3.0):
+    def __init__(self, *, sigma_floor_m_s: float = 2e-3, sigma_scale: float = 0.01, accel_max_m_s2: float = 0.2,
+                 max_speed_m_s: float = 3.0):
         self.sigma_floor = sigma_floor_m_s
         self.sigma_scale = sigma_scale
         self.accel_max = accel_max_m_s2
         self.max_speed = max_speed_m_s
         self.params = np.zeros(1)
 
-    def measurement(self, m):
-        """(z, R, params) for a :class:`pipeodo.core.types.BodyVelocity`, or None if unusable."""
+    def measurement(self, m) -> ModelOutput:
+        """The measurement of a :class:`pipeodo.core.types.BodyVelocity`, or Rejection('nonfinite') if unusable."""
         z = np.asarray(m.v_B, dtype=np.float64).reshape(3)
         C = np.asarray(m.covariance, dtype=np.float64).reshape(3, 3)
         if not (np.isfinite(z).all() and np.isfinite(C).all()) or float(np.linalg.norm(z)) > self.max_speed:
-            return None
+            return Rejection("nonfinite")
         dt = max((int(m.t1_ns) - int(m.t0_ns)) * 1e-9, 0.0)
         R = 0.5 * (C + C.T) + np.eye(3) * (self.sigma_floor ** 2 + (self.accel_max * dt) ** 2 / 12.0)
         R += self.sigma_scale ** 2 * np.outer(z, z)
-        return z.copy(), R, self.params
+        return Measurement(residual, z.copy(), R, self.params)
