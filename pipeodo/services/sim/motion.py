@@ -44,7 +44,7 @@ from scipy.interpolate import make_interp_spline
 
 from pipeodo.core.errors import ConfigError
 from pipeodo.core.lie import R_to_quat_wxyz, quat_wxyz_to_R, se3_from_Rp
-from pipeodo.services.sim import raycast as rc
+from pipeodo.services.sim import pipe_geometry as pg
 from pipeodo.services.sim.scenario import Scenario
 
 log = logging.getLogger(__name__)
@@ -119,7 +119,7 @@ def _wheelbase_average(S, seg, L, xg, wg, out_c, out_M):
             out_c[i, j] = 0.0
         for j in range(9):
             out_M[i, j] = 0.0
-        k = rc.seg_index(seg, a)
+        k = pg.seg_index(seg, a)
         lo = a
         while True:
             hi = b
@@ -131,7 +131,7 @@ def _wheelbase_average(S, seg, L, xg, wg, out_c, out_M):
                 for q in range(xg.shape[0]):
                     x = mid + half * xg[q]
                     wk = half * wg[q] * (1.0 + math.cos(2.0 * math.pi * (x - s) / L)) / L
-                    rc.frame_at(seg, k, x, fr)
+                    pg.frame_at(seg, k, x, fr)
                     for j in range(3):
                         out_c[i, j] += wk * fr[j]
                     for j in range(9):

@@ -230,7 +230,7 @@ class WallTexture:
         self._dfx = None
 
     def bind_defects(self, dfx: np.ndarray) -> None:
-        """Defect table of the world (pipeodo.services.sim.raycast layout); only cracks darken the texture."""
+        """Defect table of the world (pipeodo.services.sim.pipe_geometry layout); only cracks darken the texture."""
         dfx = np.asarray(dfx, dtype=np.float64).reshape(-1, 8)
         self._dfx = np.ascontiguousarray(dfx[(dfx[:, 0] == 2.0) | (dfx[:, 0] == 3.0)])
 

@@ -12,7 +12,8 @@ Conventions (docs/scenarios.md):
 * Wall radius r(s, phi) = nominal(s) * (1 + a cos 2(phi - theta)) with dislocations
   (diameter step + axis offset), minus bumps and dents, plus crack grooves.
 
-The numerics live in :mod:`pipeodo.services.sim.raycast` (numba); textures in :mod:`pipeodo.services.sim.texture`.
+The numerics live in :mod:`pipeodo.services.sim.pipe_geometry` and :mod:`pipeodo.services.sim.raycast`
+(numba); textures in :mod:`pipeodo.services.sim.texture`.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeodo.core.errors import ConfigError
-from pipeodo.services.sim import raycast as rc
+from pipeodo.services.sim import pipe_geometry as pg
+from pipeodo.services.sim.raycast import cast_rays
 from pipeodo.services.sim.scenario import Environment, Scenario
 
 log = logging.getLogger(__name__)
@@ -98,7 +100,7 @@ class PipeWorld:
         fr = np.empty(12)
         self.elbows: list[dict] = []
         for i, sg in enumerate(env.segments):
-            row = np.zeros(rc.SEG_W)
+            row = np.zeros(pg.SEG_W)
             row[6:9] = p0
             row[9:18] = R0.reshape(-1)
             if sg.kind == "elbow":
@@ -131,7 +133,7 @@ class PipeWorld:
             row[5] = d_out
             rows.append(row)
             seg = np.array(rows)
-            rc.frame_at(seg, len(rows) - 1, s0 + length, fr)
+            pg.frame_at(seg, len(rows) - 1, s0 + length, fr)
             p0 = fr[0:3].copy()
             R0 = fr[3:12].reshape(3, 3).copy()
             s0 += length
@@ -156,7 +158,7 @@ class PipeWorld:
         zones = []  # (lo, hi, cap, drin)
         for i, df in enumerate(self.env.defects):
             r = 0.5 * self._nominal_diameter(df.at_m)
-            row = np.zeros(rc.DEF_W)
+            row = np.zeros(pg.DEF_W)
             if df.kind == "dislocation":
                 if df.offset_m >= r:
                     raise ConfigError(f"environment.defects.{i}: offset_m {df.offset_m} must be below the pipe radius")
@@ -191,7 +193,7 @@ class PipeWorld:
                     row[:8] = [3, df.at_m, df.length_m, df.depth_m, df.lip_height_m, math.radians(df.angle_deg), hw, r]
                     zones.append((df.at_m, df.at_m + df.length_m, hw / 2.0, drin))
             rows.append(row)
-        self.dfx = np.ascontiguousarray(np.array(rows, dtype=np.float64).reshape(-1, rc.DEF_W))
+        self.dfx = np.ascontiguousarray(np.array(rows, dtype=np.float64).reshape(-1, pg.DEF_W))
         self._defect_zones = zones
 
     def _build_zones(self) -> None:
@@ -264,8 +266,8 @@ class PipeWorld:
         self.sphere_kappa = float(np.min((arcs[:, 3] - 0.5 * arcs[:, 4]) / arcs[:, 3])) if len(arcs) else 1.0
 
     def _nominal_diameter(self, s: float) -> float:
-        k = int(rc.seg_index(self.seg, float(s)))
-        return 2.0 * rc.nominal_radius(self.seg, k, float(s))
+        k = int(pg.seg_index(self.seg, float(s)))
+        return 2.0 * pg.nominal_radius(self.seg, k, float(s))
 
     # ------------------------------------------------------------------ geometry
     def centreline(self, s) -> tuple[np.ndarray, np.ndarray]:
@@ -273,7 +275,7 @@ class PipeWorld:
         S = np.ascontiguousarray(np.atleast_1d(np.asarray(s, dtype=np.float64)).ravel())
         p = np.empty((S.size, 3))
         R = np.empty((S.size, 3, 3))
-        rc.centreline_kernel(S, self.seg, p, R)
+        pg.centreline_kernel(S, self.seg, p, R)
         shape = np.shape(s)
         return p.reshape(shape + (3,)), R.reshape(shape + (3, 3))
 
@@ -295,7 +297,7 @@ class PipeWorld:
         """True wall radius at chainage s and pipe angle phi (broadcast), defects included."""
         S, PHI = np.broadcast_arrays(np.asarray(s, dtype=np.float64), np.asarray(phi, dtype=np.float64))
         out = np.empty(S.size)
-        rc.radius_kernel(
+        pg.radius_kernel(
             np.ascontiguousarray(S.ravel()), np.ascontiguousarray(PHI.ravel()), self.seg, self.ov, self.dfx, out
         )
         return out.reshape(S.shape) if S.ndim else float(out[0])
@@ -313,7 +315,7 @@ class PipeWorld:
         P = np.asarray(p_W, dtype=np.float64)
         flat = np.ascontiguousarray(P.reshape(-1, 3))
         out = np.empty((flat.shape[0], 3))
-        rc.pipe_coords_kernel(flat, self.seg, out)
+        pg.pipe_coords_kernel(flat, self.seg, out)
         out = out.reshape(P.shape[:-1] + (3,))
         return out[..., 0], out[..., 1], out[..., 2]
 
@@ -330,7 +332,7 @@ class PipeWorld:
         """Standing-water depth above the invert at chainage s (0 where dry)."""
         S = np.atleast_1d(np.asarray(s, dtype=np.float64))
         out = np.empty(S.size)
-        rc.water_kernel(np.ascontiguousarray(S.ravel()), self.wat, self.wramp, out)
+        pg.water_kernel(np.ascontiguousarray(S.ravel()), self.wat, self.wramp, out)
         return out.reshape(S.shape) if np.ndim(s) else float(out[0])
 
     # ------------------------------------------------------------------ rays
@@ -350,7 +352,7 @@ class PipeWorld:
         surf = np.empty(n, dtype=np.int8)
         cos = np.empty(n)
         self._last_iter = it = np.zeros(n, dtype=np.int32)
-        rc.cast_rays(O, D, self.seg, self.ov, self.dfx, self.wat, self.wramp, self.zone_s, self.zone_cap,
+        cast_rays(O, D, self.seg, self.ov, self.dfx, self.wat, self.wramp, self.zone_s, self.zone_cap,
                      self.zone_drin, self.zone_prism, self.sphere_kappa, self.length_m, float(t_max),
                      t, s, phi, surf, cos, it)
         return RayHits(t, s, phi, surf, cos)
