@@ -127,6 +127,32 @@ def _progress_bar(enabled: bool):
 # --------------------------------------------------------------------------------------
 # the run
 # --------------------------------------------------------------------------------------
+@dataclass
+class _SensorModels:
+    """The sensor models of one run; None (or empty) for a sensor not simulated."""
+
+    imu: Any = None  # ImuModel
+    encoders: list | None = None  # [(EncoderModel, true distance per IMU sample)]
+    camera: Any = None  # CameraRenderer
+    jpeg_params: list[int] = field(default_factory=list)
+    lidar: Any = None  # LidarRenderer
+    gps: Any = None  # GpsModel
+    gps_events: list[tuple[float, np.ndarray, str]] = field(default_factory=list)  # (t_s, p_W, label)
+
+
+@dataclass(frozen=True)
+class _TruthTimeline:
+    """The true motion sampled at the IMU rate, and the times derived from it."""
+
+    truth: Any  # CrawlerTruth
+    rate_hz: float
+    t_s: np.ndarray
+    t_ns: np.ndarray  # t0_ns + t_s
+    t_end: float  # every IMU sample falls in [0, t_end)
+    duration_s: float
+    path_length_m: np.ndarray  # along the true path, per sample
+
+
 def simulate(
     scenario,
     out: str | Path,
@@ -140,8 +166,6 @@ def simulate(
 ) -> SimulationResult:
     """Simulate ``scenario`` (a :class:`~pipeodo.services.sim.scenario.Scenario`, a shipped name or a TOML
     path) into a new run log at ``out``; ``duration_s`` None = the whole mission."""
-    from pipeodo.services.io import LogWriter
-    from pipeodo.services.sim.motion import simulate_motion
     from pipeodo.services.sim.scenario import Scenario, load_scenario
     from pipeodo.services.sim.world import PipeWorld
 
@@ -153,106 +177,95 @@ def simulate(
         raise ConfigError(f"chunk_s must be > 0 (got {chunk_s})")
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     seed = int(sc.seed if seed is None else seed)
-    robot = sc.robot
     rngs = dict(zip(_STREAMS, (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(len(_STREAMS)))))
 
     world = PipeWorld.from_scenario(sc)  # the world depends on the scenario only (rebuildable from the log)
-    rate = float(robot.imu.rate_hz)
-    truth = simulate_motion(sc, world, rate, rngs["motion"], duration_s)
+    tl = _truth_timeline(sc, world, rngs["motion"], duration_s, t0_ns)
+    models = _sensor_models(sc, world, tl, set(sensors), rngs, t0_ns)
+    out = Path(out)
+    result = SimulationResult(path=out, scenario=sc.name, seed=seed, sensors=sensors, t0_ns=t0_ns,
+                              duration_s=tl.duration_s, wall_s=0.0, path_length_m=float(tl.path_length_m[-1]))
+    result.counts = _write_log(out, sc, tl, models, rngs, chunk_s, t0_ns, progress)
+    result.wall_s = time.perf_counter() - wall0
+    result.imu_truth = models.imu.truth if models.imu is not None else None
+    result.gps_truth = list(models.gps.truth) if models.gps is not None else []
+    log.info("simulated %s: %.1f s in %.1f s wall (%.1fx real time) -> %s", sc.name, tl.duration_s, result.wall_s,
+             result.real_time_factor, out)
+    return result
+
+
+def _truth_timeline(sc, world, rng, duration_s: float | None, t0_ns: int) -> _TruthTimeline:
+    from pipeodo.services.sim.motion import simulate_motion
+
+    rate = float(sc.robot.imu.rate_hz)
+    truth = simulate_motion(sc, world, rate, rng, duration_s)
     t_s = np.asarray(truth.t_s, dtype=np.float64)
     if t_s.size < 2:
         raise ConfigError(f"scenario {sc.name!r}: the motion has fewer than 2 samples (duration {duration_s})")
-    t_end = float(t_s[-1]) + 0.5 / rate  # every IMU sample falls in [0, t_end)
-    sim_duration = float(t_s[-1] - t_s[0]) + 1.0 / rate
-    t_ns_all = t0_ns + np.round(t_s * 1e9).astype(np.int64)
-    path_len = _path_length(truth.p_WB)
+    return _TruthTimeline(
+        truth=truth,
+        rate_hz=rate,
+        t_s=t_s,
+        t_ns=t0_ns + np.round(t_s * 1e9).astype(np.int64),
+        t_end=float(t_s[-1]) + 0.5 / rate,
+        duration_s=float(t_s[-1] - t_s[0]) + 1.0 / rate,
+        path_length_m=_path_length(truth.p_WB),
+    )
 
-    out = Path(out)
-    sensors_set = set(sensors)
-    imu = enc_models = cam = lid = gps = None
-    if "imu" in sensors_set:
+
+def _sensor_models(sc, world, tl: _TruthTimeline, sensors: set[str], rngs, t0_ns: int) -> _SensorModels:
+    """Build the models of the selected sensors (each from its own random stream)."""
+    robot = sc.robot
+    models = _SensorModels()
+    if "imu" in sensors:
         from pipeodo.services.sim.imu_model import ImuModel
 
-        imu = ImuModel(robot.imu, rngs["imu"])
-    if "can" in sensors_set:
+        models.imu = ImuModel(robot.imu, rngs["imu"])
+    if "can" in sensors:
         from pipeodo.services.sim.encoder_model import EncoderModel
 
         can_rng = rngs["can"]
-        enc_models = [
+        models.encoders = [
             (EncoderModel(e, np.random.default_rng(can_rng.integers(2**63)), t0_ns=t0_ns),
-             truth.wheel_distance_m if e.kind == "wheel" else path_len)
+             tl.truth.wheel_distance_m if e.kind == "wheel" else tl.path_length_m)
             for e in robot.encoders
         ]
-    if "camera" in sensors_set:
+    if "camera" in sensors:
         import cv2
 
         from pipeodo.services.sim.camera_render import CameraRenderer
 
-        cam = CameraRenderer(world, robot)
-        jpeg_params = [int(cv2.IMWRITE_JPEG_QUALITY), int(robot.camera.jpeg_quality)]
-    if "lidar" in sensors_set:
+        models.camera = CameraRenderer(world, robot)
+        models.jpeg_params = [int(cv2.IMWRITE_JPEG_QUALITY), int(robot.camera.jpeg_quality)]
+    if "lidar" in sensors:
         from pipeodo.services.sim.lidar_render import LidarRenderer
 
-        lid = LidarRenderer(world, robot)
-    gps_events: list[tuple[float, np.ndarray, str]] = []
-    if "gps" in sensors_set:
-        gps, gps_events = _gps_setup(sc, world, truth, robot, rngs["gps"])
+        models.lidar = LidarRenderer(world, robot)
+    if "gps" in sensors:
+        models.gps, models.gps_events = _gps_setup(sc, world, tl.truth, robot, rngs["gps"])
+    return models
 
-    from pipeodo.core import types as pt
 
-    result = SimulationResult(path=out, scenario=sc.name, seed=seed, sensors=sensors, t0_ns=t0_ns,
-                              duration_s=sim_duration, wall_s=0.0, path_length_m=float(path_len[-1]))
+def _write_log(out: Path, sc, tl: _TruthTimeline, models: _SensorModels, rngs, chunk_s: float, t0_ns: int,
+               progress: bool) -> dict[str, int]:
+    """Write the log chunk by chunk, each chunk's messages in time order; messages per topic."""
+    from pipeodo.services.io import LogWriter
+
     bar = _progress_bar(progress)
     if bar is not None:
         bar.start()
-        task = bar.add_task(f"simulate {sc.name}", total=sim_duration)
+        task = bar.add_task(f"simulate {sc.name}", total=tl.duration_s)
     try:
         # crash safety matters for a field recording, not for a re-runnable simulation: flush (fsync)
         # every 30 s of log time instead of every second (fsync was 40 % of an IMU+CAN run)
-        with LogWriter(out, robot, flush_interval_s=30.0, t0_ns=t0_ns) as w:
+        with LogWriter(out, sc.robot, flush_interval_s=30.0, t0_ns=t0_ns) as w:
             w.write_text(TOPIC_SCENARIO, t0_ns, sc.source_toml)
-            if imu is not None:
-                w.write_text(TOPIC_IMU_TRUTH, t0_ns, json.dumps(imu.truth.to_dict()))
-            n_chunks = int(np.ceil(t_end / chunk_s))
+            if models.imu is not None:
+                w.write_text(TOPIC_IMU_TRUTH, t0_ns, json.dumps(models.imu.truth.to_dict()))
+            n_chunks = int(np.ceil(tl.t_end / chunk_s))
             for c in range(n_chunks):
-                a, b = c * chunk_s, min((c + 1) * chunk_s, t_end)
-                i0 = int(np.searchsorted(t_s, a - 1e-12))
-                i1 = int(np.searchsorted(t_s, b - 1e-12))
-                msgs: list[tuple[int, int, Any]] = []  # (t_ns, order, message or (topic, text))
-                sl = slice(i0, i1)
-                tn = t_ns_all[sl]
-                q = R_to_quat_wxyz(truth.R_WB[sl])
-                p = truth.p_WB[sl]
-                msgs += [(int(tn[k]), 0, pt.Pose(int(tn[k]), q[k], p[k])) for k in range(tn.size)]
-                if imu is not None and tn.size:
-                    batch = imu.measure(tn, truth.R_WB[sl], truth.a_W[sl], truth.w_B[sl])
-                    g, acc = batch.gyro_B, batch.accel_B
-                    msgs += [(int(tn[k]), 1, pt.ImuSample(int(tn[k]), g[k], acc[k])) for k in range(tn.size)]
-                    sub = np.arange(0, tn.size, max(1, int(round(rate / IMU_BIAS_RATE_HZ))))
-                    bias = {"t_ns": tn[sub].tolist(), "gyro_bias_B": batch.gyro_bias_B[sub].tolist(),
-                            "accel_bias_B": batch.accel_bias_B[sub].tolist()}
-                    msgs.append((int(tn[0]), 9, (TOPIC_IMU_BIAS, json.dumps(bias))))
-                if enc_models is not None:
-                    j1 = min(i1 + 1, t_s.size)
-                    for model, dist in enc_models:
-                        frames, _ = model.frames(t_s[i0:j1], dist[i0:j1], a, b)
-                        msgs += [(f.t_ns, 2, f) for f in frames]
-                if cam is not None:
-                    msgs += _camera_chunk(cam, robot, truth, t_s, a, b, t0_ns, jpeg_params, rngs["camera"])
-                if lid is not None:
-                    msgs += _lidar_chunk(lid, robot, truth, t_s, a, b, t0_ns, rngs["lidar"])
-                if gps is not None:
-                    for te, p_enu, label in gps_events:
-                        if a <= te < b:
-                            tf_ns = t0_ns + int(round(te * 1e9))
-                            msgs.append((tf_ns, 5, gps.fix(tf_ns, p_enu, label)))
-                            msgs.append(
-                                (
-                                    tf_ns,
-                                    9,
-                                    (TOPIC_GPS_TRUTH, json.dumps({"label": label, "p_W": [float(x) for x in p_enu]})),
-                                )
-                            )
+                a, b = c * chunk_s, min((c + 1) * chunk_s, tl.t_end)
+                msgs = _chunk_messages(sc.robot, tl, models, rngs, a, b, t0_ns)
                 msgs.sort(key=lambda m: (m[0], m[1]))
                 for t_msg, _, m in msgs:
                     if isinstance(m, tuple):
@@ -260,17 +273,63 @@ def simulate(
                     else:
                         w.write(m)
                 if bar is not None:
-                    bar.update(task, completed=min(b, sim_duration))
-            result.counts = dict(w.counts)
+                    bar.update(task, completed=min(b, tl.duration_s))
+            return dict(w.counts)
     finally:
         if bar is not None:
             bar.stop()
-    result.wall_s = time.perf_counter() - wall0
-    result.imu_truth = imu.truth if imu is not None else None
-    result.gps_truth = list(gps.truth) if gps is not None else []
-    log.info("simulated %s: %.1f s in %.1f s wall (%.1fx real time) -> %s", sc.name, sim_duration, result.wall_s,
-             result.real_time_factor, out)
-    return result
+
+
+def _chunk_messages(robot, tl: _TruthTimeline, models: _SensorModels, rngs, a: float, b: float,
+                    t0_ns: int) -> list[tuple[int, int, Any]]:
+    """Every message of [a, b) s: (t_ns, order, message or (topic, text)), unsorted."""
+    i0 = int(np.searchsorted(tl.t_s, a - 1e-12))
+    i1 = int(np.searchsorted(tl.t_s, b - 1e-12))
+    msgs = _truth_and_imu_messages(tl, models.imu, i0, i1)
+    if models.encoders is not None:
+        j1 = min(i1 + 1, tl.t_s.size)
+        for model, dist in models.encoders:
+            frames, _ = model.frames(tl.t_s[i0:j1], dist[i0:j1], a, b)
+            msgs += [(f.t_ns, 2, f) for f in frames]
+    if models.camera is not None:
+        msgs += _camera_chunk(models.camera, robot, tl.truth, tl.t_s, a, b, t0_ns, models.jpeg_params, rngs["camera"])
+    if models.lidar is not None:
+        msgs += _lidar_chunk(models.lidar, robot, tl.truth, tl.t_s, a, b, t0_ns, rngs["lidar"])
+    if models.gps is not None:
+        msgs += _gps_messages(models.gps, models.gps_events, a, b, t0_ns)
+    return msgs
+
+
+def _truth_and_imu_messages(tl: _TruthTimeline, imu, i0: int, i1: int) -> list[tuple[int, int, Any]]:
+    """Ground-truth poses of IMU samples i0..i1-1, their IMU samples and the chunk's true biases."""
+    from pipeodo.core import types as pt
+
+    truth = tl.truth
+    sl = slice(i0, i1)
+    tn = tl.t_ns[sl]
+    q = R_to_quat_wxyz(truth.R_WB[sl])
+    p = truth.p_WB[sl]
+    msgs: list[tuple[int, int, Any]] = [(int(tn[k]), 0, pt.Pose(int(tn[k]), q[k], p[k])) for k in range(tn.size)]
+    if imu is not None and tn.size:
+        batch = imu.measure(tn, truth.R_WB[sl], truth.a_W[sl], truth.w_B[sl])
+        g, acc = batch.gyro_B, batch.accel_B
+        msgs += [(int(tn[k]), 1, pt.ImuSample(int(tn[k]), g[k], acc[k])) for k in range(tn.size)]
+        sub = np.arange(0, tn.size, max(1, int(round(tl.rate_hz / IMU_BIAS_RATE_HZ))))
+        bias = {"t_ns": tn[sub].tolist(), "gyro_bias_B": batch.gyro_bias_B[sub].tolist(),
+                "accel_bias_B": batch.accel_bias_B[sub].tolist()}
+        msgs.append((int(tn[0]), 9, (TOPIC_IMU_BIAS, json.dumps(bias))))
+    return msgs
+
+
+def _gps_messages(gps, events, a: float, b: float, t0_ns: int) -> list[tuple[int, int, Any]]:
+    """The fixes of [a, b) s and their ground truth."""
+    msgs: list[tuple[int, int, Any]] = []
+    for te, p_enu, label in events:
+        if a <= te < b:
+            tf_ns = t0_ns + int(round(te * 1e9))
+            msgs.append((tf_ns, 5, gps.fix(tf_ns, p_enu, label)))
+            msgs.append((tf_ns, 9, (TOPIC_GPS_TRUTH, json.dumps({"label": label, "p_W": [float(x) for x in p_enu]}))))
+    return msgs
 
 
 def _camera_chunk(cam, robot, truth, t_s, a, b, t0_ns, jpeg_params, rng):
