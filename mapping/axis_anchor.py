@@ -232,6 +232,36 @@ def fit_axis_anchor(
     interpolation (elbows). Steps of the ring centres the fit finds itself are breaks too, unless
     ``body_W`` shows the trajectory jumped there: then the pieces after it are moved to continue
     the axis before it (the map stays continuous where the estimate corrected itself)."""
+    s, c, ax, q = _sorted_rings(chainage_m, centre_W, axis_W, body_W)
+    seps = _separators(s, c, q, ax, breaks_m, skip_spans_m, params)
+    in_span = np.zeros(s.size, dtype=bool)
+    for _, lo, hi in seps:
+        in_span |= (s >= lo) & (s <= hi)
+    cuts = np.array(sorted({x for _, lo, hi in seps for x in (lo, hi)}))
+    piece = np.searchsorted(cuts, s, side="right") if cuts.size else np.zeros(s.size, dtype=np.int64)
+    pieces, n_groups = _group_pieces(s, c, ax, piece, in_span, seps, params)
+    delta, moved = _group_corrections(s, c, ax, in_span, pieces, params)
+    if not moved.any():
+        return AxisAnchor(np.zeros(0), np.zeros((0, 3)), 0, 0, 0.0, 0.0)
+    # the correction as a function of chainage: mean per grid cell of the moved rings (a stop puts
+    # many rings at one chainage); a cell never straddles a cut, so steps stay steps; rings in
+    # elbows and at axis steps get what the knots around them give
+    sm, dm = s[moved], delta[moved]
+    cell = np.floor((sm - sm[0]) / params.grid_m).astype(np.int64)
+    key = cell * (piece.max() + 1) + piece[moved]
+    _, inv = np.unique(key, return_inverse=True)
+    n = np.bincount(inv)
+    knot_s = np.bincount(inv, weights=sm) / n
+    knot_d = np.stack([np.bincount(inv, weights=dm[:, k]) / n for k in range(3)], axis=1)
+    o = np.argsort(knot_s, kind="stable")
+    norms = np.linalg.norm(dm, axis=1)
+    return AxisAnchor(
+        knot_s[o], knot_d[o], n_groups, int(moved.sum()), float(np.sqrt(np.mean(norms**2))), float(norms.max())
+    )
+
+
+def _sorted_rings(chainage_m, centre_W, axis_W, body_W):
+    """The finite rings sorted by chainage: (s, centre, unit axis, centre - body or None)."""
     s = np.asarray(chainage_m, dtype=np.float64).reshape(-1)
     c = np.asarray(centre_W, dtype=np.float64)
     ax = np.asarray(axis_W, dtype=np.float64)
@@ -253,22 +283,25 @@ def fit_axis_anchor(
     s, c, ax = s[ok][order], c[ok][order], ax[ok][order]
     q = None if b is None else c - b[ok][order]
     ax = ax / np.maximum(np.linalg.norm(ax, axis=1, keepdims=True), 1e-12)
-    # separators: ("elbow" | "step" | "jump" | "break" | "gap", lo, hi)
+    return s, c, ax, q
+
+
+def _separators(s, c, q, ax, breaks_m, skip_spans_m, params: AnchorParams) -> list[tuple[str, float, float]]:
+    """Spans between straight pieces: ("elbow" | "step" | "jump" | "break" | "gap", lo, hi)."""
     seps = [("elbow", float(min(x, y)), float(max(x, y))) for x, y in skip_spans_m]
     seps += [(kind, lo, hi) for lo, hi, kind in _step_spans(s, c, q, ax, params)]
     seps += [("break", float(x), float(x)) for x in breaks_m if np.isfinite(x)]
     if s.size > 1:
         for i in np.flatnonzero(np.diff(s) > params.max_gap_m):
             seps.append(("gap", float(s[i]) + 1e-9, float(s[i + 1]) - 1e-9))
-    in_span = np.zeros(s.size, dtype=bool)
-    for _, lo, hi in seps:
-        in_span |= (s >= lo) & (s <= hi)
-    cuts = np.array(sorted({x for _, lo, hi in seps for x in (lo, hi)}))
-    piece = np.searchsorted(cuts, s, side="right") if cuts.size else np.zeros(s.size, dtype=np.int64)
-    # pass 1: each piece on its own; a piece separated from the one before only by trajectory
-    # jumps joins its group, moved across the pipe by the jump (its own fit carried to the
-    # previous one's across the jump span)
-    pieces = []  # [ring indices, group, offset (3,)]
+    return seps
+
+
+def _group_pieces(s, c, ax, piece, in_span, seps, params: AnchorParams):
+    """Pass 1: each piece on its own; a piece separated from the one before only by trajectory
+    jumps joins its group, moved across the pipe by the jump (its own fit carried to the previous
+    one's across the jump span). Returns ([(ring indices, group, offset (3,))], number of groups)."""
+    pieces = []
     prev = None  # (last s, grid, fit in the group's frame)
     offset = np.zeros(3)
     group = -1
@@ -290,8 +323,13 @@ def fit_axis_anchor(
             group += 1
         pieces.append((m, group, offset.copy()))
         prev = (s[m[-1]], grid, fit + offset)
-    # pass 2: one fit per group over its pieces' centres moved by their offsets, so a short piece
-    # between two jumps is fitted with its neighbours; the jump spans' rings go onto that axis
+    return pieces, group + 1
+
+
+def _group_corrections(s, c, ax, in_span, pieces, params: AnchorParams) -> tuple[np.ndarray, np.ndarray]:
+    """Pass 2: one fit per group over its pieces' centres moved by their offsets, so a short piece
+    between two jumps is fitted with its neighbours; the jump spans' rings go onto that axis.
+    Returns (lateral correction (M, 3), which rings got one (M,))."""
     delta = np.zeros((s.size, 3))
     moved = np.zeros(s.size, dtype=bool)
     for gid in sorted({gp for _, gp, _ in pieces}):
@@ -306,21 +344,4 @@ def fit_axis_anchor(
             js = np.flatnonzero(in_span & (s > lo) & (s < hi) & ~moved)
             delta[js] = _lateral(_interp3(s[js], grid, fit) - c[js], ax[js])
             moved[js] = True
-    n_groups = group + 1
-    if not moved.any():
-        return AxisAnchor(np.zeros(0), np.zeros((0, 3)), 0, 0, 0.0, 0.0)
-    # the correction as a function of chainage: mean per grid cell of the moved rings (a stop puts
-    # many rings at one chainage); a cell never straddles a cut, so steps stay steps; rings in
-    # elbows and at axis steps get what the knots around them give
-    sm, dm = s[moved], delta[moved]
-    cell = np.floor((sm - sm[0]) / params.grid_m).astype(np.int64)
-    key = cell * (piece.max() + 1) + piece[moved]
-    _, inv = np.unique(key, return_inverse=True)
-    n = np.bincount(inv)
-    knot_s = np.bincount(inv, weights=sm) / n
-    knot_d = np.stack([np.bincount(inv, weights=dm[:, k]) / n for k in range(3)], axis=1)
-    o = np.argsort(knot_s, kind="stable")
-    norms = np.linalg.norm(dm, axis=1)
-    return AxisAnchor(
-        knot_s[o], knot_d[o], n_groups, int(moved.sum()), float(np.sqrt(np.mean(norms**2))), float(norms.max())
-    )
+    return delta, moved

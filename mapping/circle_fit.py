@@ -38,13 +38,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeodo.core.errors import PipeodoError
+from mapping.ellipse_fit import (
+    EllipseFit,
+    conic_to_ellipse,
+    ellipse_residuals,
+    fit_ellipse_direct,
+    fit_ellipse_geometric,
+)
+from mapping.least_squares import FitError, check_plane_xy, gauss_newton, lsq_cov
+
+__all__ = [  # FitError and gauss_newton are re-exported for the callers that import them from here
+    "CircleFit", "FitError", "RingFit", "fit_circle_geometric", "fit_circle_kasa", "fit_circle_taubin", "fit_ring",
+    "fit_ring_fast", "gauss_newton", "ransac_circle",
+]
 
 log = logging.getLogger(__name__)
-
-
-class FitError(PipeodoError):
-    """A geometric fit got unusable input (wrong shape, too few points, degenerate)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,16 +60,6 @@ class CircleFit:
     centre: np.ndarray  # (2,)
     radius: float
     cov: np.ndarray  # (3, 3) over (cx, cy, r)
-    rms: float
-
-
-@dataclass(frozen=True, slots=True)
-class EllipseFit:
-    centre: np.ndarray  # (2,)
-    semi_major: float
-    semi_minor: float
-    angle: float  # orientation of the major axis against plane axis e1, rad in (-pi/2, pi/2]
-    cov: np.ndarray  # (5, 5) over (cx, cy, a, b, angle)
     rms: float
 
 
@@ -98,23 +96,12 @@ class RingFit:
         return np.stack([c * n + s * u, c * n - s * u])
 
 
-def _check_xy(xy, min_points: int) -> np.ndarray:
-    xy = np.asarray(xy, dtype=np.float64)
-    if xy.ndim != 2 or xy.shape[1] != 2:
-        raise FitError(f"ring fit: expected (N, 2) plane coordinates, got shape {xy.shape}")
-    if xy.shape[0] < min_points:
-        raise FitError(f"ring fit: need at least {min_points} points, got {xy.shape[0]}")
-    if not np.isfinite(xy).all():
-        raise FitError("ring fit: plane coordinates contain NaN or inf")
-    return xy
-
-
 # --------------------------------------------------------------------------------------
 # circles
 # --------------------------------------------------------------------------------------
 def fit_circle_kasa(xy) -> tuple[np.ndarray, float]:
     """Algebraic (Kasa) fit: least squares on x^2 + y^2 + D x + E y + F = 0."""
-    xy = _check_xy(xy, 3)
+    xy = check_plane_xy(xy, 3)
     m = xy.mean(axis=0)
     q = xy - m
     A = np.column_stack([q, np.ones(len(q))])
@@ -127,7 +114,7 @@ def fit_circle_kasa(xy) -> tuple[np.ndarray, float]:
 
 def fit_circle_taubin(xy) -> tuple[np.ndarray, float]:
     """Taubin's algebraic fit (Chernov's Newton form); nearly unbiased, a good start for LS."""
-    xy = _check_xy(xy, 3)
+    xy = check_plane_xy(xy, 3)
     m = xy.mean(axis=0)
     X, Y = (xy - m).T
     Z = X * X + Y * Y
@@ -159,89 +146,9 @@ def fit_circle_taubin(xy) -> tuple[np.ndarray, float]:
     return np.array([xc, yc]) + m, float(np.sqrt(xc * xc + yc * yc + Mz))
 
 
-@dataclass(frozen=True, slots=True)
-class GNResult:
-    x: np.ndarray
-    fun: np.ndarray  # residuals at x
-    jac: np.ndarray  # Jacobian at x (unweighted)
-    iterations: int
-
-
-def gauss_newton(
-    fun, x0, jac=None, f_scale: float | None = None, max_iter: int = 20, xtol: float = 1e-9, ftol: float = 1e-10
-) -> GNResult:
-    """Small dense Levenberg-damped Gauss-Newton with Huber IRLS weights (``f_scale``; None: L2).
-
-    Cheaper than ``scipy.optimize.least_squares`` for the 3-6 parameter fits here (no per-call
-    set-up, vectorised forward-difference Jacobian when ``jac`` is None).
-    """
-    x = np.asarray(x0, dtype=np.float64).copy()
-    p = x.size
-
-    def J_of(x, r):
-        if jac is not None:
-            return jac(x)
-        h = 1e-7 * np.maximum(np.abs(x), 1e-3)
-        J = np.empty((r.size, p))
-        for k in range(p):  # p residual evaluations, each vectorised over all points
-            xk = x.copy()
-            xk[k] += h[k]
-            J[:, k] = (fun(xk) - r) / h[k]
-        return J
-
-    def cost(r):
-        if f_scale is None:
-            return 0.5 * float(r @ r)
-        a = np.abs(r)
-        return float(np.sum(np.where(a <= f_scale, 0.5 * r * r, f_scale * (a - 0.5 * f_scale))))
-
-    r = fun(x)
-    c = cost(r)
-    lam = 1e-6
-    it = 0
-    for _it in range(1, max_iter + 1):
-        J = J_of(x, r)
-        w = np.ones_like(r) if f_scale is None else np.minimum(1.0, f_scale / np.maximum(np.abs(r), 1e-300))
-        JW = J * w[:, None]
-        H = JW.T @ J
-        g = JW.T @ r
-        improved = False
-        for _ in range(10):
-            try:
-                dx = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-300), g)
-            except np.linalg.LinAlgError:
-                lam *= 10
-                continue
-            xn = x + dx
-            rn = fun(xn)
-            cn = cost(rn)
-            if np.isfinite(cn) and cn <= c:
-                small_step = c - cn <= ftol * c
-                x, r, c = xn, rn, cn
-                lam = max(lam / 10, 1e-9)
-                improved = True
-                break
-            lam *= 10
-        if not improved or small_step or np.linalg.norm(dx) <= xtol * (np.linalg.norm(x) + xtol):
-            break
-    return GNResult(x, r, J_of(x, r), it)
-
-
-def _lsq_cov(res, n_inliers: int, residuals: np.ndarray) -> tuple[np.ndarray, float]:
-    p = res.x.size
-    dof = max(n_inliers - p, 1)
-    s2 = float(residuals @ residuals) / dof
-    J = res.jac
-    try:
-        cov = s2 * np.linalg.inv(J.T @ J)
-    except np.linalg.LinAlgError:
-        cov = np.full((p, p), np.inf)
-    return cov, float(np.sqrt(s2 * dof / max(n_inliers, 1)))
-
-
 def fit_circle_geometric(xy, init: tuple[np.ndarray, float] | None = None, f_scale: float = 1e-3) -> CircleFit:
     """Orthogonal-distance circle fit (Huber loss, scale ``f_scale`` in metres)."""
-    xy = _check_xy(xy, 3)
+    xy = check_plane_xy(xy, 3)
     c0, r0 = init if init is not None else fit_circle_taubin(xy)
 
     def fun(p):
@@ -254,7 +161,7 @@ def fit_circle_geometric(xy, init: tuple[np.ndarray, float] | None = None, f_sca
 
     res = gauss_newton(fun, np.array([c0[0], c0[1], r0]), jac=jac, f_scale=f_scale)
     r = res.fun
-    cov, rms = _lsq_cov(res, len(xy), r)
+    cov, rms = lsq_cov(res, len(xy), r)
     return CircleFit(res.x[:2].copy(), float(res.x[2]), cov, rms)
 
 
@@ -278,7 +185,7 @@ def ransac_circle(
     points; sampling stops once ``confidence`` of having drawn an all-inlier triplet is
     reached for the best inlier ratio so far (at most ``iterations`` hypotheses).
     """
-    xy = _check_xy(xy, 3)
+    xy = check_plane_xy(xy, 3)
     rng = np.random.default_rng(0) if rng is None else rng
     n = len(xy)
     score_pts = xy if n <= max_score_points else xy[rng.choice(n, max_score_points, replace=False)]
@@ -301,98 +208,6 @@ def ransac_circle(
         drawn += k
     ux, uy, r = best_c
     return np.abs(np.hypot(xy[:, 0] - ux, xy[:, 1] - uy) - r) < threshold
-
-
-# --------------------------------------------------------------------------------------
-# ellipses
-# --------------------------------------------------------------------------------------
-def fit_ellipse_direct(xy) -> np.ndarray:
-    """Fitzgibbon's direct least-squares ellipse (Halir-Flusser form).
-
-    Returns the conic (A, B, C, D, E, F) of ``A x^2 + B xy + C y^2 + D x + E y + F = 0``.
-    """
-    xy = _check_xy(xy, 5)
-    m = xy.mean(axis=0)
-    s = float(np.sqrt(((xy - m) ** 2).sum(axis=1).mean())) or 1.0
-    x, y = ((xy - m) / s).T
-    D1 = np.column_stack([x * x, x * y, y * y])
-    D2 = np.column_stack([x, y, np.ones_like(x)])
-    S1, S2, S3 = D1.T @ D1, D1.T @ D2, D2.T @ D2
-    try:
-        T = -np.linalg.solve(S3, S2.T)
-    except np.linalg.LinAlgError:
-        raise FitError("ring fit: degenerate point set for an ellipse") from None
-    M = S1 + S2 @ T
-    M = np.array([M[2] / 2, -M[1], M[0] / 2])
-    w, V = np.linalg.eig(M)
-    V = np.real(V)
-    cond = 4 * V[0] * V[2] - V[1] ** 2
-    pos = np.flatnonzero(cond > 0)
-    if pos.size == 0:
-        raise FitError("ring fit: the points do not define an ellipse")
-    a1 = V[:, pos[0]]
-    A, B, C = a1
-    Dn, En, Fn = T @ a1
-    # undo the normalisation x_n = (x - m) / s
-    mx, my = m
-    D = Dn / s - 2 * A * mx / s**2 - B * my / s**2
-    E = En / s - 2 * C * my / s**2 - B * mx / s**2
-    F = Fn + (A * mx * mx + B * mx * my + C * my * my) / s**2 - (Dn * mx + En * my) / s
-    return np.array([A / s**2, B / s**2, C / s**2, D, E, F])
-
-
-def conic_to_ellipse(conic) -> tuple[np.ndarray, float, float, float]:
-    """Conic coefficients -> (centre (2,), semi_major, semi_minor, angle of the major axis)."""
-    A, B, C, D, E, F = np.asarray(conic, dtype=np.float64)
-    if A + C < 0:
-        A, B, C, D, E, F = -A, -B, -C, -D, -E, -F
-    M = np.array([[2 * A, B], [B, 2 * C]])
-    try:
-        centre = np.linalg.solve(M, [-D, -E])
-    except np.linalg.LinAlgError:
-        raise FitError("ring fit: conic has no centre (parabola)") from None
-    F0 = F + 0.5 * (D * centre[0] + E * centre[1])
-    lam, vec = np.linalg.eigh(np.array([[A, B / 2], [B / 2, C]]))
-    if not (lam[0] > 0 and F0 < 0):
-        raise FitError("ring fit: conic is not a real ellipse")
-    a, b = np.sqrt(-F0 / lam[0]), np.sqrt(-F0 / lam[1])  # lam[0] smallest -> major axis
-    u = vec[:, 0]
-    return centre, float(a), float(b), _wrap_half_pi(float(np.arctan2(u[1], u[0])))
-
-
-def _wrap_half_pi(t: float) -> float:
-    t = (t + np.pi / 2) % np.pi - np.pi / 2
-    return t if t > -np.pi / 2 else t + np.pi
-
-
-def ellipse_residuals(params, xy) -> np.ndarray:
-    """First-order orthogonal (Sampson) distances of points to the ellipse (cx, cy, a, b, angle)."""
-    cx, cy, a, b, t = params
-    c, s = np.cos(t), np.sin(t)
-    dx, dy = xy[:, 0] - cx, xy[:, 1] - cy
-    u, v = c * dx + s * dy, -s * dx + c * dy
-    g = (u / a) ** 2 + (v / b) ** 2 - 1.0
-    grad = 2.0 * np.hypot(u / (a * a), v / (b * b))
-    return g / np.maximum(grad, 1e-300)
-
-
-def fit_ellipse_geometric(xy, init=None, f_scale: float = 1e-3) -> EllipseFit:
-    """Geometric ellipse fit started from ``init`` (centre, a, b, angle) or the direct fit."""
-    xy = _check_xy(xy, 6)
-    if init is None:
-        init = conic_to_ellipse(fit_ellipse_direct(xy))
-    centre, a, b, t = init
-    if a - b < 1e-9 * a:  # near circle: the angle is free; keep the solve well posed
-        b = a * (1 - 1e-6)
-    p0 = np.array([centre[0], centre[1], a, b, t])
-    res = gauss_newton(lambda p: ellipse_residuals(p, xy), p0, f_scale=f_scale)
-    cx, cy, a, b, t = res.x
-    cov, rms = _lsq_cov(res, len(xy), res.fun)
-    if b > a:  # keep a >= b: swap axes and turn the angle by 90 deg (and the covariance)
-        a, b, t = b, a, t + np.pi / 2
-        P = np.eye(5)[[0, 1, 3, 2, 4]]
-        cov = P @ cov @ P.T
-    return EllipseFit(np.array([cx, cy]), float(abs(a)), float(abs(b)), _wrap_half_pi(float(t)), cov, rms)
 
 
 # --------------------------------------------------------------------------------------
@@ -424,7 +239,7 @@ def fit_ring(
     ``sigma_m`` is the expected point noise (``laser.stripe_sigma_m``); it sets the Huber scale
     and the floor of the inlier gate.
     """
-    xy = _check_xy(xy, 0)
+    xy = check_plane_xy(xy, 0)
     if len(xy) < max(min_points, 6):
         log.debug("ring fit: %d points < %d, skipped", len(xy), min_points)
         return None
@@ -481,7 +296,7 @@ def fit_ring_fast(
     both refitted. The centre and axes agree with :func:`fit_ring` to a fraction of the point
     noise on well-sampled rings (the algebraic fits are unbiased to first order for
     near-circles); covariances are NaN (not computed)."""
-    xy = _check_xy(xy, 0)
+    xy = check_plane_xy(xy, 0)
     if len(xy) < max(min_points, 6):
         return None
     inl = ransac_circle(xy, ransac_threshold_m, ransac_iterations, rng)

@@ -47,7 +47,7 @@ import numpy as np
 from numba import njit
 from scipy.spatial import cKDTree
 
-from mapping.circle_fit import gauss_newton
+from mapping.least_squares import gauss_newton
 from pipeodo.core.errors import PipeodoError
 
 log = logging.getLogger(__name__)
@@ -357,31 +357,62 @@ def fit_cylinder(
     if len(V) > max_ransac_points:  # bound the cost: hypotheses and scores on a random subset
         S = V[np.random.default_rng(seed).choice(len(V), max_ransac_points, replace=False)]
     Nrm = estimate_normals(V, k_normals, at=S)
-    V = S
-    cnt, a, c, r = _ransac_cylinder(
-        V,
-        Nrm,
-        iterations,
-        threshold_m,
-        np.cos(np.radians(normal_tol_deg)),
-        radius_bounds_m[0],
-        radius_bounds_m[1],
-        seed,
-    )
+    cos_tol = np.cos(np.radians(normal_tol_deg))
+    r_lo, r_hi = radius_bounds_m
+    cnt, a, c, r = _ransac_cylinder(S, Nrm, iterations, threshold_m, cos_tol, r_lo, r_hi, seed)
     if cnt < 10:
         log.debug("cylinder fit: RANSAC found no cylinder (best %d voxels)", cnt)
         return None
     inl = np.abs(cylinder_residuals(P, a, c, r)) < threshold_m
     if inl.sum() < min_points:
         return None
-    E = _tangent(a)
+    problem = _TangentCylinder(a, c)
+    res, ax, pt, rr, resid, gate = _refine(P, inl, problem, r, threshold_m, min_points)
+    ri = resid[np.abs(resid) < gate]
+    inl = np.abs(resid) < threshold_m
+    cov_x = _covariance(res, ri)
+    # express in the tangent basis of the refined axis (to first order the same as at a)
+    if ax @ P.mean(axis=0) < 0:  # point the axis away from the sensor; its perturbation flips too
+        ax = -ax
+        F = np.diag([-1.0, -1.0, 1.0, 1.0, 1.0])
+        cov_x = F @ cov_x @ F
+    lam = -(pt @ ax)
+    pt = pt + lam * ax
+    cov_x = _shift_cov(cov_x, lam)
+    return CylinderFit(
+        axis=ax,
+        point=pt,
+        radius=float(rr),
+        regularity=float(inl.mean()),
+        cov=cov_x,
+        tangent_basis=problem.E,
+        rms=float(np.sqrt(np.mean(ri**2))) if len(ri) else float("nan"),
+        n_points=int(len(P)),
+        n_inliers=int(inl.sum()),
+        n_input=n_input,
+    )
 
-    def unpack(x):
+
+class _TangentCylinder:
+    """The cylinder in 5 local parameters about a RANSAC axis ``a`` through ``c``: two for the axis
+    direction (tangent plane of the sphere at a), two for the axis point (plane orthogonal to a),
+    the radius; residuals and their analytic Jacobian for one point set."""
+
+    def __init__(self, a: np.ndarray, c: np.ndarray) -> None:
+        self.a = a
+        self.c = c
+        self.E = _tangent(a)
+
+    def unpack(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        a, c, E = self.a, self.c, self.E
         ax = a + x[0] * E[0] + x[1] * E[1]
         ax = ax / np.linalg.norm(ax)
         return ax, c + x[2] * E[0] + x[3] * E[1], x[4]
 
-    def make(Q):
+    def make(self, Q: np.ndarray):
+        """(residual function, Jacobian function) of the points Q."""
+        a, E, unpack = self.a, self.E, self.unpack
+
         def fun(x):
             ax, pt, rr = unpack(x)
             return cylinder_residuals(Q, ax, pt, rr)
@@ -402,13 +433,19 @@ def fit_cylinder(
 
         return fun, jac
 
+
+def _refine(P: np.ndarray, inl: np.ndarray, problem: _TangentCylinder, r: float, threshold_m: float,
+            min_points: int):
+    """Gauss-Newton on the cropped cloud P from the RANSAC cylinder (radius r): refit and re-gate while
+    the inliers grow, then once more on a gate from the residual spread. Returns (solver result, axis,
+    point, radius, residuals of P, that gate)."""
     fs = threshold_m / 3
     x = np.array([0.0, 0.0, 0.0, 0.0, r])
     for _ in range(6):  # refit and re-gate while the inlier set grows (LO on the raw cloud)
-        fun, jac = make(P[inl])
+        fun, jac = problem.make(P[inl])
         res = gauss_newton(fun, x, jac=jac, f_scale=fs)
         x = res.x
-        ax, pt, rr = unpack(x)
+        ax, pt, rr = problem.unpack(x)
         resid = cylinder_residuals(P, ax, pt, rr)
         new = np.abs(resid) < threshold_m
         grew = new.sum() > inl.sum() * 1.001
@@ -418,39 +455,22 @@ def fit_cylinder(
     # second pass with a gate from the residual spread itself (3 robust sigma, never wider
     # than threshold_m): sparse outliers near the wall then hardly pull the fit
     mad = 1.4826 * float(np.median(np.abs(resid[inl])))
-    ref = np.abs(resid) < min(threshold_m, max(3.0 * mad, 1e-4))
+    gate = min(threshold_m, max(3.0 * mad, 1e-4))
+    ref = np.abs(resid) < gate
     if ref.sum() >= min_points:
         inl = ref
-    fun, jac = make(P[inl])
+    fun, jac = problem.make(P[inl])
     res = gauss_newton(fun, res.x, jac=jac, f_scale=fs)
-    ax, pt, rr = unpack(res.x)
-    resid = cylinder_residuals(P, ax, pt, rr)
-    ri = resid[np.abs(resid) < min(threshold_m, max(3.0 * mad, 1e-4))]
-    inl = np.abs(resid) < threshold_m
+    ax, pt, rr = problem.unpack(res.x)
+    return res, ax, pt, rr, cylinder_residuals(P, ax, pt, rr), gate
+
+
+def _covariance(res, ri: np.ndarray) -> np.ndarray:
+    """``s^2 (J^T J)^-1`` over the 5 parameters, s^2 from the gated residuals ``ri``."""
     dof = max(len(ri) - 5, 1)
     s2 = float(ri @ ri) / dof
     J = res.jac
     try:
-        cov_x = s2 * np.linalg.inv(J.T @ J)
+        return s2 * np.linalg.inv(J.T @ J)
     except np.linalg.LinAlgError:
-        cov_x = np.full((5, 5), np.inf)
-    # express in the tangent basis of the refined axis (to first order the same as at a)
-    if ax @ P.mean(axis=0) < 0:  # point the axis away from the sensor; its perturbation flips too
-        ax = -ax
-        F = np.diag([-1.0, -1.0, 1.0, 1.0, 1.0])
-        cov_x = F @ cov_x @ F
-    lam = -(pt @ ax)
-    pt = pt + lam * ax
-    cov_x = _shift_cov(cov_x, lam)
-    return CylinderFit(
-        axis=ax,
-        point=pt,
-        radius=float(rr),
-        regularity=float(inl.mean()),
-        cov=cov_x,
-        tangent_basis=E,
-        rms=float(np.sqrt(np.mean(ri**2))) if len(ri) else float("nan"),
-        n_points=int(len(P)),
-        n_inliers=int(inl.sum()),
-        n_input=n_input,
-    )
+        return np.full((5, 5), np.inf)

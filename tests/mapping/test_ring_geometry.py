@@ -4,14 +4,8 @@ import numpy as np
 import pytest
 from mapping_synth import default_camera, dist_to_cylinder, ring_on_cylinder
 
-from mapping.circle_fit import (
-    FitError,
-    conic_to_ellipse,
-    fit_circle_kasa,
-    fit_circle_taubin,
-    fit_ellipse_direct,
-    fit_ring,
-)
+from mapping.circle_fit import FitError, fit_circle_kasa, fit_circle_taubin, fit_ring
+from mapping.ellipse_fit import conic_to_ellipse, fit_ellipse_direct
 from mapping.ring_triangulate import LaserPlane, triangulate_ring
 from pipeodo.core.config import LaserConfig, RobotDescription
 
