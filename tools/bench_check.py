@@ -4,10 +4,10 @@
                                               [--ground-truth | --estimator] [--sensors imu,can]
                                               [--generic-decode] [--out DIR]
 
-Runs :func:`pipeodo.app.commands.check.run_check` in this process and prints one Markdown row per
+Runs :func:`pipeodo.app.check.engine.run_check` in this process and prints one Markdown row per
 log for BENCHMARKS.md: machine, date, log length, trajectory source, CPU seconds, real-time
 factor (log s / CPU s; > 10 meets "a 10-minute log in under 60 s on one core"), the CPU per
-stage from ``summary["cpu_s"]``, the estimator's own split (message loop, of which the
+stage from ``result.cpu_s``, the estimator's own split (message loop, of which the
 front-ends), and the rings of the coarse and the refining pass. The trajectory is what
 ``pipeodo check LOG -o REPORT`` uses by default (the ES-UKF with IMU + CAN) unless
 ``--ground-truth`` (the check's own cost) or ``--sensors``. ``--generic-decode`` reads every
@@ -32,7 +32,8 @@ from benchmachine import cpu_model  # noqa: E402  (tools/ is on sys.path when ru
 def _row(log: Path, a, machine: str, date: str) -> str:
     import json
 
-    from pipeodo.app.commands.check import ESTIMATOR_SENSORS, run_check
+    from pipeodo.app.check.engine import run_check
+    from pipeodo.app.check.options import ESTIMATOR_SENSORS, CheckOptions
 
     if a.generic_decode:
         import pipeodo.services.io.reader as reader
@@ -49,26 +50,27 @@ def _row(log: Path, a, machine: str, date: str) -> str:
         with tempfile.TemporaryDirectory() as tmp:
             rep = (a.out / log.name) if a.out is not None else Path(tmp) / "rep"
             t0 = time.process_time()
-            s = run_check(log, rep, ground_truth=a.ground_truth, ring_stride=a.stride, progress=False, refine=not a.no_refine,
-                          sensors=a.sensors)
+            opts = CheckOptions(ground_truth=a.ground_truth, ring_stride=a.stride, refine=not a.no_refine,
+                                sensors=a.sensors or ESTIMATOR_SENSORS)
+            r = run_check(log, rep, opts)
             cpu = time.process_time() - t0
             est_path = rep / "estimate" / "summary.json"
             est = json.loads(est_path.read_text()) if est_path.is_file() else None
     finally:
         if a.generic_decode:
             reader.open_log = real
-    stages = ", ".join(f"{k} {v:.2f}" for k, v in s.get("cpu_s", {}).items())
+    stages = ", ".join(f"{k} {v:.2f}" for k, v in r.cpu_s.items())
     split = "-"
     if est is not None:
         fe = sum((est.get("frontends") or {}).get("cpu_s", {}).values())
         split = f"loop {est['cpu_s']:.2f}, front-ends {fe:.2f}"
-    rp = s.get("ring_passes") or {}
-    traj = s["trajectory_source"]
+    rp = r.ring_passes
+    traj = r.trajectory_source
     if traj == "ES-UKF estimate":
         traj += f" ({a.sensors or ESTIMATOR_SENSORS})"
     return (f"| {machine} | {date} | {log.name} (stride {a.stride}{', refine' if not a.no_refine else ''}{', generic decode' if a.generic_decode else ''}) | "
-            f"{traj} | {s['duration_s']:.1f} | {cpu:.2f} | {s['duration_s'] / cpu:.1f} | {stages} | {split} | "
-            f"{rp.get('coarse_rings', 0)} + {rp.get('refined_rings', 0)} |")
+            f"{traj} | {r.duration_s:.1f} | {cpu:.2f} | {r.duration_s / cpu:.1f} | {stages} | {split} | "
+            f"{rp.coarse_rings} + {rp.refined_rings} |")
 
 
 def main() -> None:

@@ -28,8 +28,11 @@ def short_log(tmp_path_factory):
 
 
 def test_default_estimator_fuses_imu_and_can_and_the_log_is_opened_once(short_log, monkeypatch):
-    import pipeodo.services.io.reader as reader
-    from pipeodo.app.commands.check import ESTIMATOR_SENSORS, run_check
+    from pipeodo.app.check.engine import run_check
+    from pipeodo.app.check.options import ESTIMATOR_SENSORS, CheckOptions
+    from pipeodo.app.check.result import summary_dict
+    from pipeodo.app.commands import check as check_cmd
+    from pipeodo.services.io import reader
 
     tmp, log = short_log
     opened = []
@@ -40,31 +43,32 @@ def test_default_estimator_fuses_imu_and_can_and_the_log_is_opened_once(short_lo
         return real(path, robot)
 
     monkeypatch.setattr(reader, "open_log", counting)
-    s = run_check(log, tmp / "rep", progress=False)
+    r = run_check(log, tmp / "rep")
     assert opened == [log]
-    assert ESTIMATOR_SENSORS == "imu,can"
-    assert s["trajectory_source"] == "ES-UKF estimate"
-    assert "encoder" in s["estimator_sensors"] and "imu" in s["estimator_sensors"]
-    assert not {"visual_velocity", "cylinder_axis", "icp"} & set(s["estimator_sensors"])
+    assert ESTIMATOR_SENSORS == "imu,can" and CheckOptions().sensors == ESTIMATOR_SENSORS == check_cmd.ESTIMATOR_SENSORS
+    assert r.trajectory_source == "ES-UKF estimate"
+    assert "encoder" in r.estimator_sensors and "imu" in r.estimator_sensors
+    assert not {"visual_velocity", "cylinder_axis", "icp"} & set(r.estimator_sensors)
     est = json.loads((tmp / "rep" / "estimate" / "summary.json").read_text())
     assert est["frontends"] is None and est["counts"]["imu"] > 1000
     # the rings still come from the camera in the check's own pass, placed on the estimate
-    assert s["ring_passes"]["coarse_rings"] > 10 and abs(s["diameter_mm"] - 304.8) < 3.0
-    assert s["distance"]["estimate_m"] == pytest.approx(s["distance"]["encoder_m"], abs=0.1)
+    assert r.ring_passes.coarse_rings > 10 and abs(r.diameter.measured.median_mm - 304.8) < 3.0
+    assert r.distance.estimate_m == pytest.approx(r.distance.encoder_m, abs=0.1)
+    s = summary_dict(r)
+    assert s == json.loads((tmp / "rep" / "summary.json").read_text())
     from rich.console import Console
 
-    from pipeodo.app.commands.check import _print_summary
-
     con = Console(record=True, width=200)
-    _print_summary(con, s)
+    check_cmd.print_summary(con, s)
     assert "trajectory: ES-UKF estimate fusing encoder, imu, nonholonomic, straight_pipe, zupt" in con.export_text()
 
 
 def test_sensors_option_reaches_the_estimator(short_log):
-    from pipeodo.app.commands.check import run_check
+    from pipeodo.app.check.engine import run_check
+    from pipeodo.app.check.options import CheckOptions
 
     tmp, log = short_log
-    s = run_check(log, tmp / "rep_vv", progress=False, sensors="imu,can,camera")
-    assert "visual_velocity" in s["estimator_sensors"]
+    r = run_check(log, tmp / "rep_vv", CheckOptions(sensors="imu,can,camera"))
+    assert "visual_velocity" in r.estimator_sensors
     est = json.loads((tmp / "rep_vv" / "estimate" / "summary.json").read_text())
     assert est["frontends"] is not None and est["frontends"]["processed"]["visual"] > 0

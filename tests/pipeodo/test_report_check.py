@@ -44,15 +44,16 @@ def joint_log(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def joint_report(joint_log):
-    from pipeodo.app.commands.check import run_check
+    from pipeodo.app.check.engine import run_check
+    from pipeodo.app.check.options import CheckOptions
 
     tmp, log = joint_log
-    summary = run_check(log, tmp / "report", ground_truth=True, start_chainage_m=101.8, progress=False)  # fast path: stride 4 + refinement
-    return tmp / "report", summary
+    result = run_check(log, tmp / "report", CheckOptions(ground_truth=True, start_chainage_m=101.8))  # fast path: stride 4 + refinement
+    return tmp / "report", result
 
 
 def test_check_finds_the_dislocation_and_the_diameter(joint_report):
-    out, summary = joint_report
+    out, _ = joint_report
     s = json.loads((out / "summary.json").read_text())
     assert abs(s["diameter_mm"] - 304.8) < 1.0  # median over the run: mostly the nominal section
     assert s["nominal_diameter_mm"] == pytest.approx(304.8)
@@ -73,7 +74,7 @@ def test_check_finds_the_dislocation_and_the_diameter(joint_report):
 def test_check_writes_every_output_and_says_why_no_georef(joint_report):
     from mapping.ring_map import read_ply
 
-    out, summary = joint_report
+    out, result = joint_report
     html = (out / "report.html").read_text()
     assert "Missing in this log: lidar" in html and "DIAMETER MISMATCH" not in html
     assert html.count("data:image/png;base64,") == 3
@@ -92,15 +93,16 @@ def test_check_writes_every_output_and_says_why_no_georef(joint_report):
     assert abs(np.median(r[after]) - 0.1614) < 0.003
     # the map is registered on the pipe axis by default; with the true trajectory that moves the
     # rings by a fraction of a millimetre (the joint's step is kept: the radii above)
-    anchor = summary["ring_map_anchor"]
+    anchor = result.ring_map_anchor.anchor
     assert anchor["rings_moved"] > 0 and anchor["max_correction_mm"] < 1.0
     dev = ply["deviation_mm"]
     assert np.isfinite(dev).all()
     assert abs(np.median(dev[before])) < 1.5 and abs(np.median(dev[after]) - 9.0) < 1.5
-    rows = list(csv.DictReader(open(out / "frames.csv")))
-    assert len(rows) == summary["rings"] and rows[0]["latitude"] == ""
+    with open(out / "frames.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == result.diameter.measured.rings and rows[0]["latitude"] == ""
     # one GPS fix (entry) in 8.5 s: the heading needs the second marker
-    assert any("second marker" in n for n in summary["notes"])
+    assert any("second marker" in n for n in result.notes)
     assert not (out / "run.geojson").exists()
 
 
@@ -110,7 +112,6 @@ def test_check_cli_without_camera_says_what_is_missing(joint_log, tmp_path):
     from pipeodo.app.cli import app
     from pipeodo.services.sim.simulate import simulate
 
-    tmp, _ = joint_log
     log = tmp_path / "imu_only"
     simulate(_scenario(tmp_path, 50.0, 1.0), log, duration_s=2.0, sensors="imu,can", progress=False)
     res = CliRunner().invoke(app, ["check", str(log), "-o", str(tmp_path / "rep"), "--ground-truth", "--no-progress"])
@@ -124,7 +125,7 @@ def test_check_cli_without_camera_says_what_is_missing(joint_log, tmp_path):
 
 
 def test_check_reports_the_fogged_stretch_with_chainage(joint_report):
-    out, summary = joint_report
+    out, _ = joint_report
     s = json.loads((out / "summary.json").read_text())
     cam = s["sensors"]["camera"]
     assert cam["verdict"] == "degraded"
@@ -143,12 +144,15 @@ def test_check_reports_the_fogged_stretch_with_chainage(joint_report):
 
 
 def test_check_flags_the_stormwater_diameter_mismatch(tmp_path):
-    from pipeodo.app.commands.check import run_check
+    from pipeodo.app.check.engine import run_check
+    from pipeodo.app.check.options import CheckOptions
     from pipeodo.services.sim.simulate import simulate
 
     log = tmp_path / "storm"
     simulate(_scenario(tmp_path, 0.6, 0.5, name="stormwater-18in"), log, duration_s=4.0, sensors="imu,can,camera", progress=False)
-    s = run_check(log, tmp_path / "rep", ground_truth=True, progress=False)
-    assert abs(s["diameter_mm"] - 457.2) < 2.0 and s["nominal_diameter_mm"] == pytest.approx(609.6)
-    assert s["diameter_mismatch"] is True
+    r = run_check(log, tmp_path / "rep", CheckOptions(ground_truth=True))
+    assert abs(r.diameter.measured.median_mm - 457.2) < 2.0 and r.diameter.nominal_mm == pytest.approx(609.6)
+    assert r.diameter.mismatch is True
+    s = json.loads((tmp_path / "rep" / "summary.json").read_text())
+    assert s["diameter_mismatch"] is True and s["diameter_mm"] == pytest.approx(r.diameter.measured.median_mm)
     assert "DIAMETER MISMATCH" in (tmp_path / "rep" / "report.html").read_text()

@@ -1,0 +1,129 @@
+"""Watchers the log pass feeds one message at a time: encoder distance and CAN losses, IMU saturation."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivers.can.decode import EncoderDecoder, unwrap_ticks
+from pipeodo.app.check.result import HealthInterval
+from pipeodo.app.check.thresholds import IMU_BLOCK, IMU_SATURATION_FRACTION
+
+
+@dataclass
+class CanHealth:
+    """Per encoder decoder: its counters (frames seen, decoded, garbled, estimated lost); the bus's error frames."""
+
+    decoders: dict[str, dict]
+    error_frames: int = 0
+
+
+@dataclass
+class ImuHealth:
+    """IMU samples checked, saturated, non-finite; the saturated stretches."""
+
+    samples: int
+    saturated: int
+    nonfinite: int
+    saturated_intervals: list[HealthInterval] = field(default_factory=list)
+
+
+class EncoderDistance:
+    """Distance by encoder (metres) from the CAN frames fed one at a time: the tether if there
+    is one, else the mean of the wheels."""
+
+    def __init__(self, robot):
+        self.decs = [EncoderDecoder(e) for e in robot.encoders]
+        self.first: dict[str, int] = {}
+        self.last: dict[str, int] = {}
+        self.error_frames = 0
+
+    def feed(self, frame) -> None:
+        if frame.is_error:
+            self.error_frames += 1
+            return
+        for d in self.decs:
+            r = d.decode(frame)
+            if r is None:
+                continue
+            name = d.cfg.name
+            self.last[name] = unwrap_ticks(self.last.get(name), int(r.ticks), int(r.bits))
+            self.first.setdefault(name, self.last[name])
+
+    def health(self) -> CanHealth:
+        return CanHealth({d.cfg.name: d.stats.as_dict() for d in self.decs}, self.error_frames)
+
+    def result(self) -> float | None:
+        dist = {
+            d.cfg.name: abs(self.last[d.cfg.name] - self.first[d.cfg.name]) * d.cfg.metres_per_tick
+            for d in self.decs
+            if d.cfg.name in self.last
+        }
+        if not dist:
+            return None
+        tethers = [dist[d.cfg.name] for d in self.decs if d.cfg.kind == "tether" and d.cfg.name in dist]
+        vals = tethers or list(dist.values())
+        return float(sum(vals) / len(vals))
+
+
+class ImuWatch:
+    """IMU samples fed one at a time, checked in vectorised blocks: samples with an axis at
+    its range (saturated: ``>= IMU_SATURATION_FRACTION`` of ``gyro_range_rad_s`` /
+    ``accel_range_m_s2``) and non-finite samples, with the log seconds of the saturated ones."""
+
+    def __init__(self, cfg, start_ns: int, block: int = IMU_BLOCK):
+        self.g_rng = IMU_SATURATION_FRACTION * float(cfg.gyro_range_rad_s)
+        self.a_rng = IMU_SATURATION_FRACTION * float(cfg.accel_range_m_s2)
+        self.start_ns, self.block = start_ns, block
+        self._t: list[int] = []
+        self._v: list = []
+        self.n = self.n_saturated = self.n_nonfinite = 0
+        self.saturated_t: list[float] = []
+
+    def feed(self, m) -> None:
+        self._t.append(m.t_ns)
+        self._v.append((m.gyro_B, m.accel_B))
+        if len(self._t) >= self.block:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self._t:
+            return
+        g = np.array([v[0] for v in self._v], dtype=np.float64)
+        a = np.array([v[1] for v in self._v], dtype=np.float64)
+        t = np.array(self._t, dtype=np.int64)
+        bad = ~(np.isfinite(g).all(axis=1) & np.isfinite(a).all(axis=1))
+        with np.errstate(invalid="ignore"):
+            sat = (np.abs(g) >= self.g_rng).any(axis=1) | (np.abs(a) >= self.a_rng).any(axis=1)
+        self.n += t.size
+        self.n_nonfinite += int(bad.sum())
+        self.n_saturated += int(sat.sum())
+        self.saturated_t.extend(((t[sat] - self.start_ns) * 1e-9).tolist())
+        self._t, self._v = [], []
+
+    def health(self, gap_s: float) -> ImuHealth:
+        """Flush and sum up; saturated samples closer than ``gap_s`` make one interval."""
+        self.flush()
+        return ImuHealth(
+            self.n,
+            self.n_saturated,
+            self.n_nonfinite,
+            runs(self.saturated_t, gap_s=gap_s, min_len=1, source="imu", cause="IMU saturated"),
+        )
+
+
+def runs(
+    t: list[float], gap_s: float, min_len: int = 3, source: str = "camera", cause: str = "laser ring lost"
+) -> list[HealthInterval]:
+    """Intervals of at least ``min_len`` times closer than ``gap_s`` to each other."""
+    out, start, prev, n = [], None, None, 0
+    for x in t:
+        if prev is None or x - prev > gap_s:
+            if start is not None and n >= min_len:
+                out.append(HealthInterval(source, start, prev, cause))
+            start, n = x, 0
+        prev, n = x, n + 1
+    if start is not None and n >= min_len:
+        out.append(HealthInterval(source, start, prev, cause))
+    return out
