@@ -31,8 +31,7 @@ import html
 import math
 from pathlib import Path
 
-M_PER_FT = 0.3048
-MM_PER_IN = 25.4
+from pipeodo.core.units import M_PER_FT, MM_PER_IN
 
 _VERDICTS = {
     "ok": ("OK", "#1b7f3b"),
@@ -220,7 +219,7 @@ def _intervals(summary: dict) -> str:
            "<th>from [m]</th><th>to [m]</th><th>from [ft]</th><th>to [ft]</th><th>cause</th></tr>"]
     for r in iv:
         a, b = r.get("start_chainage_m"), r.get("end_chainage_m")
-        ft = (lambda x: None if x is None else x / 0.3048)
+        ft = (lambda x: None if x is None else x / M_PER_FT)
         out.append(f"<tr><td>{_e(r.get('source', ''))}</td><td class='num'>{_num(r.get('start_s'), 1)}</td>"
                    f"<td class='num'>{_num(r.get('end_s'), 1)}</td><td class='num'>{_num(a, 2)}</td><td class='num'>{_num(b, 2)}</td>"
                    f"<td class='num'>{_num(ft(a), 1)}</td><td class='num'>{_num(ft(b), 1)}</td><td>{_e(r.get('cause', ''))}</td></tr>")

@@ -13,9 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeodo.core.units import M_PER_FT, MM_PER_IN
+
 logger = logging.getLogger(__name__)
 
-M_PER_FT = 0.3048
 _DPI = 110
 
 
@@ -89,7 +90,7 @@ def plot_plan_elevation(path, chainage_m, p_xyz, elbows=(), defects=(), frame: s
 
 
 def plot_diameter_oor(
-    path, chainage_m, diameter_mm, nominal_diameter_mm: float | None, ovality_pct=None, oor_max_pct=None, defects=(), tolerance_mm: float = 25.4,
+    path, chainage_m, diameter_mm, nominal_diameter_mm: float | None, ovality_pct=None, oor_max_pct=None, defects=(), tolerance_mm: float = MM_PER_IN,
     blind_spans=(),
 ) -> Path | None:
     """Mean diameter against chainage with the nominal and its tolerance band; ovality and OOR below.
