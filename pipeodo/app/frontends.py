@@ -481,33 +481,3 @@ class FrontEnds:
             "fog_intervals": self.fog_intervals(),
             "selection": self.selector.summary(t_end_s),
         }
-
-
-def ring_diameter_report(rings: list[RingProfile], chainage_fn=None, nominal_m: float | None = None, bin_m: float = 5.0, t0_ns: int = 0) -> dict:
-    """Laser-ring diameter: median over the run and per chainage bin, against the records.
-
-    chainage_fn(t_ns array) -> (N,) metres travelled (the estimate's path length); nominal_m:
-    the robot's pipe records (``robot.pipe.nominal_diameter_m``).
-    """
-    if not rings:
-        return {"n_rings": 0}
-    t = np.array([r.t_ns for r in rings], dtype=np.int64)
-    D = np.array([r.diameter_m for r in rings])
-    med = float(np.median(D))
-    out = {"n_rings": int(D.size), "median_m": med, "median_in": med / 0.0254, "p05_m": float(np.percentile(D, 5)), "p95_m": float(np.percentile(D, 95))}
-    # nominal pipe sizes in inches: the reported size is the nearest
-    sizes = np.array([4, 6, 8, 10, 12, 15, 18, 21, 24, 27, 30, 36, 42, 48])
-    out["nominal_size_in"] = int(sizes[np.argmin(np.abs(sizes - med / 0.0254))])
-    if nominal_m is not None:
-        out["records_m"] = float(nominal_m)
-        out["records_in"] = float(nominal_m) / 0.0254
-        out["mismatch_m"] = med - float(nominal_m)
-    if chainage_fn is not None:
-        s = np.asarray(chainage_fn(t), dtype=np.float64)
-        bins = np.floor(s / bin_m).astype(int)
-        rows = []
-        for b in np.unique(bins):
-            sel = bins == b
-            rows.append({"from_m": float(b * bin_m), "to_m": float((b + 1) * bin_m), "n": int(sel.sum()), "median_m": float(np.median(D[sel]))})
-        out["per_chainage"] = rows
-    return out

@@ -7,7 +7,7 @@ import pytest
 
 from pipeodo.app.cli import main
 from pipeodo.core.errors import ConfigError
-from pipeodo.app.pipeline import parse_sensors
+from pipeodo.app.session import parse_sensors
 
 
 @pytest.fixture(scope="module")

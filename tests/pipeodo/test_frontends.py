@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from pipeodo.core.errors import ConfigError
-from pipeodo.app.frontends import FrontEnds, FrontendRates, increment_to_body, ring_diameter_report
+from pipeodo.app.frontends import FrontEnds, FrontendRates, increment_to_body
+from pipeodo.app.pipeline import ring_diameter_report
 from pipeodo.core.lie import se3_inverse, so3_exp, so3_log
 from pipeodo.core.types import BodyVelocity, CylinderAxisObservation, ImageFrame, PointCloud, RelativePose, RingProfile
 
@@ -195,7 +196,8 @@ def test_ring_report_says_18_inches_against_24_in_records():
 def test_pipeline_with_all_sensors_reports_frontends(tmp_path):
     import json
 
-    from pipeodo.app.pipeline import parse_sensors, run_log
+    from pipeodo.app.pipeline import run_log
+    from pipeodo.app.session import parse_sensors
     from pipeodo.services.sim.simulate import simulate
 
     assert parse_sensors("imu,can,camera,lidar,-icp") == {"imu", "encoder", "zupt", "nonholonomic", "straight_pipe", "visual_velocity", "cylinder_axis"}

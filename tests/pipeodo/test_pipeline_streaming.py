@@ -2,26 +2,26 @@
 
 import numpy as np
 
-import pipeodo.app.pipeline as pipeline
+from pipeodo.app import pipeline, session
+from pipeodo.core.trajectory import read_tum
 from pipeodo.services.io import open_log
 from pipeodo.services.sim.simulate import simulate
-from pipeodo.core.trajectory import read_tum
 
 
 def test_streamed_outputs_equal_the_unbounded_run(tmp_path, monkeypatch):
     log = tmp_path / "log"
     simulate("elbows-12in", log, duration_s=130.0, sensors="imu,can", progress=False)
     kept = []
-    orig = pipeline._StreamedOutputs.add
+    orig = session.StreamedOutputs.add
 
     def spy(self, t_ns, p, q, odo):
         kept.append(len(t_ns))
         return orig(self, t_ns, p, q, odo)
 
-    monkeypatch.setattr(pipeline._StreamedOutputs, "add", spy)
+    monkeypatch.setattr(session.StreamedOutputs, "add", spy)
     a = pipeline.run_log(log, tmp_path / "streamed", progress=False)
     n_chunks = len(kept)
-    monkeypatch.setattr(pipeline, "FORGET_EVERY_S", 1e9)  # never forget: everything at the end
+    monkeypatch.setattr(session, "FORGET_EVERY_S", 1e9)  # never forget: everything at the end
     kept.clear()
     b = pipeline.run_log(log, tmp_path / "whole", progress=False)
     assert n_chunks >= 3 and len(kept) == 1  # the first run handed rows over during the replay

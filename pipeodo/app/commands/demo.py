@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -12,7 +11,7 @@ DEFAULT_SCENARIO = "elbows-12in"
 
 def command(
     out: Path = typer.Option(Path("pipeodo-demo"), "-o", "--out", help="Directory for the simulated log and the outputs."),
-    duration: Optional[float] = typer.Option(None, "--duration", help="Seconds of the mission to simulate (default: the whole mission, ~100 m, ~8.5 min of log)."),
+    duration: float | None = typer.Option(None, "--duration", help="Seconds of the mission to simulate (default: the whole mission, ~100 m, ~8.5 min of log)."),
     scenario: str = typer.Option(DEFAULT_SCENARIO, "--scenario", help="Shipped scenario name or TOML path."),
     sensors: str = typer.Option("imu,can", "--sensors", help="Sensors to simulate and fuse."),
 ) -> None:
@@ -20,13 +19,14 @@ def command(
     import json
     import shutil
 
+    from pipeodo.app.commands.run import rich_progress
+    from pipeodo.app.pipeline import run_log
     from pipeodo.core.errors import LogError
+    from pipeodo.core.trajectory import read_tum
     from pipeodo.services.eval import evaluate
     from pipeodo.services.io import open_log
-    from pipeodo.app.pipeline import run_log
-    from pipeodo.services.sim.simulate import simulate
-    from pipeodo.core.trajectory import read_tum
     from pipeodo.services.io.ground_truth import ground_truth_from_log
+    from pipeodo.services.sim.simulate import simulate
 
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "log"
@@ -38,7 +38,7 @@ def command(
     typer.echo(f"simulating {'the whole mission' if duration is None else f'{duration:.0f} s'} of {scenario} ({sim_sensors}) ...")
     res = simulate(scenario, log_path, duration_s=duration, sensors=sim_sensors, progress=True)
     est_dir = out / "estimate"
-    s = run_log(log_path, est_dir, sensors=sensors, progress=True)
+    s = run_log(log_path, est_dir, sensors=sensors, progress=rich_progress)
     with open_log(log_path) as lg:
         gt = ground_truth_from_log(lg)
     ev = evaluate(read_tum(est_dir / "trajectory.tum"), gt)

@@ -3,24 +3,42 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List, Optional
 
 import typer
+
+
+def rich_progress(total_s: float):
+    """The terminal's progress bar over log seconds (a :class:`pipeodo.app.pipeline.Progress`)."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    bar = Progress(TextColumn("estimating"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f} s"),
+                   TimeRemainingColumn(), transient=True)
+    task = bar.add_task("run", total=max(total_s, 1e-9))
+    bar.start()
+
+    class _Bar:
+        def update(self, done_s: float) -> None:
+            bar.update(task, completed=done_s)
+
+        def close(self) -> None:
+            bar.stop()
+
+    return _Bar()
 
 
 def command(
     log: Path = typer.Argument(..., help="Run log (rosbag2/MCAP directory, or any ROS 1/2 bag with -c)."),
     out: Path = typer.Option(..., "-o", "--out", help="Output directory: trajectory.tum, summary.json, odometry/ (bag)."),
-    config: Optional[Path] = typer.Option(None, "-c", "--config", help="Robot description TOML (default: the one embedded in the log)."),
-    sensors: Optional[str] = typer.Option(None, "--sensors", help="Sensors to fuse: imu,can,wheel_odometry,camera,lidar (default all in the log); '-zupt', '-icp', '-cylinder_axis' ... drops a model."),
-    rates: Optional[str] = typer.Option(None, "--rates", help="Front-end processing rates, e.g. ring=2,visual=5,lidar=2 (Hz; 0 switches one off)."),
-    overrides: Optional[List[str]] = typer.Option(None, "--set", help="Override a robot setting, e.g. --set filter.max_lag_s=0.5 (repeatable)."),
+    config: Path | None = typer.Option(None, "-c", "--config", help="Robot description TOML (default: the one embedded in the log)."),
+    sensors: str | None = typer.Option(None, "--sensors", help="Sensors to fuse: imu,can,wheel_odometry,camera,lidar (default all in the log); '-zupt', '-icp', '-cylinder_axis' ... drops a model."),
+    rates: str | None = typer.Option(None, "--rates", help="Front-end processing rates, e.g. ring=2,visual=5,lidar=2 (Hz; 0 switches one off)."),
+    overrides: list[str] | None = typer.Option(None, "--set", help="Override a robot setting, e.g. --set filter.max_lag_s=0.5 (repeatable)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     refine_window: bool = typer.Option(False, "--refine-window", help="Refine a keyframe window every filter.refine_every_s when compute allows (fusion.window)."),
 ) -> None:
     """Estimate the trajectory of LOG; write OUT/trajectory.tum, OUT/summary.json and an odometry bag."""
-    from pipeodo.core.config import apply_overrides, load_robot
     from pipeodo.app.pipeline import run_log
+    from pipeodo.core.config import apply_overrides, load_robot
 
     robot = None
     if config is not None or overrides:
@@ -33,7 +51,7 @@ def command(
                 robot = lg.robot
         if overrides:
             robot = apply_overrides(robot, list(overrides))
-    s = run_log(log, out, robot=robot, sensors=sensors, progress=not quiet, rates=rates, estimator_options={"refine_window": refine_window})
+    s = run_log(log, out, robot=robot, sensors=sensors, progress=False if quiet else rich_progress, rates=rates, estimator_options={"refine_window": refine_window})
     nis = ", ".join(f"{k} {v['mean']:.2f} (m={v['dim']}, {100 * v['band_fraction']:.0f}% in band)" for k, v in s["nis"].items() if v["mean"] is not None)
     typer.echo(
         f"{s['duration_s']:.1f} s of log in {s['wall_s']:.1f} s ({s['realtime_factor']:.0f}x real time), "
