@@ -91,7 +91,7 @@ def main() -> None:
 
     from pipeodo.core.config import RobotDescription, apply_overrides
     from pipeodo.app.live import run_session
-    from pipeodo.app.live_sim import SimRig
+    from pipeodo.app.live.sim_rig import SimRig
 
     robot = RobotDescription()
     if args.image_scale != 1.0:

@@ -89,7 +89,10 @@ class FrontendRates:
 
 
 @dataclass
-class _Decimator:
+class Decimator:
+    """Keeps a frame when at least ``1/rate`` (minus half a source period) has passed since the
+    last one kept; a frame it does not keep leaves its state as it was."""
+
     rate_hz: float
     source_hz: float
     last_ns: int | None = None
@@ -101,6 +104,16 @@ class _Decimator:
             self.last_ns = int(t_ns)
             return True
         return False
+
+
+def make_decimators(robot, rates: FrontendRates, enabled) -> tuple[Decimator, Decimator, Decimator]:
+    """(ring, visual, lidar): the front-ends' decimation (:class:`FrontEnds` and the live runner's
+    admission of frames, :class:`pipeodo.app.live.estimator.FrameAdmission`, use the same)."""
+    enabled = set(enabled)
+    half = robot.camera.rate_hz  # visual and profile frames each at the camera rate, interleaved
+    return (Decimator(rates.ring_hz if "ring" in enabled else 0.0, half),
+            Decimator(rates.visual_hz if "visual_velocity" in enabled else 0.0, half),
+            Decimator(rates.lidar_hz if ({"cylinder_axis", "icp"} & enabled) else 0.0, robot.lidar.rate_hz))
 
 
 def _se3_inv(T: np.ndarray) -> np.ndarray:
@@ -178,10 +191,7 @@ class FrontEnds:
         self.T_BC = robot.camera.T_BC.matrix()
         self.T_BL = robot.lidar.T_BL.matrix()
         self.T_LB = _se3_inv(self.T_BL)
-        half = robot.camera.rate_hz  # visual and profile frames each at the camera rate, interleaved
-        self.dec_ring = _Decimator(self.rates.ring_hz if "ring" in self.enabled else 0.0, half)
-        self.dec_vis = _Decimator(self.rates.visual_hz if "visual_velocity" in self.enabled else 0.0, half)
-        self.dec_lidar = _Decimator(self.rates.lidar_hz if ({"cylinder_axis", "icp"} & self.enabled) else 0.0, robot.lidar.rate_hz)
+        self.dec_ring, self.dec_vis, self.dec_lidar = make_decimators(robot, self.rates, self.enabled)
         self.selector = FactorSelector(regularity_on=regularity_on, regularity_off=regularity_off, min_points=min_points,
                                        cylinder_enabled="cylinder_axis" in self.enabled, icp_enabled="icp" in self.enabled,
                                        visual_enabled="visual_velocity" in self.enabled)

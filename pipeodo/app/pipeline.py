@@ -68,8 +68,9 @@ def _progress(progress: bool | ProgressFactory, total_s: float) -> Progress:
     return progress(total_s)
 
 
-def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool | ProgressFactory = True, *, write_bag: bool = True,
-            odometry_rate_hz: float = 50.0, rates=None, image_filter=None, estimator_options: dict | None = None) -> dict:
+def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool | ProgressFactory = True, *,
+            write_bag: bool = True, odometry_rate_hz: float = 50.0, rates=None, image_filter=None,
+            estimator_options: dict | None = None) -> dict:
     """Replay a log through an estimation session (see the module docstring). ``log_path``: a path,
     or an open :class:`pipeodo.services.io.reader.RunLog` (then its robot is used and it stays open).
     ``sensors``: text as ``--sensors`` or a set of fusion sensor names; perception models whose
@@ -161,7 +162,8 @@ def _ring_report(est, outputs: StreamedOutputs, robot) -> dict:
     return ring_diameter_report(est.rings, lambda t: np.interp(t, t_ns, d), robot.pipe.nominal_diameter_m)
 
 
-def ring_diameter_report(rings: list[RingProfile], chainage_fn=None, nominal_m: float | None = None, bin_m: float = 5.0, t0_ns: int = 0) -> dict:
+def ring_diameter_report(rings: list[RingProfile], chainage_fn=None, nominal_m: float | None = None, bin_m: float = 5.0,
+                         t0_ns: int = 0) -> dict:
     """Laser-ring diameter: median over the run and per chainage bin, against the records.
 
     chainage_fn(t_ns array) -> (N,) metres travelled (the estimate's path length); nominal_m:
@@ -172,7 +174,8 @@ def ring_diameter_report(rings: list[RingProfile], chainage_fn=None, nominal_m: 
     t = np.array([r.t_ns for r in rings], dtype=np.int64)
     D = np.array([r.diameter_m for r in rings])
     med = float(np.median(D))
-    out = {"n_rings": int(D.size), "median_m": med, "median_in": med / 0.0254, "p05_m": float(np.percentile(D, 5)), "p95_m": float(np.percentile(D, 95))}
+    out = {"n_rings": int(D.size), "median_m": med, "median_in": med / 0.0254, "p05_m": float(np.percentile(D, 5)),
+           "p95_m": float(np.percentile(D, 95))}
     # nominal pipe sizes in inches: the reported size is the nearest
     sizes = np.array([4, 6, 8, 10, 12, 15, 18, 21, 24, 27, 30, 36, 42, 48])
     out["nominal_size_in"] = int(sizes[np.argmin(np.abs(sizes - med / 0.0254))])
@@ -186,7 +189,8 @@ def ring_diameter_report(rings: list[RingProfile], chainage_fn=None, nominal_m: 
         rows = []
         for b in np.unique(bins):
             sel = bins == b
-            rows.append({"from_m": float(b * bin_m), "to_m": float((b + 1) * bin_m), "n": int(sel.sum()), "median_m": float(np.median(D[sel]))})
+            rows.append({"from_m": float(b * bin_m), "to_m": float((b + 1) * bin_m), "n": int(sel.sum()),
+                         "median_m": float(np.median(D[sel]))})
         out["per_chainage"] = rows
     return out
 

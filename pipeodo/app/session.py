@@ -100,7 +100,8 @@ class SessionPlan:
     wheel_twist: bool = False
 
     @classmethod
-    def for_topics(cls, robot: RobotDescription, sensors: str | Iterable[str] | None, topics: Iterable[str]) -> SessionPlan:
+    def for_topics(cls, robot: RobotDescription, sensors: str | Iterable[str] | None,
+                   topics: Iterable[str]) -> SessionPlan:
         """The plan for a source with these topics (a log's, or the topics a live rig records):
         perception models whose topics are missing are dropped; ``sensors`` as ``--sensors``
         (None: every sensor there is) or a set of fusion sensor names."""
@@ -320,8 +321,8 @@ class StreamedOutputs:
             if self.last_odo is not None and t[i] - self.last_odo < self.min_dt:
                 continue
             self.last_odo = int(t[i])
-            self.writer.write(Odometry(t_ns=int(t[i]), quat_wxyz=odo["quat_wxyz"][i], p_WB=odo["p_WB"][i], covariance=odo["cov6"][i],
-                                       v_W=odo["v_W"][i], v_covariance=odo["v_cov"][i]))
+            self.writer.write(Odometry(t_ns=int(t[i]), quat_wxyz=odo["quat_wxyz"][i], p_WB=odo["p_WB"][i],
+                                       covariance=odo["cov6"][i], v_W=odo["v_W"][i], v_covariance=odo["v_cov"][i]))
 
     def distance_table(self) -> tuple[np.ndarray, np.ndarray]:
         return np.asarray(self._dist_t, np.int64), np.asarray(self._dist_d)

@@ -10,9 +10,9 @@ import time
 import numpy as np
 import pytest
 
+from pipeodo.app.live import LiveRunner, SourceSpec, TimeOrderedQueue, parse_address, quat_wxyz_to_rpy_deg
 from pipeodo.core import types as pt
 from pipeodo.core.config import RobotDescription
-from pipeodo.app.live import LiveRunner, SourceSpec, TimeOrderedQueue, parse_address, quat_wxyz_to_rpy_deg
 from pipeodo.core.errors import ConfigError
 
 
@@ -54,6 +54,13 @@ class SlowEstimator:
         self.imu = []
         self.images = 0
 
+    @staticmethod
+    def accepts(msg):
+        return True
+
+    def finish(self):
+        return []
+
     def feed(self, msg):
         if isinstance(msg, pt.ImuSample):
             self.imu.append(msg.t_ns)
@@ -67,9 +74,18 @@ class SlowEstimator:
 
 
 class ListRecorder:
+    path = None
+
     def __init__(self):
         self.msgs = []
         self.lock = threading.Lock()
+
+    @property
+    def counts(self):
+        return {}
+
+    def health(self):
+        return {}
 
     def write(self, msg):
         with self.lock:

@@ -1,5 +1,11 @@
-"""End to end: device models feed `pipeodo live` for 20 s; the recorded log replays through
-`pipeodo run` (pipeodo.app.pipeline.run_log) to the same trajectory."""
+"""End to end: device models feed `pipeodo live` for 20 s, camera and LiDAR on; the recorded log
+replays through `pipeodo run` (pipeodo.app.pipeline.run_log), every sensor fused, to the same
+trajectory.
+
+Tolerance: 5e-6 m, the TUM file's printing precision (1 um) with margin; the two runs are the
+same session (pipeodo.app.session.EstimationSession) on the same messages in the same order, so
+any real difference (a frame the live estimator lost, a different decimation) shows as
+millimetres or more."""
 
 import json
 import subprocess
@@ -9,15 +15,15 @@ import numpy as np
 import pytest
 
 from pipeodo.core import types as pt
-from pipeodo.services.io import open_log
 from pipeodo.core.trajectory import read_tum
+from pipeodo.services.io import open_log
 
 
 @pytest.mark.slow
 def test_live_recording_replays_to_the_same_trajectory(tmp_path):
     out = tmp_path / "live"
     cmd = [sys.executable, "-m", "pipeodo.app.cli", "live", "--simulate", "straight-12in", "-o", str(out),
-           "--duration", "20", "--udp", "none", "--image-scale", "0.5"]
+           "--duration", "20", "--udp", "none", "--image-scale", "0.5", "--lidar"]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     summary = json.loads((out / "summary.json").read_text())
@@ -28,7 +34,7 @@ def test_live_recording_replays_to_the_same_trajectory(tmp_path):
 
     log = open_log(out / "log")
     for topic in ("/imu/data", "/can/rx", "/camera/visual/compressed", "/camera/profile/compressed",
-                  "/gps/fix", "/ground_truth/pose", "/odometry/fallback", "/pipeodo/robot"):
+                  "/gps/fix", "/ground_truth/pose", "/odometry/fallback", "/pipeodo/robot", "/lidar/points"):
         assert topic in log.topics, topic
     # camera frames were paired with the right trigger: LED frames show the grey wall, laser
     # frames only the red ring (the simulated camera renders each kind differently)
@@ -46,9 +52,14 @@ def test_live_recording_replays_to_the_same_trajectory(tmp_path):
 
     from pipeodo.app.pipeline import run_log
 
-    # the live runner fuses IMU + CAN encoders (the perception front-ends run in replay only):
-    # replay the recording with the same sensors
-    run_log(out / "log", tmp_path / "replay", sensors="imu,can", progress=False)
+    # live fuses every sensor it records, front-ends included, as the replay does
+    fe_live = summary["drivers"]["frontends"]
+    assert fe_live["processed"]["ring"] > 0 and fe_live["processed"]["visual"] > 0 and fe_live["processed"]["lidar"] > 0
+    rep = run_log(out / "log", tmp_path / "replay", progress=False)
+    assert {"visual_velocity", "cylinder_axis", "icp", "encoder"} <= set(rep["sensors"])
+    # the same frames went through the front-ends (live admitted them ahead of its estimator)
+    assert rep["frontends"]["processed"] == fe_live["processed"]
+    assert rep["frontends"]["outputs"] == fe_live["outputs"]
     replay = [m for m in open_log(tmp_path / "replay" / "odometry").messages(types=[pt.Odometry])]
     t_r = np.array([m.t_ns for m in replay]) * 1e-9
     p_r = np.array([m.p_WB for m in replay])

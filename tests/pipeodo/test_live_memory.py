@@ -14,9 +14,9 @@ import numpy as np
 
 from fusion.health import MAX_INTERVALS, NIS_WINDOW, NisStats
 from fusion.synthetic import make_run
+from pipeodo.app.live import JsonlWriter, LiveEstimator, LiveRunner, SourceSpec
 from pipeodo.core import types as pt
 from pipeodo.core.config import RobotDescription
-from pipeodo.app.live import JsonlWriter, LiveRunner, OnlineEstimator, SourceSpec
 from pipeodo.services.sim.encoder_model import EncoderModel
 
 
@@ -36,7 +36,7 @@ def _stream(robot, duration_s, seed=3, gaps_every_s=None, t0_ns=0):
 
 
 def _sizes(oe):
-    est = oe.est
+    est = oe.estimator
     h, q = est.health, est.queue
     return {
         "nis_structure": sum(len(st.hist) + len(st.last) for st in h.nis.values()),
@@ -54,8 +54,7 @@ def _sizes(oe):
 def test_online_estimator_structures_do_not_grow_with_the_run():
     robot = RobotDescription()
     msgs = _stream(robot, 150.0)
-    oe = OnlineEstimator(robot)
-    oe.keep_history_s = 2.0
+    oe = LiveEstimator(robot, keep_history_s=2.0)
     mid = None
     peak = {}
     for i, m in enumerate(msgs):
@@ -65,7 +64,7 @@ def test_online_estimator_structures_do_not_grow_with_the_run():
             if mid is None:
                 mid = s
             peak = {k: max(v, peak.get(k, 0)) for k, v in s.items()}
-    h = oe.est.health
+    h = oe.estimator.health
     assert h.max_intervals == MAX_INTERVALS  # the live estimator is bounded
     nis_values = sum(st.count for st in h.nis.values())
     # thousands of NIS values were recorded (the old lists held one float each) ...
@@ -77,10 +76,10 @@ def test_online_estimator_structures_do_not_grow_with_the_run():
     assert peak["queue_history"] <= 4 * robot.encoders[0].rate_hz * robot.filter.max_lag_s + 8
     assert peak["queue_snapshots"] <= mid["queue_snapshots"] + 2 and peak["queue_keys"] <= peak["queue_history"] + 8
     # trajectory/odometry rows: the kept span + forget_history's amortisation step (4096 rows)
-    assert peak["rec_rows"] <= (oe.keep_history_s + 1.0) * robot.imu.rate_hz + 4096
-    assert oe.est.rec_base + oe.est.n_rec > 2 * peak["rec_rows"]
+    assert peak["rec_rows"] <= (oe.session.keep_history_s + 1.0) * robot.imu.rate_hz + 4096
+    assert oe.estimator.rec_base + oe.estimator.n_rec > 2 * peak["rec_rows"]
     # the summary still reports every value: count, mean and band fraction are exact
-    s = oe.est.stats()["nis"]["encoder:wheel"]
+    s = oe.estimator.stats()["nis"]["encoder:wheel"]
     assert s["count"] == h.nis["encoder:wheel"].count > 5000
     assert 0.5 < s["band_fraction"] <= 1.0 and s["mean"] > 0 and s["median"] > 0
 
@@ -91,8 +90,8 @@ def test_intervals_beyond_the_bound_go_to_the_jsonl_file(tmp_path):
     summary says where they went."""
     robot = RobotDescription()
     msgs = _stream(robot, 80.0, gaps_every_s=2.0)
-    oe = OnlineEstimator(robot)
-    h = oe.est.health
+    oe = LiveEstimator(robot)
+    h = oe.estimator.health
     h.max_intervals = 16
     sink = JsonlWriter(tmp_path / "intervals.jsonl")
     h.interval_sink, h.intervals_file = sink, str(sink.path)
@@ -102,7 +101,7 @@ def test_intervals_beyond_the_bound_go_to_the_jsonl_file(tmp_path):
         peak = max(peak, len(h.intervals))
     oe.finish()
     sink.close()
-    s = oe.est.stats()
+    s = oe.estimator.stats()
     assert peak <= 16
     on_disk = [json.loads(x) for x in sink.path.read_text().splitlines()]
     gaps = [iv for iv in on_disk + s["intervals"] if iv["cause"] == "gap"]
@@ -110,12 +109,12 @@ def test_intervals_beyond_the_bound_go_to_the_jsonl_file(tmp_path):
     assert len(on_disk) == s["intervals_retired"]["count"] > 0
     assert str(sink.path) in s["intervals_retired"]["note"]
     # the same run with everything kept in memory: the file then the list are that, exactly
-    ref = OnlineEstimator(robot)
-    ref.est.health.max_intervals = None  # everything in memory (as in a replay of the log)
+    ref = LiveEstimator(robot)
+    ref.estimator.health.max_intervals = None  # everything in memory (as in a replay of the log)
     for m in msgs:
         ref.feed(m)
     ref.finish()
-    assert on_disk + s["intervals"] == ref.est.stats()["intervals"]
+    assert on_disk + s["intervals"] == ref.estimator.stats()["intervals"]
 
 
 class _ListSource:
@@ -147,6 +146,9 @@ class _Picky:
         self.got.append(type(msg).__name__)
         return []
 
+    def finish(self):
+        return []
+
 
 def test_runner_sends_the_estimator_only_what_it_accepts():
     now = time.time_ns()
@@ -166,7 +168,6 @@ def test_run_session_streams_retired_intervals_and_reports_them(tmp_path, monkey
     """End to end through ``run_session``: with a bound of 16 (patched), a session with an IMU
     gap every 2 s writes ``intervals.jsonl`` with every interval, and ``summary.json`` says so."""
     import fusion.health
-
     from drivers.serial.clock_sync import HostClock
     from pipeodo.app.live import run_session
 

@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 
 from drivers.serial.clock_sync import HostClock
+from pipeodo.app.live.sim_motion import analytic_motion
+from pipeodo.app.live.sim_sources import SimImuSource, SimTruthSource
 from pipeodo.core import types as pt
 from pipeodo.core.config import load_robot
 from pipeodo.core.lie import quat_wxyz_to_R
-from pipeodo.app.live_sim import SimImuSource, SimTruthSource, analytic_motion
 
 
 def _run(src):

@@ -5,9 +5,9 @@ and the operator display went silent), and a failure of one reading must not end
 import sys
 import threading
 
+from pipeodo.app.live import LiveRunner, SensorHealth
 from pipeodo.core import types as pt
 from pipeodo.core.config import RobotDescription
-from pipeodo.app.live import LiveRunner, SensorHealth
 
 
 def test_rate_read_while_observed_from_another_thread():

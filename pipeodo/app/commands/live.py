@@ -81,12 +81,13 @@ def session(
     rig = None
     try:
         if simulate:
-            from pipeodo.app.live_sim import SimRig
+            from pipeodo.app.live.sim_rig import SimRig
 
             clock = HostClock(speed)
             rig = SimRig(robot, scenario, clock=clock, duration_s=duration or 60.0, seed=seed, lidar=lidar)
             sources = rig.sources  # called by run_session once the log is open
             texts = rig.texts()
+            topics = rig.topics()
             now = clock.now_ns
         else:
             ports = HardwarePorts(
@@ -100,11 +101,12 @@ def session(
             now = time.time_ns
             sources = build_hardware_sources(robot, ports, now)
             texts = []
+            topics = None  # from the sources' names
         what = "simulated devices" if simulate else ", ".join(s.name for s in sources)
         typer.echo(f"pipeodo {'live' if estimate else 'record'}: {what} -> {outdir}"
                    + (f", status on udp://{address[0]}:{address[1]}" if address else ""))
         summary = run_session(robot, sources, outdir, clock=now, estimate=estimate, duration_s=duration,
-                              status_address=address, texts=texts, stop=stop)
+                              status_address=address, texts=texts, stop=stop, topics=topics)
     finally:
         if rig is not None:
             rig.close()
