@@ -253,3 +253,52 @@ def test_inbox_drain_yields_everything_in_order_then_stops_on_close():
     assert [box.put("camera", k) for k in "abc"] == [True, True, False]
     box.close()
     assert list(box.drain(0.01)) == ["a", "b"] and box.dropped == {"camera": 1}
+
+
+def test_frame_admission_keeps_every_frame_the_frontends_take():
+    """Frames admitted ahead (all until the estimator's front-ends start, then by the front-ends'
+    own decimators) contain every frame the front-ends' decimation keeps on the whole stream, and
+    the decimation picks the same frames from them."""
+    from pipeodo.app.frontends import FrontendRates, make_decimators
+    from pipeodo.app.live.estimator import FrameAdmission
+    from pipeodo.app.session import SessionPlan
+
+    robot = RobotDescription()
+    tp = robot.topics
+    plan = SessionPlan.for_topics(robot, None, {tp.imu, tp.can, tp.camera_visual, tp.camera_profile, tp.lidar})
+    rates = FrontendRates(ring_hz=2.0, visual_hz=3.0, lidar_hz=2.0)
+    half_ns = int(1e9 / robot.camera.rate_hz / 2)
+    frames = [pt.ImageFrame(i * half_ns, "visual" if i % 2 else "profile", b"", "jpeg") for i in range(1200)]
+    frames += [pt.PointCloud(j * int(1e9 / robot.lidar.rate_hz) + 7, np.zeros((1, 3), np.float32)) for j in range(200)]
+    frames.sort(key=lambda m: m.t_ns)
+    start_ns = frames[300].t_ns  # the estimator initialised here
+
+    def taken(stream):
+        """The front-ends' decimation (FrontEnds.process): ring, visual pairs, LiDAR."""
+        ring, vis, lidar = make_decimators(robot, rates, plan.frontends)
+        out, pair = [], False
+        for m in stream:
+            if m.t_ns < start_ns:
+                continue
+            if isinstance(m, pt.PointCloud):
+                ok = lidar.keep(m.t_ns)
+            elif m.kind == "profile":
+                ok = ring.keep(m.t_ns)
+            elif pair:
+                ok, pair = True, False
+            else:
+                ok = pair = vis.keep(m.t_ns)
+            if ok:
+                out.append(m.t_ns)
+        return out
+
+    adm = FrameAdmission(robot, plan, rates)
+    admitted = []
+    for k, m in enumerate(frames):
+        if k == 340:  # the estimator thread reports its start a little later
+            adm.start(start_ns)
+        if adm.admit(m):
+            admitted.append(m)
+    late = [m for m in admitted if m.t_ns > frames[340].t_ns]
+    assert len(late) < (len(frames) - 340) / 4  # once started, a few frames per second pass on
+    assert taken(admitted) == taken(frames) and len(taken(frames)) > 50
