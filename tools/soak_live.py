@@ -142,7 +142,7 @@ def main() -> None:
     wall0 = time.perf_counter()
     try:
         summary = run_session(robot, rig.sources, out, clock=clock.now_ns, estimate=args.mode == "live",
-                              duration_s=sim_s, status_address=("127.0.0.1", 9), on_start=on_start)
+                              topics=rig.topics(), duration_s=sim_s, status_address=("127.0.0.1", 9), on_start=on_start)
     finally:
         stop.set()
         rig.close()

@@ -216,7 +216,7 @@ class FrontEnds:
 
     # ------------------------------------------------------------------ dispatch
     def process(self, m) -> list:
-        if self.t0_ns is None and hasattr(m, "t_ns"):
+        if self.t0_ns is None:
             self.t0_ns = int(m.t_ns)
         if isinstance(m, ImageFrame):
             if m.kind == "profile":

@@ -81,7 +81,7 @@ class SimRig:
                 log.info("pipeodo.services.sim.motion not available: analytic straight-pipe motion")
             self.truth = analytic_motion(float(robot.imu.rate_hz), duration_s + margin)
         self.world = world
-        georef = getattr(getattr(scenario, "environment", None), "georef", None)
+        georef = scenario.environment.georef if scenario is not None else None
         self.geo = (georef.latitude_deg, georef.longitude_deg, georef.altitude_m) if georef else GEO_DEFAULT
         self._models: list = []
         self._specs = []
@@ -218,7 +218,7 @@ class SimRig:
             self._lidar_renderer.render(se3_from_Rp(self.truth.R_WB[0], self.truth.p_WB[0]), np.random.default_rng(0))
 
     def texts(self) -> list[tuple[str, str]]:
-        if self.scenario is not None and getattr(self.scenario, "source_toml", None):
+        if self.scenario is not None and self.scenario.source_toml:
             return [("/sim/scenario", self.scenario.source_toml)]
         return []
 
