@@ -29,6 +29,7 @@ def session(
     camera: str,
     lidar: bool,
     image_scale: float,
+    rates: str | None = None,
 ) -> None:
     """Shared by ``pipeodo live`` and ``pipeodo record``."""
     import json
@@ -106,7 +107,8 @@ def session(
         typer.echo(f"pipeodo {'live' if estimate else 'record'}: {what} -> {outdir}"
                    + (f", status on udp://{address[0]}:{address[1]}" if address else ""))
         summary = run_session(robot, sources, outdir, clock=now, estimate=estimate, duration_s=duration,
-                              status_address=address, texts=texts, stop=stop, topics=topics)
+                              status_address=address, texts=texts, stop=stop, topics=topics,
+                              rates=rates)
     finally:
         if rig is not None:
             rig.close()
@@ -146,10 +148,13 @@ def make_command(*, estimate: bool, output_help: str, doc: str):
         camera: str = typer.Option("0", "--camera", help="Camera index, /dev/videoN, video file or image directory ('none')."),
         lidar: bool = typer.Option(False, "--lidar/--no-lidar", help="Read a RealSense LiDAR (realsense extra); with --simulate, ray-cast scans."),
         image_scale: float = typer.Option(1.0, "--image-scale", help="Scale of simulated camera images."),
+        rates: str = typer.Option(None, "--rates", help="Front-end rates as `pipeodo run --rates` (ring=1,visual=2,lidar=2; "
+                                  "replay the recording with the same to get the same trajectory)."),
     ) -> None:
         session(estimate=estimate, config=config, simulate=simulate, outdir=outdir, duration=duration, udp=udp,
                 speed=speed, seed=seed, overrides=overrides, i2c_bus=i2c_bus, can_channel=can_channel,
-                trigger_port=trigger_port, gps_port=gps_port, camera=camera, lidar=lidar, image_scale=image_scale)
+                trigger_port=trigger_port, gps_port=gps_port, camera=camera, lidar=lidar, image_scale=image_scale,
+                rates=rates)
 
     command.__doc__ = doc
     return command
