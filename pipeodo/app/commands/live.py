@@ -32,19 +32,14 @@ def session(
     rates: str | None = None,
 ) -> None:
     """Shared by ``pipeodo live`` and ``pipeodo record``."""
-    import json
-    import logging
     import signal
     import threading
     import time
 
     from drivers.serial.clock_sync import HostClock
-
-    from pipeodo.core.config import apply_overrides, load_robot
-    from pipeodo.core.errors import ConfigError
     from pipeodo.app.live import HardwarePorts, build_hardware_sources, parse_address, run_session
+    from pipeodo.core.errors import ConfigError
 
-    log = logging.getLogger("pipeodo.app.live")
     if speed <= 0:
         raise ConfigError(f"--speed must be > 0 (got {speed})")
     if speed != 1.0 and not simulate:
@@ -52,24 +47,7 @@ def session(
     if duration is not None and duration <= 0:
         raise ConfigError(f"--duration must be > 0 s (got {duration})")
     address = parse_address(udp) if _none(udp) else None
-    scenario = None
-    if simulate:
-        from pipeodo.services.sim.scenario import load_scenario
-
-        scenario = load_scenario(simulate)
-        robot = load_robot(config) if config is not None else scenario.robot
-    else:
-        robot = load_robot(config)
-    if image_scale != 1.0:
-        if not simulate:
-            raise ConfigError("--image-scale applies to --simulate only")
-        c = robot.camera
-        w, h = max(32, round(c.width * image_scale)), max(32, round(c.height * image_scale))
-        sx, sy = w / c.width, h / c.height
-        overrides = [f"camera.width={w}", f"camera.height={h}", f"camera.fx={c.fx * sx}", f"camera.fy={c.fy * sy}",
-                     f"camera.cx={(c.cx + 0.5) * sx - 0.5}", f"camera.cy={(c.cy + 0.5) * sy - 0.5}", *overrides]
-    if overrides:
-        robot = apply_overrides(robot, overrides)
+    scenario, robot = _robot(config, simulate, image_scale, overrides)
     if outdir is None:
         outdir = Path(time.strftime("pipeodo-%Y%m%d-%H%M%S", time.gmtime()))
 
@@ -114,6 +92,41 @@ def session(
             rig.close()
         for s, h in old.items():
             signal.signal(s, h)
+    _report(summary, estimate, outdir)
+
+
+def _robot(config, simulate, image_scale: float, overrides: list[str]):
+    """(scenario or None, robot description): the scenario's robot unless -c names one; a simulated
+    camera scaled by --image-scale; --set overrides last."""
+    from pipeodo.core.config import apply_overrides, load_robot
+    from pipeodo.core.errors import ConfigError
+
+    scenario = None
+    if simulate:
+        from pipeodo.services.sim.scenario import load_scenario
+
+        scenario = load_scenario(simulate)
+        robot = load_robot(config) if config is not None else scenario.robot
+    else:
+        robot = load_robot(config)
+    if image_scale != 1.0:
+        if not simulate:
+            raise ConfigError("--image-scale applies to --simulate only")
+        c = robot.camera
+        w, h = max(32, round(c.width * image_scale)), max(32, round(c.height * image_scale))
+        sx, sy = w / c.width, h / c.height
+        overrides = [f"camera.width={w}", f"camera.height={h}", f"camera.fx={c.fx * sx}", f"camera.fy={c.fy * sy}",
+                     f"camera.cx={(c.cx + 0.5) * sx - 0.5}", f"camera.cy={(c.cy + 0.5) * sy - 0.5}", *overrides]
+    if overrides:
+        robot = apply_overrides(robot, overrides)
+    return scenario, robot
+
+
+def _report(summary, estimate: bool, outdir: Path) -> None:
+    import json
+    import logging
+
+    log = logging.getLogger("pipeodo.app.live")
     rec = summary.recorded
     typer.echo(f"recorded {sum(rec.values())} messages in {summary.duration_s:.1f} s -> {summary.log_path}")
     dropped = {k: v for k, v in summary.dropped.items() if v}
@@ -133,22 +146,31 @@ def make_command(*, estimate: bool, output_help: str, doc: str):
     set for both, so the two verbs cannot drift apart; only ``--output``'s help and the doc differ."""
 
     def command(
-        config: Path = typer.Option(None, "--config", "-c", help="Robot description TOML (default: reference crawler, or the scenario's)."),
-        simulate: str = typer.Option(None, "--simulate", help="Feed every driver from device models driven by this scenario."),
+        config: Path = typer.Option(None, "--config", "-c",
+                                    help="Robot description TOML (default: reference crawler, or the scenario's)."),
+        simulate: str = typer.Option(None, "--simulate",
+                                     help="Feed every driver from device models driven by this scenario."),
         outdir: Path = typer.Option(None, "--output", "-o", help=output_help),
-        duration: float = typer.Option(None, "--duration", help="Stop after this many seconds (default: until SIGINT/SIGTERM; 60 s simulated)."),
-        udp: str = typer.Option("127.0.0.1:9870", "--udp", help="UDP/JSON status stream HOST:PORT ('none' to disable)."),
+        duration: float = typer.Option(None, "--duration",
+                                       help="Stop after this many seconds (default: until SIGINT/SIGTERM; "
+                                            "60 s simulated)."),
+        udp: str = typer.Option("127.0.0.1:9870", "--udp",
+                                help="UDP/JSON status stream HOST:PORT ('none' to disable)."),
         speed: float = typer.Option(1.0, "--speed", help="Simulated clock speed (with --simulate)."),
         seed: int = typer.Option(0, "--seed", help="Random seed of the simulation."),
         overrides: list[str] = typer.Option([], "--set", help="Override a robot key: section.key=value (repeatable)."),
         i2c_bus: str = typer.Option("1", "--i2c-bus", help="I2C bus number of the IMU ('none' to disable)."),
         can_channel: str = typer.Option("can0", "--can", help="SocketCAN channel of the encoders ('none')."),
-        trigger_port: str = typer.Option("/dev/ttyACM0", "--trigger-port", help="Serial port of the trigger controller ('none')."),
+        trigger_port: str = typer.Option("/dev/ttyACM0", "--trigger-port",
+                                         help="Serial port of the trigger controller ('none')."),
         gps_port: str = typer.Option("/dev/ttyUSB0", "--gps-port", help="Serial port of the NMEA GPS ('none')."),
-        camera: str = typer.Option("0", "--camera", help="Camera index, /dev/videoN, video file or image directory ('none')."),
-        lidar: bool = typer.Option(False, "--lidar/--no-lidar", help="Read a RealSense LiDAR (realsense extra); with --simulate, ray-cast scans."),
+        camera: str = typer.Option("0", "--camera",
+                                   help="Camera index, /dev/videoN, video file or image directory ('none')."),
+        lidar: bool = typer.Option(False, "--lidar/--no-lidar",
+                                   help="Read a RealSense LiDAR (realsense extra); with --simulate, ray-cast scans."),
         image_scale: float = typer.Option(1.0, "--image-scale", help="Scale of simulated camera images."),
-        rates: str = typer.Option(None, "--rates", help="Front-end rates as `pipeodo run --rates` (ring=1,visual=2,lidar=2; "
+        rates: str = typer.Option(None, "--rates",
+                                  help="Front-end rates as `pipeodo run --rates` (ring=1,visual=2,lidar=2; "
                                   "replay the recording with the same to get the same trajectory)."),
     ) -> None:
         session(estimate=estimate, config=config, simulate=simulate, outdir=outdir, duration=duration, udp=udp,
