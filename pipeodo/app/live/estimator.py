@@ -12,7 +12,9 @@ estimator thread neither falls behind on frames it would skip nor loses, to an i
 the replay would process.
 
 ``feed(msg)`` returns the new :class:`pipeodo.core.types.Odometry` rows (the filter writes one at
-every fused encoder/constraint time), polled every ``poll_s`` of log time and at :meth:`finish`;
+every fused encoder/constraint time), polled every ``poll_s`` of log time and at :meth:`finish`
+(``Estimator.odometry_arrays`` copies the rows in memory: a poll costs about a millisecond, so
+it is not done per message);
 rows revised by a rewind of the filter are not re-emitted (the stream stays time-ordered).
 """
 
@@ -112,7 +114,7 @@ class LiveEstimator:
 
     def __init__(self, robot: RobotDescription, topics: Iterable[str] | None = None, sensors: str | None = None, *,
                  rates=None, keep_history_s: float = KEEP_HISTORY_S, forget_every_s: float = 1.0,
-                 poll_s: float = 0.1) -> None:
+                 poll_s: float = 0.25) -> None:
         from fusion.health import MAX_INTERVALS
 
         topics = live_topics(robot, ("imu", "can")) if topics is None else set(topics)
