@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
@@ -148,9 +148,8 @@ RowSink = Callable[..., None]  # (t_ns, p_WB, quat_wxyz, odometry dict) as Estim
 
 @dataclass
 class SessionCounts:
-    can_frames: int = 0
-    readings: int = 0
-    frontend_outputs: dict[str, int] = field(default_factory=dict)
+    can_frames: int = 0  # CAN frames fed (every id)
+    readings: int = 0  # encoder readings decoded from them
 
 
 class EstimationSession:
@@ -226,6 +225,7 @@ class EstimationSession:
     def _can(self, frame: CanFrame) -> None:
         self.counts.can_frames += 1
         for r in self.bank.decode(frame):
+            self.counts.readings += 1
             d = self.odometer.push(r)
             for ob in self.observers:
                 ob.on_reading(r, d)
