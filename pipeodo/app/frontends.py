@@ -89,7 +89,10 @@ class FrontendRates:
 
 
 @dataclass
-class _Decimator:
+class Decimator:
+    """Keeps a frame when at least ``1/rate`` (minus half a source period) has passed since the
+    last one kept; a frame it does not keep leaves its state as it was."""
+
     rate_hz: float
     source_hz: float
     last_ns: int | None = None
@@ -101,6 +104,16 @@ class _Decimator:
             self.last_ns = int(t_ns)
             return True
         return False
+
+
+def make_decimators(robot, rates: FrontendRates, enabled) -> tuple[Decimator, Decimator, Decimator]:
+    """(ring, visual, lidar): the front-ends' decimation (:class:`FrontEnds` and the live runner's
+    admission of frames, :class:`pipeodo.app.live.estimator.FrameAdmission`, use the same)."""
+    enabled = set(enabled)
+    half = robot.camera.rate_hz  # visual and profile frames each at the camera rate, interleaved
+    return (Decimator(rates.ring_hz if "ring" in enabled else 0.0, half),
+            Decimator(rates.visual_hz if "visual_velocity" in enabled else 0.0, half),
+            Decimator(rates.lidar_hz if ({"cylinder_axis", "icp"} & enabled) else 0.0, robot.lidar.rate_hz))
 
 
 def _se3_inv(T: np.ndarray) -> np.ndarray:
@@ -178,10 +191,7 @@ class FrontEnds:
         self.T_BC = robot.camera.T_BC.matrix()
         self.T_BL = robot.lidar.T_BL.matrix()
         self.T_LB = _se3_inv(self.T_BL)
-        half = robot.camera.rate_hz  # visual and profile frames each at the camera rate, interleaved
-        self.dec_ring = _Decimator(self.rates.ring_hz if "ring" in self.enabled else 0.0, half)
-        self.dec_vis = _Decimator(self.rates.visual_hz if "visual_velocity" in self.enabled else 0.0, half)
-        self.dec_lidar = _Decimator(self.rates.lidar_hz if ({"cylinder_axis", "icp"} & self.enabled) else 0.0, robot.lidar.rate_hz)
+        self.dec_ring, self.dec_vis, self.dec_lidar = make_decimators(robot, self.rates, self.enabled)
         self.selector = FactorSelector(regularity_on=regularity_on, regularity_off=regularity_off, min_points=min_points,
                                        cylinder_enabled="cylinder_axis" in self.enabled, icp_enabled="icp" in self.enabled,
                                        visual_enabled="visual_velocity" in self.enabled)
@@ -206,7 +216,7 @@ class FrontEnds:
 
     # ------------------------------------------------------------------ dispatch
     def process(self, m) -> list:
-        if self.t0_ns is None and hasattr(m, "t_ns"):
+        if self.t0_ns is None:
             self.t0_ns = int(m.t_ns)
         if isinstance(m, ImageFrame):
             if m.kind == "profile":
@@ -481,33 +491,3 @@ class FrontEnds:
             "fog_intervals": self.fog_intervals(),
             "selection": self.selector.summary(t_end_s),
         }
-
-
-def ring_diameter_report(rings: list[RingProfile], chainage_fn=None, nominal_m: float | None = None, bin_m: float = 5.0, t0_ns: int = 0) -> dict:
-    """Laser-ring diameter: median over the run and per chainage bin, against the records.
-
-    chainage_fn(t_ns array) -> (N,) metres travelled (the estimate's path length); nominal_m:
-    the robot's pipe records (``robot.pipe.nominal_diameter_m``).
-    """
-    if not rings:
-        return {"n_rings": 0}
-    t = np.array([r.t_ns for r in rings], dtype=np.int64)
-    D = np.array([r.diameter_m for r in rings])
-    med = float(np.median(D))
-    out = {"n_rings": int(D.size), "median_m": med, "median_in": med / 0.0254, "p05_m": float(np.percentile(D, 5)), "p95_m": float(np.percentile(D, 95))}
-    # nominal pipe sizes in inches: the reported size is the nearest
-    sizes = np.array([4, 6, 8, 10, 12, 15, 18, 21, 24, 27, 30, 36, 42, 48])
-    out["nominal_size_in"] = int(sizes[np.argmin(np.abs(sizes - med / 0.0254))])
-    if nominal_m is not None:
-        out["records_m"] = float(nominal_m)
-        out["records_in"] = float(nominal_m) / 0.0254
-        out["mismatch_m"] = med - float(nominal_m)
-    if chainage_fn is not None:
-        s = np.asarray(chainage_fn(t), dtype=np.float64)
-        bins = np.floor(s / bin_m).astype(int)
-        rows = []
-        for b in np.unique(bins):
-            sel = bins == b
-            rows.append({"from_m": float(b * bin_m), "to_m": float((b + 1) * bin_m), "n": int(sel.sum()), "median_m": float(np.median(D[sel]))})
-        out["per_chainage"] = rows
-    return out
