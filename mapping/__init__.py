@@ -5,7 +5,9 @@ Every front-end is a pure function or a small class working on numpy arrays (no 
 
 * :mod:`mapping.ring_extract`: laser-ring pixels in a profiling frame (red dominance, sub-pixel).
 * :mod:`mapping.ring_triangulate`: fisheye rays intersected with the laser plane (C and B).
-* :mod:`mapping.circle_fit`: circle / ellipse fits in the laser plane -> diameter, offset, tilt.
+* :mod:`mapping.circle_fit`: circle fits and the ring fit in the laser plane -> diameter, offset, tilt.
+* :mod:`mapping.ellipse_fit`: direct and geometric ellipse fits (a tilted ring).
+* :mod:`mapping.least_squares`: the shared Gauss-Newton, its covariance and input checks.
 * :mod:`mapping.cylinder_fit`: LiDAR crop, voxel grid, RANSAC cylinder (numba), regularity R.
 * :mod:`mapping.icp`: KISS-ICP scan-to-map increments with a degeneracy-aware covariance.
 * :mod:`mapping.klt`, :mod:`mapping.visual_velocity`: KLT flow -> metric body velocity.

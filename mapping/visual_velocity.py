@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapping.circle_fit import gauss_newton
+from mapping.least_squares import gauss_newton
 from pipeodo.core.camera import FisheyeCamera
 from pipeodo.core.errors import PipeodoError
 from pipeodo.core.lie import hat

@@ -34,7 +34,7 @@ import ablation  # noqa: E402
 
 # summary.json fields that measure time or machine, not behaviour
 VOLATILE = {"cpu_s", "wall_s", "cpu", "cpu_realtime_factor", "realtime_factor", "wall_realtime_factor", "elapsed_s",
-            "created", "date", "version", "out_dir", "report", "outputs_dir", "path", "log"}
+            "created", "date", "version", "out_dir", "report", "outputs_dir", "outputs", "path", "log"}
 
 
 def _first(*names: str):
