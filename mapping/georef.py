@@ -31,10 +31,10 @@ import numpy as np
 from pipeodo.core.errors import PipeodoError
 from pipeodo.core.geodesy import ecef_to_geodetic, enu_to_geodetic, geodetic_to_ecef, geodetic_to_enu  # noqa: F401
 from pipeodo.core.trajectory import Trajectory
+from pipeodo.core.units import M_PER_FT
 
 logger = logging.getLogger(__name__)
 
-M_PER_FT = 0.3048
 
 
 class GeorefError(PipeodoError):

@@ -15,8 +15,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from pipeodo.core.errors import PipeodoError
+from pipeodo.core.units import M_PER_FT
 
-M_PER_FT = 0.3048
 
 
 class ProfileError(PipeodoError):

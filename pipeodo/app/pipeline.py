@@ -19,7 +19,6 @@ bar of ``pipeodo run`` (:func:`pipeodo.app.commands.run.rich_progress`); False: 
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Callable
@@ -30,6 +29,8 @@ import numpy as np
 
 from pipeodo.app.session import EstimationSession, SessionPlan, StreamedOutputs
 from pipeodo.core.errors import LogError
+from pipeodo.core.jsonio import write_json
+from pipeodo.core.units import M_PER_IN
 from pipeodo.core.types import CameraIntrinsics, CanFrame, ImageFrame, PointCloud, RingProfile
 
 log = logging.getLogger(__name__)
@@ -109,7 +110,7 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool | Progre
         summary = _summary(log_path, robot, session, outputs, duration, wall, cpu)
         summary["outputs"] = {"trajectory": str(out / "trajectory.tum"),
                               "odometry_bag": str(bag_path) if bag_path else None}
-        (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
+        write_json(out / "summary.json", summary)
         return summary
     finally:
         if own:
@@ -174,14 +175,14 @@ def ring_diameter_report(rings: list[RingProfile], chainage_fn=None, nominal_m: 
     t = np.array([r.t_ns for r in rings], dtype=np.int64)
     D = np.array([r.diameter_m for r in rings])
     med = float(np.median(D))
-    out = {"n_rings": int(D.size), "median_m": med, "median_in": med / 0.0254, "p05_m": float(np.percentile(D, 5)),
+    out = {"n_rings": int(D.size), "median_m": med, "median_in": med / M_PER_IN, "p05_m": float(np.percentile(D, 5)),
            "p95_m": float(np.percentile(D, 95))}
     # nominal pipe sizes in inches: the reported size is the nearest
     sizes = np.array([4, 6, 8, 10, 12, 15, 18, 21, 24, 27, 30, 36, 42, 48])
-    out["nominal_size_in"] = int(sizes[np.argmin(np.abs(sizes - med / 0.0254))])
+    out["nominal_size_in"] = int(sizes[np.argmin(np.abs(sizes - med / M_PER_IN))])
     if nominal_m is not None:
         out["records_m"] = float(nominal_m)
-        out["records_in"] = float(nominal_m) / 0.0254
+        out["records_in"] = float(nominal_m) / M_PER_IN
         out["mismatch_m"] = med - float(nominal_m)
     if chainage_fn is not None:
         s = np.asarray(chainage_fn(t), dtype=np.float64)
@@ -195,9 +196,3 @@ def ring_diameter_report(rings: list[RingProfile], chainage_fn=None, nominal_m: 
     return out
 
 
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

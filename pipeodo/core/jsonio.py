@@ -18,7 +18,22 @@ def json_default(o: Any) -> Any:
         return o.tolist()
     if isinstance(o, Path):
         return str(o)
+    if isinstance(o, (set, tuple)):
+        return list(o)
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def json_default_finite(o: Any) -> Any:
+    """``default=`` for the live streams (status datagrams, intervals.jsonl), which are written with
+    ``allow_nan=False``: a non-finite numpy number becomes null; an object of no JSON form becomes
+    its ``str`` (an operator display must not stop on one field; replay summaries use
+    :func:`json_default`, which raises)."""
+    if isinstance(o, np.floating):
+        return o.item() if np.isfinite(o) else None
+    try:
+        return json_default(o)
+    except TypeError:
+        return str(o)
 
 
 def write_json(path: Path, data: Any) -> Path:

@@ -7,3 +7,5 @@ prints and reports both."""
 M_PER_FT = 0.3048
 #: millimetres per inch (exact)
 MM_PER_IN = 25.4
+#: metres per inch (pipe sizes are nominal inches)
+M_PER_IN = 0.0254

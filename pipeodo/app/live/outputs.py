@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeodo.core.jsonio import json_default_finite
+
 log = logging.getLogger(__name__)
 
 
@@ -61,7 +63,7 @@ class JsonlWriter:
     def __call__(self, record: dict) -> None:
         if self._f is None or self._f.closed:
             self._f = open(self.path, "a", encoding="utf-8")  # noqa: SIM115
-        self._f.write(json.dumps(_finite(record), default=_json_default, allow_nan=False) + "\n")
+        self._f.write(json.dumps(_finite(record), default=json_default_finite, allow_nan=False) + "\n")
         self.count += 1
 
     @property
@@ -83,7 +85,7 @@ class StatusPublisher:
         self.errors = 0
 
     def send(self, status: dict) -> None:
-        data = json.dumps(status, separators=(",", ":"), allow_nan=False, default=_json_default).encode()
+        data = json.dumps(status, separators=(",", ":"), allow_nan=False, default=json_default_finite).encode()
         try:
             self._sock.sendto(data, self.address)
             self.sent += 1
@@ -92,18 +94,6 @@ class StatusPublisher:
 
     def close(self) -> None:
         self._sock.close()
-
-
-def _json_default(o):
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o) if math.isfinite(o) else None
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (set, tuple)):
-        return list(o)
-    return str(o)
 
 
 def _finite(d):

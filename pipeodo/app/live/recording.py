@@ -11,7 +11,8 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from pipeodo.app.live.estimator import LiveEstimator, live_topics
-from pipeodo.app.live.outputs import JsonlWriter, _json_default
+from pipeodo.app.live.outputs import JsonlWriter
+from pipeodo.core.jsonio import json_default_finite
 from pipeodo.app.live.queues import SourceSpec
 from pipeodo.app.live.runner import LiveRunner, LiveSummary
 from pipeodo.core.config import RobotDescription
@@ -97,7 +98,7 @@ def run_session(
         summary.drivers["frontends"] = _frontends_summary(estimator, summary.duration_s)
     summary.drivers["source_errors"] = runner.source_errors
     (out / "summary.json").write_text(
-        json.dumps(summary.as_dict(), indent=2, default=_json_default, allow_nan=False) + "\n", encoding="utf-8"
+        json.dumps(summary.as_dict(), indent=2, default=json_default_finite, allow_nan=False) + "\n", encoding="utf-8"
     )
     return summary
 
