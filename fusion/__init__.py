@@ -14,27 +14,14 @@ Imports only :mod:`pipeodo` core modules (types, lie, config, errors).
 
 
 def _purge_stale_numba_caches() -> None:
-    """numba's on-disk cache of a function is keyed by its own file only: a caller in update.py
-    or propagation.py keeps the compiled code of a callee in _so3.py / state.py /
-    models/_kinematics.py after the callee changes. Purge this package's caches when those
-    sources change (a hash is kept beside the caches)."""
-    import hashlib
+    """Kernels in update.py and propagation.py inline _so3.py, state.py and models/_kinematics.py:
+    purge the package's numba caches when those change (see :mod:`pipeodo.core.numba_cache`)."""
     from pathlib import Path
 
+    from pipeodo.core.numba_cache import purge_stale_caches
+
     here = Path(__file__).parent
-    deps = [here / "_so3.py", here / "state.py", here / "models" / "_kinematics.py"]
-    try:
-        h = hashlib.sha1(b"".join(p.read_bytes() for p in deps)).hexdigest()
-        stamp = here / "__pycache__" / "numba-deps.sha1"
-        if stamp.exists() and stamp.read_text() == h:
-            return
-        for d in (here / "__pycache__", here / "models" / "__pycache__"):
-            for f in list(d.glob("*.nbi")) + list(d.glob("*.nbc")) if d.is_dir() else []:
-                f.unlink(missing_ok=True)
-        stamp.parent.mkdir(exist_ok=True)
-        stamp.write_text(h)
-    except OSError:  # read-only install: numba then compiles in memory or uses its own cache dir
-        pass
+    purge_stale_caches(here, [here / "_so3.py", here / "state.py", here / "models" / "_kinematics.py"])
 
 
 _purge_stale_numba_caches()

@@ -135,6 +135,7 @@ def _cov_step(P, dt, wx, wy, wz, fx, fy, fz, Rm, q, gap, gap_q, eka):
         P[12 + i, 12 + i] += q[3] * dt
 
 
+# long kernel: one pass over the IMU samples with the nominal state, its Jacobian and the covariance in registers
 @njit(cache=True)
 def propagate(x, P, t0, t1, it, ig, ia, k, n_imu, q, gap_s, gap_q, per_sample, rec_t, rec_x, n_rec, ika=-1, eka=-1):
     """Integrate nominal state x and covariance P from t0 to t1 (seconds) over IMU samples.
