@@ -39,7 +39,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeodo.core.errors import ConfigError
+from fusion.errors import EstimatorError
+from pipeodo.core.errors import ConfigError, PipeodoError
 from pipeodo.core.lie import so3_log
 from pipeodo.core.types import (BodyVelocity, CameraIntrinsics, CylinderAxisObservation, ImageFrame, PointCloud, RelativePose,
                            RingProfile)
@@ -47,6 +48,10 @@ from pipeodo.core.types import (BodyVelocity, CameraIntrinsics, CylinderAxisObse
 log = logging.getLogger(__name__)
 
 FRONTENDS = ("ring", "visual_velocity", "cylinder_axis", "icp")
+#: what a front-end's fit may raise on a degenerate input (a pipe end, water, a featureless wall): the
+#: project's own errors, and a singular system in a least-squares step; the frame then gives no
+#: measurement (counted in the stats). Anything else is a bug and propagates.
+FRONTEND_FAILURES = (PipeodoError, np.linalg.LinAlgError)
 BEND_WINDOW_S = 1.0  # the visual model pauses while the body turned more than BEND_TURN_RAD over this window
 BEND_TURN_RAD = float(np.radians(3.0))  # a 1.5D elbow turns ~25 deg/s at 0.2 m/s; vibration ~0.5 deg per second
 BEND_HOLD_S = 2.0  # ... and for this long after two ring chords disagreed by as much (the bend is ahead, in view)
@@ -273,7 +278,7 @@ class FrontEnds:
             return np.eye(4)
         try:
             return np.asarray(self.motion(int(t0_ns), int(t1_ns)), dtype=np.float64)
-        except Exception as exc:  # the estimator may not be initialised yet
+        except EstimatorError as exc:  # the estimator is not initialised yet
             log.debug("motion prediction %d..%d unavailable: %s", t0_ns, t1_ns, exc)
             return np.eye(4)
 
@@ -297,7 +302,7 @@ class FrontEnds:
             px = extract_ring(img, (self.camera.cx, self.camera.cy), stripe_width_px=self.robot.laser.stripe_width_px)
             pts = triangulate_ring(px.uv, self.camera, self.plane, self.T_BC)
             fit = fit_ring(pts.plane_xy, self.robot.laser.stripe_sigma_m) if len(pts.plane_xy) >= 20 else None
-        except Exception as exc:  # a degenerate ring (pipe end, water) is no ring
+        except FRONTEND_FAILURES as exc:  # a degenerate ring (pipe end, water) is no ring
             log.debug("ring at %d: %s", m.t_ns, exc)
             fit = None
         out = []
@@ -313,7 +318,7 @@ class FrontEnds:
                                        min_diameter_m=float(fit.min_diameter_m), max_diameter_m=float(fit.max_diameter_m),
                                        centre_B=np.asarray(wall.point), tilt_rad=float(fit.tilt_rad), n_points=int(fit.inliers.sum())))
                 self.stats.outputs["ring"] += 1
-            except Exception as exc:
+            except FRONTEND_FAILURES as exc:
                 log.debug("wall model at %d: %s", m.t_ns, exc)
                 self.stats.fail("ring:wall_model")
         self.cost_s["ring"] += time.process_time() - c0
@@ -404,7 +409,7 @@ class FrontEnds:
         try:
             vv = estimate_body_velocity(pair.uv0, pair.uv1, dt, self.vis_camera, self.wall_B, self.T_BC, T01[:3, :3],
                                         depth_scale_sigma=self._wall_sigma, patch_sigma_px=self.klt.params.refine_sigma_px)
-        except Exception as exc:
+        except FRONTEND_FAILURES as exc:
             log.debug("visual velocity at %d: %s", m.t_ns, exc)
             vv = None
         self.cost_s["visual_velocity"] += time.process_time() - c0
@@ -426,7 +431,7 @@ class FrontEnds:
         c0 = time.process_time()
         try:
             fit = fit_cylinder(m.points_L, crop_min_m=L.crop_min_m, crop_max_m=L.crop_max_m)
-        except Exception as exc:
+        except FRONTEND_FAILURES as exc:
             log.debug("cylinder fit at %d: %s", m.t_ns, exc)
             fit = None
         fit_B = fit.transformed(self.T_BL) if fit is not None else None
