@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.can.decode import EncoderDecoder, unwrap_ticks
+from drivers.can.bank import DecoderBank, EncoderOdometer
 from mapping.axis_anchor import fit_axis_anchor
 from mapping.bend_bridge import bridge_bends
 from mapping.profile import Profile, chainage_at
@@ -19,21 +19,20 @@ from pipeodo.core.types import CanFrame
 
 
 def encoder_track(log, robot) -> tuple[np.ndarray, np.ndarray]:
-    """(t_s, signed distance m) of the tether encoder (else the first) at increasing times."""
+    """(t_s, signed distance m since its first reading) of the tether encoder (else the first) at
+    increasing times, from the robot's decoder bank and odometer (:mod:`drivers.can.bank`)."""
     enc = next((e for e in robot.encoders if e.kind == "tether"), robot.encoders[0])
-    dec = EncoderDecoder(enc)
-    t, d, last = [], [], None
+    bank, odometer = DecoderBank([enc]), EncoderOdometer([enc])
+    t, d = [], []
     for m in log.messages(types={CanFrame}):
         if m.is_error:
             continue
-        r = dec.decode(m)
-        if r is None:
-            continue
-        last = unwrap_ticks(last, int(r.ticks), int(r.bits))
-        if t and m.t_ns * 1e-9 <= t[-1]:
-            continue
-        t.append(m.t_ns * 1e-9)
-        d.append(last * enc.metres_per_tick * enc.direction)
+        for r in bank.decode(m):
+            dist = odometer.push(r)
+            if t and m.t_ns * 1e-9 <= t[-1]:
+                continue
+            t.append(m.t_ns * 1e-9)
+            d.append(dist)
     return np.asarray(t), np.asarray(d)
 
 

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.can.decode import EncoderDecoder, unwrap_ticks
+from drivers.can.bank import DecoderBank, EncoderOdometer
 from pipeodo.app.check.result import HealthInterval
 from pipeodo.app.check.thresholds import IMU_BLOCK, IMU_SATURATION_FRACTION
 
@@ -31,40 +31,26 @@ class ImuHealth:
 
 class EncoderDistance:
     """Distance by encoder (metres) from the CAN frames fed one at a time: the tether if there
-    is one, else the mean of the wheels."""
+    is one, else the mean of the wheels. The robot's one decoder bank and odometer
+    (:mod:`drivers.can.bank`), as the estimation session uses them."""
 
     def __init__(self, robot):
-        self.decs = [EncoderDecoder(e) for e in robot.encoders]
-        self.first: dict[str, int] = {}
-        self.last: dict[str, int] = {}
+        self.bank = DecoderBank(robot.encoders)
+        self.odometer = EncoderOdometer(robot.encoders)
         self.error_frames = 0
 
     def feed(self, frame) -> None:
         if frame.is_error:
             self.error_frames += 1
             return
-        for d in self.decs:
-            r = d.decode(frame)
-            if r is None:
-                continue
-            name = d.cfg.name
-            self.last[name] = unwrap_ticks(self.last.get(name), int(r.ticks), int(r.bits))
-            self.first.setdefault(name, self.last[name])
+        for r in self.bank.decode(frame):
+            self.odometer.push(r)
 
     def health(self) -> CanHealth:
-        return CanHealth({d.cfg.name: d.stats.as_dict() for d in self.decs}, self.error_frames)
+        return CanHealth(self.bank.stats(), self.error_frames)
 
     def result(self) -> float | None:
-        dist = {
-            d.cfg.name: abs(self.last[d.cfg.name] - self.first[d.cfg.name]) * d.cfg.metres_per_tick
-            for d in self.decs
-            if d.cfg.name in self.last
-        }
-        if not dist:
-            return None
-        tethers = [dist[d.cfg.name] for d in self.decs if d.cfg.kind == "tether" and d.cfg.name in dist]
-        vals = tethers or list(dist.values())
-        return float(sum(vals) / len(vals))
+        return self.odometer.path_length_m()
 
 
 class ImuWatch:
