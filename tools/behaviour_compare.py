@@ -48,7 +48,7 @@ def _first(*names: str):
 
 
 def snapshot(logs: list[str], out: Path, configs: list[str], check: bool) -> None:
-    run_log = _first("pipeodo.app.pipeline.run_log", "pipeodo.app.pipeline.run_log")
+    run_log = _first("pipeodo.app.pipeline.run_log", "pipeodo.pipeline.run_log")  # after, before the layout moved
     labels = ablation.log_labels(logs)
     out.mkdir(parents=True, exist_ok=True)
     for lg in logs:
