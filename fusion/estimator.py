@@ -89,9 +89,11 @@ class Estimator(EstimateQueries):
         self.max_lag_ns = round(fc.max_lag_s * 1e9)
         self.health = Health()
         self.queue = MeasurementQueue(self.max_lag_ns)
-        self.propagator = Propagator(robot.imu, self.layout, per_sample=fc.covariance_propagation == "per_sample")
+        self.propagator = Propagator(robot.imu, self.layout, per_sample=fc.covariance_propagation == "per_sample",
+                                     monitor=robot.health.estimator)
         self.gap_ns = int(self.propagator.gap_s * 1e9)
-        self.input_checks: checks.ImuInputMonitor = checks.ImuInputChecks(robot.imu, self.health, self.propagator.gap_s)
+        self.input_checks: checks.ImuInputMonitor = checks.ImuInputChecks(robot.imu, self.health, self.propagator.gap_s,
+                                                                                   robot.health.estimator)
         self.records = Records(record)
         self.rings: list[RingProfile] = []
         self.update = SharedUpdate(self, fc.chi2_gate_probability)

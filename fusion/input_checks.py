@@ -2,9 +2,12 @@
 out-of-order samples, a stuck sensor, saturation, gaps and clock jumps.
 
 The estimator talks to them through :class:`ImuInputMonitor` only, so that the shared source
-monitor (``pipeodo.core.monitor``) can be plugged in in their place. Thresholds are today's:
-stuck after 2 exact repeats of all six values, a stalled clock after 3 repeated stamps, a gap
-after ``max(5 / rate, 0.05)`` s, a clock jump after 10 s, saturation at 0.999 of the range.
+monitor (``pipeodo.core.monitor``) can be plugged in in their place. The thresholds are the
+robot description's ``[health.estimator]`` section (:class:`pipeodo.core.config.SourceMonitorConfig`,
+the monitor's own): by default stuck after 2 exact repeats of all six values, a gap after
+``max(5 / rate, 0.05)`` s, a clock jump after 10 s, saturation at 0.999 of the range; a stalled
+clock after 3 repeated stamps. They stay inline here (not a SourceMonitor per sample) because they
+sit on the filter's hottest path: ~2 us per sample against ~18 us for the monitor's scalar path.
 """
 
 from __future__ import annotations
@@ -12,16 +15,15 @@ from __future__ import annotations
 import math
 from typing import Protocol
 
+from pipeodo.core.config import HealthConfig, SourceMonitorConfig
+
 # verdicts of a check
 ACCEPT = 0  # store and integrate
 ACCEPT_AFTER_JUMP = 1  # store; the interval before it is a clock jump, not a journey
 LATE = 2  # older than the newest sample: insert it in time order (if still within the lag)
 DROP = 3  # unusable (reported)
 
-STUCK_REPEATS = 2
 STALL_REPEATS = 3
-TIME_JUMP_S = 10.0  # longer IMU silences are clock jumps (a crawler gap is bridged)
-SATURATION_FRACTION = 0.999
 
 
 class ImuInputMonitor(Protocol):
@@ -37,13 +39,15 @@ class ImuInputMonitor(Protocol):
 class ImuInputChecks:
     """Today's IMU checks; they report to :class:`fusion.health.Health` (rejections, intervals)."""
 
-    def __init__(self, imu, health, gap_s: float):
+    def __init__(self, imu, health, gap_s: float, monitor: SourceMonitorConfig | None = None):
+        cfg = monitor if monitor is not None else HealthConfig().estimator
         self.health = health
         self.dt = 1.0 / imu.rate_hz
         self.gap_s = gap_s
-        self.time_jump_s = TIME_JUMP_S
-        self.gyro_limit = SATURATION_FRACTION * imu.gyro_range_rad_s
-        self.accel_limit = SATURATION_FRACTION * imu.accel_range_m_s2
+        self.time_jump_s = cfg.clock_jump_s  # longer IMU silences are clock jumps (a crawler gap is bridged)
+        self.stuck_repeats = cfg.stuck_repeats
+        self.gyro_limit = cfg.saturation_fraction * imu.gyro_range_rad_s
+        self.accel_limit = cfg.saturation_fraction * imu.accel_range_m_s2
         self.last_ns: int | None = None
         self._stall = 0
         self._stall_t0 = 0.0
@@ -72,7 +76,7 @@ class ImuInputChecks:
         # stuck sensor: a noisy MEMS IMU never repeats all six values exactly
         if vals == self._last_vals:
             self._stuck += 1
-            if self._stuck >= STUCK_REPEATS:
+            if self._stuck >= self.stuck_repeats:
                 h.reject_input("imu", "stuck", t)
                 h.interval("imu", "stuck", t - self._stuck * self.dt, t, input=True)
                 return DROP  # the propagation bridges it as a gap

@@ -13,23 +13,27 @@ from fusion import propagation
 from fusion.imu_buffer import ImuBuffer
 from fusion.state import Layout
 
+from pipeodo.core.config import HealthConfig, SourceMonitorConfig
+
 _EMPTY_T = np.empty(0)
 _EMPTY_X = np.empty((0, 7))
 KEEP_BEFORE_SNAPSHOT_S = 1.0  # samples kept before the oldest snapshot when the buffer compacts
 
 
-def imu_gap_s(rate_hz: float) -> float:
-    """An interval between samples longer than this is a gap (bridged, not integrated)."""
-    return max(5.0 * (1.0 / rate_hz), 0.05)
+def imu_gap_s(rate_hz: float, monitor: SourceMonitorConfig | None = None) -> float:
+    """An interval between samples longer than this is a gap (bridged, not integrated):
+    ``max(gap_periods / rate, gap_min_s)`` of the robot's ``[health.estimator]`` thresholds."""
+    cfg = monitor if monitor is not None else HealthConfig().estimator
+    return max(cfg.gap_periods * (1.0 / rate_hz), cfg.gap_min_s)
 
 
 class Propagator:
     """IMU buffer + integration for one filter. imu: :class:`pipeodo.core.config` IMU section."""
 
-    def __init__(self, imu, layout: Layout, *, per_sample: bool):
+    def __init__(self, imu, layout: Layout, *, per_sample: bool, monitor: SourceMonitorConfig | None = None):
         self.buffer = ImuBuffer()
         self.dt = 1.0 / imu.rate_hz
-        self.gap_s = imu_gap_s(imu.rate_hz)
+        self.gap_s = imu_gap_s(imu.rate_hz, monitor)
         self.q = propagation.noise_densities(imu)
         # crawler motion across an IMU gap: 0.5 rad/s/sqrt(s) turn, 0.5 m/s^2/sqrt(s) accel
         self.gap_q = np.array([0.5 ** 2, 0.5 ** 2])

@@ -85,16 +85,16 @@ def test_input_checks_verdicts():
     v = vals()
     t = 2 * dt_ns
     assert c.check(t, 0, v) == checks.ACCEPT
-    for r in range(1, checks.STUCK_REPEATS + 1):
+    for r in range(1, c.stuck_repeats + 1):
         t += dt_ns
-        assert c.check(t, 0, v) == (checks.DROP if r >= checks.STUCK_REPEATS else checks.ACCEPT)
+        assert c.check(t, 0, v) == (checks.DROP if r >= c.stuck_repeats else checks.ACCEPT)
     assert h.input_rejected["imu:stuck"] == 1
     t += dt_ns
     assert c.check(t, 0, (robot.imu.gyro_range_rad_s, 0, 0, 0, 0, 9.8)) == checks.ACCEPT  # clipped, still used
     assert h.input_rejected["imu:saturated"] == 1
     t += round(0.2e9)
     assert c.check(t, 0, vals()) == checks.ACCEPT and h.input_rejected["imu:gap"] == 1
-    t += round((checks.TIME_JUMP_S + 1.0) * 1e9)
+    t += round((c.time_jump_s + 1.0) * 1e9)
     assert c.check(t, 0, vals()) == checks.ACCEPT_AFTER_JUMP and h.input_rejected["imu:time_jump"] == 1
 
 
@@ -141,3 +141,17 @@ def test_measurement_dimension_is_that_of_its_noise():
     m = Measurement(zupt_residual, np.zeros(3), np.eye(3), np.zeros(1))
     assert m.dim == 3 and not m.force
     assert Rejection("gap") == Rejection("gap") != Rejection("jump")
+
+
+def test_input_checks_take_the_robots_estimator_thresholds():
+    from pipeodo.core.config import SourceMonitorConfig
+
+    robot = RobotDescription()
+    cfg = SourceMonitorConfig(stuck_repeats=4, clock_jump_s=30.0, saturation_fraction=0.9, gap_periods=8.0)
+    c = checks.ImuInputChecks(robot.imu, Health(), imu_gap_s(robot.imu.rate_hz, cfg), cfg)
+    assert (c.stuck_repeats, c.time_jump_s) == (4, 30.0)
+    assert c.gyro_limit == 0.9 * robot.imu.gyro_range_rad_s
+    assert c.gap_s == max(8.0 / robot.imu.rate_hz, cfg.gap_min_s)
+    dflt = robot.health.estimator  # today's thresholds are the defaults
+    assert (dflt.stuck_repeats, dflt.clock_jump_s, dflt.saturation_fraction) == (2, 10.0, 0.999)
+    assert imu_gap_s(200.0) == max(5.0 / 200.0, 0.05)

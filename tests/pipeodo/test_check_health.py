@@ -4,6 +4,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from pipeodo.core.config import HealthConfig
+
 from pipeodo.app.check.health import apply_pass_health
 from pipeodo.app.check.result import HealthInterval, SensorVerdict
 from pipeodo.app.check.watch import CanHealth, ImuHealth, ImuWatch, runs
@@ -14,8 +16,8 @@ def _imu(t_ns, gyro, accel):
 
 
 def test_imu_watch_counts_saturated_and_nonfinite_samples_in_blocks():
-    cfg = SimpleNamespace(gyro_range_rad_s=np.radians(1000.0), accel_range_m_s2=6 * 9.80665)
-    w = ImuWatch(cfg, start_ns=0, block=7)
+    cfg = SimpleNamespace(gyro_range_rad_s=np.radians(1000.0), accel_range_m_s2=6 * 9.80665, rate_hz=200.0)
+    w = ImuWatch(cfg, start_ns=0, monitor=HealthConfig().check, block=7)
     for k in range(50):  # 200 Hz; saturated accel x at samples 10-12, NaN gyro at 30
         a = [6 * 9.80665 if 10 <= k <= 12 else 0.1, 0.0, 9.81]
         g = [np.nan, 0, 0] if k == 30 else [0.01, 0, 0]
@@ -54,7 +56,9 @@ def test_normal_can_loss_stays_ok_and_heavy_loss_degrades():
 def test_saturation_and_fog_degrade_imu_and_camera():
     s = _sensors()
     fog = [HealthInterval("camera", 13.2, 64.8, "fogged (sharpness 5.4 < 6.0)", 60.84, 71.14)]
-    ih = ImuHealth(samples=100, saturated=3, nonfinite=0, saturated_intervals=[HealthInterval("imu", 1.0, 1.1, "IMU saturated")])
+    ih = ImuHealth(
+        samples=100, saturated=3, nonfinite=0, saturated_intervals=[HealthInterval("imu", 1.0, 1.1, "IMU saturated")]
+    )
     _pass(s, fogged=fog, ring_lost_fraction=0.63, imu=ih)
     assert s["imu"].verdict == "degraded" and s["imu"].saturated_samples == 3
     assert s["imu"].notes == ["3 saturated sample(s) in 1 interval(s)"]
@@ -73,7 +77,12 @@ def test_a_missing_sensor_keeps_its_verdict_and_its_summary_keys():
     assert s["camera"].to_dict() == {"verdict": "missing", "notes": ["no /camera/visual/compressed in the log"]}
     timed = SensorVerdict("ok", [], count=10, timed=True, rate_hz=None, expected_hz=200.0)
     assert list(timed.to_dict()) == ["verdict", "rate_hz", "expected_hz", "count", "notes"]
-    assert HealthInterval("imu", 1.0, 2.0, "x").to_dict() == {"source": "imu", "start_s": 1.0, "end_s": 2.0, "cause": "x"}
+    assert HealthInterval("imu", 1.0, 2.0, "x").to_dict() == {
+        "source": "imu",
+        "start_s": 1.0,
+        "end_s": 2.0,
+        "cause": "x",
+    }
 
 
 def test_many_not_assessed_anomalies_make_one_short_line():
@@ -83,7 +92,9 @@ def test_many_not_assessed_anomalies_make_one_short_line():
     few = [Defect("dislocation", 61.46, 3.3, 0.6), Defect("bump", 62.0, 5.0, 0.7)]
     line = not_assessed_note(few, "in fogged stretches")
     assert line.startswith("2 ring anomalies in fogged stretches not assessed: ") and "bump 5.0 mm at 62.00 m" in line
-    many = [Defect("dislocation", 61.0 + 0.4 * k, 4.0, 0.6) for k in range(25)] + [Defect("dislocation", 71.4, 137.2, 0.9)]
+    many = [Defect("dislocation", 61.0 + 0.4 * k, 4.0, 0.6) for k in range(25)] + [
+        Defect("dislocation", 71.4, 137.2, 0.9)
+    ]
     line = not_assessed_note(many, "in fogged stretches")
     assert "26 ring anomalies" in line and "61.00-71.40 m" in line and "largest dislocation 137.2 mm at 71.40 m" in line
     assert len(line) < 200

@@ -62,3 +62,23 @@ def test_status_loop_survives_a_failing_reading(monkeypatch):
     th.join(2.0)
     assert not th.is_alive()
     assert runner.status_errors >= 9 and len(runner.status_history) >= 9
+
+
+def test_sensor_health_is_the_source_monitor_with_the_live_thresholds():
+    import numpy as np
+
+    h = SensorHealth(rate_hz_expected=100.0, monitor=RobotDescription().health.live)
+    t = 0
+    g, a = np.zeros(3), np.array([0.0, 0.0, 9.81])
+    for _ in range(60):  # one frozen reading: stuck after 50 repeats (health.live.stuck_repeats)
+        t += 10_000_000
+        h.observe(pt.ImuSample(t, g, a), t)
+    assert h.stuck and h.stuck_events == 1 and not h.as_dict(t)["healthy"]
+    rng = np.random.default_rng(1)
+    t += 50_000_000  # 5 periods: one gap (3 periods is the live threshold)
+    h.observe(pt.ImuSample(t, rng.normal(size=3), a), t)
+    t += 10_000_000
+    h.observe(pt.ImuSample(t, np.array([np.nan, 0.0, 0.0]), a), t)
+    h.observe(pt.ImuSample(t - 5_000_000, rng.normal(size=3), a), t)  # older than the newest
+    assert (h.gaps, h.non_finite, h.reordered) == (1, 1, 1)
+    assert not h.stuck and h.as_dict(t)["gaps"] == 1

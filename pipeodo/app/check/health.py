@@ -7,11 +7,10 @@ from pipeodo.app.check.thresholds import (
     MAX_CAN_ERROR_FRAME_FRACTION,
     MAX_CAN_GARBLED_FRACTION,
     MAX_CAN_LOST_FRACTION,
-    MAX_GAP_S,
     MAX_RING_LOST_FRACTION,
-    MIN_RATE_FRACTION,
 )
 from pipeodo.app.check.watch import CanHealth, ImuHealth
+from pipeodo.core.config import SourceMonitorConfig
 from pipeodo.services.io.stats import TopicTiming, log_timing
 
 
@@ -38,7 +37,7 @@ def stamp_health(log, robot) -> tuple[dict[str, SensorVerdict], list[str]]:
         elif name == "gps":
             sensors[name] = _gps_verdict(sum(timing[tp].count for tp in have))
         else:
-            sensors[name] = _stream_verdict(name, have, timing, expected)
+            sensors[name] = _stream_verdict(name, have, timing, expected, robot.health.check)
     return sensors, missing
 
 
@@ -51,20 +50,22 @@ def _gps_verdict(n: int) -> SensorVerdict:
 
 
 def _stream_verdict(
-    name: str, have: list[str], timing: dict[str, TopicTiming], expected: float | None
+    name: str, have: list[str], timing: dict[str, TopicTiming], expected: float | None, cfg: SourceMonitorConfig
 ) -> SensorVerdict:
+    """Thresholds: the robot's ``[health.check]`` (rate_min_fraction; gap_min_s: a stream is degraded
+    only when its data stop for longer, a few lost frames are normal)."""
     tm = timing[have[0]]
     if tm.count < 2:
         return SensorVerdict("failed", [f"{tm.count} message(s) on {have[0]}"], count=tm.count)
     notes: list[str] = []
     verdict = "ok"
-    if expected and tm.rate_hz is not None and tm.rate_hz < MIN_RATE_FRACTION * expected:
+    if expected and tm.rate_hz is not None and tm.rate_hz < cfg.rate_min_fraction * expected:
         verdict = "degraded"
         notes.append(f"rate {tm.rate_hz:.1f} Hz, expected {expected:.1f} Hz")
     for tp in have:
         ti = timing[tp]
-        if ti.n_gaps:  # a few lost frames are normal: degraded only when the data stop for MAX_GAP_S
-            if ti.max_gap_s is not None and ti.max_gap_s > MAX_GAP_S:
+        if ti.n_gaps:  # a few lost frames are normal: degraded only when the data stop for gap_min_s
+            if ti.max_gap_s is not None and ti.max_gap_s > cfg.gap_min_s:
                 verdict = "degraded"
             notes.append(f"{ti.n_gaps} gap(s) on {tp}, longest {ti.max_gap_s:.2f} s")
         if ti.n_backwards:

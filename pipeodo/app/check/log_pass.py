@@ -26,7 +26,6 @@ from pipeodo.app.check.rings import RingColours, RingMaker
 from pipeodo.app.check.thresholds import (
     CHAINAGE_STEP_M,
     FOG_FRAME_STRIDE,
-    MAX_GAP_S,
     RING_LOST_GAP_STRIDES,
     RING_SPACING_DIVISOR,
     STOP_MOVE_FRACTION,
@@ -112,7 +111,7 @@ class LogPass:
         self.D = robot.pipe.nominal_diameter_m
         self.enc = EncoderDistance(robot) if "encoders" not in missing and robot.encoders else None
         self.camera = "camera" not in missing
-        self.imu = ImuWatch(robot.imu, log.start_ns) if "imu" not in missing else None
+        self.imu = ImuWatch(robot.imu, log.start_ns, robot.health.check) if "imu" not in missing else None
         self.types: set[type] = {
             t
             for t, on in (
@@ -258,13 +257,12 @@ class LogPass:
             res.encoder_m = self.enc.result()
             res.can = self.enc.health()
         if self.imu is not None:
-            res.imu = self.imu.health(gap_s=MAX_GAP_S)
+            res.imu = self.imu.health(gap_s=self.robot.health.check.merge_s)
         n_fail = len(self.fail_t)
         if n_fail:
             self.notes.append(f"{n_fail} of {self.n_tried} profiling frame(s) without a usable laser ring")
-            res.ring_lost = runs(
-                self.fail_t, gap_s=max(MAX_GAP_S, RING_LOST_GAP_STRIDES * self.stride / self.robot.camera.rate_hz)
-            )
+            lost_gap_s = RING_LOST_GAP_STRIDES * self.stride / self.robot.camera.rate_hz
+            res.ring_lost = runs(self.fail_t, gap_s=max(self.robot.health.check.gap_min_s, lost_gap_s))
             res.ring_lost_fraction = n_fail / max(self.n_tried, 1)
         if res.n_rings:
             if res.profile is None:  # under 3 rings: no defects detected here

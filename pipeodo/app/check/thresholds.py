@@ -1,9 +1,8 @@
-"""The check's thresholds, each written once (docs/profile.md, "Verdicts", says why each is what it is)."""
+"""The check's thresholds, each written once (docs/profile.md, "Verdicts", says why each is what it is).
 
-#: a stream slower than this fraction of its configured rate is degraded
-MIN_RATE_FRACTION = 0.8
-#: a gap degrades a stream only when the data stop for longer than this (a few lost frames are normal), s
-MAX_GAP_S = 0.5
+The source-monitor thresholds (rate, gaps, saturation) are the robot description's
+``[health.check]`` section (:class:`pipeodo.core.config.SourceMonitorConfig`), not constants here."""
+
 #: the camera is degraded when the laser ring is lost in more than this fraction of profiling frames
 MAX_RING_LOST_FRACTION = 0.05
 #: an encoder is degraded when it loses more than this fraction of its expected frames
@@ -12,8 +11,6 @@ MAX_CAN_LOST_FRACTION = 0.05
 MAX_CAN_GARBLED_FRACTION = 0.01
 #: the encoders are degraded when the bus's error frames exceed this fraction of the expected frames
 MAX_CAN_ERROR_FRAME_FRACTION = 0.01
-#: an IMU axis at this fraction of its range (gyro_range_rad_s / accel_range_m_s2) is saturated
-IMU_SATURATION_FRACTION = 0.999
 #: IMU samples checked together (vectorised)
 IMU_BLOCK = 4096
 #: a dislocation is confirmed by a diameter step of at least this fraction of the nominal diameter
@@ -24,7 +21,7 @@ RING_SPACING_DIVISOR = 12.0
 #: takes a ring only every STOP_STRIDE_FACTOR x stride frames, the map takes no ring
 STOP_MOVE_FRACTION = 0.25
 STOP_STRIDE_FACTOR = 8
-#: profiling frames without a ring closer than this many coarse strides (and MAX_GAP_S) are one interval
+#: profiling frames without a ring closer than this many coarse strides (and [health.check] gap_min_s) are one interval
 RING_LOST_GAP_STRIDES = 3.0
 #: elbow spans bridged by dead reckoning are widened by D plus this, m
 BRIDGE_MARGIN_M = 0.3

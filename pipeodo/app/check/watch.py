@@ -8,7 +8,9 @@ import numpy as np
 
 from drivers.can.bank import DecoderBank, EncoderOdometer
 from pipeodo.app.check.result import HealthInterval
-from pipeodo.app.check.thresholds import IMU_BLOCK, IMU_SATURATION_FRACTION
+from pipeodo.app.check.thresholds import IMU_BLOCK
+from pipeodo.core.config import SourceMonitorConfig
+from pipeodo.core.monitor import FLAG_NONFINITE, FLAG_SATURATED, SourceMonitor
 
 
 @dataclass
@@ -54,13 +56,14 @@ class EncoderDistance:
 
 
 class ImuWatch:
-    """IMU samples fed one at a time, checked in vectorised blocks: samples with an axis at
-    its range (saturated: ``>= IMU_SATURATION_FRACTION`` of ``gyro_range_rad_s`` /
+    """IMU samples fed one at a time, checked in vectorised blocks by the one source monitor
+    (:class:`pipeodo.core.monitor.SourceMonitor`, the robot's ``[health.check]`` thresholds): samples
+    with an axis at its range (saturated: ``>= saturation_fraction`` of ``gyro_range_rad_s`` /
     ``accel_range_m_s2``) and non-finite samples, with the log seconds of the saturated ones."""
 
-    def __init__(self, cfg, start_ns: int, block: int = IMU_BLOCK):
-        self.g_rng = IMU_SATURATION_FRACTION * float(cfg.gyro_range_rad_s)
-        self.a_rng = IMU_SATURATION_FRACTION * float(cfg.accel_range_m_s2)
+    def __init__(self, cfg, start_ns: int, monitor: SourceMonitorConfig, block: int = IMU_BLOCK):
+        scale = [float(cfg.gyro_range_rad_s)] * 3 + [float(cfg.accel_range_m_s2)] * 3
+        self.monitor = SourceMonitor("imu", monitor, period_ns=1e9 / cfg.rate_hz, full_scale=scale, n_channels=6)
         self.start_ns, self.block = start_ns, block
         self._t: list[int] = []
         self._v: list = []
@@ -79,9 +82,9 @@ class ImuWatch:
         g = np.array([v[0] for v in self._v], dtype=np.float64)
         a = np.array([v[1] for v in self._v], dtype=np.float64)
         t = np.array(self._t, dtype=np.int64)
-        bad = ~(np.isfinite(g).all(axis=1) & np.isfinite(a).all(axis=1))
-        with np.errstate(invalid="ignore"):
-            sat = (np.abs(g) >= self.g_rng).any(axis=1) | (np.abs(a) >= self.a_rng).any(axis=1)
+        flags = self.monitor.feed(t, np.hstack([g, a]))
+        bad = (flags & FLAG_NONFINITE) != 0
+        sat = (flags & FLAG_SATURATED) != 0
         self.n += t.size
         self.n_nonfinite += int(bad.sum())
         self.n_saturated += int(sat.sum())

@@ -5,55 +5,70 @@ from __future__ import annotations
 
 import logging
 from collections import deque
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from pipeodo.core import types as pt
+from pipeodo.core.config import HealthConfig, SourceMonitorConfig
+from pipeodo.core.monitor import SourceMonitor
 
 log = logging.getLogger(__name__)
 
 
-@dataclass
 class SensorHealth:
-    """What the runner sees of one source (the driver adds its own counters via ``health()``)."""
+    """What the runner sees of one source (the driver adds its own counters via ``health()``): the
+    stream's stamps and values go through the one source monitor
+    (:class:`pipeodo.core.monitor.SourceMonitor`, the robot's ``[health.live]`` thresholds: a gap
+    after 3 nominal periods, stuck after 50 identical IMU readings, healthy above 0.5 of the rate);
+    the host-time rate and the age of the newest message are the runner's own."""
 
-    rate_hz_expected: float | None = None
-    count: int = 0
-    last_t_ns: int | None = None
-    first_t_ns: int | None = None
-    gaps: int = 0
-    reordered: int = 0
-    non_finite: int = 0
-    stuck_run: int = 0  # consecutive identical IMU readings
-    stuck_events: int = 0
-    _recent: deque = field(default_factory=lambda: deque(maxlen=256), repr=False)
-    _last_val: tuple | None = field(default=None, repr=False)
+    def __init__(self, rate_hz_expected: float | None = None, monitor: SourceMonitorConfig | None = None) -> None:
+        self.rate_hz_expected = rate_hz_expected
+        self.cfg = monitor if monitor is not None else HealthConfig().live
+        period = 1e9 / rate_hz_expected if rate_hz_expected else None
+        self._imu = SourceMonitor("imu", self.cfg, period, n_channels=6)
+        self._stamps = SourceMonitor("source", self.cfg, period)
+        self.monitor = self._stamps  # the one in use (the IMU's once an IMU sample arrives)
+        self.count = 0
+        self.last_t_ns: int | None = None
+        self.first_t_ns: int | None = None
+        self.stuck_events = 0
+        self._recent: deque = deque(maxlen=256)
 
     def observe(self, msg, t_host_ns: int) -> None:
         t = msg.t_ns
-        if self.last_t_ns is not None:
-            if t < self.last_t_ns:
-                self.reordered += 1
-            elif self.rate_hz_expected and (t - self.last_t_ns) > 3e9 / self.rate_hz_expected:
-                self.gaps += 1
+        if isinstance(msg, pt.ImuSample):
+            self.monitor = self._imu
+            vals = (*np.asarray(msg.gyro_B).tolist(), *np.asarray(msg.accel_B).tolist())
+            was_stuck = self.stuck
+            self._imu.update(t, vals)
+            self.stuck_events += int(self.stuck and not was_stuck)
+        else:
+            self._stamps.update(t)
         if self.first_t_ns is None:
             self.first_t_ns = t
         self.last_t_ns = max(t, self.last_t_ns or t)
         self.count += 1
         self._recent.append(t_host_ns)
-        if isinstance(msg, pt.ImuSample):
-            g, a = msg.gyro_B, msg.accel_B
-            if not (np.all(np.isfinite(g)) and np.all(np.isfinite(a))):
-                self.non_finite += 1
-            val = (*np.asarray(g).tolist(), *np.asarray(a).tolist())
-            if val == self._last_val:
-                self.stuck_run += 1
-                if self.stuck_run == 50:
-                    self.stuck_events += 1
-            else:
-                self.stuck_run = 0
-            self._last_val = val
+
+    @property
+    def gaps(self) -> int:
+        c = self.monitor.counts
+        return c["gap"] + c["clock_jump_forward"]
+
+    @property
+    def reordered(self) -> int:
+        c = self.monitor.counts
+        return c["reordered"] + c["clock_jump_back"]
+
+    @property
+    def non_finite(self) -> int:
+        return self.monitor.counts["nonfinite"]
+
+    @property
+    def stuck(self) -> bool:
+        """The IMU repeats one reading (all six values) ``stuck_repeats`` times in a row now."""
+        return self._imu.repeats >= self.cfg.stuck_repeats
 
     def rate_hz(self, now_ns: int, window_s: float = 2.0) -> float:
         # a copy (one C call under the GIL): the dispatcher appends while the status thread reads
@@ -68,10 +83,10 @@ class SensorHealth:
     def as_dict(self, now_ns: int) -> dict:
         rate = self.rate_hz(now_ns)
         age_s = None if self.last_t_ns is None else (now_ns - self.last_t_ns) / 1e9
-        ok = self.count > 0 and self.non_finite == 0 and self.stuck_run < 50
+        ok = self.count > 0 and self.non_finite == 0 and not self.stuck
         if self.rate_hz_expected:
             fresh = age_s is not None and age_s < 1.0 + 5.0 / self.rate_hz_expected
-            ok = ok and rate > 0.5 * self.rate_hz_expected and fresh
+            ok = ok and rate > self.cfg.rate_min_fraction * self.rate_hz_expected and fresh
         return {
             "healthy": bool(ok),
             "count": self.count,
@@ -82,5 +97,5 @@ class SensorHealth:
             "gaps": self.gaps,
             "reordered": self.reordered,
             "non_finite": self.non_finite,
-            "stuck": self.stuck_run >= 50,
+            "stuck": self.stuck,
         }
