@@ -29,7 +29,12 @@ class OffInterval:
     cause: str
 
     def as_dict(self, t_end: float) -> dict:
-        return {"factor": self.factor, "start_s": self.start_s, "end_s": self.end_s if self.end_s is not None else t_end, "cause": self.cause}
+        return {
+            "factor": self.factor,
+            "start_s": self.start_s,
+            "end_s": self.end_s if self.end_s is not None else t_end,
+            "cause": self.cause,
+        }
 
 
 @dataclass
@@ -64,7 +69,9 @@ class FactorSelector:
         return factor in self._open
 
     # -- LiDAR -----------------------------------------------------------------------------
-    def select_lidar(self, t: float, regularity: float | None, n_points: int = 0, origin_inside: bool = True) -> str | None:
+    def select_lidar(
+        self, t: float, regularity: float | None, n_points: int = 0, origin_inside: bool = True
+    ) -> str | None:
         """'cylinder', 'icp' or None (neither usable / enabled) for a scan at t (s)."""
         self.t_last = max(self.t_last, t)
         if regularity is None:

@@ -91,8 +91,17 @@ def static_init(gyro_B: np.ndarray, accel_B: np.ndarray, layout: Layout, encoder
     return x, P
 
 
-def pose_init(quat_wxyz, p_WB, cov6, layout: Layout, encoder_scale_sigmas, v_W=None, v_sigma: float = VELOCITY_PRIOR_M_S,
-              b_g=None, b_a=None):
+def pose_init(
+    quat_wxyz,
+    p_WB,
+    cov6,
+    layout: Layout,
+    encoder_scale_sigmas,
+    v_W=None,
+    v_sigma: float = VELOCITY_PRIOR_M_S,
+    b_g=None,
+    b_a=None,
+):
     """(x, P) from an external pose T_WB with a 6x6 covariance over [dtheta, dp]."""
     x = new_nominal(layout)
     x[NR:NR + 9] = quat_wxyz_to_R(np.asarray(quat_wxyz, dtype=float)).ravel()

@@ -191,7 +191,7 @@ def stacked_update(x, P, weights, n_enc, n_clones, parts, gate_probability):
     blocks = np.zeros(len(parts) + 1, dtype=np.int64)
     gates = np.empty(len(parts))
     a = 0
-    for k, ((fn, z, R, prm), d) in enumerate(zip(parts, dims)):
+    for k, ((_fn, _z, R, _prm), d) in enumerate(zip(parts, dims)):
         Rm[a:a + d, a:a + d] = R
         a += d
         blocks[k + 1] = a

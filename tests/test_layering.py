@@ -74,7 +74,9 @@ def test_dependency_rule(path):
 @pytest.mark.parametrize("path", list(_sources()), ids=lambda p: p.relative_to(ROOT).as_posix())
 def test_no_hardware_library_at_module_level(path):
     imported = {m.split(".")[0] for m in _imports(path, module_level_only=True)}
-    assert not (imported & set(HARDWARE)), f"{path.relative_to(ROOT)} imports {sorted(imported & set(HARDWARE))} at module level"
+    assert not (imported & set(HARDWARE)), (
+        f"{path.relative_to(ROOT)} imports {sorted(imported & set(HARDWARE))} at module level"
+    )
 
 
 def test_package_init_is_light():

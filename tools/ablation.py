@@ -103,7 +103,15 @@ def run_one(log_path: str, cfg: str, out_root: str, overrides: tuple = (), label
     if overrides:
         with open_log(log_path) as lg:
             robot = apply_overrides(lg.robot, list(overrides))
-    s = run_log(log_path, out, robot=robot, sensors=CONFIGS[cfg], progress=False, write_bag=False, image_filter=fog if cfg == "fog" else None)
+    s = run_log(
+        log_path,
+        out,
+        robot=robot,
+        sensors=CONFIGS[cfg],
+        progress=False,
+        write_bag=False,
+        image_filter=fog if cfg == "fog" else None,
+    )
     gt = ground_truth_from_log(log_path)
     est = read_tum(out / "trajectory.tum")
     try:
@@ -112,10 +120,20 @@ def run_one(log_path: str, cfg: str, out_root: str, overrides: tuple = (), label
         ev = {"drift_pct": float("nan"), "ate_rmse_m": float("nan"), "error": str(exc)}
     fe = s.get("frontends") or {}
     sel = (fe.get("selection") or {}).get("factors", {})
-    return {"log": label, "config": cfg, "drift_pct": ev.get("drift_pct"), "ate_rmse_m": ev.get("ate_rmse_m"),
-            "path_length_m": ev.get("path_length_m"), "duration_s": s["duration_s"], "cpu_rtf": s.get("cpu_realtime_factor"),
-            "outputs": fe.get("outputs"), "off": {k: round(v["off_s"], 1) for k, v in sel.items()},
-            "fog": fe.get("fog_intervals", [])[:3], "ring": s.get("ring_diameter"), "nis": {k: v["mean"] for k, v in s["nis"].items()}}
+    return {
+        "log": label,
+        "config": cfg,
+        "drift_pct": ev.get("drift_pct"),
+        "ate_rmse_m": ev.get("ate_rmse_m"),
+        "path_length_m": ev.get("path_length_m"),
+        "duration_s": s["duration_s"],
+        "cpu_rtf": s.get("cpu_realtime_factor"),
+        "outputs": fe.get("outputs"),
+        "off": {k: round(v["off_s"], 1) for k, v in sel.items()},
+        "fog": fe.get("fog_intervals", [])[:3],
+        "ring": s.get("ring_diameter"),
+        "nis": {k: v["mean"] for k, v in s["nis"].items()},
+    }
 
 
 def main(argv=None) -> int:
@@ -125,7 +143,13 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None)
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--json", default=None, help="also write all rows to this JSON file")
-    ap.add_argument("--set", dest="overrides", action="append", default=[], help="robot override for every run, e.g. encoders.0.distance_noise_m=6e-5")
+    ap.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        help="robot override for every run, e.g. encoders.0.distance_noise_m=6e-5",
+    )
     a = ap.parse_args(argv)
     cfgs = [c for c in a.configs.split(",") if c]
     bad = [c for c in cfgs if c not in CONFIGS]
@@ -137,15 +161,26 @@ def main(argv=None) -> int:
     jobs = [(lg, c) for lg in a.logs for c in cfgs]
     if a.jobs > 1:
         with ProcessPoolExecutor(a.jobs) as ex:
-            rows = list(ex.map(run_one, [j[0] for j in jobs], [j[1] for j in jobs], [out_root] * len(jobs), [tuple(a.overrides)] * len(jobs),
-                               [labels[j[0]] for j in jobs]))
+            rows = list(
+                ex.map(
+                    run_one,
+                    [j[0] for j in jobs],
+                    [j[1] for j in jobs],
+                    [out_root] * len(jobs),
+                    [tuple(a.overrides)] * len(jobs),
+                    [labels[j[0]] for j in jobs],
+                )
+            )
     else:
         rows = [run_one(lg, c, out_root, tuple(a.overrides), labels[lg]) for lg, c in jobs]
     machine = f"{platform.machine()} {platform.system()} (shared, 2 cores)"
     date = datetime.date.today().isoformat()
     if a.overrides:
         print(f"robot overrides: {', '.join(a.overrides)}")
-    print("| machine | date | log | configuration | drift_pct | ATE rmse m | path m | CPU real-time factor | front-end outputs | off (s) |")
+    print(
+        "| machine | date | log | configuration | drift_pct | ATE rmse m | "
+        "path m | CPU real-time factor | front-end outputs | off (s) |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         outs = ", ".join(f"{k} {v}" for k, v in (r["outputs"] or {}).items())
@@ -153,16 +188,29 @@ def main(argv=None) -> int:
         def f(v, fmt):
             return "n/a" if v is None or not np.isfinite(v) else format(v, fmt)
 
-        print(f"| {machine} | {date} | {r['log']} ({r['duration_s']:.0f} s) | {r['config']} ({CONFIGS[r['config']]}) | "
-              f"{f(r['drift_pct'], '.2f')} | {f(r['ate_rmse_m'], '.3f')} | {f(r['path_length_m'], '.1f')} | {f(r['cpu_rtf'], '.1f')}x | {outs} | {off} |")
+        print(
+            f"| {machine} | {date} | {r['log']} ({r['duration_s']:.0f} s) | {r['config']} ({CONFIGS[r['config']]}) | "
+            f"{f(r['drift_pct'], '.2f')} | {f(r['ate_rmse_m'], '.3f')} | "
+            f"{f(r['path_length_m'], '.1f')} | {f(r['cpu_rtf'], '.1f')}x | {outs} | "
+            f"{off} |"
+        )
     for lg in a.logs:
         truth = true_diameter(lg)
-        rr = [r for r in rows if r["log"] == labels[lg] and r["config"] == "all" and r["ring"] and r["ring"].get("n_rings")]
+        rr = [
+            r
+            for r in rows
+            if r["log"] == labels[lg] and r["config"] == "all" and r["ring"] and r["ring"].get("n_rings")
+        ]
         if rr and truth:
             rd = rr[0]["ring"]
-            print(f"| {machine} | {date} | {labels[lg]} | laser ring diameter ({rd['n_rings']} rings) | median {rd['median_m'] * 1e3:.2f} mm, "
-                  f"truth {truth * 1e3:.2f} mm, error {(rd['median_m'] - truth) * 1e3:+.2f} mm; reported {rd['nominal_size_in']} in, records "
-                  f"{rd['records_in']:.0f} in |")
+            print(
+                f"| {machine} | {date} | {labels[lg]} | laser ring diameter "
+                f"({rd['n_rings']} rings) | median {rd['median_m'] * 1e3:.2f} mm, "
+                f"truth {truth * 1e3:.2f} mm, error "
+                f"{(rd['median_m'] - truth) * 1e3:+.2f} mm; reported "
+                f"{rd['nominal_size_in']} in, records "
+                f"{rd['records_in']:.0f} in |"
+            )
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1, default=float))
     return 0

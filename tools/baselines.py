@@ -116,7 +116,14 @@ def elbow_heading_errors(est, gt, turn_rad_per_m=0.3, after_m=1.0):
     Re = al.R @ quat_wxyz_to_R(em.quat_wxyz)
     d = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(gm.p_WB, axis=0), axis=1))])
     grid = np.arange(0.5, d[-1] - 0.5, 0.05)
-    P = np.stack([np.interp(grid + s, d, gm.p_WB[:, k]) - np.interp(grid - s, d, gm.p_WB[:, k]) for k in range(3) for s in (0.25,)], -1)
+    P = np.stack(
+        [
+            np.interp(grid + s, d, gm.p_WB[:, k]) - np.interp(grid - s, d, gm.p_WB[:, k])
+            for k in range(3)
+            for s in (0.25,)
+        ],
+        -1,
+    )
     tang = P / np.maximum(np.linalg.norm(P, axis=1, keepdims=True), 1e-12)
     turn = np.linalg.norm(np.diff(tang, axis=0), axis=1) / 0.05
     turning = turn > turn_rad_per_m
@@ -142,7 +149,10 @@ def main(argv=None) -> int:
         "linear referencing (encoder along a straight pipe)": linear_referencing(ti, te, dist),
         "encoder + IMU dead reckoning (no filter)": dead_reckoning(robot, ti, g, acc, te, dist),
     }
-    for label, sensors in (("ES-UKF IMU + encoder, no straight-pipe constraint", "imu,can,-straight_pipe"), ("ES-UKF IMU + encoder (all crawler constraints)", "imu,can")):
+    for label, sensors in (
+        ("ES-UKF IMU + encoder, no straight-pipe constraint", "imu,can,-straight_pipe"),
+        ("ES-UKF IMU + encoder (all crawler constraints)", "imu,can"),
+    ):
         d = out / sensors.replace(",", "_").replace("-", "no")
         s = run_log(a.log, d, sensors=sensors, progress=False, write_bag=False)
         trajs[label] = read_tum(d / "trajectory.tum")
@@ -150,7 +160,10 @@ def main(argv=None) -> int:
     date = datetime.date.today().isoformat()
     machine = f"{platform.machine()} {platform.system()}"
     print(f"# baselines on {a.log}")
-    print("| machine | date | method | drift_pct | ATE rmse m | ATE max m | heading error after each elbow (chainage m: deg) |")
+    print(
+        "| machine | date | method | drift_pct | ATE rmse m | ATE max m | "
+        "heading error after each elbow (chainage m: deg) |"
+    )
     print("|---|---|---|---|---|---|---|")
     for label, tr in trajs.items():
         ev = evaluate(tr, gt)

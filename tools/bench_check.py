@@ -68,9 +68,12 @@ def _row(log: Path, a, machine: str, date: str) -> str:
     traj = r.trajectory_source
     if traj == "ES-UKF estimate":
         traj += f" ({a.sensors or ESTIMATOR_SENSORS})"
-    return (f"| {machine} | {date} | {log.name} (stride {a.stride}{', refine' if not a.no_refine else ''}{', generic decode' if a.generic_decode else ''}) | "
-            f"{traj} | {r.duration_s:.1f} | {cpu:.2f} | {r.duration_s / cpu:.1f} | {stages} | {split} | "
-            f"{rp.coarse_rings} + {rp.refined_rings} |")
+    return (
+        f"| {machine} | {date} | {log.name} (stride "
+        f"{a.stride}{', refine' if not a.no_refine else ''}{', generic decode' if a.generic_decode else ''}) | "
+        f"{traj} | {r.duration_s:.1f} | {cpu:.2f} | {r.duration_s / cpu:.1f} | {stages} | {split} | "
+        f"{rp.coarse_rings} + {rp.refined_rings} |"
+    )
 
 
 def main() -> None:
@@ -83,11 +86,16 @@ def main() -> None:
     g.add_argument("--estimator", action="store_true", help="the ES-UKF (the default; kept for old command lines)")
     ap.add_argument("--sensors", default=None, help="what the ES-UKF fuses (default: pipeodo check's, IMU + CAN)")
     ap.add_argument("--generic-decode", action="store_true", help="every message through rosbags' deserialiser")
-    ap.add_argument("--out", type=Path, default=None, help="keep the reports in OUT/<log name>/ (default: a temporary directory)")
+    ap.add_argument(
+        "--out", type=Path, default=None, help="keep the reports in OUT/<log name>/ (default: a temporary directory)"
+    )
     a = ap.parse_args()
 
     machine, date = cpu_model(), datetime.date.today().isoformat()
-    print("| machine | date | log | trajectory | log s | CPU s | log s / CPU s | stages (CPU s) | estimator (CPU s) | rings coarse + refined |")
+    print(
+        "| machine | date | log | trajectory | log s | CPU s | log s / CPU s | "
+        "stages (CPU s) | estimator (CPU s) | rings coarse + refined |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     for log in a.logs:
         print(_row(log, a, machine, date), flush=True)

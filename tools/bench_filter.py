@@ -25,7 +25,6 @@ from pipeodo.core.config import RobotDescription
 
 
 def _numpy_ukf_step(x, P, Wm, Wc, R, z, lam_n):
-    n = P.shape[0]
     L = np.linalg.cholesky(lam_n * P)
     X = np.vstack([x, x + L.T, x - L.T])
     Z = X[:, 6:9]
@@ -78,7 +77,9 @@ def main(argv=None) -> int:
     numpy_t = (time.perf_counter() - t0) / reps
     from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
-    f = UnscentedKalmanFilter(n, 3, 0.02, hx=lambda s: s[6:9], fx=lambda s, dt: s, points=MerweScaledSigmaPoints(n, 1.0, 2.0, 0.0))
+    f = UnscentedKalmanFilter(
+        n, 3, 0.02, hx=lambda s: s[6:9], fx=lambda s, dt: s, points=MerweScaledSigmaPoints(n, 1.0, 2.0, 0.0)
+    )
     f.P = P.copy()
     f.R = R
     f.predict()
@@ -94,9 +95,21 @@ def main(argv=None) -> int:
     print("| machine | date | benchmark | figure |")
     print("|---|---|---|---|")
     load = os.getloadavg()[0]
-    print(f"| {machine} | {date} | filter core, IMU 200 Hz + encoder 50 Hz (+NHC, ZUPT, straight pipe), {a.duration:.0f} s synthetic | {rtf_cpu:.0f}x real time per CPU second ({rtf:.0f}x wall, load {load:.1f}) |")
-    print(f"| {machine} | {date} | one 3-d unscented update, n={n} (ours, numba) vs vectorised numpy UKF step | {ours * 1e6:.1f} us vs {numpy_t * 1e6:.1f} us (ratio {ours / numpy_t:.2f}) |")
-    print(f"| {machine} | {date} | one 3-d unscented update, n={n} (ours) vs filterpy UKF.update | {ours * 1e6:.1f} us vs {fp * 1e6:.1f} us (ratio {ours / fp:.3f}) |")
+    print(
+        f"| {machine} | {date} | filter core, IMU 200 Hz + encoder 50 Hz (+NHC, "
+        f"ZUPT, straight pipe), {a.duration:.0f} s synthetic | {rtf_cpu:.0f}x "
+        f"real time per CPU second ({rtf:.0f}x wall, load {load:.1f}) |"
+    )
+    print(
+        f"| {machine} | {date} | one 3-d unscented update, n={n} (ours, numba) "
+        f"vs vectorised numpy UKF step | {ours * 1e6:.1f} us vs "
+        f"{numpy_t * 1e6:.1f} us (ratio {ours / numpy_t:.2f}) |"
+    )
+    print(
+        f"| {machine} | {date} | one 3-d unscented update, n={n} (ours) vs "
+        f"filterpy UKF.update | {ours * 1e6:.1f} us vs {fp * 1e6:.1f} us (ratio "
+        f"{ours / fp:.3f}) |"
+    )
     return 0
 
 

@@ -144,20 +144,44 @@ def main(argv=None) -> int:
     print("| machine | date | benchmark | figure |")
     print("|---|---|---|---|")
     for k, c in cost.items():
-        print(f"| {machine} | {date} | mapping: {k} at {rates[k]:.0f} Hz, {a.scenario} | {c * 1e3:.2f} ms/call, {1.0 / (rates[k] * c):.0f}x real time |")
+        print(
+            f"| {machine} | {date} | mapping: {k} at {rates[k]:.0f} Hz, "
+            f"{a.scenario} | {c * 1e3:.2f} ms/call, {1.0 / (rates[k] * c):.0f}x "
+            "real time |"
+        )
     load = sum(rates[k] * c for k, c in cost.items())
-    print(f"| {machine} | {date} | mapping: all front-ends together (camera {cam_rate:.0f} Hz pairs, LiDAR {lidar_rate:.0f} Hz), {a.scenario} | {1.0 / load:.1f}x real time on one core |")
+    print(
+        f"| {machine} | {date} | mapping: all front-ends together (camera "
+        f"{cam_rate:.0f} Hz pairs, LiDAR {lidar_rate:.0f} Hz), {a.scenario} | "
+        f"{1.0 / load:.1f}x real time on one core |"
+    )
     D = np.array([f.diameter_m for f in fits if f is not None])
     nominal = float(world.nominal_diameter(float(truth.chainage_at(a.t0))))
-    print(f"| {machine} | {date} | mapping: ring diameter over {len(D)} profile frames, {a.scenario} | mean error {np.mean(D - nominal) * 1e3:+.3f} mm, max {np.max(np.abs(D - nominal)) * 1e3:.3f} mm (nominal {nominal * 1e3:.1f} mm) |")
+    print(
+        f"| {machine} | {date} | mapping: ring diameter over {len(D)} profile "
+        f"frames, {a.scenario} | mean error {np.mean(D - nominal) * 1e3:+.3f} "
+        f"mm, max {np.max(np.abs(D - nominal)) * 1e3:.3f} mm (nominal "
+        f"{nominal * 1e3:.1f} mm) |"
+    )
     if speeds:
         sp = np.array(speeds)
         rel = np.abs(sp[:, 0] - sp[:, 1]) / np.maximum(sp[:, 1], 1e-9)
-        print(f"| {machine} | {date} | mapping: visual speed vs truth over {len(sp)} frame pairs (true wall axis, ring radius), {a.scenario} | median {np.median(rel) * 100:.2f} %, max {rel.max() * 100:.2f} % |")
+        print(
+            f"| {machine} | {date} | mapping: visual speed vs truth over {len(sp)} "
+            f"frame pairs (true wall axis, ring radius), {a.scenario} | median "
+            f"{np.median(rel) * 100:.2f} %, max {rel.max() * 100:.2f} % |"
+        )
     R = np.array([c.regularity for c in cyl if c is not None])
-    print(f"| {machine} | {date} | mapping: cylindrical regularity R over {len(R)} scans, {a.scenario} | min {R.min():.2f}, median {np.median(R):.2f} |")
+    print(
+        f"| {machine} | {date} | mapping: cylindrical regularity R over "
+        f"{len(R)} scans, {a.scenario} | min {R.min():.2f}, median "
+        f"{np.median(R):.2f} |"
+    )
     degen = np.mean([len(i.degenerate) > 0 for i in incs])
-    print(f"| {machine} | {date} | mapping: ICP increments with a degenerate (axial) direction, {a.scenario} | {degen * 100:.0f} % |")
+    print(
+        f"| {machine} | {date} | mapping: ICP increments with a degenerate "
+        f"(axial) direction, {a.scenario} | {degen * 100:.0f} % |"
+    )
     return 0
 
 

@@ -86,14 +86,29 @@ def main(argv=None) -> int:
     fe_total = 0.0
     for k, v in fe["cpu_s"].items():
         fe_total += v
-        print(f"| {machine} | {date} | pipeline stage: {k} ({name}, {dur:.0f} s) | {v / dur * 1e3:.1f} ms CPU per log second ({100 * v / max(s['cpu_s'], 1e-9):.0f} % of the run) |")
+        print(
+            f"| {machine} | {date} | pipeline stage: {k} ({name}, {dur:.0f} s) | "
+            f"{v / dur * 1e3:.1f} ms CPU per log second "
+            f"({100 * v / max(s['cpu_s'], 1e-9):.0f} % of the run) |"
+        )
     refine_s = ref.get("refine_wall_s_mean", 0.0) * ref.get("refinements_done", 0)
-    print(f"| {machine} | {date} | pipeline stage: keyframe window refinement ({ref.get('refinements_done', 0)} done, {ref.get('refinements_skipped', 0)} skipped) | "
-          f"{refine_s / dur * 1e3:.1f} ms wall per log second |")
+    print(
+        f"| {machine} | {date} | pipeline stage: keyframe window refinement "
+        f"({ref.get('refinements_done', 0)} done, "
+        f"{ref.get('refinements_skipped', 0)} skipped) | "
+        f"{refine_s / dur * 1e3:.1f} ms wall per log second |"
+    )
     rest = s["cpu_s"] - fe_total - refine_s
-    print(f"| {machine} | {date} | pipeline stage: log reading, CAN decoding, filter ({name}) | {rest / dur * 1e3:.1f} ms CPU per log second |")
-    print(f"| {machine} | {date} | full pipeline {a.sensors}, rates ring {rates.ring_hz:g} Hz / visual pairs {rates.visual_hz:g} Hz / LiDAR {rates.lidar_hz:g} Hz, {name} | "
-          f"{s['cpu_realtime_factor']:.1f}x real time per CPU second (one core), {s['realtime_factor']:.1f}x wall |")
+    print(
+        f"| {machine} | {date} | pipeline stage: log reading, CAN decoding, "
+        f"filter ({name}) | {rest / dur * 1e3:.1f} ms CPU per log second |"
+    )
+    print(
+        f"| {machine} | {date} | full pipeline {a.sensors}, rates ring "
+        f"{rates.ring_hz:g} Hz / visual pairs {rates.visual_hz:g} Hz / LiDAR "
+        f"{rates.lidar_hz:g} Hz, {name} | "
+        f"{s['cpu_realtime_factor']:.1f}x real time per CPU second (one core), {s['realtime_factor']:.1f}x wall |"
+    )
     peak, slope = _memory(samples, s["cpu_s"] / dur)
     print(f"| {machine} | {date} | memory of the full pipeline ({name}, {dur:.0f} s) | peak RSS {peak:.0f} MB; "
           f"slope after the first fifth {slope:+.2f} MB per log minute |")

@@ -77,7 +77,10 @@ def main() -> None:
         print(f"| {machine} | {date} | {name} | {per_cpu:.1f} /s CPU ({ms:.1f} ms), {per_wall:.1f} /s wall |")
     print(f"| {machine} | {date} | camera pairs at {sc.robot.camera.rate_hz:g} Hz (render only, no JPEG) | "
           f"real-time factor {1 / cam_cpu_per_s:.2f} (CPU) |")
-    print(f"| {machine} | {date} | LiDAR at {sc.robot.lidar.rate_hz:g} Hz | real-time factor {1 / lidar_cpu_per_s:.1f} (CPU) |")
+    print(
+        f"| {machine} | {date} | LiDAR at {sc.robot.lidar.rate_hz:g} Hz | "
+        f"real-time factor {1 / lidar_cpu_per_s:.1f} (CPU) |"
+    )
     print(f"| {machine} | {date} | crawler truth {duration:.0f} s at {sc.robot.imu.rate_hz:g} Hz | "
           f"real-time factor {duration / motion_cpu:.0f} (CPU), {duration / motion_wall:.0f} (wall) |")
 

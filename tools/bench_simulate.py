@@ -8,7 +8,8 @@ i.e. >= 1x), (b) IMU + CAN encoders only (target >= 100x real time). The process
 one core (``sched_setaffinity``) and sets OMP/NUMBA/OPENBLAS threads to 1 before numpy is
 imported. The first case is preceded by a short warm-up run so that imports and numba compilation
 (cached on disk) are not counted. Each row gives the wall-clock real-time factor and the one per
-CPU second of the process (less sensitive to a shared machine). ``--profile`` prints the 25 most expensive functions of each case.
+CPU second of the process (less sensitive to a shared machine). ``--profile`` prints the 25 most
+expensive functions of each case.
 """
 
 from __future__ import annotations
@@ -74,7 +75,9 @@ def main() -> None:
         cases = []
         if not args.skip_all:
             _run(args.scenario, 1.0, ("imu", "can", "camera", "lidar", "gps"), tmp, False)  # warm-up (numba cache)
-            cases.append((f"simulate {args.scenario}, all sensors", args.duration, ("imu", "can", "camera", "lidar", "gps"), 1.0))
+            cases.append(
+                (f"simulate {args.scenario}, all sensors", args.duration, ("imu", "can", "camera", "lidar", "gps"), 1.0)
+            )
         cases.append((f"simulate {args.scenario}, IMU + CAN only", args.imu_can_duration, ("imu", "can"), 100.0))
         for label, dur, sensors, target in cases:
             res, size, cpu = _run(args.scenario, dur, sensors, tmp, args.profile)

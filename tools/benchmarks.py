@@ -39,7 +39,10 @@ Machine: {machine}
 
 
 def _machine() -> str:
-    return f"{cpu_model()}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}, Python {platform.python_version()}"
+    return (
+        f"{cpu_model()}, {os.cpu_count()} cores, {platform.system()} "
+        f"{platform.machine()}, Python {platform.python_version()}"
+    )
 
 
 def _sections(text: str) -> dict[str, str]:
@@ -57,7 +60,13 @@ RECIPES = {
     "bench_check": ("gas-main-500ft", 60.0, "imu,can,camera,gps", []),
 }
 SELF_CONTAINED = (
-    "bench_filter", "bench_log_io", "bench_mapping", "bench_render", "bench_simulate", "bench_window", "nees_monte_carlo",
+    "bench_filter",
+    "bench_log_io",
+    "bench_mapping",
+    "bench_render",
+    "bench_simulate",
+    "bench_window",
+    "nees_monte_carlo",
     "visual_speed_bias",
 )
 
@@ -84,15 +93,26 @@ def run(name: str, cache: Path) -> str:
         for k, recipe in enumerate(recipes):
             cmd += [str(_log_for(recipe, cache)), *recipe[3]]
             scenario, duration, sensors, _ = recipe
-            logs.append(f"LOG{k + 1 if len(recipes) > 1 else ''} = pipeodo simulate {scenario}{f' --duration {duration:g}' if duration else ''} --sensors {sensors}")
-        shown += " " + " ".join(f"LOG{k + 1}" if len(recipes) > 1 else "LOG" for k in range(len(recipes))) + f"  ({'; '.join(logs)})"
+            logs.append(
+                f"LOG{k + 1 if len(recipes) > 1 else ''} = pipeodo simulate "
+                f"{scenario}{f' --duration {duration:g}' if duration else ''} --sensors "
+                f"{sensors}"
+            )
+        shown += (
+            " "
+            + " ".join(f"LOG{k + 1}" if len(recipes) > 1 else "LOG" for k in range(len(recipes)))
+            + f"  ({'; '.join(logs)})"
+        )
     if shutil.which("taskset"):
         cmd = ["taskset", "-c", "0", *cmd]
     print(f"running {name} ...", file=sys.stderr)
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
     body = re.sub(r"^#+ ", "", proc.stdout.strip(), flags=re.M) or "(no output)"  # script notes as plain lines
     if proc.returncode != 0:
-        body += f"\n\n(exit status {proc.returncode}: {proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else ''})"
+        body += (
+            f"\n\n(exit status {proc.returncode}: "
+            f"{proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else ''})"
+        )
     return f"## {name}\n\n`{shown}`, {dt.date.today().isoformat()}\n\n{body}\n"
 
 

@@ -32,7 +32,14 @@ def mc_robot(propagation: str = "per_sample") -> RobotDescription:
     """Reference robot with the encoder noise at its quantisation level and a tight NHC."""
     r = RobotDescription()
     q = r.encoders[0].metres_per_tick / np.sqrt(12.0)
-    return apply_overrides(r, [f"encoders.0.distance_noise_m={q * 1.5:.3e}", "filter.nonholonomic_sigma_m_s=0.005", f"filter.covariance_propagation=\"{propagation}\""])
+    return apply_overrides(
+        r,
+        [
+            f"encoders.0.distance_noise_m={q * 1.5:.3e}",
+            "filter.nonholonomic_sigma_m_s=0.005",
+            f'filter.covariance_propagation="{propagation}"',
+        ],
+    )
 
 
 IMU_ENCODER = ("imu", "encoder", "zupt", "nonholonomic")
@@ -42,13 +49,19 @@ ALL = IMU_ENCODER + ("straight_pipe",)
 def nees_run(robot, seed: int, duration_s: float, path: str = "scurve", sensors=IMU_ENCODER):
     rng = np.random.default_rng(1000 + seed)
     shape = {} if path == "scurve" else {"A": 0.0, "B": 0.0}
-    run = make_run(robot, duration_s, seed=seed, accel_bias_B=rng.normal(0, ACCEL_BIAS_PRIOR_M_S2, 3), encoder_scale_error=rng.normal(0, robot.encoders[0].scale_prior_sigma), **shape)
+    run = make_run(
+        robot,
+        duration_s,
+        seed=seed,
+        accel_bias_B=rng.normal(0, ACCEL_BIAS_PRIOR_M_S2, 3),
+        encoder_scale_error=rng.normal(0, robot.encoders[0].scale_prior_sigma),
+        **shape,
+    )
     est = Estimator(robot, sensors=sensors)
     for m in run.measurements():
         est.feed(m)
     est.flush()
     o = est.odometry_arrays()
-    i = np.clip(np.searchsorted(run.t_ns, o["t_ns"]), 0, run.t_ns.size - 1)
     # truth at the odometry stamps (linear in p, v; nearest R: the IMU grid is 5 ms)
     tt = (run.t_ns - run.t_ns[0]) * 1e-9
     to = (o["t_ns"] - run.t_ns[0]) * 1e-9
@@ -70,8 +83,13 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--duration", type=float, default=40.0)
     ap.add_argument("--propagation", choices=["per_sample", "at_update"], default="at_update")
-    ap.add_argument("--path", choices=["scurve", "straight"], default="scurve",
-                    help="scurve: curved path, IMU + encoder (+ZUPT, NHC); straight: straight pipe, all constraints incl. straight_pipe")
+    ap.add_argument(
+        "--path",
+        choices=["scurve", "straight"],
+        default="scurve",
+        help="scurve: curved path, IMU + encoder (+ZUPT, NHC); straight: straight "
+        "pipe, all constraints incl. straight_pipe",
+    )
     a = ap.parse_args(argv)
     robot = mc_robot(a.propagation)
     t0 = time.perf_counter()
@@ -94,8 +112,15 @@ def main(argv=None) -> int:
     wall = time.perf_counter() - t0
     date = datetime.date.today().isoformat()
     machine = f"{platform.machine()} {platform.processor() or platform.system()}"
-    print(f"# NEES Monte Carlo: {M} runs x {a.duration:.0f} s, IMU 200 Hz + encoder 50 Hz, covariance {a.propagation}, path {a.path}, {wall:.1f} s wall")
-    print("| machine | date | state | dof | mean NEES (time-avg of run-mean) | 95% band of run-mean | fraction of times in band |")
+    print(
+        f"# NEES Monte Carlo: {M} runs x {a.duration:.0f} s, IMU 200 Hz + "
+        f"encoder 50 Hz, covariance {a.propagation}, path {a.path}, {wall:.1f} "
+        "s wall"
+    )
+    print(
+        "| machine | date | state | dof | mean NEES (time-avg of run-mean) | "
+        "95% band of run-mean | fraction of times in band |"
+    )
     print("|---|---|---|---|---|---|---|")
     for name, d, m, lo, hi, frac in out:
         print(f"| {machine} | {date} | {name} | {d} | {m:.2f} | [{lo:.2f}, {hi:.2f}] | {frac:.2f} |")

@@ -117,8 +117,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("log")
     ap.add_argument("report", type=Path)
-    ap.add_argument("--segment-m", type=float, default=None, help="also fit each piece of this much chainage on its own")
-    ap.add_argument("--per-piece", action="store_true", help="with --segment-m: print each piece's chainage span and mean error")
+    ap.add_argument(
+        "--segment-m", type=float, default=None, help="also fit each piece of this much chainage on its own"
+    )
+    ap.add_argument(
+        "--per-piece", action="store_true", help="with --segment-m: print each piece's chainage span and mean error"
+    )
     a = ap.parse_args()
 
     from mapping.ring_map import read_ply
@@ -170,11 +174,17 @@ def main() -> None:
             means.append(e_abs.mean() * 1e3)
             abs_sum, n_sum = abs_sum + float(e_abs.sum()) * 1e3, n_sum + int(e_abs.size)
             if a.per_piece:
-                print(f"piece {ch[sel].min():8.2f} - {ch[sel].max():8.2f} m: {int(sel.sum()):7d} voxels, mean |error| {means[-1]:.3f} mm")
+                print(
+                    f"piece {ch[sel].min():8.2f} - {ch[sel].max():8.2f} m: "
+                    f"{int(sel.sum()):7d} voxels, mean |error| {means[-1]:.3f} mm"
+                )
         m = np.array(means)
-        print(f"| {a.report.name} | each {a.segment_m:g} m of chainage fitted on its own ({m.size} pieces) | {len(P0)} | "
-              f"{m.mean():.3f} mm (mean of the pieces; {abs_sum / max(n_sum, 1):.3f} mm over their {n_sum} voxels) | {np.median(m):.3f} mm | "
-              f"{np.percentile(m, 95):.3f} mm (p95 piece) | worst piece {m.max():.3f} mm |")
+        print(
+            f"| {a.report.name} | each {a.segment_m:g} m of chainage fitted on its own ({m.size} pieces) | {len(P0)} | "
+            f"{m.mean():.3f} mm (mean of the pieces; {abs_sum / max(n_sum, 1):.3f} "
+            f"mm over their {n_sum} voxels) | {np.median(m):.3f} mm | "
+            f"{np.percentile(m, 95):.3f} mm (p95 piece) | worst piece {m.max():.3f} mm |"
+        )
 
 
 if __name__ == "__main__":

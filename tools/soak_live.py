@@ -59,13 +59,22 @@ def structure_sizes(runner) -> dict:
     est = getattr(oe, "est", None)
     if est is not None:
         h, q = est.health, est.queue
-        out.update({
-            "est.queue.heap": len(q._heap), "est.queue.history": len(q._history), "est.queue.snapshots": len(q._snaps),
-            "est.queue.keys": len(q._keys), "est.imu_buffer": int(est.imu_t.shape[0]), "est.rec_rows": int(est.rec_t.shape[0]),
-            "est.odo_rows": int(est.odo.shape[0]), "est.rings": len(est.rings),
-            "health.intervals": len(h.intervals), "health.events": len(h.events),
-            "health.nis_models": len(h.nis), "health.keys": len(h.fused) + len(h.rejected) + len(h.received) + len(h.input_rejected),
-        })
+        out.update(
+            {
+                "est.queue.heap": len(q._heap),
+                "est.queue.history": len(q._history),
+                "est.queue.snapshots": len(q._snaps),
+                "est.queue.keys": len(q._keys),
+                "est.imu_buffer": int(est.imu_t.shape[0]),
+                "est.rec_rows": int(est.rec_t.shape[0]),
+                "est.odo_rows": int(est.odo.shape[0]),
+                "est.rings": len(est.rings),
+                "health.intervals": len(h.intervals),
+                "health.events": len(h.events),
+                "health.nis_models": len(h.nis),
+                "health.keys": len(h.fused) + len(h.rejected) + len(h.received) + len(h.input_rejected),
+            }
+        )
     return out
 
 
@@ -81,10 +90,17 @@ def main() -> None:
     ap.add_argument("--image-scale", type=float, default=0.5)
     ap.add_argument("--no-camera", action="store_true")
     ap.add_argument("--keep", type=Path, default=None, help="keep the session here (default: a temp dir, removed)")
-    ap.add_argument("--tracemalloc", type=int, default=0, metavar="N",
-                    help="locate growth: snapshot the Python heap after the warm-up and near the end, print the "
-                         "N largest differences grouped by traceback (slows the run down; the RSS row is then not a benchmark)")
-    ap.add_argument("--trace-frames", type=int, default=1, help="frames per tracemalloc traceback (more frames: slower)")
+    ap.add_argument(
+        "--tracemalloc",
+        type=int,
+        default=0,
+        metavar="N",
+        help="locate growth: snapshot the Python heap after the warm-up and near the end, print the "
+        "N largest differences grouped by traceback (slows the run down; the RSS row is then not a benchmark)",
+    )
+    ap.add_argument(
+        "--trace-frames", type=int, default=1, help="frames per tracemalloc traceback (more frames: slower)"
+    )
     args = ap.parse_args()
 
     from drivers.serial.clock_sync import HostClock
@@ -97,9 +113,17 @@ def main() -> None:
     if args.image_scale != 1.0:
         c = robot.camera
         w, h = round(c.width * args.image_scale), round(c.height * args.image_scale)
-        robot = apply_overrides(robot, [f"camera.width={w}", f"camera.height={h}", f"camera.fx={c.fx * w / c.width}",
-                                        f"camera.fy={c.fy * h / c.height}", f"camera.cx={(c.cx + 0.5) * w / c.width - 0.5}",
-                                        f"camera.cy={(c.cy + 0.5) * h / c.height - 0.5}"])
+        robot = apply_overrides(
+            robot,
+            [
+                f"camera.width={w}",
+                f"camera.height={h}",
+                f"camera.fx={c.fx * w / c.width}",
+                f"camera.fy={c.fy * h / c.height}",
+                f"camera.cx={(c.cx + 0.5) * w / c.width - 0.5}",
+                f"camera.cy={(c.cy + 0.5) * h / c.height - 0.5}",
+            ],
+        )
     sim_s = args.minutes * 60.0
     clock = HostClock(args.speed)
     rig = SimRig(robot, None, clock=clock, duration_s=sim_s, camera=not args.no_camera)
@@ -187,12 +211,20 @@ def main() -> None:
         "poses": summary.poses,
         "log_mb": round(sum(f.stat().st_size for f in (out / "log").iterdir()) / 2**20, 1),
     }
-    print("| machine | date | mode | simulated min | speed | wall s | RSS start/after warm-up/end MB | RSS slope MB per sim-min "
-          "| IMU received / expected | IMU dropped by runner | IMU lost in device FIFO | camera frames in / dropped |")
+    print(
+        "| machine | date | mode | simulated min | speed | wall s | RSS "
+        "start/after warm-up/end MB | RSS slope MB per sim-min "
+        "| IMU received / expected | IMU dropped by runner | IMU lost in device FIFO | camera frames in / dropped |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    print(f"| {row['machine']} | {row['date']} | {row['mode']} | {row['simulated_min']} | {row['speed']}x | {row['wall_s']} | "
-          f"{row['rss_start_mb']} / {row['rss_after_warmup_mb']} / {row['rss_end_mb']} | {row['rss_slope_mb_per_sim_min']} | "
-          f"{row['imu_received_ratio']} | {row['imu_dropped']} | {row['imu_fifo_lost_samples']} | {cam_total} / {cam_dropped} |")
+    print(
+        f"| {row['machine']} | {row['date']} | {row['mode']} | "
+        f"{row['simulated_min']} | {row['speed']}x | {row['wall_s']} | "
+        f"{row['rss_start_mb']} / {row['rss_after_warmup_mb']} / "
+        f"{row['rss_end_mb']} | {row['rss_slope_mb_per_sim_min']} | "
+        f"{row['imu_received_ratio']} | {row['imu_dropped']} | "
+        f"{row['imu_fifo_lost_samples']} | {cam_total} / {cam_dropped} |"
+    )
     grew = {}
     if len(sizes) >= 2:
         # grown: larger at the end than the largest value in the first half after the warm-up
@@ -220,7 +252,10 @@ def print_growth(snaps, n: int) -> None:
     print(f"# tracemalloc: {total / 2**20:+.3f} MB of Python allocations between {t0:.0f} s and {t1:.0f} s "
           f"({total / 2**20 / max(dmin, 1e-9):+.3f} MB per simulated minute)")
     for st in s1.compare_to(s0, "traceback")[:n]:
-        print(f"{st.size_diff / 2**10:+10.1f} KiB {st.count_diff:+8d} blocks ({st.size_diff / 2**10 / max(dmin, 1e-9):+.1f} KiB/sim-min)")
+        print(
+            f"{st.size_diff / 2**10:+10.1f} KiB {st.count_diff:+8d} blocks "
+            f"({st.size_diff / 2**10 / max(dmin, 1e-9):+.1f} KiB/sim-min)"
+        )
         for line in st.traceback.format()[-12:]:
             print("    " + line)
 

@@ -50,16 +50,22 @@ def render_pairs(scenario: str, start: float, end: float, pairs: int, seed: int 
     out = []
     for t in np.linspace(start, end, pairs):
         T0, T1 = truth.pose_at(t), truth.pose_at(t + dt)
-        jpg = [cv2.imencode(".jpg", rend.render(float(tt), T, "visual", rng), q)[1] for tt, T in ((t, T0), (t + dt, T1))]
+        jpg = [
+            cv2.imencode(".jpg", rend.render(float(tt), T, "visual", rng), q)[1] for tt, T in ((t, T0), (t + dt, T1))
+        ]
         s = float(truth.chainage_at(t))
         p_c, R_WP = world.centreline(s)
         T_BW = se3_inverse(T0)
-        wall = WallCylinder.make(T_BW[:3, :3] @ p_c + T_BW[:3, 3], T_BW[:3, :3] @ R_WP[:, 0], world.nominal_diameter(s) / 2)
+        wall = WallCylinder.make(
+            T_BW[:3, :3] @ p_c + T_BW[:3, 3], T_BW[:3, :3] @ R_WP[:, 0], world.nominal_diameter(s) / 2
+        )
         out.append((jpg[0], jpg[1], wall, se3_inverse(T0) @ T1, dt))
     return sc.robot, out
 
 
-def speed_errors(robot, pairs, *, gradients: bool = True, patch_mean: bool = True, photometric: bool = True) -> np.ndarray:
+def speed_errors(
+    robot, pairs, *, gradients: bool = True, patch_mean: bool = True, photometric: bool = True
+) -> np.ndarray:
     """Relative error of the forward speed per pair (NaN where no estimate)."""
     import cv2
 
@@ -69,9 +75,19 @@ def speed_errors(robot, pairs, *, gradients: bool = True, patch_mean: bool = Tru
 
     cam = FisheyeCamera.from_config(robot.camera)
     s = 0.5
-    vcam = FisheyeCamera(int(cam.width * s), int(cam.height * s), cam.fx * s, cam.fy * s, (cam.cx + 0.5) * s - 0.5, (cam.cy + 0.5) * s - 0.5, cam.k)
+    vcam = FisheyeCamera(
+        int(cam.width * s),
+        int(cam.height * s),
+        cam.fx * s,
+        cam.fy * s,
+        (cam.cx + 0.5) * s - 0.5,
+        (cam.cy + 0.5) * s - 0.5,
+        cam.k,
+    )
     T_BC = robot.camera.T_BC.matrix()
-    params = klt.KltParams(max_corners=200, min_tracks=10**6, photometric_refine=photometric, refine_gradients=gradients)  # as pipeodo.app.frontends
+    params = klt.KltParams(
+        max_corners=200, min_tracks=10**6, photometric_refine=photometric, refine_gradients=gradients
+    )  # as pipeodo.app.frontends
     err = []
     for j0, j1, wall, T01, dt in pairs:
         g = [cv2.imdecode(j, cv2.IMREAD_REDUCED_GRAYSCALE_2) for j in (j0, j1)]
@@ -121,8 +137,11 @@ def log_errors(path: str, start: float, end: float, true_wall: bool):
             T_BW = se3_inverse(pose(fe._pair_first))
             s, _, _ = world.pipe_coords(se3_inverse(T_BW)[:3, 3])
             p_c, R_WP = world.centreline(s)
-            wall = WallCylinder.make(T_BW[:3, :3] @ np.asarray(p_c).reshape(3) + T_BW[:3, 3], T_BW[:3, :3] @ np.asarray(R_WP).reshape(3, 3)[:, 0],
-                                     float(np.mean(world.radius(np.full(phi.size, s), phi))))
+            wall = WallCylinder.make(
+                T_BW[:3, :3] @ np.asarray(p_c).reshape(3) + T_BW[:3, 3],
+                T_BW[:3, :3] @ np.asarray(R_WP).reshape(3, 3)[:, 0],
+                float(np.mean(world.radius(np.full(phi.size, s), phi))),
+            )
             axis_err.append(float(np.arccos(min(1.0, abs(fe.wall_B.axis @ wall.axis)))))
             if true_wall:
                 fe.wall_B = wall
@@ -145,26 +164,39 @@ def main() -> None:
     args = ap.parse_args()
     day = datetime.date.today().isoformat()
     if args.log:
-        print("| machine | date | frames | wall model | pairs | speed error mean | median | std | wall axis error mean |")
+        print(
+            "| machine | date | frames | wall model | pairs | speed error mean | median | std | wall axis error mean |"
+        )
         print("|---|---|---|---|---|---|---|---|---|")
         for true_wall in (False, True):
             e, a = log_errors(args.log, args.start, args.end, true_wall)
-            print(f"| {cpu_model()} | {day} | {Path(args.log).name} {args.start:g}-{args.end:g} s | {'true wall' if true_wall else 'laser ring (pipeline)'} | "
-                  f"{e.size} | {100 * e.mean():+.2f} % | {100 * np.median(e):+.2f} % | {100 * e.std():.2f} % | {1e3 * a.mean():.1f} mrad |")
+            print(
+                f"| {cpu_model()} | {day} | {Path(args.log).name} "
+                f"{args.start:g}-{args.end:g} s | "
+                f"{'true wall' if true_wall else 'laser ring (pipeline)'} | "
+                f"{e.size} | {100 * e.mean():+.2f} % | {100 * np.median(e):+.2f} % | "
+                f"{100 * e.std():.2f} % | {1e3 * a.mean():.1f} mrad |"
+            )
         return
     robot, pairs = render_pairs(args.scenario, args.start, args.end, args.pairs)
     configs = [
         ("pipeline: affine photometric refinement + patch-mean correction", {}),
         ("affine photometric refinement, no patch-mean correction", {"patch_mean": False}),
-        ("gain + bias refinement (the earlier model), no patch-mean correction", {"gradients": False, "patch_mean": False}),
+        (
+            "gain + bias refinement (the earlier model), no patch-mean correction",
+            {"gradients": False, "patch_mean": False},
+        ),
         ("LK alone", {"photometric": False, "patch_mean": False}),
     ]
     print("| machine | date | frames | configuration | speed error mean | median | std |")
     print("|---|---|---|---|---|---|---|")
     for name, kw in configs:
         e = speed_errors(robot, pairs, **kw)
-        print(f"| {cpu_model()} | {day} | {args.scenario} {args.start:g}-{args.end:g} s, {args.pairs} pairs, half-size JPEG | {name} | "
-              f"{100 * np.nanmean(e):+.2f} % | {100 * np.nanmedian(e):+.2f} % | {100 * np.nanstd(e):.2f} % |")
+        print(
+            f"| {cpu_model()} | {day} | {args.scenario} {args.start:g}-{args.end:g} "
+            f"s, {args.pairs} pairs, half-size JPEG | {name} | "
+            f"{100 * np.nanmean(e):+.2f} % | {100 * np.nanmedian(e):+.2f} % | {100 * np.nanstd(e):.2f} % |"
+        )
 
 
 if __name__ == "__main__":

@@ -164,7 +164,9 @@ class EncoderDecoder:
             self._garbage("short", f"payload of {len(data)} bytes, expected at least {self._end}", frame)
             return None
         raw = int.from_bytes(data[self.cfg.byte_offset : self._end], "little", signed=False)
-        return EncoderReading(t_ns=int(frame.t_ns), ticks=raw, bits=self.bits, velocity_ticks_s=None, source=self.cfg.name)
+        return EncoderReading(
+            t_ns=int(frame.t_ns), ticks=raw, bits=self.bits, velocity_ticks_s=None, source=self.cfg.name
+        )
 
     def _decode_odrive(self, frame: CanFrame) -> EncoderReading | None:
         data = frame.data
@@ -198,13 +200,16 @@ class EncoderDecoder:
             msg = db.get_message_by_name(cfg.dbc_message)
         except KeyError:
             names = sorted(m.name for m in db.messages)
-            raise ConfigError(f"encoder '{cfg.name}': message {cfg.dbc_message!r} not in {path} (has {names})") from None
+            raise ConfigError(
+                f"encoder '{cfg.name}': message {cfg.dbc_message!r} not in {path} (has {names})"
+            ) from None
         try:
             sig = msg.get_signal_by_name(cfg.dbc_signal)
         except KeyError:
             names = sorted(s.name for s in msg.signals)
             raise ConfigError(
-                f"encoder '{cfg.name}': signal {cfg.dbc_signal!r} not in message {cfg.dbc_message!r} of {path} (has {names})"
+                f"encoder '{cfg.name}': signal {cfg.dbc_signal!r} not in message "
+                f"{cfg.dbc_message!r} of {path} (has {names})"
             ) from None
         self._dbc_msg = msg
         self._dbc_sig = sig
@@ -218,7 +223,9 @@ class EncoderDecoder:
             return None
         values = self._dbc_msg.decode(frame.data, decode_choices=False, scaling=False)
         raw = int(values[self.cfg.dbc_signal]) % (1 << self.bits)
-        return EncoderReading(t_ns=int(frame.t_ns), ticks=raw, bits=self.bits, velocity_ticks_s=None, source=self.cfg.name)
+        return EncoderReading(
+            t_ns=int(frame.t_ns), ticks=raw, bits=self.bits, velocity_ticks_s=None, source=self.cfg.name
+        )
 
     # -- bookkeeping --------------------------------------------------------------------
     def _garbage(self, kind: str, detail: str, frame: CanFrame) -> None:

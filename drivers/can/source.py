@@ -240,7 +240,13 @@ class CanSource:
             if h.bus_off:
                 log.warning("CAN bus %s: recovered from bus-off (%s) at t=%d ns", self.name, new, t_ns)
             h.bus_off = False
-            log.log(logging.WARNING if new == "passive" else logging.INFO, "CAN bus %s: state %s -> %s", self.name, h.state, new)
+            log.log(
+                logging.WARNING if new == "passive" else logging.INFO,
+                "CAN bus %s: state %s -> %s",
+                self.name,
+                h.state,
+                new,
+            )
         h.state = new
 
     def _poll_state(self, force: bool = False) -> None:

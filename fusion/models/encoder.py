@@ -88,8 +88,15 @@ class EncoderModel:
 
     # -- rewind support ------------------------------------------------------------------
     def snapshot(self):
-        return (self.last_ticks, self.last_t, self.last_motion_t, self.slip_until, self.consecutive_rejects, self.bursts,
-                self.total_distance_nominal_m)
+        return (
+            self.last_ticks,
+            self.last_t,
+            self.last_motion_t,
+            self.slip_until,
+            self.consecutive_rejects,
+            self.bursts,
+            self.total_distance_nominal_m,
+        )
 
     def restore(self, s) -> None:
         (self.last_ticks, self.last_t, self.last_motion_t, self.slip_until, self.consecutive_rejects, self.bursts,

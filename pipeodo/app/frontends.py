@@ -42,8 +42,18 @@ import numpy as np
 from fusion.errors import EstimatorError
 from pipeodo.core.errors import ConfigError, PipeodoError
 from pipeodo.core.lie import so3_log
-from pipeodo.core.types import (BodyVelocity, CameraIntrinsics, CylinderAxisObservation, ImageFrame, PointCloud, RelativePose,
-                           RingProfile)
+from pipeodo.core.types import (
+    BodyVelocity,
+    CameraIntrinsics,
+    CylinderAxisObservation,
+    ImageFrame,
+    PointCloud,
+    RelativePose,
+    RingProfile,
+)
+
+from pipeodo.app.frontend_rates import Decimator, FrontendRates, make_decimators  # noqa: F401 - callers import them here
+from pipeodo.app.lidar_increment import _se3_inv, increment_to_body  # noqa: F401 - callers import it here
 
 log = logging.getLogger(__name__)
 
@@ -60,102 +70,6 @@ CHORD_MAX_AGE_S = 10.0  # an anchor ring older than this (rings lost in fog) is 
 
 def _angle(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.arccos(np.clip(a @ b / max(float(np.linalg.norm(a) * np.linalg.norm(b)), 1e-12), -1.0, 1.0)))
-
-
-@dataclass(frozen=True)
-class FrontendRates:
-    """Processing rates (Hz) of the front-ends; 0 switches one off. Defaults meet >= 10x real time
-    on one core here with the reference sensor rates (tools/bench_pipeline.py)."""
-
-    ring_hz: float = 1.0
-    visual_hz: float = 2.0  # frame *pairs* per second (two consecutive visual frames each)
-    lidar_hz: float = 2.0
-    visual_scale: float = 0.5  # visual frames decoded at this scale (JPEG DCT scaling: 1, 0.5, 0.25)
-
-    @classmethod
-    def parse(cls, text: str | None) -> "FrontendRates":
-        """'ring=2,visual=5,lidar=2' -> FrontendRates (unnamed keep their defaults)."""
-        if not text:
-            return cls()
-        vals = {}
-        for item in text.split(","):
-            if not item.strip():
-                continue
-            k, _, v = item.partition("=")
-            key = {"ring": "ring_hz", "visual": "visual_hz", "lidar": "lidar_hz", "visual_scale": "visual_scale"}.get(k.strip())
-            try:
-                f = float(v)
-            except ValueError:
-                f = -1.0
-            if key is None or f < 0:
-                raise ConfigError(f"--rates: {item!r} must look like ring=2, visual=5 or lidar=2 (Hz, >= 0)")
-            vals[key] = f
-        return cls(**vals)
-
-
-@dataclass
-class Decimator:
-    """Keeps a frame when at least ``1/rate`` (minus half a source period) has passed since the
-    last one kept; a frame it does not keep leaves its state as it was."""
-
-    rate_hz: float
-    source_hz: float
-    last_ns: int | None = None
-
-    def keep(self, t_ns: int) -> bool:
-        if self.rate_hz <= 0:
-            return False
-        if self.last_ns is None or t_ns - self.last_ns >= 1e9 / self.rate_hz - 0.5e9 / max(self.source_hz, 1e-9):
-            self.last_ns = int(t_ns)
-            return True
-        return False
-
-
-def make_decimators(robot, rates: FrontendRates, enabled) -> tuple[Decimator, Decimator, Decimator]:
-    """(ring, visual, lidar): the front-ends' decimation (:class:`FrontEnds` and the live runner's
-    admission of frames, :class:`pipeodo.app.live.estimator.FrameAdmission`, use the same)."""
-    enabled = set(enabled)
-    half = robot.camera.rate_hz  # visual and profile frames each at the camera rate, interleaved
-    return (Decimator(rates.ring_hz if "ring" in enabled else 0.0, half),
-            Decimator(rates.visual_hz if "visual_velocity" in enabled else 0.0, half),
-            Decimator(rates.lidar_hz if ({"cylinder_axis", "icp"} & enabled) else 0.0, robot.lidar.rate_hz))
-
-
-def _se3_inv(T: np.ndarray) -> np.ndarray:
-    Ti = np.eye(4)
-    Ti[:3, :3] = T[:3, :3].T
-    Ti[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return Ti
-
-
-def increment_to_body(T_L0L1: np.ndarray, info_L: np.ndarray, cov_L: np.ndarray, T_BL: np.ndarray):
-    """An increment of the LiDAR (T_L0L1, information / covariance over [dtheta, dp_L0]) -> B.
-
-    ``T_B0B1 = T_BL T_L0L1 T_LB``. The error maps linearly: a right perturbation
-    ``xi_B = [dtheta_B, dp_B]`` of T_B0B1 gives ``dtheta_L = R_LB dtheta_B`` and
-    ``dp_L = R_LB (dp_B + R_B0B1 [t_BL]x ... )``; the exact Jacobian J (xi_L = J xi_B) is taken
-    by central differences (6 evaluations, negligible), information_B = J^T info_L J.
-    """
-    from pipeodo.core.lie import so3_exp, so3_log
-
-    T_LB = _se3_inv(T_BL)
-    T_B = T_BL @ T_L0L1 @ T_LB
-
-    def to_L(xi):
-        Tb = T_B.copy()
-        Tb[:3, :3] = T_B[:3, :3] @ so3_exp(xi[:3])
-        Tb[:3, 3] = T_B[:3, 3] + xi[3:]
-        Tl = T_LB @ Tb @ T_BL
-        return np.concatenate([so3_log(T_L0L1[:3, :3].T @ Tl[:3, :3]), Tl[:3, 3] - T_L0L1[:3, 3]])
-
-    h = 1e-6
-    J = np.zeros((6, 6))
-    for j in range(6):
-        e = np.zeros(6)
-        e[j] = h
-        J[:, j] = (to_L(e) - to_L(-e)) / (2 * h)
-    Ji = np.linalg.inv(J)
-    return T_B, J.T @ info_L @ J, Ji @ cov_L @ Ji.T
 
 
 @dataclass
@@ -197,9 +111,14 @@ class FrontEnds:
         self.T_BL = robot.lidar.T_BL.matrix()
         self.T_LB = _se3_inv(self.T_BL)
         self.dec_ring, self.dec_vis, self.dec_lidar = make_decimators(robot, self.rates, self.enabled)
-        self.selector = FactorSelector(regularity_on=regularity_on, regularity_off=regularity_off, min_points=min_points,
-                                       cylinder_enabled="cylinder_axis" in self.enabled, icp_enabled="icp" in self.enabled,
-                                       visual_enabled="visual_velocity" in self.enabled)
+        self.selector = FactorSelector(
+            regularity_on=regularity_on,
+            regularity_off=regularity_off,
+            min_points=min_points,
+            cylinder_enabled="cylinder_axis" in self.enabled,
+            icp_enabled="icp" in self.enabled,
+            visual_enabled="visual_velocity" in self.enabled,
+        )
         self.monitor = ImageQualityMonitor()
         from mapping.klt import KltParams
 
@@ -216,7 +135,15 @@ class FrontEnds:
         self._icp_prev_ns: int | None = None
         self._last_lidar_choice: str | None = None
         self.stats = FrontendStats()
-        self.cost_s = {"decode": 0.0, "ring": 0.0, "klt": 0.0, "quality": 0.0, "visual_velocity": 0.0, "cylinder": 0.0, "icp": 0.0}
+        self.cost_s = {
+            "decode": 0.0,
+            "ring": 0.0,
+            "klt": 0.0,
+            "quality": 0.0,
+            "visual_velocity": 0.0,
+            "cylinder": 0.0,
+            "icp": 0.0,
+        }
         self.t0_ns: int | None = None
 
     # ------------------------------------------------------------------ dispatch
@@ -240,7 +167,15 @@ class FrontEnds:
             from pipeodo.core.camera import FisheyeCamera
 
             if m.model == "equidistant":
-                self.camera = FisheyeCamera(m.width, m.height, m.fx, m.fy, m.cx, m.cy, tuple(m.distortion)[:4] if len(m.distortion) >= 4 else (0.0,) * 4)
+                self.camera = FisheyeCamera(
+                    m.width,
+                    m.height,
+                    m.fx,
+                    m.fy,
+                    m.cx,
+                    m.cy,
+                    tuple(m.distortion)[:4] if len(m.distortion) >= 4 else (0.0,) * 4,
+                )
                 self._set_visual_camera(self.camera)
         return []
 
@@ -251,8 +186,15 @@ class FrontEnds:
         s = self.rates.visual_scale
         if s not in (1.0, 0.5, 0.25):
             raise ConfigError(f"front-ends: visual_scale {s} must be 1, 0.5 or 0.25 (JPEG decoder scaling)")
-        self.vis_camera = FisheyeCamera(int(cam.width * s), int(cam.height * s), cam.fx * s, cam.fy * s, (cam.cx + 0.5) * s - 0.5,
-                                        (cam.cy + 0.5) * s - 0.5, cam.k)
+        self.vis_camera = FisheyeCamera(
+            int(cam.width * s),
+            int(cam.height * s),
+            cam.fx * s,
+            cam.fy * s,
+            (cam.cx + 0.5) * s - 0.5,
+            (cam.cy + 0.5) * s - 0.5,
+            cam.k,
+        )
 
     def _decode_visual(self, m: ImageFrame) -> np.ndarray:
         import cv2
@@ -314,9 +256,18 @@ class FrontEnds:
                 wall = self._wall_axis_by_chord(wall_from_ring(fit, self.plane, self.T_BC, hint), int(m.t_ns))
                 self.wall_B, self._wall_t_ns = wall, int(m.t_ns)
                 self._wall_sigma = fit.diameter_sigma_m / max(fit.diameter_m, 1e-9)
-                out.append(RingProfile(t_ns=int(m.t_ns), diameter_m=float(fit.diameter_m), diameter_sigma_m=float(fit.diameter_sigma_m),
-                                       min_diameter_m=float(fit.min_diameter_m), max_diameter_m=float(fit.max_diameter_m),
-                                       centre_B=np.asarray(wall.point), tilt_rad=float(fit.tilt_rad), n_points=int(fit.inliers.sum())))
+                out.append(
+                    RingProfile(
+                        t_ns=int(m.t_ns),
+                        diameter_m=float(fit.diameter_m),
+                        diameter_sigma_m=float(fit.diameter_sigma_m),
+                        min_diameter_m=float(fit.min_diameter_m),
+                        max_diameter_m=float(fit.max_diameter_m),
+                        centre_B=np.asarray(wall.point),
+                        tilt_rad=float(fit.tilt_rad),
+                        n_points=int(fit.inliers.sum()),
+                    )
+                )
                 self.stats.outputs["ring"] += 1
             except FRONTEND_FAILURES as exc:
                 log.debug("wall model at %d: %s", m.t_ns, exc)
@@ -407,8 +358,17 @@ class FrontEnds:
             self.stats.fail("visual:in_bend")
             return []
         try:
-            vv = estimate_body_velocity(pair.uv0, pair.uv1, dt, self.vis_camera, self.wall_B, self.T_BC, T01[:3, :3],
-                                        depth_scale_sigma=self._wall_sigma, patch_sigma_px=self.klt.params.refine_sigma_px)
+            vv = estimate_body_velocity(
+                pair.uv0,
+                pair.uv1,
+                dt,
+                self.vis_camera,
+                self.wall_B,
+                self.T_BC,
+                T01[:3, :3],
+                depth_scale_sigma=self._wall_sigma,
+                patch_sigma_px=self.klt.params.refine_sigma_px,
+            )
         except FRONTEND_FAILURES as exc:
             log.debug("visual velocity at %d: %s", m.t_ns, exc)
             vv = None
@@ -417,8 +377,16 @@ class FrontEnds:
             self.stats.fail("visual:no_estimate")
             return []
         self.stats.outputs["visual_velocity"] += 1
-        return [BodyVelocity(t_ns=(t_prev + int(m.t_ns)) // 2, v_B=np.asarray(vv.v_B), covariance=np.asarray(vv.cov), t0_ns=t_prev,
-                             t1_ns=int(m.t_ns), n_features=int(vv.translation.n_used))]
+        return [
+            BodyVelocity(
+                t_ns=(t_prev + int(m.t_ns)) // 2,
+                v_B=np.asarray(vv.v_B),
+                covariance=np.asarray(vv.cov),
+                t0_ns=t_prev,
+                t1_ns=int(m.t_ns),
+                n_features=int(vv.translation.n_used),
+            )
+        ]
 
     # ------------------------------------------------------------------ LiDAR
     def _lidar(self, m: PointCloud) -> list:
@@ -436,18 +404,31 @@ class FrontEnds:
             fit = None
         fit_B = fit.transformed(self.T_BL) if fit is not None else None
         self.cost_s["cylinder"] += time.process_time() - c0
-        choice = self.selector.select_lidar(t, fit_B.regularity if fit_B is not None else None, fit_B.n_points if fit_B is not None else 0,
-                                            fit_B.origin_inside if fit_B is not None else False)
+        choice = self.selector.select_lidar(
+            t,
+            fit_B.regularity if fit_B is not None else None,
+            fit_B.n_points if fit_B is not None else 0,
+            fit_B.origin_inside if fit_B is not None else False,
+        )
         out = []
         if choice == "cylinder":
             a = np.asarray(fit_B.axis, dtype=np.float64)
             if a[0] < 0:
                 a = -a
             E = perp_basis(a)
-            out.append(CylinderAxisObservation(t_ns=int(m.t_ns), axis_B=a, offset_B=np.asarray(fit_B.offset_from_axis()), basis_B=E,
-                                               covariance=fit_B.cov_tilt_offset(E), radius_m=float(fit_B.radius),
-                                               regularity=float(fit_B.regularity), n_points=int(fit_B.n_points),
-                                               origin_inside=bool(fit_B.origin_inside)))
+            out.append(
+                CylinderAxisObservation(
+                    t_ns=int(m.t_ns),
+                    axis_B=a,
+                    offset_B=np.asarray(fit_B.offset_from_axis()),
+                    basis_B=E,
+                    covariance=fit_B.cov_tilt_offset(E),
+                    radius_m=float(fit_B.radius),
+                    regularity=float(fit_B.regularity),
+                    n_points=int(fit_B.n_points),
+                    origin_inside=bool(fit_B.origin_inside),
+                )
+            )
             self.stats.outputs["cylinder_axis"] += 1
         elif choice == "icp":
             out.extend(self._icp_step(m))
@@ -471,18 +452,36 @@ class FrontEnds:
         self._icp_prev_ns = int(m.t_ns)
         self.cost_s["icp"] += time.process_time() - c0
         if t_prev is None or not inc.converged:
-            return [RelativePose(t_ns=int(m.t_ns), t0_ns=int(t_prev or m.t_ns), T_B0B1=np.eye(4), information=np.zeros((6, 6)),
-                                 covariance=np.eye(6), converged=False)]
+            return [
+                RelativePose(
+                    t_ns=int(m.t_ns),
+                    t0_ns=int(t_prev or m.t_ns),
+                    T_B0B1=np.eye(4),
+                    information=np.zeros((6, 6)),
+                    covariance=np.eye(6),
+                    converged=False,
+                )
+            ]
         T_B, info_B, cov_B = increment_to_body(inc.T_prev_curr, inc.information, inc.cov, self.T_BL)
         # the information without the degenerate directions' normal-estimation noise (as inc.cov)
         self.stats.outputs["icp"] += 1
-        return [RelativePose(t_ns=int(m.t_ns), t0_ns=int(t_prev), T_B0B1=T_B, information=info_B, covariance=cov_B, converged=True)]
+        return [
+            RelativePose(
+                t_ns=int(m.t_ns), t0_ns=int(t_prev), T_B0B1=T_B, information=info_B, covariance=cov_B, converged=True
+            )
+        ]
 
     # ------------------------------------------------------------------ report
     def fog_intervals(self) -> list[dict]:
         t0 = self.t0_ns or 0
-        return [{"start_s": (iv.start_ns - t0) * 1e-9, "end_s": None if iv.end_ns is None else (iv.end_ns - t0) * 1e-9, "cause": iv.cause}
-                for iv in self.monitor.intervals]
+        return [
+            {
+                "start_s": (iv.start_ns - t0) * 1e-9,
+                "end_s": None if iv.end_ns is None else (iv.end_ns - t0) * 1e-9,
+                "cause": iv.cause,
+            }
+            for iv in self.monitor.intervals
+        ]
 
     def summary(self, t_end_s: float | None = None) -> dict:
         return {

@@ -176,7 +176,9 @@ class CameraConfig(_Strict):
     @model_validator(mode="after")
     def _principal_point_inside(self) -> "CameraConfig":
         if not (0 <= self.cx < self.width and 0 <= self.cy < self.height):
-            raise ValueError(f"principal point ({self.cx}, {self.cy}) lies outside the {self.width}x{self.height} image")
+            raise ValueError(
+                f"principal point ({self.cx}, {self.cy}) lies outside the {self.width}x{self.height} image"
+            )
         return self
 
 
@@ -452,7 +454,9 @@ def apply_overrides(robot: RobotDescription, overrides: list[str], source: str =
                 try:
                     node = node[int(part)]
                 except (ValueError, IndexError):
-                    raise ConfigError(f"{source}: override {key!r}: no item {part!r} in '{'.'.join(parts[:i])}'") from None
+                    raise ConfigError(
+                        f"{source}: override {key!r}: no item {part!r} in '{'.'.join(parts[:i])}'"
+                    ) from None
             elif isinstance(node, dict) and part in node:
                 node = node[part]
             else:

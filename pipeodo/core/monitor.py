@@ -115,7 +115,9 @@ class SourceMonitor:
                  full_scale: np.ndarray | float | None = None, n_channels: int = 0) -> None:
         self.source, self.cfg, self.k = source, config, int(n_channels)
         self.period_ns = None if period_ns is None or period_ns <= 0 else float(period_ns)
-        self.gap_ns = None if self.period_ns is None else max(config.gap_periods * self.period_ns, config.gap_min_s * 1e9)
+        self.gap_ns = (
+            None if self.period_ns is None else max(config.gap_periods * self.period_ns, config.gap_min_s * 1e9)
+        )
         self.jump_ns = config.clock_jump_s * 1e9
         self.merge_ns = config.merge_s * 1e9
         self.win_ns = round(config.rate_window_s * 1e9)

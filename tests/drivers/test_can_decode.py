@@ -136,11 +136,17 @@ def test_dbc_signal_through_cantools(tmp_path):
 def test_dbc_errors_name_file_message_signal(tmp_path):
     (tmp_path / "wheel.dbc").write_text(DBC)
     with pytest.raises(ConfigError, match=r"dbc_file '.*nope.dbc' not found"):
-        EncoderDecoder(EncoderConfig(protocol="dbc", dbc_file=str(tmp_path / "nope.dbc"), dbc_message="A", dbc_signal="B"))
+        EncoderDecoder(
+            EncoderConfig(protocol="dbc", dbc_file=str(tmp_path / "nope.dbc"), dbc_message="A", dbc_signal="B")
+        )
     with pytest.raises(ConfigError, match=r"message 'Nope' not in .*wheel.dbc \(has \['WheelPos'\]\)"):
-        EncoderDecoder(EncoderConfig(protocol="dbc", dbc_file="wheel.dbc", dbc_message="Nope", dbc_signal="Count"), tmp_path)
+        EncoderDecoder(
+            EncoderConfig(protocol="dbc", dbc_file="wheel.dbc", dbc_message="Nope", dbc_signal="Count"), tmp_path
+        )
     with pytest.raises(ConfigError, match=r"signal 'Nope' not in message 'WheelPos'.*\(has \['Count', 'Status'\]\)"):
-        EncoderDecoder(EncoderConfig(protocol="dbc", dbc_file="wheel.dbc", dbc_message="WheelPos", dbc_signal="Nope"), tmp_path)
+        EncoderDecoder(
+            EncoderConfig(protocol="dbc", dbc_file="wheel.dbc", dbc_message="WheelPos", dbc_signal="Nope"), tmp_path
+        )
 
 
 def test_cia406_offset_beyond_payload_is_config_error():

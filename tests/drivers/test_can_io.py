@@ -28,7 +28,11 @@ def test_live_frames_decode_across_wrap(vbus):
     tx, src = vbus
     start = 2**32 - 300
     for k in range(10):
-        tx.send(can.Message(arbitration_id=0x185, data=((start + 100 * k) % 2**32).to_bytes(4, "little"), is_extended_id=False))
+        tx.send(
+            can.Message(
+                arbitration_id=0x185, data=((start + 100 * k) % 2**32).to_bytes(4, "little"), is_extended_id=False
+            )
+        )
     dec = EncoderDecoder(EncoderConfig(node_id=5))
     unw = TickUnwrapper()
     frames = [src.recv(1.0) for _ in range(10)]
@@ -42,7 +46,11 @@ def test_live_frames_decode_across_wrap(vbus):
 
 def test_error_frames_and_bus_off_reported(vbus):
     tx, src = vbus
-    tx.send(can.Message(arbitration_id=CAN_ERR_CRTL, data=bytes([0, CAN_ERR_CRTL_RX_PASSIVE, 0, 0, 0, 0, 0, 0]), is_error_frame=True))
+    tx.send(
+        can.Message(
+            arbitration_id=CAN_ERR_CRTL, data=bytes([0, CAN_ERR_CRTL_RX_PASSIVE, 0, 0, 0, 0, 0, 0]), is_error_frame=True
+        )
+    )
     tx.send(can.Message(arbitration_id=CAN_ERR_BUSOFF, data=bytes(8), is_error_frame=True))
     tx.send(can.Message(arbitration_id=0x185, data=bytes(4)))
     tx.send(can.Message(arbitration_id=CAN_ERR_RESTARTED, data=bytes(8), is_error_frame=True))
@@ -89,8 +97,18 @@ def _frames():
     t0 = 1_797_000_000_123_456_000  # absolute, microsecond-aligned
     out = []
     for k in range(50):
-        out.append(CanFrame(t_ns=t0 + k * 20_000_000, arbitration_id=0x185, data=((2**32 - 1000 + 37 * k) % 2**32).to_bytes(4, "little")))
-        out.append(CanFrame(t_ns=t0 + k * 20_000_000 + 5_000, arbitration_id=(3 << 5) | 9, data=struct.pack("<ff", 0.5 * k, 1.0)))
+        out.append(
+            CanFrame(
+                t_ns=t0 + k * 20_000_000,
+                arbitration_id=0x185,
+                data=((2**32 - 1000 + 37 * k) % 2**32).to_bytes(4, "little"),
+            )
+        )
+        out.append(
+            CanFrame(
+                t_ns=t0 + k * 20_000_000 + 5_000, arbitration_id=(3 << 5) | 9, data=struct.pack("<ff", 0.5 * k, 1.0)
+            )
+        )
     out.append(CanFrame(t_ns=t0 + 10**9, arbitration_id=0x18FF0102, data=b"\x01\x02\x03", is_extended=True))
     out.append(CanFrame(t_ns=t0 + 10**9 + 1000, arbitration_id=CAN_ERR_BUSOFF, data=bytes(8), is_error=True))
     return out
@@ -143,7 +161,13 @@ def test_log_errors_name_the_file(tmp_path):
 
 def test_candump_lines_as_can_utils_writes_them():
     f = parse_candump_line("(1436509052.249713) vcan0 044#2A366C2BBA")
-    assert (f.t_ns, f.arbitration_id, f.data, f.is_extended, f.is_error) == (1436509052_249713000, 0x44, bytes.fromhex("2A366C2BBA"), False, False)
+    assert (f.t_ns, f.arbitration_id, f.data, f.is_extended, f.is_error) == (
+        1436509052_249713000,
+        0x44,
+        bytes.fromhex("2A366C2BBA"),
+        False,
+        False,
+    )
     e = parse_candump_line("(1436509052.300000) can0 20000040#0000000000000000")
     assert e.is_error and e.arbitration_id == CAN_ERR_BUSOFF and not e.is_extended
     x = parse_candump_line("(1.5) can0 18FF0102#R")

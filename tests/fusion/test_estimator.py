@@ -195,7 +195,13 @@ def test_nees_small_monte_carlo(robot):
     vals = []
     for s in range(M):
         rng = np.random.default_rng(100 + s)
-        run = make_run(robot, dur, seed=200 + s, accel_bias_B=rng.normal(0, ACCEL_BIAS_PRIOR_M_S2, 3), encoder_scale_error=rng.normal(0, 0.02))
+        run = make_run(
+            robot,
+            dur,
+            seed=200 + s,
+            accel_bias_B=rng.normal(0, ACCEL_BIAS_PRIOR_M_S2, 3),
+            encoder_scale_error=rng.normal(0, 0.02),
+        )
         est = _run_est(robot, run.measurements(), sensors=("imu", "encoder", "zupt", "nonholonomic"))
         o = est.odometry_arrays()
         j = np.searchsorted(run.t_ns, o["t_ns"])
@@ -217,7 +223,6 @@ def test_model_with_nis_out_of_band_is_switched_off_and_back_on(robot):
 
     run = make_run(robot, 20.0, seed=9)
     ms = run.measurements()
-    tt = (run.t_ns - run.t_ns[0]) * 1e-9
     for k in range(0, run.t_ns.size, 20):  # 10 Hz twists, 5 cm/s too fast sideways, sigma 2 mm/s
         v_B = run.R_WB[k].T @ run.v_W[k] + np.array([0.0, 0.05, 0.0])
         ms.append(TwistMeasurement(int(run.t_ns[k]) + 1, v_B, np.zeros(3), np.eye(6) * 4e-6))
@@ -276,7 +281,11 @@ def test_clock_jump_is_skipped_not_integrated(robot):
     ms = []
     for m in run.measurements():
         if m.t_ns >= cut:
-            m = ImuSample(m.t_ns + J, m.gyro_B, m.accel_B) if isinstance(m, ImuSample) else EncoderReading(m.t_ns + J, m.ticks, m.bits, None, m.source)
+            m = (
+                ImuSample(m.t_ns + J, m.gyro_B, m.accel_B)
+                if isinstance(m, ImuSample)
+                else EncoderReading(m.t_ns + J, m.ticks, m.bits, None, m.source)
+            )
         ms.append(m)
     est = _run_est(robot, ms)
     s = est.stats()

@@ -19,7 +19,7 @@ def test_nis_statistics_bounded_and_exact():
     v = rng.chisquare(2, 200_000)
     v[::1000] = np.inf  # a diverged update now and then
     h = Health()
-    for i, x in enumerate(v):
+    for x in v:
         h.nis_record("nonholonomic", 2, float(x), True)
     st = h.nis["nonholonomic"]
     # the structure does not grow with the number of updates
@@ -136,7 +136,7 @@ def test_snapshot_restore_rolls_back_nis_and_intervals_across_retirement():
     ref = (h.summary(), h.nis["encoder:wheel"].window())
     # what a replay would undo: more NIS, an extension of the last interval, new intervals that
     # push older ones out of memory
-    for i in range(40, 60):
+    for _ in range(40, 60):
         h.nis_record("encoder:wheel", 1, 50.0, False)
         h.nis_record("zaru", 3, 2.0, True)
     h.interval("imu", "gap", 39.2, 39.9)  # extends the last one in place

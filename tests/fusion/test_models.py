@@ -98,7 +98,9 @@ def test_wheel_odometry_zero_covariance_is_floored():
 
 def test_zupt_detector_needs_both_witnesses():
     robot = RobotDescription()
-    zm = zupt.ZuptModel(0.005, 200.0, robot.imu.gyro_noise_density_rad_s_sqrt_hz, robot.imu.accel_noise_density_m_s2_sqrt_hz)
+    zm = zupt.ZuptModel(
+        0.005, 200.0, robot.imu.gyro_noise_density_rad_s_sqrt_hz, robot.imu.accel_noise_density_m_s2_sqrt_hz
+    )
     rng = np.random.default_rng(0)
     g = rng.normal(0, zm.sigma_g, (50, 3))
     a = rng.normal(0, zm.sigma_a, (50, 3)) + [0, 0, 9.81]
@@ -130,7 +132,10 @@ def test_velocity_models_noise_consistent():
         assert abs(np.mean(nis) / h_true.size - 1.0) < 0.08, fn
     lay, xs = _state(np.zeros(3))
     R = np.eye(3) * 0.005 ** 2
-    nis = [(r := zupt.residual(xs, X0, rng.normal(0, 0.005, 3), np.zeros(1))[0]) @ np.linalg.solve(R, r) for _ in range(3000)]
+    nis = [
+        (r := zupt.residual(xs, X0, rng.normal(0, 0.005, 3), np.zeros(1))[0]) @ np.linalg.solve(R, r)
+        for _ in range(3000)
+    ]
     assert abs(np.mean(nis) / 3 - 1.0) < 0.08
 
 

@@ -74,7 +74,9 @@ W = merwe_weights(LAYOUT.dim)
 def _vv_meas(xt, rng, sig=0.003, t0=0, t1=0):
     v_B = xt[0:9].reshape(3, 3).T @ xt[12:15]
     C = np.eye(3) * sig**2
-    return BodyVelocity(t_ns=(t0 + t1) // 2, v_B=v_B + rng.multivariate_normal(np.zeros(3), C), covariance=C, t0_ns=t0, t1_ns=t1)
+    return BodyVelocity(
+        t_ns=(t0 + t1) // 2, v_B=v_B + rng.multivariate_normal(np.zeros(3), C), covariance=C, t0_ns=t0, t1_ns=t1
+    )
 
 
 def test_visual_velocity_residual_zero_at_true_state():
@@ -109,7 +111,9 @@ def test_visual_velocity_rejects_nonfinite():
 # ---------------------------------------------------------------- cylinder axis
 def _pipe():
     """A straight pipe axis in W: point q_W, direction a_W."""
-    return np.array([0.3, -0.2, 0.1]), np.array([np.cos(0.3), np.sin(0.3), 0.05]) / np.linalg.norm([np.cos(0.3), np.sin(0.3), 0.05])
+    return np.array([0.3, -0.2, 0.1]), np.array([np.cos(0.3), np.sin(0.3), 0.05]) / np.linalg.norm(
+        [np.cos(0.3), np.sin(0.3), 0.05]
+    )
 
 
 def _cyl_obs(x, rng=None, sig_a=1e-3, sig_o=2e-3, t_ns=0):
@@ -129,7 +133,9 @@ def _cyl_obs(x, rng=None, sig_a=1e-3, sig_o=2e-3, t_ns=0):
         o_B = o_B + E @ e[2:]
         o_B = o_B - (o_B @ a_B) * a_B
         E = perp_basis(a_B)
-    return CylinderAxisObservation(t_ns=t_ns, axis_B=a_B, offset_B=o_B, basis_B=E, covariance=C, radius_m=0.15, regularity=0.9, n_points=1000)
+    return CylinderAxisObservation(
+        t_ns=t_ns, axis_B=a_B, offset_B=o_B, basis_B=E, covariance=C, radius_m=0.15, regularity=0.9, n_points=1000
+    )
 
 
 def _on_axis_state(rng):
@@ -245,7 +251,9 @@ def test_icp_rank_deficient_update_leaves_axial_covariance_untouched():
     x, P = _prior(rng)
     # the body along W x (R = I) so that the pipe axis is x_B0 = x_W
     x[0:9] = np.eye(3).ravel()
-    model = IcpIncrementModel(LAYOUT, 1, inflate=1.0)  # the projection itself; the default noise inflation is a tuning (docstring)
+    model = IcpIncrementModel(
+        LAYOUT, 1, inflate=1.0
+    )  # the projection itself; the default noise inflation is a tuning (docstring)
     model.clone(100, x, P)
     xc = x.copy()
     _grow(x, P, rng, np.array([0.05, 0.0, 0.0]))
@@ -281,7 +289,9 @@ def test_icp_nis_consistent():
         e = rng.multivariate_normal(np.zeros(6), np.linalg.inv(info))
         T[:3, :3] = T[:3, :3] @ so3_exp(e[:3])
         T[:3, 3] += e[3:]
-        out = model.measurement(RelativePose(t_ns=200, t0_ns=100, T_B0B1=T, information=info, covariance=np.linalg.inv(info)))
+        out = model.measurement(
+            RelativePose(t_ns=200, t0_ns=100, T_B0B1=T, information=info, covariance=np.linalg.inv(info))
+        )
         z, R, prm = out.z, out.R, out.params
         return unscented_update(x, P, W, 1, 2, icp_increment.residual, z, R, 1e9, prm).nis
 
@@ -298,7 +308,9 @@ def test_icp_needs_matching_clone():
     assert model.measurement(m) == Rejection("no_clone")
     model.clone(150, x, P)
     assert model.measurement(m) == Rejection("no_clone")
-    first = RelativePose(t_ns=200, t0_ns=200, T_B0B1=np.eye(4), information=np.zeros((6, 6)), covariance=np.eye(6), converged=False)
+    first = RelativePose(
+        t_ns=200, t0_ns=200, T_B0B1=np.eye(4), information=np.zeros((6, 6)), covariance=np.eye(6), converged=False
+    )
     assert model.measurement(first) == Rejection("not_converged")
 
 
@@ -343,4 +355,6 @@ def test_fog_switches_visual_off_and_on_with_hysteresis_and_intervals():
     ivs = fs.intervals()
     assert len(ivs) == 1 and ivs[0]["factor"] == "visual_velocity"
     assert ivs[0]["cause"] == "fog: contrast 0.005 < 0.02"
-    assert np.isclose(ivs[0]["start_s"], 1.0) and np.isclose(ivs[0]["end_s"], 2.3)  # the 5th clear frame after the one at 1.8 s
+    assert np.isclose(ivs[0]["start_s"], 1.0) and np.isclose(
+        ivs[0]["end_s"], 2.3
+    )  # the 5th clear frame after the one at 1.8 s

@@ -212,7 +212,7 @@ def test_estimated_pipe_axis_ties_the_keyframes_together():
         rc, rn = pc.window.refine(), pn.window.refine()
         assert rc.converged and np.all(np.linalg.eigvalsh(rc.P) > 0)
         # tilt of the last keyframe relative to the first (pitch/yaw drift within the window)
-        for pr, ref, out in ((pc, rc, tilt), (pn, rn, tilt_none)):
+        for pr, _ref, out in ((pc, rc, tilt), (pn, rn, tilt_none)):
             st = pr.window.initial_state()  # linearisation points = refined states now
             R0t, R1t = pr.truth_states.R[0], pr.truth_states.R[-1]
             rel = (st.R[0].T @ st.R[-1]) @ (R0t.T @ R1t).T

@@ -99,25 +99,37 @@ def test_health_defaults_keep_each_users_thresholds():
 
 
 def test_health_round_trips_and_overrides():
-    robot = config.apply_overrides(config.RobotDescription(), ["health.live.stuck_repeats=10", "health.info.gap_periods=4.5"])
+    robot = config.apply_overrides(
+        config.RobotDescription(), ["health.live.stuck_repeats=10", "health.info.gap_periods=4.5"]
+    )
     assert robot.health.live.stuck_repeats == 10 and robot.health.info.gap_periods == 4.5
     back = config.robot_from_toml(config.robot_to_toml(robot))
     assert back == robot and back.health.live.stuck_repeats == 10
     part = config.robot_from_toml("[health.check]\nmerge_s = 1.0\n")  # a partial section keeps the other defaults
-    assert part.health.check.merge_s == 1.0 and part.health.check.gap_min_s == 0.5 and part.health.live.stuck_repeats == 50
+    assert (
+        part.health.check.merge_s == 1.0 and part.health.check.gap_min_s == 0.5 and part.health.live.stuck_repeats == 50
+    )
 
 
-@pytest.mark.parametrize(("text", "expect"), [
-    ("[health.live]\nstuck_repeats = 0\n", "'health.live.stuck_repeats' = 0: Input should be greater than or equal to 1"),
-    ("[health.check]\ngap_min_s = inf\n", "'health.check.gap_min_s' = inf: Input should be a finite number"),
-    ("[health.info]\nrate_window_s = nan\n", "'health.info.rate_window_s' = nan: Input should be a finite number"),
-    ("[health.estimator]\nsaturation_fraction = 1.5\n", "'health.estimator.saturation_fraction' = 1.5"),
-    ("[health.estimator]\nrate_min_fraction = 1.0\n",
-     "'health.estimator.rate_min_fraction' = 1.0: Input should be less than 1"),
-    ("[health.info]\ngap_factor = 3\n", "unknown key 'health.info.gap_factor'"),
-    ("[health.monitor]\ngap_periods = 3\n", "unknown key 'health.monitor'"),
-    ("[health.live]\ngap_min_s = 20.0\nclock_jump_s = 10.0\n", "'health.live'"),
-])
+@pytest.mark.parametrize(
+    ("text", "expect"),
+    [
+        (
+            "[health.live]\nstuck_repeats = 0\n",
+            "'health.live.stuck_repeats' = 0: Input should be greater than or equal to 1",
+        ),
+        ("[health.check]\ngap_min_s = inf\n", "'health.check.gap_min_s' = inf: Input should be a finite number"),
+        ("[health.info]\nrate_window_s = nan\n", "'health.info.rate_window_s' = nan: Input should be a finite number"),
+        ("[health.estimator]\nsaturation_fraction = 1.5\n", "'health.estimator.saturation_fraction' = 1.5"),
+        (
+            "[health.estimator]\nrate_min_fraction = 1.0\n",
+            "'health.estimator.rate_min_fraction' = 1.0: Input should be less than 1",
+        ),
+        ("[health.info]\ngap_factor = 3\n", "unknown key 'health.info.gap_factor'"),
+        ("[health.monitor]\ngap_periods = 3\n", "unknown key 'health.monitor'"),
+        ("[health.live]\ngap_min_s = 20.0\nclock_jump_s = 10.0\n", "'health.live'"),
+    ],
+)
 def test_health_validation_names_the_key(text, expect):
     with pytest.raises(ConfigError) as exc:
         config.robot_from_toml(text, "robot.toml")

@@ -219,7 +219,9 @@ def test_evaluate_errors():
                                                r"the trajectories do not overlap in time"):
         ev.evaluate(est.shifted(100.0), gt)
     few = est.subset(np.array([0, 1]))
-    with pytest.raises(TrajectoryError, match=r"^only 2 poses of est match gt within 0\.01 s \(offset 0\.0 s\), need at least 3$"):
+    with pytest.raises(
+        TrajectoryError, match=r"^only 2 poses of est match gt within 0\.01 s \(offset 0\.0 s\), need at least 3$"
+    ):
         ev.evaluate(few, gt)
     with pytest.raises(TrajectoryError, match=r"^gt: matched ground-truth path is \d+\.\d{3} m, shorter than the 100 m "
                                                r"alignment length for drift_pct \(lower --align-first-m\)$"):

@@ -116,7 +116,8 @@ def test_log_detection(tmp_path):
 def test_cli_import_does_not_import_numpy():
     code = (
         "import sys, pipeodo.app.cli, pipeodo.app.commands.eval_cmd\n"
-        "heavy = sorted(m for m in ('numpy', 'scipy', 'rosbags', 'pipeodo.services.eval', 'rich.table') if m in sys.modules)\n"
+        "heavy = sorted(m for m in ('numpy', 'scipy', 'rosbags', "
+        "'pipeodo.services.eval', 'rich.table') if m in sys.modules)\n"
         "print(','.join(heavy))\n"
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)

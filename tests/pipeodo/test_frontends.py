@@ -52,7 +52,9 @@ def _motion(truth):
 def test_rates_parse():
     r = FrontendRates.parse("ring=5,lidar=0")
     assert (r.ring_hz, r.visual_hz, r.lidar_hz) == (5.0, FrontendRates().visual_hz, 0.0)
-    with pytest.raises(ConfigError, match=r"--rates: 'camera=3' must look like ring=2, visual=5 or lidar=2 \(Hz, >= 0\)"):
+    with pytest.raises(
+        ConfigError, match=r"--rates: 'camera=3' must look like ring=2, visual=5 or lidar=2 \(Hz, >= 0\)"
+    ):
         FrontendRates.parse("camera=3")
     with pytest.raises(ConfigError, match="front-ends: unknown"):
         FrontEnds(__import__("pipeodo.core.config", fromlist=["x"]).RobotDescription(), enabled=("sonar",))
@@ -60,12 +62,23 @@ def test_rates_parse():
 
 def test_camera_front_ends_give_ring_and_body_velocity(sim):
     robot, world, truth, rend = sim
-    fe = FrontEnds(robot, rates=FrontendRates(ring_hz=2.0, visual_hz=2.0), enabled=("ring", "visual_velocity"), motion=_motion(truth))
+    fe = FrontEnds(
+        robot,
+        rates=FrontendRates(ring_hz=2.0, visual_hz=2.0),
+        enabled=("ring", "visual_velocity"),
+        motion=_motion(truth),
+    )
     dt = 1.0 / robot.camera.rate_hz
     out = []
     for t0 in (8.0, 8.5):
         # decimation: the 2nd profile frame 1/30 s later is skipped; a visual pair is two consecutive frames
-        for t, kind in ((t0, "profile"), (t0 + dt, "profile"), (t0 + 0.5 * dt, "visual"), (t0 + 1.5 * dt, "visual"), (t0 + 2.5 * dt, "visual")):
+        for t, kind in (
+            (t0, "profile"),
+            (t0 + dt, "profile"),
+            (t0 + 0.5 * dt, "visual"),
+            (t0 + 1.5 * dt, "visual"),
+            (t0 + 2.5 * dt, "visual"),
+        ):
             out += fe.process(_frame(rend, truth, t, kind))
     rings = [o for o in out if isinstance(o, RingProfile)]
     vels = [o for o in out if isinstance(o, BodyVelocity)]
@@ -97,7 +110,9 @@ def test_visual_velocity_pauses_in_a_bend(sim):
         return T
 
     assert np.radians(10.0) > BEND_TURN_RAD
-    fe = FrontEnds(robot, rates=FrontendRates(ring_hz=2.0, visual_hz=2.0), enabled=("ring", "visual_velocity"), motion=motion)
+    fe = FrontEnds(
+        robot, rates=FrontendRates(ring_hz=2.0, visual_hz=2.0), enabled=("ring", "visual_velocity"), motion=motion
+    )
     dt = 1.0 / robot.camera.rate_hz
     got = []
     for t0 in (8.0, 8.5):
@@ -116,7 +131,13 @@ def test_fogged_camera_switches_visual_off_by_itself(sim):
         f = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 4.0)
         return np.clip(0.1 * f + 0.9 * f.mean(), 0, 255).astype(np.uint8)
 
-    fe = FrontEnds(robot, rates=FrontendRates(visual_hz=30.0), enabled=("visual_velocity",), motion=_motion(truth), image_filter=fog)
+    fe = FrontEnds(
+        robot,
+        rates=FrontendRates(visual_hz=30.0),
+        enabled=("visual_velocity",),
+        motion=_motion(truth),
+        image_filter=fog,
+    )
     dt = 1.0 / robot.camera.rate_hz
     out = []
     for i in range(6):
@@ -145,7 +166,14 @@ def test_lidar_cylinder_where_regular_and_icp_where_forced(sim):
     assert np.linalg.norm(c.offset_B - o_true) < 5e-3
     assert c.regularity > 0.7 and c.origin_inside
     # force ICP (no regularity is enough): the first scan starts a chain, the next one is an increment
-    fe2 = FrontEnds(robot, rates=FrontendRates(lidar_hz=10.0), enabled=("cylinder_axis", "icp"), motion=_motion(truth), regularity_on=1.01, regularity_off=1.01)
+    fe2 = FrontEnds(
+        robot,
+        rates=FrontendRates(lidar_hz=10.0),
+        enabled=("cylinder_axis", "icp"),
+        motion=_motion(truth),
+        regularity_on=1.01,
+        regularity_off=1.01,
+    )
     a = fe2.process(_scan(robot, world, truth, 8.0, rng))
     b = fe2.process(_scan(robot, world, truth, 8.2, rng))
     assert isinstance(a[0], RelativePose) and not a[0].converged
@@ -185,8 +213,18 @@ def test_increment_to_body_maps_motion_and_information():
 
 
 def test_ring_report_says_18_inches_against_24_in_records():
-    rings = [RingProfile(t_ns=i * 10**8, diameter_m=0.4572 + 1e-4 * np.sin(i), diameter_sigma_m=1e-4, min_diameter_m=0.457,
-                         max_diameter_m=0.458, centre_B=np.zeros(3), tilt_rad=0.0) for i in range(50)]
+    rings = [
+        RingProfile(
+            t_ns=i * 10**8,
+            diameter_m=0.4572 + 1e-4 * np.sin(i),
+            diameter_sigma_m=1e-4,
+            min_diameter_m=0.457,
+            max_diameter_m=0.458,
+            centre_B=np.zeros(3),
+            tilt_rad=0.0,
+        )
+        for i in range(50)
+    ]
     rep = ring_diameter_report(rings, lambda t: t * 1e-9 * 0.2, nominal_m=0.6096, bin_m=0.5)
     assert rep["nominal_size_in"] == 18 and round(rep["records_in"]) == 24
     assert abs(rep["median_m"] - 0.4572) < 2e-4 and rep["mismatch_m"] < -0.15
@@ -200,9 +238,24 @@ def test_pipeline_with_all_sensors_reports_frontends(tmp_path):
     from pipeodo.app.session import parse_sensors
     from pipeodo.services.sim.simulate import simulate
 
-    assert parse_sensors("imu,can,camera,lidar,-icp") == {"imu", "encoder", "zupt", "nonholonomic", "straight_pipe", "visual_velocity", "cylinder_axis"}
+    assert parse_sensors("imu,can,camera,lidar,-icp") == {
+        "imu",
+        "encoder",
+        "zupt",
+        "nonholonomic",
+        "straight_pipe",
+        "visual_velocity",
+        "cylinder_axis",
+    }
     simulate("straight-12in", tmp_path / "log", duration_s=3.5, sensors="imu,can,camera,lidar", progress=False)
-    s = run_log(tmp_path / "log", tmp_path / "out", sensors="imu,can,camera,lidar", progress=False, write_bag=False, rates="ring=2,visual=2,lidar=2")
+    s = run_log(
+        tmp_path / "log",
+        tmp_path / "out",
+        sensors="imu,can,camera,lidar",
+        progress=False,
+        write_bag=False,
+        rates="ring=2,visual=2,lidar=2",
+    )
     assert {"visual_velocity", "cylinder_axis", "icp"} <= set(s["sensors"])
     fe = s["frontends"]
     assert fe["outputs"]["ring"] >= 3 and fe["outputs"]["cylinder_axis"] >= 3
@@ -219,7 +272,12 @@ def test_estimator_counts_window_refinements():
 
     robot = RobotDescription()
     run = make_run(robot, 12.0, seed=2)
-    est = Estimator(robot, sensors={"imu", "encoder", "nonholonomic", "visual_velocity"}, refine_window=True, refine_budget_fraction=1.0)
+    est = Estimator(
+        robot,
+        sensors={"imu", "encoder", "nonholonomic", "visual_velocity"},
+        refine_window=True,
+        refine_budget_fraction=1.0,
+    )
     for m in run.measurements():
         est.feed(m)
     est.flush()

@@ -66,7 +66,9 @@ class SlowEstimator:
             self.imu.append(msg.t_ns)
             if len(self.imu) % 20 == 0:
                 q = np.array([math.cos(math.radians(15)), 0, 0, math.sin(math.radians(15))])  # yaw 30 deg
-                return [pt.Odometry(msg.t_ns, q, np.array([1.0, 2.0, 0.5]), np.eye(6), np.array([0.1, 0, 0]), np.eye(3))]
+                return [
+                    pt.Odometry(msg.t_ns, q, np.array([1.0, 2.0, 0.5]), np.eye(6), np.array([0.1, 0, 0]), np.eye(3))
+                ]
         elif isinstance(msg, pt.ImageFrame):
             self.images += 1
             time.sleep(0.03)

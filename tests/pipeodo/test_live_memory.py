@@ -155,8 +155,12 @@ def test_runner_sends_the_estimator_only_what_it_accepts():
     imu = [pt.ImuSample(now + i * 5_000_000, np.zeros(3), np.array([0, 0, 9.81])) for i in range(40)]
     truth = [pt.Pose(now + i * 5_000_000, np.array([1.0, 0, 0, 0]), np.zeros(3)) for i in range(40)]
     est = _Picky()
-    runner = LiveRunner(RobotDescription(), [SourceSpec("imu", _ListSource(imu)), SourceSpec("truth", _ListSource(truth))],
-                        estimator=est, max_lag_s=0.0)
+    runner = LiveRunner(
+        RobotDescription(),
+        [SourceSpec("imu", _ListSource(imu)), SourceSpec("truth", _ListSource(truth))],
+        estimator=est,
+        max_lag_s=0.0,
+    )
     summary = runner.run(duration_s=5.0)
     assert summary.received == {"imu": 40, "truth": 40}
     assert est.got == ["ImuSample"] * 40  # ground truth never waited in the estimator's inbox

@@ -13,7 +13,12 @@ from pipeodo.services.io import LogWriter, cdr_read, open_log
 from pipeodo.services.io import convert as cv
 from pipeodo.services.io.ros_types import typestore
 
-IMU, CAN, POSE, IMG = "sensor_msgs/msg/Imu", "can_msgs/msg/Frame", "geometry_msgs/msg/PoseStamped", "sensor_msgs/msg/CompressedImage"
+IMU, CAN, POSE, IMG = (
+    "sensor_msgs/msg/Imu",
+    "can_msgs/msg/Frame",
+    "geometry_msgs/msg/PoseStamped",
+    "sensor_msgs/msg/CompressedImage",
+)
 T0 = 1_700_000_000_123_456_789
 
 
@@ -48,7 +53,12 @@ floats = st.floats(allow_nan=False, allow_infinity=False, width=64)
 
 
 @settings(max_examples=60, deadline=None)
-@given(frame=frames, t=st.integers(0, 2**31 * 10**9 - 1), g=st.lists(floats, min_size=3, max_size=3), a=st.lists(floats, min_size=3, max_size=3))
+@given(
+    frame=frames,
+    t=st.integers(0, 2**31 * 10**9 - 1),
+    g=st.lists(floats, min_size=3, max_size=3),
+    a=st.lists(floats, min_size=3, max_size=3),
+)
 def test_imu_matches_rosbags_for_every_header_padding(frame, t, g, a):
     data = _ser(_with_frame(cv.imu_to_ros(pt.ImuSample(t, np.array(g), np.array(a))), frame), IMU)
     got, bad = cdr_read.imu_from_cdr(data)
@@ -57,7 +67,12 @@ def test_imu_matches_rosbags_for_every_header_padding(frame, t, g, a):
 
 
 @settings(max_examples=60, deadline=None)
-@given(frame=frames, t=st.integers(0, 2**31 * 10**9 - 1), q=st.lists(floats, min_size=4, max_size=4), p=st.lists(floats, min_size=3, max_size=3))
+@given(
+    frame=frames,
+    t=st.integers(0, 2**31 * 10**9 - 1),
+    q=st.lists(floats, min_size=4, max_size=4),
+    p=st.lists(floats, min_size=3, max_size=3),
+)
 def test_pose_matches_rosbags(frame, t, q, p):
     data = _ser(_with_frame(cv.pose_to_ros(pt.Pose(t, np.array(q), np.array(p))), frame), POSE)
     got, _ = cdr_read.pose_from_cdr(data)
@@ -65,7 +80,14 @@ def test_pose_matches_rosbags(frame, t, q, p):
 
 
 @settings(max_examples=60, deadline=None)
-@given(frame=frames, ident=st.integers(0, 2**29 - 1), payload=st.binary(max_size=8), ext=st.booleans(), err=st.booleans(), rtr=st.booleans())
+@given(
+    frame=frames,
+    ident=st.integers(0, 2**29 - 1),
+    payload=st.binary(max_size=8),
+    ext=st.booleans(),
+    err=st.booleans(),
+    rtr=st.booleans(),
+)
 def test_can_matches_rosbags(frame, ident, payload, ext, err, rtr):
     f = pt.CanFrame(T0, ident, payload, is_extended=ext, is_error=err, is_remote=rtr)
     data = _ser(_with_frame(cv.can_to_ros(f), frame), CAN)
@@ -75,15 +97,18 @@ def test_can_matches_rosbags(frame, ident, payload, ext, err, rtr):
 
 
 @settings(max_examples=60, deadline=None)
-@given(frame=frames, fmt=st.sampled_from(["jpeg", "png", "rgb8; jpeg compressed bgr8", "x", "bgr8; png compressed ", "theora"]),
-       payload=st.binary(max_size=37))
+@given(
+    frame=frames,
+    fmt=st.sampled_from(["jpeg", "png", "rgb8; jpeg compressed bgr8", "x", "bgr8; png compressed ", "theora"]),
+    payload=st.binary(max_size=37),
+)
 def test_compressed_image_matches_rosbags(frame, fmt, payload):
     msg = cv.image_to_ros(pt.ImageFrame(T0, "visual", payload, "jpeg"))
     msg.format = fmt
     data = _ser(_with_frame(msg, frame), IMG)
     for kind in ("visual", "profile"):
         got, _ = cdr_read.image_from_cdr(data, kind)
-        assert _same(got, _generic(data, IMG, lambda m: cv.image_from_ros(m, kind)))
+        assert _same(got, _generic(data, IMG, lambda m, kind=kind: cv.image_from_ros(m, kind)))
 
 
 def test_nonfinite_values_are_flagged_not_dropped():

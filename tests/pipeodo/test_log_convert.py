@@ -14,13 +14,22 @@ from pipeodo.services.io.ros_types import typestore
 from pipeodo.services.io.stats import timing
 
 
-def _cloud(pts: np.ndarray, *, step: int, offsets: tuple[int, int, int], bigendian: bool, f64: bool, height: int, pad: int):
+def _cloud(
+    pts: np.ndarray, *, step: int, offsets: tuple[int, int, int], bigendian: bool, f64: bool, height: int, pad: int
+):
     T = typestore().types
     PF = T["sensor_msgs/msg/PointField"]
     n = len(pts)
     width = n // height
     bo = ">" if bigendian else "<"
-    dt = np.dtype({"names": ["x", "y", "z"], "formats": [bo + ("f8" if f64 else "f4")] * 3, "offsets": list(offsets), "itemsize": step})
+    dt = np.dtype(
+        {
+            "names": ["x", "y", "z"],
+            "formats": [bo + ("f8" if f64 else "f4")] * 3,
+            "offsets": list(offsets),
+            "itemsize": step,
+        }
+    )
     rec = np.zeros(n, dtype=dt)
     rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
     rows = rec.view(np.uint8).reshape(height, width * step)

@@ -85,7 +85,9 @@ def test_nan_is_yielded_and_counted(tmp_path, robot, caplog):
         imu = list(log.messages(types=[pt.ImuSample]))
         assert len(imu) == 3 and np.isnan(imu[0].gyro_B[0]) and np.isinf(imu[1].accel_B[1])
         assert log.health.nonfinite == {"/imu/data": 2}
-    assert "/imu/data: message at t=0.000001 s holds NaN/inf; yielded and counted in log.health.nonfinite" in caplog.text
+    assert (
+        "/imu/data: message at t=0.000001 s holds NaN/inf; yielded and counted in log.health.nonfinite" in caplog.text
+    )
     assert caplog.text.count("holds NaN/inf") == 1  # one warning per topic
 
 
@@ -114,7 +116,9 @@ def test_foreign_bag_uses_defaults_with_warning(tmp_path, caplog):
             w.write(c, m.t_ns, store.serialize_cdr(convert.imu_to_ros(m), "sensor_msgs/msg/Imu"))
     with caplog.at_level(logging.WARNING):
         log = open_log(path)
-    assert "foreign bag without a robot description on /pipeodo/robot; using the reference robot's defaults" in caplog.text
+    assert (
+        "foreign bag without a robot description on /pipeodo/robot; using the reference robot's defaults" in caplog.text
+    )
     assert log.robot == RobotDescription() and list(log.messages()) == []
     log.close()
     # with a robot whose topic map names the foreign topic, the IMU is read
@@ -217,7 +221,9 @@ def test_undecodable_message_is_skipped_and_counted(tmp_path, robot, caplog):
     path = tmp_path / "bad"
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
         c = w.add_connection("/imu/data", "sensor_msgs/msg/Imu", typestore=store)
-        good = store.serialize_cdr(convert.imu_to_ros(pt.ImuSample(1000, np.zeros(3), np.zeros(3))), "sensor_msgs/msg/Imu")
+        good = store.serialize_cdr(
+            convert.imu_to_ros(pt.ImuSample(1000, np.zeros(3), np.zeros(3))), "sensor_msgs/msg/Imu"
+        )
         w.write(c, 1000, good)
         w.write(c, 2000, good[:30])  # cut short
         w.write(c, 3000, good)

@@ -35,8 +35,12 @@ def test_templates_reproduce_the_typestore_bytes():
     rng = np.random.default_rng(1)
     for t in (0, 999_999_999, T0 + 123):
         g, a, q, p = rng.standard_normal(3), rng.standard_normal(3), rng.standard_normal(4), rng.standard_normal(3)
-        assert bytes(c.imu_cdr(t, g, a)) == bytes(store.serialize_cdr(imu_to_ros(pt.ImuSample(t, g, a)), "sensor_msgs/msg/Imu"))
-        assert bytes(c.pose_cdr(t, q, p)) == bytes(store.serialize_cdr(pose_to_ros(pt.Pose(t, q, p)), "geometry_msgs/msg/PoseStamped"))
+        assert bytes(c.imu_cdr(t, g, a)) == bytes(
+            store.serialize_cdr(imu_to_ros(pt.ImuSample(t, g, a)), "sensor_msgs/msg/Imu")
+        )
+        assert bytes(c.pose_cdr(t, q, p)) == bytes(
+            store.serialize_cdr(pose_to_ros(pt.Pose(t, q, p)), "geometry_msgs/msg/PoseStamped")
+        )
         f = pt.CanFrame(t, 0x1FFFFFFF, b"\xff\x00\x7f", is_extended=True, is_remote=True)
         assert bytes(c.can_cdr(f)) == bytes(store.serialize_cdr(can_to_ros(f), "can_msgs/msg/Frame"))
     with pytest.raises(LogError, match=r"CAN frame at t=5 ns id=0x12: 9 data bytes, expected at most 8"):
@@ -82,7 +86,11 @@ def test_fast_path_writes_the_same_log_as_rosbags(tmp_path, batch):
 
 def test_batches_check_their_shapes(tmp_path):
     with LogWriter(tmp_path / "run", RobotDescription(), t0_ns=T0) as w:
-        with pytest.raises(LogError, match=r"run: write_imu_batch: expected \(2,\) stamps with \(2, 3\) and \(2, 3\) arrays, got \(2, 4\) and \(2, 3\)"):
+        with pytest.raises(
+            LogError,
+            match=r"run: write_imu_batch: expected \(2,\) stamps with \(2, 3\) and \(2, "
+            r"3\) arrays, got \(2, 4\) and \(2, 3\)",
+        ):
             w.write_imu_batch([T0, T0 + 1], np.zeros((2, 4)), np.zeros((2, 3)))
         with pytest.raises(LogError, match=r"run: write_pose_batch: stamps must be non-decreasing"):
             w.write_pose_batch([T0 + 2, T0 + 1], np.zeros((2, 4)), np.zeros((2, 3)))

@@ -100,7 +100,10 @@ def test_messages_through_the_index_equal_the_written_ones(messy_log):
         imu_slow = list(log.messages(types=[pt.ImuSample]))
         src._idx = idx
     assert len(imu) == 800
-    assert all(a.t_ns == b.t_ns and np.array_equal(a.gyro_B, b.gyro_B) and np.array_equal(a.accel_B, b.accel_B) for a, b in zip(imu, imu_slow))
+    assert all(
+        a.t_ns == b.t_ns and np.array_equal(a.gyro_B, b.gyro_B) and np.array_equal(a.accel_B, b.accel_B)
+        for a, b in zip(imu, imu_slow)
+    )
 
 
 def test_a_record_that_is_not_the_indexed_message_stops_reading_with_the_file_named(messy_log, tmp_path):

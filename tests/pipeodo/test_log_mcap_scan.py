@@ -35,7 +35,9 @@ def _messages(n: int, t0: int = 0) -> list[bytes]:
     out = []
     for i in range(n):
         t = t0 + i * 5_000_000
-        cdr = store.serialize_cdr(convert.imu_to_ros(pt.ImuSample(t, np.full(3, float(i)), np.zeros(3))), "sensor_msgs/msg/Imu")
+        cdr = store.serialize_cdr(
+            convert.imu_to_ros(pt.ImuSample(t, np.full(3, float(i)), np.zeros(3))), "sensor_msgs/msg/Imu"
+        )
         out.append(_rec(0x05, struct.pack("<HIQQ", 1, i, t, t) + cdr))
     return out
 
@@ -55,7 +57,12 @@ def _chunk(records: bytes, t0: int, t1: int, compression: str) -> bytes:
         data = records
     from binascii import crc32
 
-    body = struct.pack("<QQQI", t0, t1, len(records), crc32(records)) + _s(compression) + struct.pack("<Q", len(data)) + data
+    body = (
+        struct.pack("<QQQI", t0, t1, len(records), crc32(records))
+        + _s(compression)
+        + struct.pack("<Q", len(data))
+        + data
+    )
     return _rec(0x06, body)
 
 
@@ -111,7 +118,12 @@ def test_unchunked_records_and_out_of_order_chunks(tmp_path):
     )
     scan = McapScan(q)
     assert [t for _, t, _ in scan.messages()] == [i * 5_000_000 for i in range(12)]
-    assert [t for _, t, _ in scan.messages(start_ns=20_000_000, stop_ns=40_000_000)] == [20_000_000, 25_000_000, 30_000_000, 35_000_000]
+    assert [t for _, t, _ in scan.messages(start_ns=20_000_000, stop_ns=40_000_000)] == [
+        20_000_000,
+        25_000_000,
+        30_000_000,
+        35_000_000,
+    ]
 
 
 def test_crc_mismatch_marks_chunk_damaged(tmp_path):

@@ -18,7 +18,11 @@ def ros1_bag(tmp_path):
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS1_NOETIC)
-    Imu, Hdr, Time = ts.types["sensor_msgs/msg/Imu"], ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
+    Imu, Hdr, Time = (
+        ts.types["sensor_msgs/msg/Imu"],
+        ts.types["std_msgs/msg/Header"],
+        ts.types["builtin_interfaces/msg/Time"],
+    )
     V3, Q = ts.types["geometry_msgs/msg/Vector3"], ts.types["geometry_msgs/msg/Quaternion"]
     PC2, PF = ts.types["sensor_msgs/msg/PointCloud2"], ts.types["sensor_msgs/msg/PointField"]
     String = ts.types["std_msgs/msg/String"]
@@ -33,20 +37,51 @@ def ros1_bag(tmp_path):
         cr = w.add_connection("/pipeodo/robot", "std_msgs/msg/String", typestore=ts)
         cc = w.add_connection("/camera/camera_info", "sensor_msgs/msg/CameraInfo", typestore=ts)
         cj = w.add_connection("/camera/visual/compressed", "sensor_msgs/msg/CompressedImage", typestore=ts)
-        CI, CJ, ROI = ts.types["sensor_msgs/msg/CameraInfo"], ts.types["sensor_msgs/msg/CompressedImage"], ts.types["sensor_msgs/msg/RegionOfInterest"]
+        CI, CJ, ROI = (
+            ts.types["sensor_msgs/msg/CameraInfo"],
+            ts.types["sensor_msgs/msg/CompressedImage"],
+            ts.types["sensor_msgs/msg/RegionOfInterest"],
+        )
         K = np.array([190.0, 0, 320, 0, 191.0, 240, 0, 0, 1])
-        info = CI(hdr(T0, "camera"), 480, 640, "equidistant", np.array([0.1, 0.0, 0.0, 0.0]), K, np.eye(3).ravel(), np.zeros(12), 0, 0, ROI(0, 0, 0, 0, False))
+        info = CI(
+            hdr(T0, "camera"),
+            480,
+            640,
+            "equidistant",
+            np.array([0.1, 0.0, 0.0, 0.0]),
+            K,
+            np.eye(3).ravel(),
+            np.zeros(12),
+            0,
+            0,
+            ROI(0, 0, 0, 0, False),
+        )
         w.write(cc, T0, ts.serialize_ros1(info, "sensor_msgs/msg/CameraInfo"))
-        w.write(cj, T0 + 1, ts.serialize_ros1(CJ(hdr(T0 + 1, "camera"), "bgr8; jpeg compressed bgr8", np.frombuffer(b"\xff\xd8jpeg", np.uint8)), "sensor_msgs/msg/CompressedImage"))
-        w.write(cr, T0, ts.serialize_ros1(String(data=robot_to_toml(RobotDescription(name="ros1-crawler"))), "std_msgs/msg/String"))
+        w.write(
+            cj,
+            T0 + 1,
+            ts.serialize_ros1(
+                CJ(hdr(T0 + 1, "camera"), "bgr8; jpeg compressed bgr8", np.frombuffer(b"\xff\xd8jpeg", np.uint8)),
+                "sensor_msgs/msg/CompressedImage",
+            ),
+        )
+        w.write(
+            cr,
+            T0,
+            ts.serialize_ros1(String(data=robot_to_toml(RobotDescription(name="ros1-crawler"))), "std_msgs/msg/String"),
+        )
         for i in range(100):
             t = T0 + i * 10_000_000
-            m = Imu(hdr(t, "imu"), Q(0, 0, 0, 1), np.zeros(9), V3(i * 0.01, 0, 0), np.zeros(9), V3(0, 0, 9.81), np.zeros(9))
+            m = Imu(
+                hdr(t, "imu"), Q(0, 0, 0, 1), np.zeros(9), V3(i * 0.01, 0, 0), np.zeros(9), V3(0, 0, 9.81), np.zeros(9)
+            )
             w.write(ci, t, ts.serialize_ros1(m, "sensor_msgs/msg/Imu"))
             if i % 10 == 0:
                 # 16-byte points: x y z intensity, big-endian, as some drivers send
                 pts = np.array([[i, 1.0, 2.0, 7.0], [3.0, 4.0, 5.0, 8.0]], dtype=">f4")
-                fields = [PF(name=n, offset=4 * k, datatype=7, count=1) for k, n in enumerate(["x", "y", "z", "intensity"])]
+                fields = [
+                    PF(name=n, offset=4 * k, datatype=7, count=1) for k, n in enumerate(["x", "y", "z", "intensity"])
+                ]
                 pc = PC2(hdr(t, "lidar"), 1, 2, fields, True, 16, 32, pts.view(np.uint8).ravel(), True)
                 w.write(cp, t, ts.serialize_ros1(pc, "sensor_msgs/msg/PointCloud2"))
     return path

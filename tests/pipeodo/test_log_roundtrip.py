@@ -50,7 +50,9 @@ def test_messages_are_time_ordered_and_stamped(small_log):
 
 
 def test_robot_extrinsics_and_intrinsics_are_embedded(tmp_path):
-    robot = apply_overrides(RobotDescription(), ["name=crawler-7", "camera.fx=201.5", "lidar.T_BL.translation_m=[0.2, 0.01, 0.06]"])
+    robot = apply_overrides(
+        RobotDescription(), ["name=crawler-7", "camera.fx=201.5", "lidar.T_BL.translation_m=[0.2, 0.01, 0.06]"]
+    )
     path = tmp_path / "run"
     with LogWriter(path, robot) as w:
         w.write(pt.ImuSample(5_000_000_000, np.zeros(3), np.zeros(3)))

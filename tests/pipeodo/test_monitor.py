@@ -234,6 +234,8 @@ def test_incremental_equals_batch(stream):
     mixed = SourceMonitor("s", SMALL, P_NS, 8.0, n_channels=2)  # blocks and single samples in turn
     out = []
     for k, (a, b) in enumerate(zip([0, *cuts], [*cuts, t.size])):
-        out += mixed.feed(t[a:b], v[a:b]).tolist() if k % 2 else [mixed.update(int(x), y) for x, y in zip(t[a:b], v[a:b])]
+        out += (
+            mixed.feed(t[a:b], v[a:b]).tolist() if k % 2 else [mixed.update(int(x), y) for x, y in zip(t[a:b], v[a:b])]
+        )
     assert out == flags.tolist() and mixed.finish() == ivs
     assert mixed.counts == whole.counts

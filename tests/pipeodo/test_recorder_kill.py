@@ -75,7 +75,13 @@ def test_sigkill_loses_at_most_one_second(tmp_path):
     # what was recorded is complete: no IMU gap (every sample kept, never dropped)
     assert np.diff(t_imu).max() <= 1.5 * 1e9 / 200
     topics = set(log.topics)
-    for topic in ("/imu/data", "/can/rx", "/ground_truth/pose", "/camera/visual/compressed", "/camera/profile/compressed"):
+    for topic in (
+        "/imu/data",
+        "/can/rx",
+        "/ground_truth/pose",
+        "/camera/visual/compressed",
+        "/camera/profile/compressed",
+    ):
         assert topic in topics, f"{topic} missing in {sorted(topics)}"
 
 

@@ -27,8 +27,22 @@ def _summary(**kw):
         "ovality_pct": 1.5,
         "elbows": [{"chainage_m": 117.04, "angle_deg": 45.2, "turn": "left", "confidence": 1.0}],
         "defects": [
-            {"kind": "dislocation", "chainage_m": 102.41, "size_mm": 18.0, "diameter_step_mm": 18.0, "lateral_offset_mm": 4.0, "confidence": 1.0},
-            {"kind": "bump", "chainage_m": 102.47, "size_mm": 19.0, "angle_deg": 300.0, "length_m": 0.08, "confidence": 0.99},
+            {
+                "kind": "dislocation",
+                "chainage_m": 102.41,
+                "size_mm": 18.0,
+                "diameter_step_mm": 18.0,
+                "lateral_offset_mm": 4.0,
+                "confidence": 1.0,
+            },
+            {
+                "kind": "bump",
+                "chainage_m": 102.47,
+                "size_mm": 19.0,
+                "angle_deg": 300.0,
+                "length_m": 0.08,
+                "confidence": 0.99,
+            },
         ],
         "intervals": [{"source": "camera", "start_s": 300.0, "end_s": 360.0, "cause": "fog"}],
         "georef": {"n_markers": 2, "yaw_deg": 15.0, "residual_m": 0.0, "scale_check": 1.001},
@@ -56,7 +70,9 @@ def pngs(tmp_path_factory):
     summ = _summary()
     return d, {
         "Plan and elevation": plot_plan_elevation(d / "path.png", s, p, summ["elbows"], summ["defects"]),
-        "Diameter and OOR": plot_diameter_oor(d / "diameter.png", s, diam, 304.8, np.full(s.size, 1.5), np.abs(oor).max(1), summ["defects"]),
+        "Diameter and OOR": plot_diameter_oor(
+            d / "diameter.png", s, diam, 304.8, np.full(s.size, 1.5), np.abs(oor).max(1), summ["defects"]
+        ),
         "Unrolled OOR": plot_oor_heatmap(d / "oor_map.png", s, ang, oor),
     }
 
@@ -97,7 +113,12 @@ def test_diameter_mismatch_banner_18_against_24_inches(tmp_path):
 def test_missing_camera_lidar_gps_is_said_not_failed(tmp_path):
     summ = {
         "log": "runs/imu-only",
-        "sensors": {"imu": {"verdict": "ok"}, "encoders": {"verdict": "ok"}, "camera": {"verdict": "missing"}, "lidar": {"verdict": "missing"}},
+        "sensors": {
+            "imu": {"verdict": "ok"},
+            "encoders": {"verdict": "ok"},
+            "camera": {"verdict": "missing"},
+            "lidar": {"verdict": "missing"},
+        },
         "missing": ["gps"],
         "distance": {"encoder_m": 20.0, "estimate_m": None},
         "nominal_diameter_mm": 304.8,

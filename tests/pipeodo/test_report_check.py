@@ -13,7 +13,9 @@ from pipeodo.services.sim.scenario import SCENARIO_DIR
 SCENARIOS = SCENARIO_DIR
 
 
-def _scenario(tmp: Path, start_m: float, distance_m: float, fog: tuple[float, float] | None = None, name: str = "gas-main-500ft") -> Path:
+def _scenario(
+    tmp: Path, start_m: float, distance_m: float, fog: tuple[float, float] | None = None, name: str = "gas-main-500ft"
+) -> Path:
     text = (SCENARIOS / f"{name}.toml").read_text()
     text = re.sub(r"(?m)^start_chainage_m = .*$", f"start_chainage_m = {start_m}", text)
     text = re.sub(r"(?m)^distance_m = .*$", f"distance_m = {distance_m}", text)
@@ -48,7 +50,9 @@ def joint_report(joint_log):
     from pipeodo.app.check.options import CheckOptions
 
     tmp, log = joint_log
-    result = run_check(log, tmp / "report", CheckOptions(ground_truth=True, start_chainage_m=101.8))  # fast path: stride 4 + refinement
+    result = run_check(
+        log, tmp / "report", CheckOptions(ground_truth=True, start_chainage_m=101.8)
+    )  # fast path: stride 4 + refinement
     return tmp / "report", result
 
 
@@ -149,7 +153,13 @@ def test_check_flags_the_stormwater_diameter_mismatch(tmp_path):
     from pipeodo.services.sim.simulate import simulate
 
     log = tmp_path / "storm"
-    simulate(_scenario(tmp_path, 0.6, 0.5, name="stormwater-18in"), log, duration_s=4.0, sensors="imu,can,camera", progress=False)
+    simulate(
+        _scenario(tmp_path, 0.6, 0.5, name="stormwater-18in"),
+        log,
+        duration_s=4.0,
+        sensors="imu,can,camera",
+        progress=False,
+    )
     r = run_check(log, tmp_path / "rep", CheckOptions(ground_truth=True))
     assert abs(r.diameter.measured.median_mm - 457.2) < 2.0 and r.diameter.nominal_mm == pytest.approx(609.6)
     assert r.diameter.mismatch is True

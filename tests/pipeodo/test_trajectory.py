@@ -161,7 +161,10 @@ def test_kitti_errors(tmp_path):
 
 # ---------------------------------------------------------------------------------- constructors
 def test_from_poses_converts_ns_to_seconds():
-    poses = [Pose(t_ns=1_000_000_000 * k + 5, quat_wxyz=np.array([1.0, 0, 0, 0]), p_WB=np.array([k, 0.0, 0.0])) for k in range(4)]
+    poses = [
+        Pose(t_ns=1_000_000_000 * k + 5, quat_wxyz=np.array([1.0, 0, 0, 0]), p_WB=np.array([k, 0.0, 0.0]))
+        for k in range(4)
+    ]
     tr = from_poses(poses)
     assert np.allclose(tr.t_s, [1.000000005 * 0 + 5e-9, 1.000000005, 2.000000005, 3.000000005], atol=1e-12)
     assert np.array_equal(tr.p_WB[:, 0], [0, 1, 2, 3])
@@ -180,19 +183,27 @@ class _FakeLog:
 
 
 def test_ground_truth_from_log_object():
-    poses = [Pose(t_ns=10_000_000 * k, quat_wxyz=np.array([1.0, 0, 0, 0]), p_WB=np.array([0.1 * k, 0, 0])) for k in range(5)]
+    poses = [
+        Pose(t_ns=10_000_000 * k, quat_wxyz=np.array([1.0, 0, 0, 0]), p_WB=np.array([0.1 * k, 0, 0])) for k in range(5)
+    ]
     log = _FakeLog(poses)
     tr = ground_truth_from_log(log)
     assert log.asked == {Pose}
     assert len(tr) == 5 and np.isclose(path_length_m(tr), 0.4)
-    with pytest.raises(TrajectoryError, match=r"^fake_run:/ground_truth/pose: no ground truth poses \(simulated logs only carry /ground_truth/pose\)$"):
+    with pytest.raises(
+        TrajectoryError,
+        match=r"^fake_run:/ground_truth/pose: no ground truth poses \(simulated logs only carry /ground_truth/pose\)$",
+    ):
         ground_truth_from_log(_FakeLog([]))
 
 
 def test_ground_truth_from_log_packs_many_poses_in_chunks_and_sorts(caplog):
     n = 20_000  # more than one chunk
     order = np.random.default_rng(0).permutation(n)
-    poses = [Pose(t_ns=1_000_000 * int(k), quat_wxyz=np.array([1.0, 0, 0, 0]), p_WB=np.array([float(k), 0, 0])) for k in order]
+    poses = [
+        Pose(t_ns=1_000_000 * int(k), quat_wxyz=np.array([1.0, 0, 0, 0]), p_WB=np.array([float(k), 0, 0]))
+        for k in order
+    ]
     poses.append(Pose(t_ns=1_000_000 * 5, quat_wxyz=np.array([1.0, 0, 0, 0]), p_WB=np.array([-1.0, 0, 0])))
     tr = ground_truth_from_log(_FakeLog(poses))
     assert len(tr) == n

@@ -10,8 +10,14 @@ DEFAULT_SCENARIO = "elbows-12in"
 
 
 def command(
-    out: Path = typer.Option(Path("pipeodo-demo"), "-o", "--out", help="Directory for the simulated log and the outputs."),
-    duration: float | None = typer.Option(None, "--duration", help="Seconds of the mission to simulate (default: the whole mission, ~100 m, ~8.5 min of log)."),
+    out: Path = typer.Option(
+        Path("pipeodo-demo"), "-o", "--out", help="Directory for the simulated log and the outputs."
+    ),
+    duration: float | None = typer.Option(
+        None,
+        "--duration",
+        help="Seconds of the mission to simulate (default: the whole mission, ~100 m, ~8.5 min of log).",
+    ),
     scenario: str = typer.Option(DEFAULT_SCENARIO, "--scenario", help="Shipped scenario name or TOML path."),
     sensors: str = typer.Option("imu,can", "--sensors", help="Sensors to simulate and fuse."),
 ) -> None:
@@ -35,7 +41,8 @@ def command(
             raise LogError(f"{log_path}: exists and is not a run log; choose another -o")
         shutil.rmtree(log_path)
     sim_sensors = ",".join(s for s in sensors.split(",") if s in ("imu", "can", "camera", "lidar", "gps"))
-    typer.echo(f"simulating {'the whole mission' if duration is None else f'{duration:.0f} s'} of {scenario} ({sim_sensors}) ...")
+    span = "the whole mission" if duration is None else f"{duration:.0f} s"
+    typer.echo(f"simulating {span} of {scenario} ({sim_sensors}) ...")
     res = simulate(scenario, log_path, duration_s=duration, sensors=sim_sensors, progress=True)
     est_dir = out / "estimate"
     s = run_log(log_path, est_dir, sensors=sensors, progress=rich_progress)
@@ -45,10 +52,20 @@ def command(
     (est_dir / "eval.json").write_text(json.dumps(ev, indent=2) + "\n", encoding="utf-8")
     ate = ev["ate_rmse_m"]
     typer.echo(
-        f"{res.path_length_m:.1f} m of {scenario} in {s['duration_s']:.0f} s of log; estimated at {s['realtime_factor']:.0f}x real time"
+        f"{res.path_length_m:.1f} m of {scenario} in {s['duration_s']:.0f} s of "
+        f"log; estimated at {s['realtime_factor']:.0f}x real time"
     )
     typer.echo(
-        f"drift_pct {ev['drift_pct']:.2f} %  (max error {ev['drift_max_error_m']:.3f} m after aligning the first 10 m)   "
-        + (f"ATE rmse {ate:.3f} m, max {ev['ate_max_m']:.3f} m" if ate is not None else f"ATE n/a ({ev.get('ate_note')})")
+        f"drift_pct {ev['drift_pct']:.2f} %  (max error "
+        f"{ev['drift_max_error_m']:.3f} m after aligning the first 10 m)   "
+        + (
+            f"ATE rmse {ate:.3f} m, max {ev['ate_max_m']:.3f} m"
+            if ate is not None
+            else f"ATE n/a ({ev.get('ate_note')})"
+        )
     )
-    typer.echo(f"outputs: log {log_path}, trajectory {est_dir / 'trajectory.tum'}, summary {est_dir / 'summary.json'}, evaluation {est_dir / 'eval.json'}, odometry bag {est_dir / 'odometry'}")
+    typer.echo(
+        f"outputs: log {log_path}, trajectory {est_dir / 'trajectory.tum'}, "
+        f"summary {est_dir / 'summary.json'}, evaluation "
+        f"{est_dir / 'eval.json'}, odometry bag {est_dir / 'odometry'}"
+    )

@@ -75,7 +75,9 @@ def _table(result: dict, est: Path, gt: Path):
 def command(
     est: Path = typer.Argument(..., help="Estimated trajectory, TUM file (t tx ty tz qx qy qz qw)."),
     gt: Path = typer.Argument(..., help="Ground truth: a TUM file or a run log with /ground_truth/pose."),
-    align_first_m: float = typer.Option(10.0, "--align-first-m", help="Metres of ground-truth travel for the drift alignment."),
+    align_first_m: float = typer.Option(
+        10.0, "--align-first-m", help="Metres of ground-truth travel for the drift alignment."
+    ),
     offset: float = typer.Option(0.0, "--offset", help="Seconds added to the estimate's stamps before association."),
     max_diff: float = typer.Option(0.01, "--max-diff", help="Largest stamp difference for a match, seconds."),
     rpe_delta: float = typer.Option(1.0, "--rpe-delta", help="RPE distance between pose pairs, metres."),

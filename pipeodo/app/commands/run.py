@@ -28,13 +28,30 @@ def rich_progress(total_s: float):
 
 def command(
     log: Path = typer.Argument(..., help="Run log (rosbag2/MCAP directory, or any ROS 1/2 bag with -c)."),
-    out: Path = typer.Option(..., "-o", "--out", help="Output directory: trajectory.tum, summary.json, odometry/ (bag)."),
-    config: Path | None = typer.Option(None, "-c", "--config", help="Robot description TOML (default: the one embedded in the log)."),
-    sensors: str | None = typer.Option(None, "--sensors", help="Sensors to fuse: imu,can,wheel_odometry,camera,lidar (default all in the log); '-zupt', '-icp', '-cylinder_axis' ... drops a model."),
-    rates: str | None = typer.Option(None, "--rates", help="Front-end processing rates, e.g. ring=2,visual=5,lidar=2 (Hz; 0 switches one off)."),
-    overrides: list[str] | None = typer.Option(None, "--set", help="Override a robot setting, e.g. --set filter.max_lag_s=0.5 (repeatable)."),
+    out: Path = typer.Option(
+        ..., "-o", "--out", help="Output directory: trajectory.tum, summary.json, odometry/ (bag)."
+    ),
+    config: Path | None = typer.Option(
+        None, "-c", "--config", help="Robot description TOML (default: the one embedded in the log)."
+    ),
+    sensors: str | None = typer.Option(
+        None,
+        "--sensors",
+        help="Sensors to fuse: imu,can,wheel_odometry,camera,lidar (default all in "
+        "the log); '-zupt', '-icp', '-cylinder_axis' ... drops a model.",
+    ),
+    rates: str | None = typer.Option(
+        None, "--rates", help="Front-end processing rates, e.g. ring=2,visual=5,lidar=2 (Hz; 0 switches one off)."
+    ),
+    overrides: list[str] | None = typer.Option(
+        None, "--set", help="Override a robot setting, e.g. --set filter.max_lag_s=0.5 (repeatable)."
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
-    refine_window: bool = typer.Option(False, "--refine-window", help="Refine a keyframe window every filter.refine_every_s when compute allows (fusion.window)."),
+    refine_window: bool = typer.Option(
+        False,
+        "--refine-window",
+        help="Refine a keyframe window every filter.refine_every_s when compute allows (fusion.window).",
+    ),
 ) -> None:
     """Estimate the trajectory of LOG; write OUT/trajectory.tum, OUT/summary.json and an odometry bag."""
     from pipeodo.app.pipeline import run_log
@@ -51,8 +68,20 @@ def command(
                 robot = lg.robot
         if overrides:
             robot = apply_overrides(robot, list(overrides))
-    s = run_log(log, out, robot=robot, sensors=sensors, progress=False if quiet else rich_progress, rates=rates, estimator_options={"refine_window": refine_window})
-    nis = ", ".join(f"{k} {v['mean']:.2f} (m={v['dim']}, {100 * v['band_fraction']:.0f}% in band)" for k, v in s["nis"].items() if v["mean"] is not None)
+    s = run_log(
+        log,
+        out,
+        robot=robot,
+        sensors=sensors,
+        progress=False if quiet else rich_progress,
+        rates=rates,
+        estimator_options={"refine_window": refine_window},
+    )
+    nis = ", ".join(
+        f"{k} {v['mean']:.2f} (m={v['dim']}, {100 * v['band_fraction']:.0f}% in band)"
+        for k, v in s["nis"].items()
+        if v["mean"] is not None
+    )
     typer.echo(
         f"{s['duration_s']:.1f} s of log in {s['wall_s']:.1f} s ({s['realtime_factor']:.0f}x real time), "
         f"path {s['path_length_m']:.2f} m, {s['rejected_total']} measurements rejected"
@@ -66,12 +95,29 @@ def command(
     fe = s.get("frontends")
     if fe:
         sel = fe["selection"]["factors"]
-        typer.echo("front-ends: " + ", ".join(f"{k} {v}" for k, v in fe["outputs"].items())
-                   + ("; off: " + ", ".join(f"{k} {v['off_intervals']}x {v['off_s']:.1f} s" for k, v in sel.items()) if sel else ""))
+        typer.echo(
+            "front-ends: "
+            + ", ".join(f"{k} {v}" for k, v in fe["outputs"].items())
+            + (
+                "; off: " + ", ".join(f"{k} {v['off_intervals']}x {v['off_s']:.1f} s" for k, v in sel.items())
+                if sel
+                else ""
+            )
+        )
     if s.get("refinement"):
         r = s["refinement"]
-        typer.echo(f"window refinements: {r['refinements_done']} done ({r['applied']} applied), {r['refinements_skipped']} skipped")
+        typer.echo(
+            f"window refinements: {r['refinements_done']} done ({r['applied']} "
+            f"applied), {r['refinements_skipped']} skipped"
+        )
     rd = s.get("ring_diameter")
     if rd and rd.get("n_rings"):
-        typer.echo(f"laser ring diameter: median {rd['median_m'] * 1e3:.1f} mm = {rd['median_in']:.2f} in -> {rd['nominal_size_in']} in pipe (records {rd['records_in']:.1f} in)")
-    typer.echo(f"wrote {out / 'trajectory.tum'}, {out / 'summary.json'}" + (f", {s['outputs']['odometry_bag']}" if s["outputs"]["odometry_bag"] else ""))
+        typer.echo(
+            f"laser ring diameter: median {rd['median_m'] * 1e3:.1f} mm = "
+            f"{rd['median_in']:.2f} in -> {rd['nominal_size_in']} in pipe (records "
+            f"{rd['records_in']:.1f} in)"
+        )
+    typer.echo(
+        f"wrote {out / 'trajectory.tum'}, {out / 'summary.json'}"
+        + (f", {s['outputs']['odometry_bag']}" if s["outputs"]["odometry_bag"] else "")
+    )

@@ -23,8 +23,12 @@ def command(
     scenario: str = typer.Argument(..., help="A shipped scenario name (e.g. elbows-12in) or a scenario TOML path."),
     out: Path = typer.Option(..., "-o", "--out", help="Run log directory to create (rosbag2/MCAP)."),
     duration: Optional[float] = typer.Option(None, "--duration", help="Simulate only the first S seconds."),
-    sensors: str = typer.Option(_VALID, "--sensors", help="Comma-separated sensors to simulate; ground truth is always written."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Random seed (default: the scenario's); same seed, same log."),
+    sensors: str = typer.Option(
+        _VALID, "--sensors", help="Comma-separated sensors to simulate; ground truth is always written."
+    ),
+    seed: Optional[int] = typer.Option(
+        None, "--seed", help="Random seed (default: the scenario's); same seed, same log."
+    ),
     force: bool = typer.Option(False, "--force", help="Replace an existing LOG."),
 ) -> None:
     """Simulate SCENARIO into the run log LOG: IMU, CAN encoders, camera, LiDAR and GPS with ground truth."""
@@ -42,10 +46,13 @@ def command(
         elif out.is_dir() and not any(out.iterdir()):
             out.rmdir()
         else:
-            raise LogError(f"{out}: exists and is not a run log (rosbag2 directory); not replacing it even with --force")
+            raise LogError(
+                f"{out}: exists and is not a run log (rosbag2 directory); not replacing it even with --force"
+            )
     res = simulate(scenario, out, duration_s=duration, sensors=selected, seed=seed, progress=True)
     total = sum(res.counts.values())
     typer.echo(
         f"wrote {out}: {res.duration_s:.1f} s of {res.scenario} (seed {res.seed}, sensors {','.join(res.sensors)}), "
-        f"{total} messages, path {res.path_length_m:.1f} m, in {res.wall_s:.1f} s ({res.real_time_factor:.1f}x real time)"
+        f"{total} messages, path {res.path_length_m:.1f} m, in {res.wall_s:.1f} "
+        f"s ({res.real_time_factor:.1f}x real time)"
     )

@@ -11,9 +11,10 @@ from dataclasses import dataclass
 
 from pipeodo.core.config import RobotDescription
 
-log = logging.getLogger(__name__)
 
 from pipeodo.app.live.queues import ADMITTED_CAP, SourceSpec
+
+log = logging.getLogger(__name__)
 
 
 # ---------------------------------------------------------------------------------- hardware

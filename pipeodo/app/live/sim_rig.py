@@ -30,7 +30,6 @@ import numpy as np
 
 from pipeodo.core.config import RobotDescription
 
-log = logging.getLogger(__name__)
 
 from pipeodo.app.live.hardware import CanAdapter, TriggerFeed
 from pipeodo.app.live.queues import ADMITTED_CAP, SourceSpec
@@ -43,6 +42,8 @@ from pipeodo.app.live.sim_sources import (
     SimpleRenderer,
     SimTruthSource,
 )
+
+log = logging.getLogger(__name__)
 
 
 # ---------------------------------------------------------------------------------- the rig

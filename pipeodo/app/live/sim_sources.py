@@ -12,10 +12,11 @@ import numpy as np
 from pipeodo.core import types as pt
 from pipeodo.core.config import RobotDescription
 
-log = logging.getLogger(__name__)
 
 from pipeodo.app.live.hardware import ImuSourceAdapter
 from pipeodo.app.live.sim_motion import TruthTable
+
+log = logging.getLogger(__name__)
 
 
 # ---------------------------------------------------------------------------------- sources

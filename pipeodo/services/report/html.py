@@ -45,14 +45,19 @@ _VERDICTS = {
 }
 
 _CSS = """
-body{font-family:system-ui,-apple-system,Segoe UI,Roboto,Arial,sans-serif;font-size:18px;margin:1.5em auto;max-width:1100px;color:#111;line-height:1.4}
-h1{font-size:1.8em;margin:0 0 .2em} h2{font-size:1.35em;border-bottom:2px solid #ddd;padding-bottom:.2em;margin-top:1.4em}
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,Arial,sans-serif;font-size:18px;margin:1.5em auto;
+  max-width:1100px;color:#111;line-height:1.4}
+h1{font-size:1.8em;margin:0 0 .2em}
+h2{font-size:1.35em;border-bottom:2px solid #ddd;padding-bottom:.2em;margin-top:1.4em}
 table{border-collapse:collapse;margin:.5em 0;width:100%} th,td{border:1px solid #ccc;padding:.35em .6em;text-align:left}
 th{background:#f2f2f2} td.num{text-align:right;font-variant-numeric:tabular-nums}
-.badge{display:inline-block;color:#fff;font-weight:700;padding:.15em .6em;border-radius:.3em;min-width:6.5em;text-align:center}
+.badge{display:inline-block;color:#fff;font-weight:700;padding:.15em .6em;border-radius:.3em;min-width:6.5em;
+  text-align:center}
 .banner{font-size:2em;font-weight:800;color:#fff;background:#b00020;padding:.5em .7em;border-radius:.3em;margin:.6em 0}
-.okbanner{font-size:1.4em;font-weight:700;color:#fff;background:#1b7f3b;padding:.4em .7em;border-radius:.3em;margin:.6em 0}
-.missing{font-size:1.2em;font-weight:700;background:#fff3cd;border:2px solid #b36b00;padding:.5em .7em;border-radius:.3em}
+.okbanner{font-size:1.4em;font-weight:700;color:#fff;background:#1b7f3b;padding:.4em .7em;border-radius:.3em;
+  margin:.6em 0}
+.missing{font-size:1.2em;font-weight:700;background:#fff3cd;border:2px solid #b36b00;padding:.5em .7em;
+  border-radius:.3em}
 .big{font-size:1.5em;font-weight:700} .muted{color:#666} img{max-width:100%;border:1px solid #ddd;margin:.4em 0}
 """
 
@@ -122,7 +127,10 @@ def _distance(summary: dict) -> str:
     out = ["<h2>Distance</h2><table><tr><th>source</th><th>metres</th><th>feet</th></tr>"]
     for label, v in (("encoder", enc), ("estimate (odometry)", est)):
         ft = None if v is None else float(v) / M_PER_FT
-        out.append(f"<tr><td>{label}</td><td class='num big'>{_num(v, 2, ' m')}</td><td class='num'>{_num(ft, 1, ' ft')}</td></tr>")
+        out.append(
+            f"<tr><td>{label}</td><td class='num big'>{_num(v, 2, ' m')}</td><td "
+            f"class='num'>{_num(ft, 1, ' ft')}</td></tr>"
+        )
     out.append("</table>")
     if enc and est:
         out.append(f"<p>Estimate minus encoder: {_num(float(est) - float(enc), 2, ' m')} "
@@ -147,10 +155,20 @@ def _diameter(summary: dict) -> str:
         out.append(f'<div class="okbanner">Diameter matches the records: {float(d) / MM_PER_IN:.1f} in '
                    f"({float(d):.1f} mm, records {float(n):.1f} mm)</div>")
     out.append("<table><tr><th></th><th>mm</th><th>inches</th></tr>")
-    out.append(f"<tr><td>measured (median mean diameter)</td><td class='num big'>{_num(d, 1)}</td><td class='num'>{_num(float(d) / MM_PER_IN, 2)}</td></tr>")
+    out.append(
+        "<tr><td>measured (median mean diameter)</td><td class='num "
+        f"big'>{_num(d, 1)}</td><td "
+        f"class='num'>{_num(float(d) / MM_PER_IN, 2)}</td></tr>"
+    )
     if n is not None:
-        out.append(f"<tr><td>nominal (robot TOML)</td><td class='num'>{_num(n, 1)}</td><td class='num'>{_num(float(n) / MM_PER_IN, 2)}</td></tr>")
-        out.append(f"<tr><td>tolerance</td><td class='num'>&plusmn;{_num(tol, 1)}</td><td class='num'>&plusmn;{_num(tol / MM_PER_IN, 2)}</td></tr>")
+        out.append(
+            f"<tr><td>nominal (robot TOML)</td><td class='num'>{_num(n, 1)}</td><td "
+            f"class='num'>{_num(float(n) / MM_PER_IN, 2)}</td></tr>"
+        )
+        out.append(
+            f"<tr><td>tolerance</td><td class='num'>&plusmn;{_num(tol, 1)}</td><td "
+            f"class='num'>&plusmn;{_num(tol / MM_PER_IN, 2)}</td></tr>"
+        )
     out.append("</table>")
     extra = []
     if summary.get("ovality_pct") is not None:
@@ -178,12 +196,17 @@ def _elbows_defects(summary: dict) -> str:
     elif not elbows:
         out.append("<p>No elbows found (straight run).</p>")
     else:
-        out.append("<table><tr><th>#</th><th>chainage [m]</th><th>chainage [ft]</th><th>angle</th><th>turn</th><th>confidence</th></tr>")
+        out.append(
+            "<table><tr><th>#</th><th>chainage [m]</th><th>chainage "
+            "[ft]</th><th>angle</th><th>turn</th><th>confidence</th></tr>"
+        )
         for i, e in enumerate(elbows, 1):
             s = float(e["chainage_m"])
-            out.append(f"<tr><td>{i}</td><td class='num big'>{_num(s, 2)}</td><td class='num'>{_num(s / M_PER_FT, 1)}</td>"
-                       f"<td class='num big'>{_num(e.get('angle_deg'), 1, '&deg;')}</td><td>{_e(e.get('turn', ''))}</td>"
-                       f"<td class='num'>{_num(e.get('confidence'), 2)}</td></tr>")
+            out.append(
+                f"<tr><td>{i}</td><td class='num big'>{_num(s, 2)}</td><td class='num'>{_num(s / M_PER_FT, 1)}</td>"
+                f"<td class='num big'>{_num(e.get('angle_deg'), 1, '&deg;')}</td><td>{_e(e.get('turn', ''))}</td>"
+                f"<td class='num'>{_num(e.get('confidence'), 2)}</td></tr>"
+            )
         out.append("</table>")
     out.append("<h2>Defects</h2>")
     defects = summary.get("defects")
@@ -192,7 +215,10 @@ def _elbows_defects(summary: dict) -> str:
     elif not defects:
         out.append("<p>No defects found.</p>")
     else:
-        out.append("<table><tr><th>#</th><th>kind</th><th>chainage [m]</th><th>chainage [ft]</th><th>size</th><th>position</th><th>detail</th><th>confidence</th></tr>")
+        out.append(
+            "<table><tr><th>#</th><th>kind</th><th>chainage [m]</th><th>chainage "
+            "[ft]</th><th>size</th><th>position</th><th>detail</th><th>confidence</th></tr>"
+        )
         for i, d in enumerate(defects, 1):
             s = float(d["chainage_m"])
             detail = []
@@ -204,11 +230,19 @@ def _elbows_defects(summary: dict) -> str:
                 detail.append(f"length {float(d['length_m']) * 100:.0f} cm")
             if d.get("direction"):
                 detail.append(str(d["direction"]))
-            out.append(f"<tr><td>{i}</td><td class='big'>{_e(d.get('kind', '?'))}</td><td class='num big'>{_num(s, 2)}</td>"
-                       f"<td class='num'>{_num(s / M_PER_FT, 1)}</td><td class='num big'>{_num(d.get('size_mm'), 1, ' mm')}</td>"
-                       f"<td>{_clock(d.get('angle_deg'))}</td><td>{_e(', '.join(detail))}</td><td class='num'>{_num(d.get('confidence'), 2)}</td></tr>")
+            out.append(
+                f"<tr><td>{i}</td><td class='big'>{_e(d.get('kind', '?'))}</td><td class='num big'>{_num(s, 2)}</td>"
+                f"<td class='num'>{_num(s / M_PER_FT, 1)}</td><td class='num "
+                f"big'>{_num(d.get('size_mm'), 1, ' mm')}</td>"
+                f"<td>{_clock(d.get('angle_deg'))}</td><td>{_e(', '.join(detail))}</td>"
+                f"<td class='num'>{_num(d.get('confidence'), 2)}</td></tr>"
+            )
         out.append("</table>")
     return "\n".join(out)
+
+
+def _ft(x):
+    return None if x is None else x / M_PER_FT
 
 
 def _intervals(summary: dict) -> str:
@@ -219,15 +253,20 @@ def _intervals(summary: dict) -> str:
            "<th>from [m]</th><th>to [m]</th><th>from [ft]</th><th>to [ft]</th><th>cause</th></tr>"]
     for r in iv:
         a, b = r.get("start_chainage_m"), r.get("end_chainage_m")
-        ft = (lambda x: None if x is None else x / M_PER_FT)
-        out.append(f"<tr><td>{_e(r.get('source', ''))}</td><td class='num'>{_num(r.get('start_s'), 1)}</td>"
-                   f"<td class='num'>{_num(r.get('end_s'), 1)}</td><td class='num'>{_num(a, 2)}</td><td class='num'>{_num(b, 2)}</td>"
-                   f"<td class='num'>{_num(ft(a), 1)}</td><td class='num'>{_num(ft(b), 1)}</td><td>{_e(r.get('cause', ''))}</td></tr>")
+        out.append(
+            f"<tr><td>{_e(r.get('source', ''))}</td><td class='num'>{_num(r.get('start_s'), 1)}</td>"
+            f"<td class='num'>{_num(r.get('end_s'), 1)}</td><td "
+            f"class='num'>{_num(a, 2)}</td><td class='num'>{_num(b, 2)}</td>"
+            f"<td class='num'>{_num(_ft(a), 1)}</td><td "
+            f"class='num'>{_num(_ft(b), 1)}</td><td>{_e(r.get('cause', ''))}</td></tr>"
+        )
     out.append("</table>")
     return "\n".join(out)
 
 
-def render_report(summary: dict, plots: dict | None, out_path, embed: bool = True, title: str = "pipeodo check") -> Path:
+def render_report(
+    summary: dict, plots: dict | None, out_path, embed: bool = True, title: str = "pipeodo check"
+) -> Path:
     """Write report.html. ``plots`` maps a caption to a PNG path (``None`` entries are skipped and
     listed as not available). ``embed`` puts the PNGs in the page (one self-contained file);
     otherwise they are linked relative to the page."""
@@ -240,7 +279,9 @@ def render_report(summary: dict, plots: dict | None, out_path, embed: bool = Tru
         '<meta name="viewport" content="width=device-width, initial-scale=1">',
         f"<title>{_e(title)}: {_e(summary.get('log', ''))}</title><style>{_CSS}</style></head><body>",
         f"<h1>{_e(title)}</h1>",
-        f"<p class='muted'>log <b>{_e(summary.get('log', '?'))}</b> &middot; duration {_num(summary.get('duration_s'), 1, ' s')} &middot; {_e(when)}</p>",
+        f"<p class='muted'>log <b>{_e(summary.get('log', '?'))}</b> &middot; "
+        f"duration {_num(summary.get('duration_s'), 1, ' s')} &middot; "
+        f"{_e(when)}</p>",
         _sensors(summary),
         _distance(summary),
         _diameter(summary),
@@ -259,10 +300,15 @@ def render_report(summary: dict, plots: dict | None, out_path, embed: bool = Tru
     geo = summary.get("georef")
     parts.append("<h2>Georeference</h2>")
     if geo:
-        parts.append(f"<p>W &rarr; WGS84 from {_e(geo.get('n_markers', '?'))} GPS markers: yaw {_num(geo.get('yaw_deg'), 2, '&deg;')}, "
-                     f"marker misfit {_num(geo.get('residual_m'), 2, ' m')}, scale check {_num(geo.get('scale_check'), 4)}.</p>")
+        parts.append(
+            f"<p>W &rarr; WGS84 from {_e(geo.get('n_markers', '?'))} GPS markers: "
+            f"yaw {_num(geo.get('yaw_deg'), 2, '&deg;')}, "
+            f"marker misfit {_num(geo.get('residual_m'), 2, ' m')}, scale check {_num(geo.get('scale_check'), 4)}.</p>"
+        )
     else:
-        parts.append('<p class="missing">Not georeferenced: the log needs two GPS markers (entry and one along the pipe).</p>')
+        parts.append(
+            '<p class="missing">Not georeferenced: the log needs two GPS markers (entry and one along the pipe).</p>'
+        )
     outputs = summary.get("outputs") or {}
     if outputs:
         parts.append("<h2>Files</h2><ul>")

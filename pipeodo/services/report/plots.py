@@ -64,7 +64,13 @@ def plot_plan_elevation(path, chainage_m, p_xyz, elbows=(), defects=(), frame: s
     for k, e in enumerate(elbows):
         q = at(float(e["chainage_m"]))
         ax1.plot(q[0], q[1], "^", color="tab:blue", ms=10, label="elbow" if k == 0 else None)
-        ax1.annotate(f"{float(e['angle_deg']):.0f}\N{DEGREE SIGN} @ {float(e['chainage_m']):.1f} m", q[:2], textcoords="offset points", xytext=(8, 6), fontsize=9)
+        ax1.annotate(
+            f"{float(e['angle_deg']):.0f}\N{DEGREE SIGN} @ {float(e['chainage_m']):.1f} m",
+            q[:2],
+            textcoords="offset points",
+            xytext=(8, 6),
+            fontsize=9,
+        )
     for k, d in enumerate(defects):
         q = at(float(d["chainage_m"]))
         ax1.plot(q[0], q[1], "X", color="tab:orange", ms=9, label="defect" if k == 0 else None)
@@ -90,7 +96,14 @@ def plot_plan_elevation(path, chainage_m, p_xyz, elbows=(), defects=(), frame: s
 
 
 def plot_diameter_oor(
-    path, chainage_m, diameter_mm, nominal_diameter_mm: float | None, ovality_pct=None, oor_max_pct=None, defects=(), tolerance_mm: float = MM_PER_IN,
+    path,
+    chainage_m,
+    diameter_mm,
+    nominal_diameter_mm: float | None,
+    ovality_pct=None,
+    oor_max_pct=None,
+    defects=(),
+    tolerance_mm: float = MM_PER_IN,
     blind_spans=(),
 ) -> Path | None:
     """Mean diameter against chainage with the nominal and its tolerance band; ovality and OOR below.
@@ -106,8 +119,21 @@ def plot_diameter_oor(
     fin = d[np.isfinite(d)]
     lo, hi = (float(fin.min()), float(fin.max())) if fin.size else (np.nan, np.nan)
     if nominal_diameter_mm:
-        ax1.axhline(nominal_diameter_mm, color="k", lw=1.0, ls="--", label=f"nominal {nominal_diameter_mm:.1f} mm ({nominal_diameter_mm / 25.4:.1f} in)", zorder=2)
-        ax1.axhspan(nominal_diameter_mm - tolerance_mm, nominal_diameter_mm + tolerance_mm, color="0.9", label=f"records +- {tolerance_mm:.1f} mm", zorder=1)
+        ax1.axhline(
+            nominal_diameter_mm,
+            color="k",
+            lw=1.0,
+            ls="--",
+            label=f"nominal {nominal_diameter_mm:.1f} mm ({nominal_diameter_mm / 25.4:.1f} in)",
+            zorder=2,
+        )
+        ax1.axhspan(
+            nominal_diameter_mm - tolerance_mm,
+            nominal_diameter_mm + tolerance_mm,
+            color="0.9",
+            label=f"records +- {tolerance_mm:.1f} mm",
+            zorder=1,
+        )
         lo, hi = np.nanmin([lo, nominal_diameter_mm]), np.nanmax([hi, nominal_diameter_mm])
     if np.isfinite(lo) and np.isfinite(hi):
         pad = max(0.15 * (hi - lo), 3.0)
@@ -118,7 +144,15 @@ def plot_diameter_oor(
     for a, b, label in blind_spans:
         for ax in (ax1, ax2):
             colour = "tab:olive" if "fog" in label else "tab:purple"
-            ax.axvspan(float(a), float(b), color=colour, alpha=0.15, lw=0, zorder=0, label=label if (ax is ax1 and label not in seen) else None)
+            ax.axvspan(
+                float(a),
+                float(b),
+                color=colour,
+                alpha=0.15,
+                lw=0,
+                zorder=0,
+                label=label if (ax is ax1 and label not in seen) else None,
+            )
         seen.add(label)
     ax1.set_ylabel("diameter [mm]")
     ax1.set_title("Diameter along the pipe")
@@ -127,10 +161,27 @@ def plot_diameter_oor(
     _feet_axis(ax1)
     drew = False
     if ovality_pct is not None:
-        ax2.plot(s, np.asarray(ovality_pct, float), ".", ms=3, color="tab:purple", label="ovality (Dmax - Dmin) / D_nom", zorder=3)
+        ax2.plot(
+            s,
+            np.asarray(ovality_pct, float),
+            ".",
+            ms=3,
+            color="tab:purple",
+            label="ovality (Dmax - Dmin) / D_nom",
+            zorder=3,
+        )
         drew = True
     if oor_max_pct is not None:
-        ax2.plot(s, np.asarray(oor_max_pct, float), "x", ms=3, color="tab:red", alpha=0.5, label="max |OOR| per ring (% of R_nom)", zorder=2)
+        ax2.plot(
+            s,
+            np.asarray(oor_max_pct, float),
+            "x",
+            ms=3,
+            color="tab:red",
+            alpha=0.5,
+            label="max |OOR| per ring (% of R_nom)",
+            zorder=2,
+        )
         drew = True
     ax2.set_xlabel("chainage [m]")
     ax2.set_ylabel("percent of nominal [%]")
@@ -142,7 +193,9 @@ def plot_diameter_oor(
     return Path(path)
 
 
-def plot_oor_heatmap(path, chainage_m, angle_deg, oor_grid_pct, defects=(), max_columns: int = 1500, fill_m: float = 0.06) -> Path | None:
+def plot_oor_heatmap(
+    path, chainage_m, angle_deg, oor_grid_pct, defects=(), max_columns: int = 1500, fill_m: float = 0.06
+) -> Path | None:
     """Unrolled pipe: OOR (percent of nominal radius) over chainage (x) and clock position (y).
 
     The rings are binned on a uniform chainage grid (at most ``max_columns`` columns) keeping, per
