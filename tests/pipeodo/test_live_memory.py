@@ -189,7 +189,7 @@ def test_run_session_streams_retired_intervals_and_reports_them(tmp_path, monkey
     lines = [json.loads(x) for x in path.read_text().splitlines()]
     assert est["intervals_retired"]["count"] > 0 and len(est["intervals"]) <= 16
     assert len(lines) == est["intervals_retired"]["count"] + len(est["intervals"])
-    assert lines[-len(est["intervals"]):] == est["intervals"]
+    assert lines[len(lines) - len(est["intervals"]):] == est["intervals"]  # (lines[-0:] would be all)
     assert f"intervals.jsonl lists all {len(lines)} intervals" in est["intervals_retired"]["note"]
     # the IMU's gaps (a loaded machine may also show an encoder gap: host-stamped CAN at 40x)
     assert sum(iv["source"] == "imu" and iv["cause"] == "gap" for iv in lines) == est["rejected"]["imu:gap"] >= 20
