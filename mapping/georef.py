@@ -82,7 +82,7 @@ class Georef:
 
 def _origin_index(fixes: Sequence) -> int:
     for i, f in enumerate(fixes):
-        if str(getattr(f, "label", "")).lower() == "entry":
+        if f.label.lower() == "entry":
             return i
     return int(np.argmin([f.t_ns for f in fixes]))
 
@@ -176,7 +176,7 @@ def georef_from_trajectory(
 
         s = start_chainage_m + distance_travelled(traj)
         for i, f in enumerate(fixes):
-            if str(getattr(f, "label", "")).lower() != "entry":
+            if f.label.lower() != "entry":
                 continue
             if entry_chainage_m >= s[0]:
                 p[i] = point_at_chainage([entry_chainage_m], s, traj.p_WB)[0]
@@ -199,7 +199,7 @@ def point_at_chainage(s_query, path_s: np.ndarray, path_W: np.ndarray) -> np.nda
 
 
 def _as_dict(item) -> dict:
-    return item.to_dict() if hasattr(item, "to_dict") else dict(item)
+    return dict(item) if isinstance(item, dict) else item.to_dict()  # Elbow, Defect (mapping.profile_types)
 
 
 def _clean(v):

@@ -34,14 +34,10 @@ def _feet_axis(ax) -> None:
     sec.set_xlabel("chainage [ft]")
 
 
-def _get(d, key, default=None):
-    return d.get(key, default) if isinstance(d, dict) else getattr(d, key, default)
-
-
 def _items(items: Iterable) -> list[dict]:
     out = []
     for it in items or ():
-        out.append(it.to_dict() if hasattr(it, "to_dict") else dict(it))
+        out.append(dict(it) if isinstance(it, dict) else it.to_dict())  # mapping.profile_types Elbow, Defect
     return out
 
 
