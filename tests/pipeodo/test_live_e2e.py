@@ -68,5 +68,11 @@ def test_live_recording_replays_to_the_same_trajectory(tmp_path):
     assert same_t.sum() >= 0.9 * min(t_r.size, live.t_s.size)
     # identical up to the TUM file's printing precision (1 um)
     assert np.abs(p_r[idx[same_t]] - live.p_WB[same_t]).max() < 5e-6
-    # and the crawler really moved: it is not a trivially equal pair of empty paths
-    assert np.linalg.norm(live.p_WB[-1] - live.p_WB[0]) > 2.0
+    # and the crawler really moved, as the simulator's truth says: not a trivially equal pair of
+    # empty paths (how far depends on how long the rig took to start on a loaded machine)
+    from pipeodo.services.io.ground_truth import ground_truth_from_log
+
+    gt = ground_truth_from_log(out / "log")
+    moved_true = np.linalg.norm(gt.p_WB[-1] - gt.p_WB[0])
+    moved_live = np.linalg.norm(live.p_WB[-1] - live.p_WB[0])
+    assert moved_true > 1.0 and abs(moved_live - moved_true) < 0.1 * moved_true

@@ -23,7 +23,10 @@ log = logging.getLogger(__name__)
 
 
 DROPPABLE_TYPES = (pt.ImageFrame, pt.PointCloud)
-ADMITTED_CAP = 64  # decimated frames waiting for the live estimator: > 10 s at the default front-end rates
+# frames waiting for the live estimator: > 10 s of decimated frames at the default front-end rates, and
+# ~4 s of the whole camera stream (2 x 30 Hz), which is what waits before the filter has initialised
+# and the front-ends have started (every frame is admitted until then; a loaded machine took >1 s)
+ADMITTED_CAP = 256
 
 
 class Source(Protocol):
