@@ -75,15 +75,7 @@ def speed_errors(
 
     cam = FisheyeCamera.from_config(robot.camera)
     s = 0.5
-    vcam = FisheyeCamera(
-        int(cam.width * s),
-        int(cam.height * s),
-        cam.fx * s,
-        cam.fy * s,
-        (cam.cx + 0.5) * s - 0.5,
-        (cam.cy + 0.5) * s - 0.5,
-        cam.k,
-    )
+    vcam = cam.scaled(s)
     T_BC = robot.camera.T_BC.matrix()
     params = klt.KltParams(
         max_corners=200, min_tracks=10**6, photometric_refine=photometric, refine_gradients=gradients

@@ -180,21 +180,11 @@ class FrontEnds:
         return []
 
     def _set_visual_camera(self, cam) -> None:
-        """The camera model of the (scaled) visual frames: pixel centres map as u' = (u + 0.5) s - 0.5."""
-        from pipeodo.core.camera import FisheyeCamera
-
+        """The camera model of the (scaled) visual frames (:meth:`FisheyeCamera.scaled`)."""
         s = self.rates.visual_scale
         if s not in (1.0, 0.5, 0.25):
             raise ConfigError(f"front-ends: visual_scale {s} must be 1, 0.5 or 0.25 (JPEG decoder scaling)")
-        self.vis_camera = FisheyeCamera(
-            int(cam.width * s),
-            int(cam.height * s),
-            cam.fx * s,
-            cam.fy * s,
-            (cam.cx + 0.5) * s - 0.5,
-            (cam.cy + 0.5) * s - 0.5,
-            cam.k,
-        )
+        self.vis_camera = cam.scaled(s)
 
     def _decode_visual(self, m: ImageFrame) -> np.ndarray:
         import cv2

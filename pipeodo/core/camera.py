@@ -33,6 +33,12 @@ class FisheyeCamera:
             raise NotImplementedError(f"camera model {cam.model!r}: only 'equidistant' is implemented")
         return cls(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, tuple(cam.distortion))
 
+    def scaled(self, s: float) -> "FisheyeCamera":
+        """The model of images scaled by ``s`` (a JPEG decoded at 1/2 or 1/4 size): pixel centres
+        map as ``u' = (u + 0.5) s - 0.5``; the distortion is unchanged."""
+        return FisheyeCamera(int(self.width * s), int(self.height * s), self.fx * s, self.fy * s,
+                             (self.cx + 0.5) * s - 0.5, (self.cy + 0.5) * s - 0.5, self.k)
+
     def _distort(self, theta: np.ndarray) -> np.ndarray:
         k1, k2, k3, k4 = self.k
         t2 = theta * theta

@@ -42,3 +42,18 @@ def test_corners_beyond_invertible_distortion_have_no_ray():
     cam = _cam()
     rays = cam.unproject(np.array([[0.0, 0.0], [cam.cx, cam.cy]]))
     assert np.all(np.isnan(rays[0])) and np.allclose(rays[1], [0, 0, 1])
+
+
+def test_scaled_camera_maps_pixel_centres_of_the_decimated_image():
+    import numpy as np
+
+    from pipeodo.core.camera import FisheyeCamera
+
+    cam = FisheyeCamera(640, 480, 300.0, 301.0, 319.5, 239.5, (0.01, -0.002, 0.0, 0.0))
+    half = cam.scaled(0.5)
+    assert (half.width, half.height, half.k) == (320, 240, cam.k)
+    p_C = np.array([[0.1, -0.05, 1.0], [0.3, 0.2, 0.8]])
+    uv, ok = cam.project(p_C)
+    uv2, ok2 = half.project(p_C)
+    assert ok.all() and ok2.all()
+    np.testing.assert_allclose(uv2, (uv + 0.5) * 0.5 - 0.5, atol=1e-12)
