@@ -1,6 +1,6 @@
 """The same benchmark in two checkouts, alternately, on one core: did a change make it slower?
 
-    python tools/bench_trees.py BEFORE_DIR AFTER_DIR [--repeat 3] [--core 1] -- SCRIPT [ARGS ...]
+    python tools/compare_trees.py BEFORE_DIR AFTER_DIR [--repeat 3] [--core 1] -- SCRIPT [ARGS ...]
 
 SCRIPT (e.g. ``tools/bench_filter.py --duration 600``) runs in each checkout with that checkout's
 ``.venv/bin/python`` (or this interpreter with PYTHONPATH set to the checkout when it has none),
@@ -48,7 +48,7 @@ def _run(tree: Path, script: list[str], core: int) -> dict[str, float]:
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if "--" not in argv:
-        print("usage: bench_trees.py BEFORE AFTER [--repeat N] [--core C] -- SCRIPT [ARGS]", file=sys.stderr)
+        print("usage: compare_trees.py BEFORE AFTER [--repeat N] [--core C] -- SCRIPT [ARGS]", file=sys.stderr)
         return 2
     cut = argv.index("--")
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
