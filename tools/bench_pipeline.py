@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     import cv2
 
     cv2.setNumThreads(1)
-    from pipeodo.app.frontends import FrontendRates
+    from pipeodo.app.frontend_rates import FrontendRates
     from pipeodo.app.pipeline import run_log
 
     rates = FrontendRates.parse(a.rates)

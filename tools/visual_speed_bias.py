@@ -97,7 +97,8 @@ def log_errors(path: str, start: float, end: float, true_wall: bool):
     import tempfile
 
     from mapping.visual_velocity import WallCylinder
-    from pipeodo.app.frontends import FrontEnds, FrontendRates
+    from pipeodo.app.frontend_rates import FrontendRates
+    from pipeodo.app.frontends import FrontEnds
     from pipeodo.services.io import open_log
     from pipeodo.core.lie import quat_wxyz_to_R, se3_inverse
     from pipeodo.services.sim.scenario import load_scenario

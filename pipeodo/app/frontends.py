@@ -52,8 +52,8 @@ from pipeodo.core.types import (
     RingProfile,
 )
 
-from pipeodo.app.frontend_rates import Decimator, FrontendRates, make_decimators  # noqa: F401 - callers import them here
-from pipeodo.app.lidar_increment import _se3_inv, increment_to_body  # noqa: F401 - callers import it here
+from pipeodo.app.frontend_rates import FrontendRates, make_decimators
+from pipeodo.app.lidar_increment import _se3_inv, increment_to_body
 
 log = logging.getLogger(__name__)
 

@@ -179,7 +179,8 @@ class EstimationSession:
         self.estimator = Estimator(robot, sensors=set(plan.sensors), **opts)
         self.frontends = None
         if plan.frontends:
-            from pipeodo.app.frontends import FrontendRates, FrontEnds
+            from pipeodo.app.frontend_rates import FrontendRates
+            from pipeodo.app.frontends import FrontEnds
 
             fr = rates if isinstance(rates, FrontendRates) else FrontendRates.parse(rates)
             est = self.estimator

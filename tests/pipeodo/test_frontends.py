@@ -5,7 +5,9 @@ import numpy as np
 import pytest
 
 from pipeodo.core.errors import ConfigError
-from pipeodo.app.frontends import FrontEnds, FrontendRates, increment_to_body
+from pipeodo.app.frontend_rates import FrontendRates
+from pipeodo.app.frontends import FrontEnds
+from pipeodo.app.lidar_increment import increment_to_body
 from pipeodo.app.pipeline import ring_diameter_report
 from pipeodo.core.lie import se3_inverse, so3_exp, so3_log
 from pipeodo.core.types import BodyVelocity, CylinderAxisObservation, ImageFrame, PointCloud, RelativePose, RingProfile

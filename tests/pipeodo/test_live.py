@@ -261,7 +261,7 @@ def test_frame_admission_keeps_every_frame_the_frontends_take():
     """Frames admitted ahead (all until the estimator's front-ends start, then by the front-ends'
     own decimators) contain every frame the front-ends' decimation keeps on the whole stream, and
     the decimation picks the same frames from them."""
-    from pipeodo.app.frontends import FrontendRates, make_decimators
+    from pipeodo.app.frontend_rates import FrontendRates, make_decimators
     from pipeodo.app.live.estimator import FrameAdmission
     from pipeodo.app.session import SessionPlan
 

@@ -64,7 +64,7 @@ class FrameAdmission:
     the whole stream."""
 
     def __init__(self, robot: RobotDescription, plan: SessionPlan, rates) -> None:
-        from pipeodo.app.frontends import FrontendRates, make_decimators
+        from pipeodo.app.frontend_rates import FrontendRates, make_decimators
 
         fr = rates if isinstance(rates, FrontendRates) else FrontendRates.parse(rates)
         self.ring, self.visual, self.lidar = make_decimators(robot, fr, plan.frontends)
