@@ -25,10 +25,9 @@ class SensorHealth:
     def __init__(self, rate_hz_expected: float | None = None, monitor: SourceMonitorConfig | None = None) -> None:
         self.rate_hz_expected = rate_hz_expected
         self.cfg = monitor if monitor is not None else HealthConfig().live
-        period = 1e9 / rate_hz_expected if rate_hz_expected else None
-        self._imu = SourceMonitor("imu", self.cfg, period, n_channels=6)
-        self._stamps = SourceMonitor("source", self.cfg, period)
-        self.monitor = self._stamps  # the one in use (the IMU's once an IMU sample arrives)
+        self._period_ns = 1e9 / rate_hz_expected if rate_hz_expected else None
+        # made on the first message: six channels (stuck, NaN) for an IMU, stamps only otherwise
+        self.monitor: SourceMonitor | None = None
         self.count = 0
         self.last_t_ns: int | None = None
         self.first_t_ns: int | None = None
@@ -37,14 +36,17 @@ class SensorHealth:
 
     def observe(self, msg, t_host_ns: int) -> None:
         t = msg.t_ns
-        if isinstance(msg, pt.ImuSample):
-            self.monitor = self._imu
+        imu = isinstance(msg, pt.ImuSample)
+        if self.monitor is None:
+            name, k = ("imu", 6) if imu else ("source", 0)
+            self.monitor = SourceMonitor(name, self.cfg, self._period_ns, n_channels=k)
+        if imu:
             vals = (*np.asarray(msg.gyro_B).tolist(), *np.asarray(msg.accel_B).tolist())
             was_stuck = self.stuck
-            self._imu.update(t, vals)
+            self.monitor.update(t, vals)
             self.stuck_events += int(self.stuck and not was_stuck)
         else:
-            self._stamps.update(t)
+            self.monitor.update(t)
         if self.first_t_ns is None:
             self.first_t_ns = t
         self.last_t_ns = max(t, self.last_t_ns or t)
@@ -53,22 +55,22 @@ class SensorHealth:
 
     @property
     def gaps(self) -> int:
-        c = self.monitor.counts
-        return c["gap"] + c["clock_jump_forward"]
+        c = self.monitor.counts if self.monitor is not None else {}
+        return c.get("gap", 0) + c.get("clock_jump_forward", 0)
 
     @property
     def reordered(self) -> int:
-        c = self.monitor.counts
-        return c["reordered"] + c["clock_jump_back"]
+        c = self.monitor.counts if self.monitor is not None else {}
+        return c.get("reordered", 0) + c.get("clock_jump_back", 0)
 
     @property
     def non_finite(self) -> int:
-        return self.monitor.counts["nonfinite"]
+        return self.monitor.counts["nonfinite"] if self.monitor is not None else 0
 
     @property
     def stuck(self) -> bool:
         """The IMU repeats one reading (all six values) ``stuck_repeats`` times in a row now."""
-        return self._imu.repeats >= self.cfg.stuck_repeats
+        return self.monitor is not None and self.monitor.k == 6 and self.monitor.repeats >= self.cfg.stuck_repeats
 
     def rate_hz(self, now_ns: int, window_s: float = 2.0) -> float:
         # a copy (one C call under the GIL): the dispatcher appends while the status thread reads
