@@ -34,7 +34,7 @@ import ablation  # noqa: E402
 
 # summary.json fields that measure time or machine, not behaviour
 VOLATILE = {"cpu_s", "wall_s", "cpu", "cpu_realtime_factor", "realtime_factor", "wall_realtime_factor", "elapsed_s",
-            "created", "date", "version", "out_dir", "report", "outputs_dir", "outputs", "path", "log"}
+            "created", "date", "version", "out_dir", "report", "outputs_dir", "path", "log"}
 
 
 def _first(*names: str):
@@ -108,8 +108,10 @@ def compare(before: Path, after: Path, tol_m: float) -> int:
             bad += dp > tol_m
             print(f"{d.name}: {a.shape[0]} poses, max position difference {dp:.3e} m {flag}")
         if (d / "summary.json").exists() and d.name.endswith("_check"):
-            sa = json.loads((d / "summary.json").read_text())
-            sb = json.loads((other / "summary.json").read_text()) if (other / "summary.json").exists() else {}
+            # output paths name the snapshot directory: compared with it taken out
+            sa = json.loads((d / "summary.json").read_text().replace(str(before.resolve()), "<snapshot>"))
+            text_b = (other / "summary.json").read_text() if (other / "summary.json").exists() else "{}"
+            sb = json.loads(text_b.replace(str(after.resolve()), "<snapshot>"))
             diffs: list[str] = []
             _diff(sa, sb, "summary", diffs, 1e-9)
             print(f"{d.name}: summary.json {len(diffs)} differing fields")
