@@ -3,7 +3,7 @@ out-of-order samples, a stuck sensor, saturation, gaps and clock jumps.
 
 The estimator talks to them through :class:`ImuInputMonitor` only, so that the shared source
 monitor (``pipeodo.core.monitor``) can be plugged in in their place. The thresholds are the
-robot description's ``[health.estimator]`` section (:class:`pipeodo.core.config.SourceMonitorConfig`,
+robot description's ``[health.estimator]`` section (:class:`pipeodo.core.health_config.SourceMonitorConfig`,
 the monitor's own): by default stuck after 2 exact repeats of all six values, a gap after
 ``max(5 / rate, 0.05)`` s, a clock jump after 10 s, saturation at 0.999 of the range; a stalled
 clock after 3 repeated stamps. They stay inline here (not a SourceMonitor per sample) because they
@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from typing import Protocol
 
-from pipeodo.core.config import HealthConfig, SourceMonitorConfig
+from pipeodo.core.health_config import HealthConfig, SourceMonitorConfig
 
 # verdicts of a check
 ACCEPT = 0  # store and integrate

@@ -13,7 +13,7 @@ from fusion import propagation
 from fusion.imu_buffer import ImuBuffer
 from fusion.state import Layout
 
-from pipeodo.core.config import HealthConfig, SourceMonitorConfig
+from pipeodo.core.health_config import HealthConfig, SourceMonitorConfig
 
 _EMPTY_T = np.empty(0)
 _EMPTY_X = np.empty((0, 7))

@@ -3,9 +3,12 @@
 Defaults describe the reference crawler for 12-inch (304.8 mm) pipe. Every section forbids
 unknown keys, so a typo is an error that names the key. Units are in the key names.
 
-Frames (DESIGN.md): B body = IMU (x forward along the crawler, y left, z up), C camera and
-L LiDAR in the optical convention (z along the optical axis, x right, y down), K laser.
-An extrinsic ``T_BC`` maps C coordinates into B: ``p_B = R_BC @ p_C + t_BC``.
+Frames (DESIGN.md): B the robot's body frame (x forward along the crawler, y left, z up), I the IMU,
+O the frame whose velocity a wheel odometry reports (its child_frame_id), C camera and L LiDAR in the
+optical convention (z along the optical axis, x right, y down), K laser. An extrinsic ``T_BC`` maps
+C coordinates into B: ``p_B = R_BC @ p_C + t_BC``. The reference crawler has ``T_BI`` = identity;
+a foreign bag's /tf_static supplies the extrinsics it carries by the frame names of ``[topics.frames]``
+(an extrinsic written in the TOML wins over /tf_static).
 
 Sub-sections named ``sim`` hold the *true* imperfections the simulator gives a sensor
 (scale error, misalignment, slip); the estimator never reads them.
@@ -26,6 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from pipeodo.core import tomlio
 from pipeodo.core.errors import ConfigError
+from pipeodo.core.health_config import HealthConfig
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
@@ -74,10 +78,19 @@ class ImuSimTruth(_Strict):
 
 
 class ImuConfig(_Strict):
-    """MEMS IMU (BMI088 class). Noise densities are continuous-time (per sqrt(Hz))."""
+    """MEMS IMU (BMI088 class). Noise densities are continuous-time (per sqrt(Hz)).
+
+    ``T_BI``: the IMU's mounting in the body frame (rotation and lever arm; ``p_B = R_BI p_I + t_BI``);
+    samples are read in I. ``resolution_bits``: the ADC word over +-range (16 for a BMI088; 10 or 12
+    for older parts): one LSB is ``range / 2**(bits-1)`` (:attr:`gyro_lsb_rad_s`), the quantisation
+    that the health checks and the noise model take into account; 0 if the data are not quantised
+    (or the step is unknown).
+    """
 
     model: str = "bmi088"
-    rate_hz: Annotated[float, Field(ge=50, le=2000)] = 200.0
+    rate_hz: Annotated[float, Field(ge=10, le=2000)] = 200.0
+    T_BI: Extrinsic = Extrinsic()
+    resolution_bits: Annotated[int, Field(ge=0, le=32)] = 16
     gyro_noise_density_rad_s_sqrt_hz: Pos = 2.4e-4
     gyro_random_walk_rad_s2_sqrt_hz: Pos = 2.0e-5
     gyro_bias_instability_rad_s: NonNeg = 1.0e-5
@@ -87,6 +100,23 @@ class ImuConfig(_Strict):
     gyro_range_rad_s: Pos = math.radians(1000.0)
     accel_range_m_s2: Pos = 6 * 9.80665
     sim: ImuSimTruth = ImuSimTruth()
+
+    @property
+    def gyro_lsb_rad_s(self) -> float:
+        """One quantisation step of the gyro, rad/s (0 when not quantised)."""
+        return 0.0 if self.resolution_bits == 0 else self.gyro_range_rad_s / 2.0 ** (self.resolution_bits - 1)
+
+    @property
+    def accel_lsb_m_s2(self) -> float:
+        """One quantisation step of the accelerometer, m/s^2 (0 when not quantised)."""
+        return 0.0 if self.resolution_bits == 0 else self.accel_range_m_s2 / 2.0 ** (self.resolution_bits - 1)
+
+    @field_validator("resolution_bits")
+    @classmethod
+    def _bits(cls, b: int) -> int:
+        if 0 < b < 6:
+            raise ValueError(f"an IMU word of {b} bits is not a sensor; give 6-32 bits, or 0 for unquantised data")
+        return b
 
 
 class EncoderSimTruth(_Strict):
@@ -124,6 +154,7 @@ class EncoderConfig(_Strict):
     distance_noise_m: Pos = 5e-4  # per reading (quantisation, backlash)
     scale_prior_sigma: NonNeg = 0.02  # relative uncertainty of metres per tick
     direction: Literal[1, -1] = 1
+    contact_point_B_m: Vec3 = (0.0, 0.0, 0.0)  # where the wheel (or tether) meets the wall, in B
     dbc_file: str | None = None
     dbc_message: str | None = None
     dbc_signal: str | None = None
@@ -144,6 +175,28 @@ class EncoderConfig(_Strict):
         if self.protocol == "dbc" and not (self.dbc_file and self.dbc_message and self.dbc_signal):
             raise ValueError("protocol 'dbc' needs dbc_file, dbc_message and dbc_signal")
         return self
+
+
+class WheelOdometrySimTruth(_Strict):
+    """True behaviour of a simulated wheel odometry (ignored by the estimator)."""
+
+    scale_error: float = 0.01  # reported speed = true speed * (1 + scale_error), outside slip
+    noise_m_s: NonNeg = 0.005  # white noise on each linear component
+
+
+class WheelOdometryConfig(_Strict):
+    """A wheel odometry published by the robot itself (nav_msgs/Odometry or TwistWithCovarianceStamped).
+
+    The twist is the linear velocity of frame O's origin, in O (ROS: ``child_frame_id``); ``T_BO``
+    is O in the body frame. The message covariance is used, floored at ``velocity_sigma_floor_m_s``
+    (bags often carry zeros); ``scale_prior_sigma`` is the relative uncertainty of its speed scale.
+    """
+
+    rate_hz: Annotated[float, Field(gt=0, le=1000)] = 10.0
+    T_BO: Extrinsic = Extrinsic()
+    velocity_sigma_floor_m_s: Pos = 0.01
+    scale_prior_sigma: NonNeg = 0.02
+    sim: WheelOdometrySimTruth = WheelOdometrySimTruth()
 
 
 class CameraSimTruth(_Strict):
@@ -266,86 +319,20 @@ class FilterConfig(_Strict):
     refine_every_s: Pos = 2.0
 
 
-def _finite(lo: float, hi: float, *, lo_open: bool = False, hi_open: bool = False) -> Any:
-    """A finite float bounded to [lo, hi] (either end open on request)."""
-    bounds = {"gt" if lo_open else "ge": lo, "lt" if hi_open else "le": hi}
-    return Annotated[float, Field(allow_inf_nan=False, **bounds)]
+class FrameNames(_Strict):
+    """tf2 frame names of a bag's /tf_static: extrinsics found there for a sensor whose extrinsic the
+    TOML does not give are read from it (``T_BI`` from ``body`` -> ``imu``, and so on). An empty name
+    means: not in /tf_static."""
 
-
-class SourceMonitorConfig(_Strict):
-    """Thresholds of one :class:`~pipeodo.core.monitor.SourceMonitor` (DESIGN.md "Health").
-
-    A gap is a step past the latest stamp longer than ``max(gap_periods * period, gap_min_s)``, a
-    clock jump one longer than ``clock_jump_s`` (or back by more than that); the rate is counted in
-    windows of ``rate_window_s`` and is out of band outside ``[rate_min_fraction,
-    rate_max_fraction]`` times the nominal rate; a value is saturated at ``saturation_fraction`` of
-    its full scale; a sample is stuck when all its channels repeat ``stuck_repeats`` times in a row,
-    one channel when it repeats ``stuck_channel_repeats`` times; flagged samples within ``merge_s``
-    of each other make one interval. The defaults here are the ones the project converges on
-    (see :class:`HealthConfig`).
-    """
-
-    gap_periods: _finite(1.0, 1000.0) = 3.0
-    gap_min_s: _finite(0.0, 60.0) = 0.05
-    clock_jump_s: _finite(0.0, 86400.0, lo_open=True) = 10.0
-    rate_window_s: _finite(0.1, 60.0) = 2.0
-    rate_min_fraction: _finite(0.0, 1.0, hi_open=True) = 0.8
-    rate_max_fraction: _finite(1.0, 100.0, lo_open=True) = 1.25
-    saturation_fraction: _finite(0.5, 1.0, lo_open=True) = 0.999
-    stuck_repeats: Annotated[int, Field(ge=1, le=100_000)] = 2
-    stuck_channel_repeats: Annotated[int, Field(ge=1, le=1_000_000)] = 200
-    merge_s: _finite(0.0, 60.0) = 0.5
-
-    @model_validator(mode="after")
-    def _jump_beyond_gap(self) -> SourceMonitorConfig:
-        if self.clock_jump_s <= self.gap_min_s:
-            raise ValueError(f"clock_jump_s ({self.clock_jump_s}) must exceed gap_min_s ({self.gap_min_s})")
-        return self
-
-
-#: where a user's thresholds differ from SourceMonitorConfig's defaults today (HealthConfig)
-_HEALTH_USER_DEFAULTS: dict[str, dict[str, Any]] = {
-    "estimator": {"gap_periods": 5.0, "gap_min_s": 0.05},
-    "live": {"gap_min_s": 0.0, "stuck_repeats": 50, "rate_min_fraction": 0.5},
-    "check": {"gap_min_s": 0.5},
-    "info": {"gap_min_s": 0.0},
-}
-
-
-class HealthConfig(_Strict):
-    """Source-monitor thresholds per user. Each default keeps what that user does today:
-
-    * ``estimator`` (fusion input checks): gap over 5 IMU periods and 50 ms, clock jump over 10 s,
-      stuck after 2 repeats of all six values, saturated at 0.999 of the range;
-    * ``live`` (``pipeodo live`` status): gap over 3 nominal periods, stuck after 50 repeats,
-      rate below 0.5 of the nominal one over 2 s;
-    * ``check`` (``pipeodo check`` sensor verdicts): degraded by a gap over 3 periods that is longer
-      than 0.5 s or by a rate below 0.8 of the nominal one; saturated intervals joined within 0.5 s;
-    * ``info`` (``pipeodo info`` table): gap over 3 median periods.
-
-    Where they differ, the project converges on :class:`SourceMonitorConfig`'s own defaults:
-    3 nominal periods but at least 50 ms (below that, scheduler jitter of a Linux host is not a
-    loss of data), stuck after 2 repeats of all channels (a noisy MEMS never repeats six floats;
-    50 repeats integrate 0.25 s of a dead IMU at 200 Hz), a rate band of 0.8-1.25 over 2 s.
-    """
-
-    estimator: SourceMonitorConfig = SourceMonitorConfig(**_HEALTH_USER_DEFAULTS["estimator"])
-    live: SourceMonitorConfig = SourceMonitorConfig(**_HEALTH_USER_DEFAULTS["live"])
-    check: SourceMonitorConfig = SourceMonitorConfig(**_HEALTH_USER_DEFAULTS["check"])
-    info: SourceMonitorConfig = SourceMonitorConfig(**_HEALTH_USER_DEFAULTS["info"])
-
-    @model_validator(mode="before")
-    @classmethod
-    def _user_defaults(cls, data: Any) -> Any:
-        """A partial user section (``[health.check]`` with one key) keeps that user's other defaults."""
-        if not isinstance(data, dict):
-            return data
-        return {k: {**_HEALTH_USER_DEFAULTS[k], **v} if k in _HEALTH_USER_DEFAULTS and isinstance(v, dict) else v
-                for k, v in data.items()}
+    body: str = "base_link"
+    imu: str = "imu_link"
+    wheel_odometry: str = ""
+    camera: str = "camera"
+    lidar: str = "lidar"
 
 
 class TopicMap(_Strict):
-    """Log topic names (change them to read a foreign bag)."""
+    """Log topic names (change them to read a foreign bag) and the tf2 frame names (``frames``)."""
 
     imu: str = "/imu/data"
     camera_visual: str = "/camera/visual/compressed"
@@ -359,10 +346,13 @@ class TopicMap(_Strict):
     ground_truth: str = "/ground_truth/pose"
     odometry: str = "/odometry/fallback"
     wheel_odometry: str = "/wheel/odometry"
+    frames: FrameNames = FrameNames()
 
     @field_validator("*")
     @classmethod
-    def _absolute(cls, v: str) -> str:
+    def _absolute(cls, v: Any) -> Any:
+        if isinstance(v, FrameNames):
+            return v
         if not v.startswith("/"):
             raise ValueError(f"topic names start with '/' (got {v!r})")
         return v
@@ -374,6 +364,7 @@ class RobotDescription(_Strict):
     name: str = "reference-crawler-12in"
     imu: ImuConfig = ImuConfig()
     encoders: list[EncoderConfig] = Field(default_factory=lambda: [EncoderConfig()])
+    wheel_odometry: WheelOdometryConfig = WheelOdometryConfig()
     camera: CameraConfig = CameraConfig()
     laser: LaserConfig = LaserConfig()
     lidar: LidarConfig = LidarConfig()

@@ -41,7 +41,7 @@ from itertools import pairwise
 
 import numpy as np
 
-from pipeodo.core.config import SourceMonitorConfig
+from pipeodo.core.health_config import SourceMonitorConfig
 from pipeodo.core.errors import PipeodoError
 
 FLAG_GAP = 1

@@ -144,7 +144,7 @@ def test_measurement_dimension_is_that_of_its_noise():
 
 
 def test_input_checks_take_the_robots_estimator_thresholds():
-    from pipeodo.core.config import SourceMonitorConfig
+    from pipeodo.core.health_config import SourceMonitorConfig
 
     robot = RobotDescription()
     cfg = SourceMonitorConfig(stuck_repeats=4, clock_jump_s=30.0, saturation_fraction=0.9, gap_periods=8.0)

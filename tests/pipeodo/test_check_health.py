@@ -4,7 +4,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from pipeodo.core.config import HealthConfig
+from pipeodo.core.health_config import HealthConfig
 
 from pipeodo.app.check.health import apply_pass_health
 from pipeodo.app.check.result import HealthInterval, SensorVerdict

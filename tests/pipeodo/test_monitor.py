@@ -9,7 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeodo.core.config import HealthConfig, ImuConfig, SourceMonitorConfig
+from pipeodo.core.config import ImuConfig
+from pipeodo.core.health_config import HealthConfig, SourceMonitorConfig
 from pipeodo.core.monitor import (
     FLAG_CLOCK_JUMP_BACK,
     FLAG_CLOCK_JUMP_FORWARD,

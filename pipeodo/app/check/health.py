@@ -10,7 +10,7 @@ from pipeodo.app.check.thresholds import (
     MAX_RING_LOST_FRACTION,
 )
 from pipeodo.app.check.watch import CanHealth, ImuHealth
-from pipeodo.core.config import SourceMonitorConfig
+from pipeodo.core.health_config import SourceMonitorConfig
 from pipeodo.services.io.stats import TopicTiming, log_timing
 
 

@@ -1,7 +1,7 @@
 """The check's thresholds, each written once (docs/profile.md, "Verdicts", says why each is what it is).
 
 The source-monitor thresholds (rate, gaps, saturation) are the robot description's
-``[health.check]`` section (:class:`pipeodo.core.config.SourceMonitorConfig`), not constants here."""
+``[health.check]`` section (:class:`pipeodo.core.health_config.SourceMonitorConfig`), not constants here."""
 
 #: the camera is degraded when the laser ring is lost in more than this fraction of profiling frames
 MAX_RING_LOST_FRACTION = 0.05

@@ -9,7 +9,7 @@ import numpy as np
 from drivers.can.bank import DecoderBank, EncoderOdometer
 from pipeodo.app.check.result import HealthInterval
 from pipeodo.app.check.thresholds import IMU_BLOCK
-from pipeodo.core.config import SourceMonitorConfig
+from pipeodo.core.health_config import SourceMonitorConfig
 from pipeodo.core.monitor import FLAG_NONFINITE, FLAG_SATURATED, SourceMonitor
 
 

@@ -9,7 +9,7 @@ from collections import deque
 import numpy as np
 
 from pipeodo.core import types as pt
-from pipeodo.core.config import HealthConfig, SourceMonitorConfig
+from pipeodo.core.health_config import HealthConfig, SourceMonitorConfig
 from pipeodo.core.monitor import SourceMonitor
 
 log = logging.getLogger(__name__)

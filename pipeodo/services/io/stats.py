@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeodo.core.config import HealthConfig, SourceMonitorConfig
+from pipeodo.core.health_config import HealthConfig, SourceMonitorConfig
 from pipeodo.core.monitor import SourceMonitor
 
 _INFO_DEFAULT = HealthConfig().info
