@@ -357,6 +357,10 @@ class TopicMap(_Strict):
             raise ValueError(f"topic names start with '/' (got {v!r})")
         return v
 
+    def topic_names(self) -> dict[str, str]:
+        """Topic-map key -> topic name (the frame names left out)."""
+        return {k: v for k, v in self.model_dump().items() if k != "frames"}
+
 
 class RobotDescription(_Strict):
     """The whole robot: sensors, extrinsics, intrinsics, noise figures, CAN decoding, topics."""

@@ -165,5 +165,5 @@ def test_reader_yields_the_same_stream_with_and_without_the_fast_path(tmp_path):
 
 @pytest.mark.parametrize("key", ["imu", "can", "ground_truth", "camera_visual", "camera_profile"])
 def test_every_fast_key_is_a_topic_map_key(key):
-    assert key in RobotDescription().topics.model_dump()
+    assert key in RobotDescription().topics.topic_names()
     assert cdr_read.decoder_for(key) is not None

@@ -98,7 +98,7 @@ def test_anyreader_lists_design_types(small_log, tmp_path):
     with AnyReader([Path(path)], default_typestore=typestore()) as r:
         types = {c.topic: c.msgtype for c in r.connections}
         robot = RobotDescription()
-        for key, topic in robot.topics.model_dump().items():
+        for key, topic in robot.topics.topic_names().items():
             if topic in types:
                 assert types[topic] == TOPIC_TYPES[key], topic
         assert types["/can/rx"] == "can_msgs/msg/Frame"

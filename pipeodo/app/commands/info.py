@@ -29,7 +29,7 @@ def command(
         stamps = log.stamps()
         cfg = log.robot.health.info
         gap_factor = cfg.gap_periods if gap_factor is None else gap_factor
-        mapped = {t: k for k, t in log.robot.topics.model_dump().items()}
+        mapped = {t: k for k, t in log.robot.topics.topic_names().items()}
         table = Table(title=f"{log_path}  ({log.kind})")
         for col in ("topic", "type", "map", "count", "rate Hz", "duration s", "max gap s", "gaps", "jumps"):
             left = col in ("topic", "type", "map")

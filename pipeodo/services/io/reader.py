@@ -220,14 +220,14 @@ class RunLog:
         # fast CDR decoders of the high-rate types (pipeodo.services.io.cdr_read): ROS 2 bags only, and
         # only where the topic has the expected type; None -> the generic deserialiser
         self._fast: dict[str, object] = {}
-        for key, topic in self.robot.topics.model_dump().items():
+        for key, topic in self.robot.topics.topic_names().items():
             if topic in self.topics and topic not in self._conv:
                 self._conv[topic] = (key, _converter(key, topic))
                 fast = None if source.ros1 else cdr_read.decoder_for(key)
                 if fast is not None:
                     self._fast[topic] = fast
         self.missing: list[tuple[str, str]] = [
-            (k, t) for k, t in self.robot.topics.model_dump().items() if t not in self.topics
+            (k, t) for k, t in self.robot.topics.topic_names().items() if t not in self.topics
         ]
         if self.missing:
             log.info(
@@ -295,7 +295,7 @@ class RunLog:
         return robot_from_toml(text, f"{self.path} ({topic})")
 
     def _check_types(self) -> None:
-        for key, topic in self.robot.topics.model_dump().items():
+        for key, topic in self.robot.topics.topic_names().items():
             info = self.topics.get(topic)
             if info is None:
                 continue
@@ -309,7 +309,7 @@ class RunLog:
     # ------------------------------------------------------------ queries
     def require(self, keys: Iterable[str]) -> None:
         """Raise LogError unless every topic-map key (e.g. "imu", "lidar") has messages."""
-        tm = self.robot.topics.model_dump()
+        tm = self.robot.topics.topic_names()
         lacking = []
         for key in keys:
             if key not in tm:
@@ -399,7 +399,7 @@ class RunLog:
         if types is None:
             topics = list(self._conv)
         else:
-            tm = self.robot.topics.model_dump()
+            tm = self.robot.topics.topic_names()
             keys = set()
             for ty in types:
                 if ty not in TYPE_KEYS:
