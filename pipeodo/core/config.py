@@ -30,6 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from pipeodo.core import tomlio
 from pipeodo.core.errors import ConfigError
 from pipeodo.core.health_config import HealthConfig
+from pipeodo.core.sim_truth import IMU_CHANNELS, ImuFreeze, ImuSimTruth, WheelOdometrySimTruth  # noqa: F401
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
@@ -65,16 +66,6 @@ class Extrinsic(_Strict):
         from pipeodo.core.lie import quat_wxyz_to_R, se3_from_Rp
 
         return se3_from_Rp(quat_wxyz_to_R(np.array(self.quat_wxyz)), np.array(self.translation_m))
-
-
-class ImuSimTruth(_Strict):
-    """True imperfections of the simulated IMU (ignored by the estimator)."""
-
-    gyro_scale_error_ppm: NonNeg = 3000.0
-    accel_scale_error_ppm: NonNeg = 3000.0
-    misalignment_rad: NonNeg = 1e-3
-    gyro_initial_bias_rad_s: NonNeg = 2e-3
-    accel_initial_bias_m_s2: NonNeg = 0.05
 
 
 class ImuConfig(_Strict):
@@ -175,13 +166,6 @@ class EncoderConfig(_Strict):
         if self.protocol == "dbc" and not (self.dbc_file and self.dbc_message and self.dbc_signal):
             raise ValueError("protocol 'dbc' needs dbc_file, dbc_message and dbc_signal")
         return self
-
-
-class WheelOdometrySimTruth(_Strict):
-    """True behaviour of a simulated wheel odometry (ignored by the estimator)."""
-
-    scale_error: float = 0.01  # reported speed = true speed * (1 + scale_error), outside slip
-    noise_m_s: NonNeg = 0.005  # white noise on each linear component
 
 
 class WheelOdometryConfig(_Strict):

@@ -82,7 +82,7 @@ def test_fog_needs_one_interval_kind():
 
 
 def test_robot_section_is_validated_by_the_robot_schema():
-    text = MINIMAL + "\n[robot.imu]\nrate_hz = 10.0\n"
+    text = MINIMAL + "\n[robot.imu]\nrate_hz = 5.0\n"  # below the 10-Hz floor
     with pytest.raises(ConfigError, match=r"r\.toml \[robot\]"):
         scenario_from_toml(text, "r.toml")
     sc = scenario_from_toml(MINIMAL + "\n[[robot.encoders]]\nwheel_radius_m = 0.05\n", "r.toml")

@@ -10,7 +10,7 @@ from pipeodo.services.io import open_log
 
 # every DESIGN.md run-log topic a simulated log carries (/odometry/fallback is the estimator's output
 # and /wheel/odometry a foreign-bag input, neither is a raw sensor)
-DESIGN_TOPICS = {v for k, v in TopicMap().model_dump().items() if k not in ("odometry", "wheel_odometry")}
+DESIGN_TOPICS = {v for k, v in TopicMap().topic_names().items() if k not in ("odometry", "wheel_odometry")}
 
 
 @pytest.mark.slow

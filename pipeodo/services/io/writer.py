@@ -50,15 +50,21 @@ _MCAP_MSG_FIXED = 2 + 4 + 8 + 8
 
 
 def robot_static_transforms(robot: RobotDescription, t_ns: int) -> list[pt.StaticTransform]:
-    """T_BC and T_BL of the robot as /tf_static entries (base_link -> camera, lidar)."""
+    """The robot's extrinsics as /tf_static entries, parent ``topics.frames.body``: T_BC and T_BL (camera,
+    lidar), T_BI (imu) and T_BO (wheel odometry), children named by ``robot.topics.frames``; a frame whose
+    name is empty is left out (and one named like the body, whose transform would be to itself)."""
     import numpy as np
 
+    fr = robot.topics.frames
     out = []
-    for child, ext in ((rt.FRAME_CAMERA, robot.camera.T_BC), (rt.FRAME_LIDAR, robot.lidar.T_BL)):
+    for child, ext in ((fr.camera, robot.camera.T_BC), (fr.lidar, robot.lidar.T_BL), (fr.imu, robot.imu.T_BI),
+                       (fr.wheel_odometry, robot.wheel_odometry.T_BO)):
+        if not child or child == fr.body:
+            continue
         out.append(
             pt.StaticTransform(
                 t_ns=int(t_ns),
-                parent=rt.FRAME_BODY,
+                parent=fr.body,
                 child=child,
                 translation=np.array(ext.translation_m, dtype=np.float64),
                 quat_wxyz=np.array(ext.quat_wxyz, dtype=np.float64),

@@ -1,9 +1,14 @@
-"""MEMS IMU model: true motion -> raw gyro and accelerometer samples in the body frame B.
+"""MEMS IMU model: true motion of the body B -> raw gyro and accelerometer samples in the IMU frame I.
 
-Physics (DESIGN.md frames, B = IMU):
+Physics (DESIGN.md frames; the IMU is mounted at ``robot.imu.T_BI``: p_B = R_BI p_I + t_BI):
 
-    w_B   true angular rate of B in B
-    f_B = R_WB^T (a_W - g_W),  g_W = (0, 0, -9.80665)      true specific force
+    w_B   true angular rate of B in B,  alpha_B = d w_B / dt
+    f_B = R_WB^T (a_W - g_W),  g_W = (0, 0, -9.80665)      true specific force at B's origin
+    w_I = R_BI^T w_B
+    f_I = R_BI^T (f_B + alpha_B x t_BI + w_B x (w_B x t_BI))   specific force at the IMU's point
+
+(the rigid-body acceleration of the point t_BI; with T_BI = identity, I = B and the model is exactly
+the old body-frame one, bit for bit).
 
 Sensor model, per axis triad (gyro and accelerometer drawn independently):
 
@@ -17,8 +22,14 @@ Sensor model, per axis triad (gyro and accelerometer drawn independently):
   ``bias_correlation_time_s`` (the flicker floor of the Allan deviation, as is usual in
   simulators);
 * ``n``: white noise, discrete sigma = noise_density * sqrt(rate_hz);
-* then range saturation (clip at +-range) and, optionally, quantisation to a 16-bit LSB over the
-  range (``quantisation_bits``; None switches it off).
+* then range saturation (clip at +-range) and quantisation to one LSB = range / 2**(bits-1), bits from
+  ``robot.imu.resolution_bits`` (16 by default; 0 or ``quantisation_bits=None`` switches it off);
+* optionally, freezes: channels marked frozen in a sample repeat their last output (see
+  :mod:`pipeodo.services.sim.imu_faults` for the schedule), continued across chunks.
+
+Everything the model draws (scale, misalignment, biases) lives in the sensor's axes I. The true biases
+that :meth:`ImuModel.measure` returns (``gyro_bias_B``, historical name) are in I too; the simulator
+rotates them into B's axes (R_BI b_I, the frame of the estimator's biases) before writing them.
 
 The model is stateful so that a long run can be generated in chunks: call :meth:`ImuModel.measure`
 on consecutive chunks of truth and the bias processes continue where they stopped. Everything is
@@ -72,6 +83,26 @@ class ImuBatch:
     gyro_bias_B: np.ndarray
     accel_bias_B: np.ndarray
     saturated: np.ndarray
+
+
+FROM_CONFIG = "config"  # ImuModel(quantisation_bits=FROM_CONFIG): robot.imu.resolution_bits
+
+
+def imu_point_kinematics(
+    T_BI: np.ndarray, w_B: np.ndarray, f_B: np.ndarray, alpha_B: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(w_I, f_I) at the IMU's point and in its axes from the body's (N, 3) w_B, f_B, alpha_B.
+
+    f_I = R_BI^T (f_B + alpha_B x t_BI + w_B x (w_B x t_BI)); ``alpha_B`` may be None when t_BI = 0.
+    """
+    R_BI = T_BI[:3, :3]
+    t_BI = T_BI[:3, 3]
+    f_P = f_B
+    if np.any(t_BI != 0.0):
+        if alpha_B is None:
+            raise ConfigError("imu model: a lever arm t_BI needs the body's angular acceleration alpha_B")
+        f_P = f_B + np.cross(alpha_B, t_BI) + np.cross(w_B, np.cross(w_B, t_BI))
+    return w_B @ R_BI, f_P @ R_BI  # rows: (R_BI^T x)^T = x^T R_BI
 
 
 def specific_force_B(R_WB: np.ndarray, a_W: np.ndarray) -> np.ndarray:
@@ -142,7 +173,7 @@ class ImuModel:
         rng: np.random.Generator,
         *,
         bias_correlation_time_s: float = 100.0,
-        quantisation_bits: int | None = 16,
+        quantisation_bits: int | str | None = FROM_CONFIG,
     ):
         if bias_correlation_time_s <= 0:
             raise ConfigError(f"imu model: bias_correlation_time_s must be > 0 (got {bias_correlation_time_s})")
@@ -181,17 +212,32 @@ class ImuModel:
         )
         self.gyro_sigma = cfg.gyro_noise_density_rad_s_sqrt_hz * np.sqrt(self.rate_hz)
         self.accel_sigma = cfg.accel_noise_density_m_s2_sqrt_hz * np.sqrt(self.rate_hz)
-        if quantisation_bits is not None:
-            self.gyro_lsb = cfg.gyro_range_rad_s / 2.0 ** (quantisation_bits - 1)
-            self.accel_lsb = cfg.accel_range_m_s2 / 2.0 ** (quantisation_bits - 1)
+        bits = cfg.resolution_bits if quantisation_bits == FROM_CONFIG else quantisation_bits
+        if bits:
+            self.gyro_lsb = cfg.gyro_range_rad_s / 2.0 ** (bits - 1)
+            self.accel_lsb = cfg.accel_range_m_s2 / 2.0 ** (bits - 1)
         else:
             self.gyro_lsb = self.accel_lsb = 0.0
+        self.T_BI = cfg.T_BI.matrix()
+        self.mounted = not np.array_equal(self.T_BI, np.eye(4))
+        self._last = None  # (6,) the last output [gyro, accel], for freezes across chunks
 
-    def measure(self, t_ns: np.ndarray, R_WB: np.ndarray, a_W: np.ndarray, w_B: np.ndarray) -> ImuBatch:
-        """Measure one chunk of truth: t_ns (N,), R_WB (N, 3, 3), a_W (N, 3), w_B (N, 3).
+    def measure(
+        self,
+        t_ns: np.ndarray,
+        R_WB: np.ndarray,
+        a_W: np.ndarray,
+        w_B: np.ndarray,
+        alpha_B: np.ndarray | None = None,
+        frozen: np.ndarray | None = None,
+    ) -> ImuBatch:
+        """Measure one chunk of truth: t_ns (N,), R_WB (N, 3, 3), a_W (N, 3), w_B (N, 3) of the body B.
 
         The truth must be sampled at the IMU rate (``cfg.rate_hz``), one sample per measurement;
-        the bias processes assume that step.
+        the bias processes assume that step. ``alpha_B`` (N, 3), the body's angular acceleration,
+        is needed with a lever arm (``cfg.T_BI`` translation); None there falls back to a central
+        difference of ``w_B`` over the chunk. ``frozen`` (N, 6) bool over [gx, gy, gz, ax, ay, az]:
+        those channels repeat their previous output.
         """
         t_ns = np.asarray(t_ns, dtype=np.int64)
         n = t_ns.shape[0]
@@ -201,11 +247,16 @@ class ImuModel:
                 f"got {R_WB.shape}, {a_W.shape}, {w_B.shape}"
             )
         rng = self.rng
-        f_B = specific_force_B(R_WB, a_W)
+        w_I = w_B
+        f_I = specific_force_B(R_WB, a_W)
+        if self.mounted:
+            if alpha_B is None and n >= 2 and np.any(self.T_BI[:3, 3] != 0.0):
+                alpha_B = np.gradient(w_B, self.dt, axis=0)
+            w_I, f_I = imu_point_kinematics(self.T_BI, w_B, f_I, alpha_B)
         b_g = self._gyro_bias.sample(n, rng)
         b_a = self._accel_bias.sample(n, rng)
-        gyro = w_B @ self.truth.gyro_C.T + b_g + self.gyro_sigma * rng.standard_normal((n, 3))
-        accel = f_B @ self.truth.accel_C.T + b_a + self.accel_sigma * rng.standard_normal((n, 3))
+        gyro = w_I @ self.truth.gyro_C.T + b_g + self.gyro_sigma * rng.standard_normal((n, 3))
+        accel = f_I @ self.truth.accel_C.T + b_a + self.accel_sigma * rng.standard_normal((n, 3))
         g_range = self.cfg.gyro_range_rad_s
         a_range = self.cfg.accel_range_m_s2
         saturated = np.any(np.abs(gyro) > g_range, axis=1) | np.any(np.abs(accel) > a_range, axis=1)
@@ -216,4 +267,22 @@ class ImuModel:
         if self.gyro_lsb > 0:
             gyro = np.round(gyro / self.gyro_lsb) * self.gyro_lsb
             accel = np.round(accel / self.accel_lsb) * self.accel_lsb
+        if frozen is not None and n:
+            gyro, accel = self._freeze(gyro, accel, np.asarray(frozen, dtype=bool))
+        if n:
+            self._last = np.concatenate([gyro[-1], accel[-1]])
         return ImuBatch(t_ns, gyro, accel, b_g, b_a, saturated)
+
+    def _freeze(self, gyro: np.ndarray, accel: np.ndarray, frozen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Frozen channels repeat the last unfrozen output (forward fill, from the previous chunk on)."""
+        n = gyro.shape[0]
+        if frozen.shape != (n, 6):
+            raise ConfigError(f"imu model: frozen must be (N, 6) bool with N={n}; got {frozen.shape}")
+        y = np.concatenate([gyro, accel], axis=1)
+        prev = self._last if self._last is not None else y[0]
+        y = np.concatenate([prev[None], y], axis=0)  # row 0: the value before the chunk
+        f = np.concatenate([np.zeros((1, 6), dtype=bool), frozen], axis=0)
+        idx = np.where(f, 0, np.arange(n + 1)[:, None])
+        idx = np.maximum.accumulate(idx, axis=0)
+        y = np.take_along_axis(y, idx, axis=0)[1:]
+        return y[:, :3].copy(), y[:, 3:].copy()

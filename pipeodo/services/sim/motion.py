@@ -46,6 +46,7 @@ from pipeodo.core.errors import ConfigError
 from pipeodo.core.lie import R_to_quat_wxyz, quat_wxyz_to_R, se3_from_Rp
 from pipeodo.services.sim import pipe_geometry as pg
 from pipeodo.services.sim.scenario import Scenario
+from pipeodo.services.sim.speed_profile import mission_phases, profile
 
 log = logging.getLogger(__name__)
 
@@ -63,6 +64,7 @@ class CrawlerTruth:
     s_m: np.ndarray  # (N,) chainage of the nearest centreline point of the path
     wheel_distance_m: np.ndarray  # (N,) signed distance the wheel rolled (slip included)
     slipping: np.ndarray  # (N,) bool, inside a slip burst
+    wheel_speed_m_s: np.ndarray | None = None  # (N,) d wheel_distance_m / dt (forward speed, slip included)
     _p_spline: object = field(repr=False, default=None)
     _q_spline: object = field(repr=False, default=None)
     _s_spline: object = field(repr=False, default=None)
@@ -97,6 +99,14 @@ class CrawlerTruth:
         t = self._clip(t_s)
         R, w = _rotation_and_rate(self._q_spline, t)
         return R, self._p_spline(t), self._p_spline(t, 1), self._p_spline(t, 2), w
+
+    def angular_acceleration_at(self, t_s) -> np.ndarray:
+        """(..., 3) alpha_B = d w_B / dt at arbitrary times, analytic from the quaternion spline."""
+        return _angular_acceleration(self._q_spline, self._clip(t_s))
+
+    def wheel_speed_at(self, t_s) -> np.ndarray:
+        """Forward wheel speed (slip included), linear between the samples."""
+        return np.interp(np.asarray(t_s, dtype=np.float64), self.t_s, self.wheel_speed_m_s)
 
 
 # --------------------------------------------------------------------------------------
@@ -159,78 +169,6 @@ def wheelbase_centreline(world, s, wheelbase_m: float) -> tuple[np.ndarray, np.n
     return c, R
 
 
-# --------------------------------------------------------------------------------------
-# speed profile
-# --------------------------------------------------------------------------------------
-def _leg_phases(dist: float, vc: float, amax: float) -> list[tuple[str, float, float]]:
-    """(kind, duration, peak speed) phases of one leg from rest to rest."""
-    vp = vc
-    if 2.0 * vc * vc / amax > dist:
-        vp = math.sqrt(dist * amax / 2.0)
-    tr = 2.0 * vp / amax
-    cruise = (dist - vp * tr) / vp
-    return [("up", tr, vp), ("cruise", max(cruise, 0.0), vp), ("down", tr, vp)]
-
-
-def _profile(t: np.ndarray, phases: list[tuple[str, float, float]]) -> tuple[np.ndarray, np.ndarray]:
-    """Travel u(t) and speed du/dt of a list of (kind, duration, vp) phases (analytic)."""
-    u = np.zeros_like(t)
-    v = np.zeros_like(t)
-    t0, u0 = 0.0, 0.0
-    for kind, dur, vp in phases:
-        m = (t >= t0) & (t < t0 + dur)
-        tau = t[m] - t0
-        if kind == "rest":
-            u[m], v[m] = u0, 0.0
-            du = 0.0
-        elif kind == "cruise":
-            u[m], v[m] = u0 + vp * tau, vp
-            du = vp * dur
-        elif kind == "up":
-            w = math.pi / dur
-            u[m] = u0 + 0.5 * vp * (tau - np.sin(w * tau) / w)
-            v[m] = 0.5 * vp * (1.0 - np.cos(w * tau))
-            du = 0.5 * vp * dur
-        else:  # down
-            w = math.pi / dur
-            u[m] = u0 + 0.5 * vp * (tau + np.sin(w * tau) / w)
-            v[m] = 0.5 * vp * (1.0 + np.cos(w * tau))
-            du = 0.5 * vp * dur
-        t0 += dur
-        u0 += du
-    m = t >= t0
-    u[m], v[m] = u0, 0.0
-    return u, v
-
-
-def _phases(scenario: Scenario, length_m: float) -> tuple[list, float, float]:
-    m = scenario.mission
-    s0 = m.start_chainage_m
-    sign = 1.0 if m.direction == "forward" else -1.0
-    if m.distance_m is not None:
-        dist = m.distance_m
-    else:
-        dist = (length_m - 1.0 - s0) if sign > 0 else (s0 - 1.0)
-    s_end = s0 + sign * dist
-    if not (0.0 <= s_end <= length_m) or not (0.0 <= s0 <= length_m):
-        raise ConfigError(
-            f"{scenario.source}: mission from chainage {s0} m over {dist} m ({m.direction}) leaves the "
-            f"network [0, {length_m:.3f}] m; check mission.distance_m and mission.start_chainage_m"
-        )
-    stops = sorted((abs(st.at_m - s0), st.duration_s) for st in m.stops)
-    phases: list[tuple[str, float, float]] = [("rest", m.start_rest_s, 0.0)]
-    done = 0.0
-    for d, dur in stops:
-        if d <= done + 1e-6 or d >= dist - 1e-6:
-            raise ConfigError(f"{scenario.source}: mission stop at {s0 + sign * d} m is outside the driven range")
-        phases += _leg_phases(d - done, m.cruise_speed_m_s, m.accel_limit_m_s2)
-        phases.append(("rest", dur, 0.0))
-        done = d
-    phases += _leg_phases(dist - done, m.cruise_speed_m_s, m.accel_limit_m_s2)
-    phases.append(("rest", m.end_rest_s, 0.0))
-    return phases, s0, sign
-
-
 def _rx(a: np.ndarray) -> np.ndarray:
     c, s = np.cos(a), np.sin(a)
     R = np.zeros(a.shape + (3, 3))
@@ -278,31 +216,57 @@ def _rotation_and_rate(q_spline, t) -> tuple[np.ndarray, np.ndarray]:
     return quat_wxyz_to_R(qh), w_B
 
 
+def _angular_acceleration(q_spline, t) -> np.ndarray:
+    """alpha_B = d/dt 2 vec(qh* dqh) = 2 vec(qh* ddqh) (the qh'* qh' term is a scalar)."""
+    q, dq, ddq = q_spline(t), q_spline(t, 1), q_spline(t, 2)
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    qd = np.sum(q * dq, axis=-1, keepdims=True)
+    ddqh = (ddq / n - 2.0 * dq * qd / n**3 - q * (np.sum(dq * dq, axis=-1, keepdims=True)
+            + np.sum(q * ddq, axis=-1, keepdims=True)) / n**3 + 3.0 * q * qd**2 / n**5)
+    qh = q / n
+    w0, v = qh[..., :1], qh[..., 1:]
+    return 2.0 * (w0 * ddqh[..., 1:] - ddqh[..., :1] * v - np.cross(v, ddqh[..., 1:]))
+
+
+MIN_TRUTH_RATE_HZ = 200.0  # the truth is sampled at a multiple of the IMU rate at least this fast
+
+
+def truth_oversampling(imu_rate_hz: float) -> int:
+    """Truth samples per IMU sample: 1 from 200 Hz up (as always), else enough for >= 200 Hz."""
+    return max(1, int(math.ceil(MIN_TRUTH_RATE_HZ / float(imu_rate_hz) - 1e-9)))
+
+
 def simulate_motion(
     scenario: Scenario,
     world,
     rate_hz: float | None = None,
     rng: np.random.Generator | None = None,
     duration_s: float | None = None,
+    oversample: int = 1,
 ) -> CrawlerTruth:
-    """True trajectory sampled at ``rate_hz`` (default robot.imu.rate_hz) from t = 0."""
-    rate = float(rate_hz if rate_hz is not None else scenario.robot.imu.rate_hz)
-    if rate < 50.0:
-        raise ConfigError(f"simulate_motion: rate_hz {rate} is below 50 Hz; use at least the IMU rate")
+    """True trajectory from t = 0, sampled at ``rate_hz`` (default robot.imu.rate_hz) times
+    ``oversample``; the samples k * oversample fall on the ``rate_hz`` grid and the last sample is one
+    of them (the IMU samples every ``oversample``-th truth sample, see :func:`truth_oversampling`)."""
+    base = float(rate_hz if rate_hz is not None else scenario.robot.imu.rate_hz)
+    if base < 10.0:
+        raise ConfigError(f"simulate_motion: rate_hz {base} is below 10 Hz; use at least the IMU rate")
+    if oversample < 1:
+        raise ConfigError(f"simulate_motion: oversample must be >= 1 (got {oversample})")
+    rate = base * oversample
     rng = rng if rng is not None else np.random.default_rng(scenario.seed)
     cr = scenario.crawler
     m = scenario.mission
-    phases, s0, sign = _phases(scenario, world.length_m)
+    phases, s0, sign = mission_phases(scenario, world.length_m)
     total = sum(p[1] for p in phases)
     if m.duration_s is not None:
         total = m.duration_s
     if duration_s is not None:
         total = min(total, float(duration_s))
-    n = int(math.floor(total * rate + 1e-9)) + 1
+    n = (int(math.floor(total * base + 1e-9))) * oversample + 1
     if n < 8:
         raise ConfigError(f"simulate_motion: duration {total} s is too short (need at least 8 samples)")
     t = np.arange(n) / rate
-    u_base, v_base = _profile(t, phases)
+    u_base, v_base = profile(t, phases)
     moving = v_base / m.cruise_speed_m_s  # 0 at rest, ~1 cruising
 
     # speed ripple and jerks, integrated (trapezoid at the sample rate; the spline follows)
@@ -348,24 +312,31 @@ def simulate_motion(
     v_W = p_spl(t, 1)
     a_W = p_spl(t, 2)
 
-    # wheel distance with slip bursts (encoder 0)
+    wheel, wheel_rate, slipping = _wheel(scenario.robot, t, u, v_W, R_s, rng, rate)
+    log.debug("crawler truth: %d samples at %.0f Hz, %.2f m travelled", n, rate, u[-1])
+    return CrawlerTruth(t, R_s, p_spl(t), v_W, a_W, w_B, s, wheel, slipping, wheel_speed_m_s=wheel_rate,
+                        _p_spline=p_spl, _q_spline=q_spl, _s_spline=s_spl)
+
+
+def _slip_process(robot):
+    """The slip bursts of the wheels: robot.encoders[0].sim, or robot.wheel_odometry.sim without encoders."""
+    return robot.encoders[0].sim if robot.encoders else robot.wheel_odometry.sim
+
+
+def _wheel(robot, t, u, v_W, R_WB, rng, rate) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(wheel distance, wheel speed, slipping) with slip bursts Poisson in distance (module docstring, 5)."""
+    n = t.size
     slip_w = np.zeros(n)
-    if scenario.robot.encoders:
-        es = scenario.robot.encoders[0].sim
-        n_slip = rng.poisson(es.slip_bursts_per_100m * abs(u[-1]) / 100.0)
-        if n_slip and es.slip_burst_duration_s > 0:
-            u_c = rng.uniform(0.0, u[-1], n_slip)
-            t_c = np.interp(u_c, u, t)
-            for tc in t_c:
-                x = (t - tc) / es.slip_burst_duration_s
-                slip_w = np.maximum(slip_w, np.where(np.abs(x) < 0.5, np.cos(np.pi * x) ** 2, 0.0))
-        slip_frac = es.slip_fraction
-    else:
-        slip_frac = 0.0
-    v_fwd = np.einsum("ni,ni->n", v_W, R_s[:, :, 0])
-    wheel_rate = v_fwd * (1.0 + slip_frac * slip_w)
+    es = _slip_process(robot)
+    n_slip = rng.poisson(es.slip_bursts_per_100m * abs(u[-1]) / 100.0)
+    if n_slip and es.slip_burst_duration_s > 0:
+        u_c = rng.uniform(0.0, u[-1], n_slip)
+        t_c = np.interp(u_c, u, t)
+        for tc in t_c:
+            x = (t - tc) / es.slip_burst_duration_s
+            slip_w = np.maximum(slip_w, np.where(np.abs(x) < 0.5, np.cos(np.pi * x) ** 2, 0.0))
+    v_fwd = np.einsum("ni,ni->n", v_W, R_WB[:, :, 0])
+    wheel_rate = v_fwd * (1.0 + es.slip_fraction * slip_w)
     wheel = np.concatenate([[0.0], np.cumsum(0.5 * (wheel_rate[1:] + wheel_rate[:-1]) / rate)])
     slipping = (slip_w > 0.05) & (np.abs(v_fwd) > 1e-4)
-
-    log.debug("crawler truth: %d samples at %.0f Hz, %.2f m travelled", n, rate, u[-1])
-    return CrawlerTruth(t, R_s, p_spl(t), v_W, a_W, w_B, s, wheel, slipping, p_spl, q_spl, s_spl)
+    return wheel, wheel_rate, slipping

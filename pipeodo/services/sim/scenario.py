@@ -53,9 +53,20 @@ class Mission(_Strict):
     cruise_speed_m_s: Annotated[float, Field(gt=0, le=3.0)] = 0.15
     accel_limit_m_s2: Annotated[float, Field(gt=0, le=5.0)] = 0.1
     start_rest_s: NonNeg = 2.0  # standing still at the start (static IMU initialisation)
+    start_speed_m_s: Annotated[float, Field(ge=0, le=3.0)] = 0.0  # > 0: already moving at t = 0 (no start rest)
     end_rest_s: NonNeg = 1.0
     stops: list[Stop] = Field(default_factory=list)
     direction: Literal["forward", "reverse"] = "forward"  # reverse: drives toward the entry, backwards
+
+    @model_validator(mode="after")
+    def _moving_start(self) -> "Mission":
+        if self.start_speed_m_s > 0:
+            if "start_rest_s" in self.model_fields_set and self.start_rest_s > 0:
+                raise ValueError(f"start_speed_m_s = {self.start_speed_m_s} is a moving start: start_rest_s must be 0")
+            if self.start_speed_m_s > self.cruise_speed_m_s:
+                raise ValueError(f"start_speed_m_s ({self.start_speed_m_s}) must not exceed cruise_speed_m_s "
+                                 f"({self.cruise_speed_m_s})")
+        return self
 
 
 # --------------------------------------------------------------------------------------

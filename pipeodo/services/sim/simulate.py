@@ -15,7 +15,16 @@ What the log holds besides the sensor topics of DESIGN.md:
   ``C`` with ``y = C x + b + n``, initial biases), once at the start;
 * ``/ground_truth/imu_bias`` -- JSON, one message per chunk: ``{"t_ns": [...], "gyro_bias_B":
   [[x, y, z], ...], "accel_bias_B": [...]}``, the true additive biases sampled at 10 Hz;
-* ``/ground_truth/gps`` -- JSON per GPS fix: the label and the true ENU (= world) position.
+* ``/ground_truth/gps`` -- JSON per GPS fix: the label and the true ENU (= world) position;
+* ``/ground_truth/imu_faults`` -- JSON, once at the start when the IMU has freezes: which channels of
+  which samples were frozen (:mod:`pipeodo.services.sim.imu_faults`).
+
+The IMU: mounted at ``robot.imu.T_BI`` it measures in I at its own point (lever-arm terms from the
+truth's analytic angular acceleration, :mod:`pipeodo.services.sim.imu_model`); its true biases are
+written in B's axes (R_BI b_I). The truth is sampled at a multiple of the IMU rate of at least 200 Hz
+(:func:`pipeodo.services.sim.motion.truth_oversampling`; 1 from 200 Hz up): a 30-Hz IMU point-samples
+the 210-Hz truth, so vibration above its Nyquist frequency aliases as in a real MEMS part without an
+anti-alias filter. ``/ground_truth/pose`` stays at the IMU's samples.
 
 Time: the log starts at ``t0_ns`` (default 2026-01-01T00:00:00Z, so stamps have the size of real
 ROS stamps); the estimator sees ``(t_ns - t0_ns) * 1e-9`` seconds inside.
@@ -47,14 +56,14 @@ from pipeodo.core.lie import R_to_quat_wxyz
 
 log = logging.getLogger(__name__)
 
-ALL_SENSORS: tuple[str, ...] = ("imu", "can", "camera", "lidar", "gps")
+ALL_SENSORS: tuple[str, ...] = ("imu", "can", "camera", "lidar", "gps", "wheel_odometry")
 DEFAULT_T0_NS = 1_767_225_600 * 1_000_000_000  # 2026-01-01T00:00:00Z
 TOPIC_SCENARIO = "/sim/scenario"
 TOPIC_IMU_TRUTH = "/ground_truth/imu"
 TOPIC_IMU_BIAS = "/ground_truth/imu_bias"
 TOPIC_GPS_TRUTH = "/ground_truth/gps"
 IMU_BIAS_RATE_HZ = 10.0
-_STREAMS = ("motion", "imu", "can", "camera", "lidar", "gps")
+_STREAMS = ("motion", "imu", "can", "camera", "lidar", "gps", "imu_faults", "wheel_odometry")  # append only
 
 
 @dataclass
@@ -132,6 +141,8 @@ class _SensorModels:
     """The sensor models of one run; None (or empty) for a sensor not simulated."""
 
     imu: Any = None  # ImuModel
+    imu_freezes: list = field(default_factory=list)  # imu_faults.Freeze
+    wheel_odometry: Any = None  # WheelOdometryModel
     encoders: list | None = None  # [(EncoderModel, true distance per IMU sample)]
     camera: Any = None  # CameraRenderer
     jpeg_params: list[int] = field(default_factory=list)
@@ -145,12 +156,17 @@ class _TruthTimeline:
     """The true motion sampled at the IMU rate, and the times derived from it."""
 
     truth: Any  # CrawlerTruth
-    rate_hz: float
-    t_s: np.ndarray
+    rate_hz: float  # the IMU's
+    t_s: np.ndarray  # the truth's samples: every imu_every-th is an IMU sample
     t_ns: np.ndarray  # t0_ns + t_s
     t_end: float  # every IMU sample falls in [0, t_end)
     duration_s: float
     path_length_m: np.ndarray  # along the true path, per sample
+    imu_every: int = 1
+
+    @property
+    def imu_t_s(self) -> np.ndarray:
+        return self.t_s[:: self.imu_every]
 
 
 def simulate(
@@ -195,10 +211,11 @@ def simulate(
 
 
 def _truth_timeline(sc, world, rng, duration_s: float | None, t0_ns: int) -> _TruthTimeline:
-    from pipeodo.services.sim.motion import simulate_motion
+    from pipeodo.services.sim.motion import simulate_motion, truth_oversampling
 
     rate = float(sc.robot.imu.rate_hz)
-    truth = simulate_motion(sc, world, rate, rng, duration_s)
+    k = truth_oversampling(rate)
+    truth = simulate_motion(sc, world, rate, rng, duration_s, oversample=k)
     t_s = np.asarray(truth.t_s, dtype=np.float64)
     if t_s.size < 2:
         raise ConfigError(f"scenario {sc.name!r}: the motion has fewer than 2 samples (duration {duration_s})")
@@ -210,6 +227,7 @@ def _truth_timeline(sc, world, rng, duration_s: float | None, t0_ns: int) -> _Tr
         t_end=float(t_s[-1]) + 0.5 / rate,
         duration_s=float(t_s[-1] - t_s[0]) + 1.0 / rate,
         path_length_m=_path_length(truth.p_WB),
+        imu_every=k,
     )
 
 
@@ -220,7 +238,14 @@ def _sensor_models(sc, world, tl: _TruthTimeline, sensors: set[str], rngs, t0_ns
     if "imu" in sensors:
         from pipeodo.services.sim.imu_model import ImuModel
 
+        from pipeodo.services.sim.imu_faults import freeze_schedule
+
         models.imu = ImuModel(robot.imu, rngs["imu"])
+        models.imu_freezes = freeze_schedule(robot.imu.sim, tl.duration_s, rngs["imu_faults"])
+    if "wheel_odometry" in sensors:
+        from pipeodo.services.sim.wheel_odometry_model import WheelOdometryModel
+
+        models.wheel_odometry = WheelOdometryModel(robot, rngs["wheel_odometry"])
     if "can" in sensors:
         from pipeodo.services.sim.encoder_model import EncoderModel
 
@@ -262,6 +287,7 @@ def _write_log(out: Path, sc, tl: _TruthTimeline, models: _SensorModels, rngs, c
             w.write_text(TOPIC_SCENARIO, t0_ns, sc.source_toml)
             if models.imu is not None:
                 w.write_text(TOPIC_IMU_TRUTH, t0_ns, json.dumps(models.imu.truth.to_dict()))
+                _write_faults_truth(w, models.imu_freezes, tl, t0_ns)
             n_chunks = int(np.ceil(tl.t_end / chunk_s))
             for c in range(n_chunks):
                 a, b = c * chunk_s, min((c + 1) * chunk_s, tl.t_end)
@@ -285,7 +311,7 @@ def _chunk_messages(robot, tl: _TruthTimeline, models: _SensorModels, rngs, a: f
     """Every message of [a, b) s: (t_ns, order, message or (topic, text)), unsorted."""
     i0 = int(np.searchsorted(tl.t_s, a - 1e-12))
     i1 = int(np.searchsorted(tl.t_s, b - 1e-12))
-    msgs = _truth_and_imu_messages(tl, models.imu, i0, i1)
+    msgs = _truth_and_imu_messages(tl, models, i0, i1)
     if models.encoders is not None:
         j1 = min(i1 + 1, tl.t_s.size)
         for model, dist in models.encoders:
@@ -297,26 +323,50 @@ def _chunk_messages(robot, tl: _TruthTimeline, models: _SensorModels, rngs, a: f
         msgs += _lidar_chunk(models.lidar, robot, tl.truth, tl.t_s, a, b, t0_ns, rngs["lidar"])
     if models.gps is not None:
         msgs += _gps_messages(models.gps, models.gps_events, a, b, t0_ns)
+    if models.wheel_odometry is not None:
+        tq = _times_in(float(robot.wheel_odometry.rate_hz), a, b, 0.0)
+        tq = tq[tq <= tl.t_s[-1]]
+        msgs += [(m.t_ns, 6, m) for m in models.wheel_odometry.measure(tl.truth, tq, t0_ns)]
     return msgs
 
 
-def _truth_and_imu_messages(tl: _TruthTimeline, imu, i0: int, i1: int) -> list[tuple[int, int, Any]]:
-    """Ground-truth poses of IMU samples i0..i1-1, their IMU samples and the chunk's true biases."""
+def _write_faults_truth(w, freezes: list, tl: _TruthTimeline, t0_ns: int) -> None:
+    from pipeodo.services.sim.imu_faults import TOPIC_IMU_FAULTS, faults_truth_json
+
+    text = faults_truth_json(freezes, tl.imu_t_s, t0_ns) if freezes else None
+    if text is not None:
+        w.write_text(TOPIC_IMU_FAULTS, t0_ns, text)
+
+
+def _truth_and_imu_messages(tl: _TruthTimeline, models: _SensorModels, i0: int, i1: int) -> list[tuple[int, int, Any]]:
+    """Ground-truth poses and IMU samples among truth samples i0..i1-1 (every ``imu_every``-th), and the
+    chunk's true biases (in B's axes)."""
     from pipeodo.core import types as pt
 
     truth = tl.truth
-    sl = slice(i0, i1)
+    k = tl.imu_every
+    sl = slice(i0, i1) if k == 1 else np.arange(i0 + (-i0) % k, i1, k)
     tn = tl.t_ns[sl]
     q = R_to_quat_wxyz(truth.R_WB[sl])
     p = truth.p_WB[sl]
-    msgs: list[tuple[int, int, Any]] = [(int(tn[k]), 0, pt.Pose(int(tn[k]), q[k], p[k])) for k in range(tn.size)]
+    msgs: list[tuple[int, int, Any]] = [(int(tn[j]), 0, pt.Pose(int(tn[j]), q[j], p[j])) for j in range(tn.size)]
+    imu = models.imu
     if imu is not None and tn.size:
-        batch = imu.measure(tn, truth.R_WB[sl], truth.a_W[sl], truth.w_B[sl])
+        t_s = tl.t_s[sl]
+        alpha = truth.angular_acceleration_at(t_s) if imu.mounted else None
+        frozen = None
+        if models.imu_freezes:
+            from pipeodo.services.sim.imu_faults import frozen_mask
+
+            frozen = frozen_mask(models.imu_freezes, t_s)
+        batch = imu.measure(tn, truth.R_WB[sl], truth.a_W[sl], truth.w_B[sl], alpha, frozen)
         g, acc = batch.gyro_B, batch.accel_B
-        msgs += [(int(tn[k]), 1, pt.ImuSample(int(tn[k]), g[k], acc[k])) for k in range(tn.size)]
+        msgs += [(int(tn[j]), 1, pt.ImuSample(int(tn[j]), g[j], acc[j])) for j in range(tn.size)]
         sub = np.arange(0, tn.size, max(1, int(round(tl.rate_hz / IMU_BIAS_RATE_HZ))))
-        bias = {"t_ns": tn[sub].tolist(), "gyro_bias_B": batch.gyro_bias_B[sub].tolist(),
-                "accel_bias_B": batch.accel_bias_B[sub].tolist()}
+        b_g, b_a = batch.gyro_bias_B[sub], batch.accel_bias_B[sub]
+        if imu.mounted:  # the sensor's biases (axes I) in B's axes: R_BI b_I
+            b_g, b_a = b_g @ imu.T_BI[:3, :3].T, b_a @ imu.T_BI[:3, :3].T
+        bias = {"t_ns": tn[sub].tolist(), "gyro_bias_B": b_g.tolist(), "accel_bias_B": b_a.tolist()}
         msgs.append((int(tn[0]), 9, (TOPIC_IMU_BIAS, json.dumps(bias))))
     return msgs
 
