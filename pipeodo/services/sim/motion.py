@@ -287,7 +287,8 @@ def simulate_motion(
     g_P = -R_WP[:, 2, :]  # gravity direction in the (averaged) pipe frame, as PipeWorld.invert_angle
     phi_inv = np.unwrap(np.arctan2(g_P[:, 2], g_P[:, 1]))
     cruise_dist = m.cruise_speed_m_s * cr.roll_wander_period_s
-    wander = math.radians(cr.roll_wander_deg) * _multisine(u / cruise_dist, 1.0, rng, 2)
+    ground = scenario.environment.kind == "ground"  # flat ground: no roll wander, B on the path itself
+    wander = (0.0 if ground else math.radians(cr.roll_wander_deg)) * _multisine(u / cruise_dist, 1.0, rng, 2)
     phi_b = phi_inv + wander
     wobble = math.radians(cr.roll_wobble_deg) * _multisine(t, cr.roll_wobble_hz, rng) * moving
     pitch = cr.vibration_rad * _multisine(t, cr.vibration_hz, rng) * moving
@@ -298,7 +299,7 @@ def simulate_motion(
     if sign < 0:
         R_PB = R_PB @ _rz(np.full_like(t, np.pi))
     R_WB = R_WP @ R_PB
-    e = cr.axis_offset_m
+    e = 0.0 if ground else cr.axis_offset_m
     off_P = np.stack([np.zeros_like(t), e * np.cos(phi_b), e * np.sin(phi_b)], axis=-1)
     p = c + (R_WP @ off_P[..., None])[..., 0] + R_WB[..., :, 2] * z_vib[:, None]
 

@@ -20,10 +20,11 @@ from typing import Annotated, Any, Literal, Union
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from pipeodo.core import tomlio
-from pipeodo.core.config import RobotDescription, robot_from_dict
+from pipeodo.core.config import RobotDescription, load_robot, robot_from_dict
 from pipeodo.core.errors import ConfigError
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
+ROBOT_DIR = Path(__file__).resolve().parent / "robots"
 
 Pos = Annotated[float, Field(gt=0)]
 NonNeg = Annotated[float, Field(ge=0)]
@@ -79,21 +80,27 @@ class Segment(_Strict):
     diameters), ``plane_deg`` (direction of the bend about the tangent, measured from the
     pipe frame's column 1 toward column 2: 0 = toward +y (left at the entry), 90 = up,
     -90 = down). reducer: ``length_m`` and the outlet ``diameter_m`` (a straight cone).
+    turn (ground paths only): ``angle_deg``, ``radius_m``, ``direction`` left / right; it becomes
+    a level elbow of bend radius ``radius_m`` (see :func:`ground_segments`).
     """
 
-    kind: Literal["straight", "elbow", "reducer"]
+    kind: Literal["straight", "elbow", "reducer", "turn"]
     length_m: Pos | None = None
     angle_deg: Annotated[float, Field(gt=0, le=180)] | None = None
     bend_radius_D: Annotated[float, Field(ge=1.0)] = 1.5
     plane_deg: float = 0.0
     diameter_m: Pos | None = None
+    radius_m: Pos | None = None
+    direction: Literal["left", "right"] = "left"
 
     @model_validator(mode="after")
     def _complete(self) -> "Segment":
         if self.kind in ("straight", "reducer") and self.length_m is None:
             raise ValueError(f"a {self.kind} segment needs length_m")
-        if self.kind == "elbow" and self.angle_deg is None:
-            raise ValueError("an elbow segment needs angle_deg")
+        if self.kind in ("elbow", "turn") and self.angle_deg is None:
+            raise ValueError(f"an {self.kind} segment needs angle_deg")
+        if (self.kind == "turn") != (self.radius_m is not None):
+            raise ValueError("radius_m is for turns, and a turn needs it (its radius in metres)")
         if self.kind == "reducer" and self.diameter_m is None:
             raise ValueError("a reducer segment needs diameter_m (the outlet diameter)")
         if self.kind != "reducer" and self.diameter_m is not None:
@@ -237,6 +244,10 @@ Material = Literal["cast_iron", "steel", "concrete", "painted", "pvc"]
 
 
 class Environment(_Strict):
+    """The true world. ``kind = "ground"``: a robot driving on flat ground (no walls: no camera or
+    LiDAR); ``segments`` are straights and turns, ``diameter_m`` only bounds the turn radius."""
+
+    kind: Literal["pipe", "ground"] = "pipe"
     diameter_m: Pos = 0.3048  # true inner diameter at the entry
     material: Material = "cast_iron"
     slope_deg: Annotated[float, Field(ge=-60, le=60)] = 0.0  # pitch of the first segment, + up
@@ -249,6 +260,18 @@ class Environment(_Strict):
     fog: list[Fog] = Field(default_factory=list)
     lighting: Lighting = Lighting()
     georef: Georef = Georef()
+
+    @model_validator(mode="after")
+    def _segment_kinds(self) -> "Environment":
+        allowed = {"straight", "turn"} if self.kind == "ground" else {"straight", "elbow", "reducer"}
+        for i, sg in enumerate(self.segments):
+            if sg.kind not in allowed:
+                raise ValueError(f"segments.{i}: a {self.kind} environment has {' / '.join(sorted(allowed))} "
+                                 f"segments, not {sg.kind!r}")
+            if sg.kind == "turn" and sg.radius_m < self.diameter_m:
+                raise ValueError(f"segments.{i}: turn radius_m {sg.radius_m} must be at least diameter_m "
+                                 f"({self.diameter_m}, the virtual corridor's width)")
+        return self
 
 
 # --------------------------------------------------------------------------------------
@@ -285,6 +308,7 @@ class _ScenarioFile(_Strict):
     seed: int = 0
     mission: Mission = Mission()
     environment: Environment
+    robot_base: str | None = None  # a shipped robot (pipeodo/services/sim/robots/NAME.toml) or a TOML path
     robot: dict[str, Any] = Field(default_factory=dict)
     crawler: Crawler = Crawler()
 
@@ -345,8 +369,42 @@ def scenario_from_toml(text: str, source: str = "scenario") -> Scenario:
                 f"{source}: defect '{d.kind}' at_m = {d.at_m} lies beyond the network "
                 f"(length {network_length_estimate(env):.3f} m)"
             )
-    robot = robot_from_dict(_merge(RobotDescription().model_dump(mode="python"), f.robot), f"{source} [robot]")
+    base = RobotDescription() if f.robot_base is None else load_robot_base(f.robot_base, source)
+    robot = robot_from_dict(_merge(base.model_dump(mode="python"), f.robot), f"{source} [robot]")
+    if env.kind == "ground":
+        env = env.model_copy(update={"segments": ground_segments(env)})
     return Scenario(f.name, f.description, f.seed, f.mission, env, robot, f.crawler, text, source)
+
+
+def ground_segments(env: Environment) -> list[Segment]:
+    """A ground path as the level pipe network the world builds: a turn of ``radius_m`` is an elbow of
+    ``bend_radius_D = radius_m / diameter_m`` in plane 0 deg (left) or 180 deg (right)."""
+    out = []
+    for sg in env.segments:
+        if sg.kind == "turn":
+            sg = Segment(kind="elbow", angle_deg=sg.angle_deg, bend_radius_D=sg.radius_m / env.diameter_m,
+                         plane_deg=0.0 if sg.direction == "left" else 180.0)
+        out.append(sg)
+    return out
+
+
+def list_robots() -> list[str]:
+    """Names of the shipped robot descriptions (pipeodo/services/sim/robots/)."""
+    return sorted(p.stem for p in ROBOT_DIR.glob("*.toml"))
+
+
+def load_robot_base(name_or_path: str, source: str = "scenario") -> RobotDescription:
+    """A shipped robot description by name (``list_robots()``) or a robot TOML path (relative to the
+    scenario file's directory when ``source`` is a path)."""
+    p = ROBOT_DIR / f"{name_or_path}.toml"
+    if not p.is_file():
+        p = Path(name_or_path)
+        if not p.is_absolute() and Path(source).parent.is_dir():
+            p = Path(source).parent / p
+    if not p.is_file():
+        raise ConfigError(f"{source}: robot_base {name_or_path!r} is neither a shipped robot "
+                          f"({', '.join(list_robots())}) nor a robot TOML file")
+    return load_robot(p)
 
 
 def network_length_estimate(env: Environment) -> float:
@@ -355,6 +413,8 @@ def network_length_estimate(env: Environment) -> float:
     for seg in env.segments:
         if seg.kind == "elbow":
             total += math.radians(seg.angle_deg) * seg.bend_radius_D * d
+        elif seg.kind == "turn":
+            total += math.radians(seg.angle_deg) * seg.radius_m
         else:
             total += seg.length_m
             if seg.kind == "reducer":

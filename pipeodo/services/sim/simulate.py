@@ -235,6 +235,10 @@ def _sensor_models(sc, world, tl: _TruthTimeline, sensors: set[str], rngs, t0_ns
     """Build the models of the selected sensors (each from its own random stream)."""
     robot = sc.robot
     models = _SensorModels()
+    walls = {"camera", "lidar"} & sensors
+    if sc.environment.kind == "ground" and walls:
+        raise ConfigError(f"scenario {sc.name!r}: a ground environment has no walls to render for "
+                          f"{', '.join(sorted(walls))}; simulate it with --sensors imu,can,wheel_odometry,gps")
     if "imu" in sensors:
         from pipeodo.services.sim.imu_model import ImuModel
 
