@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from pipeodo.core.errors import ConfigError
 from pipeodo.services.sim.scenario import list_scenarios, load_scenario, network_length_estimate, scenario_from_toml
 
-SHIPPED = ["duct-90", "elbows-12in", "gas-main-500ft", "stormwater-18in", "straight-12in"]
+SHIPPED = ["duct-90", "elbows-12in", "gas-main-500ft", "ground-robot", "stormwater-18in", "straight-12in"]
 
 MINIMAL = """
 name = "t"
@@ -28,7 +30,8 @@ def test_shipped_scenarios_load():
 
 @pytest.mark.parametrize(
     "name, length",
-    [("straight-12in", 30.0), ("elbows-12in", 100.0), ("gas-main-500ft", 152.0), ("stormwater-18in", 40.0)],
+    [("straight-12in", 30.0), ("elbows-12in", 100.0), ("gas-main-500ft", 152.0), ("stormwater-18in", 40.0),
+     ("ground-robot", 265.0 + math.pi * (3.0 / 2 + 5.0 / 2 + 4.0 + 6.0 / 4 + 3.0 * 3 / 4))],
 )
 def test_network_lengths(name, length):
     assert network_length_estimate(load_scenario(name).environment) == pytest.approx(length, abs=1e-5)
