@@ -101,3 +101,30 @@ def test_unknown_scenario_name_lists_the_shipped_ones(tmp_path):
     p = tmp_path / "mine.toml"
     p.write_text(MINIMAL)
     assert load_scenario(p).name == "t"
+
+
+def test_base_scenario_merges_tables_replaces_lists_and_rebuilds_from_the_log_text(tmp_path):
+    p = tmp_path / "v.toml"
+    p.write_text('base = "elbows-12in"\nname = "v"\n[mission]\nstops = [{ at_m = 50.0, duration_s = 3.0 }]\n'
+                 '[robot.imu]\nrate_hz = 30.0\nresolution_bits = 10\n[crawler]\nvibration_hz = 9.0\n')
+    sc = load_scenario(p)
+    base = load_scenario("elbows-12in")
+    assert sc.name == "v" and sc.environment == base.environment
+    assert [s.at_m for s in sc.mission.stops] == [50.0]  # a list is replaced, not merged
+    assert sc.mission.cruise_speed_m_s == base.mission.cruise_speed_m_s  # a table merges key by key
+    assert sc.robot.imu.rate_hz == 30.0 and sc.robot.imu.resolution_bits == 10 and sc.crawler.vibration_hz == 9.0
+    again = scenario_from_toml(sc.source_toml, "log /sim/scenario")  # needs no base file any more
+    assert (again.environment, again.mission, again.robot, again.crawler) == (sc.environment, sc.mission, sc.robot,
+                                                                              sc.crawler)
+    p.write_text('base = "no-such-scenario"\nname = "v"\n')
+    with pytest.raises(ConfigError, match="v.toml: base unknown scenario 'no-such-scenario'"):
+        load_scenario(p)
+
+
+def test_robot_base_loads_a_shipped_robot_under_the_scenario_robot_table():
+    text = 'robot_base = "wheeled-robot"\n' + MINIMAL + "\n[robot.imu]\nrate_hz = 100.0\n"
+    sc = scenario_from_toml(text, "r.toml")
+    assert sc.robot.name == "wheeled-robot" and sc.robot.encoders == []
+    assert sc.robot.imu.rate_hz == 100.0 and sc.robot.imu.resolution_bits == 12  # [robot] wins over the base
+    with pytest.raises(ConfigError, match="robot_base 'nope' is neither a shipped robot"):
+        scenario_from_toml('robot_base = "nope"\n' + MINIMAL, "r.toml")

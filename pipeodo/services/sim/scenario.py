@@ -303,6 +303,7 @@ class Crawler(_Strict):
 
 
 class _ScenarioFile(_Strict):
+    base: str | None = None  # a shipped scenario or a TOML path this file is merged over (see merge_base)
     name: str
     description: str = ""
     seed: int = 0
@@ -356,8 +357,33 @@ def _merge(base: Any, over: Any) -> Any:
     return copy.deepcopy(over)
 
 
+def _replace_lists(base: Any, over: Any) -> Any:
+    """Deep-merge ``over`` into ``base``: tables by key, anything else (lists too) replaced."""
+    if isinstance(base, dict) and isinstance(over, dict):
+        return {**base, **{k: _replace_lists(base[k], v) if k in base else copy.deepcopy(v) for k, v in over.items()}}
+    return copy.deepcopy(over)
+
+
+def merge_base(data: dict, source: str, _depth: int = 0) -> dict:
+    """A scenario with ``base = NAME_OR_PATH``: the base scenario's tables with this file's keys over them
+    (tables merged key by key, lists such as ``stops`` or ``segments`` replaced; ``[robot]`` then merges
+    over the robot defaults as always). Without ``base``: ``data`` unchanged."""
+    name = data.get("base")
+    if name is None:
+        return data
+    if _depth > 8:
+        raise ConfigError(f"{source}: base scenarios nest more than 8 deep (a cycle?)")
+    p = _scenario_path(str(name), source)
+    base = merge_base(tomlio.loads(p.read_text(encoding="utf-8"), str(p)), str(p), _depth + 1)
+    over = {k: v for k, v in data.items() if k != "base"}
+    return _replace_lists({k: v for k, v in base.items() if k != "base"}, over)
+
+
 def scenario_from_toml(text: str, source: str = "scenario") -> Scenario:
     data = tomlio.loads(text, source)
+    if "base" in data:  # the log must rebuild the world from its /sim/scenario alone: keep the merged text
+        data = merge_base(data, source)
+        text = f"# {source}: merged over its base scenario by pipeodo\n" + tomlio.dumps(data)
     try:
         f = _ScenarioFile.model_validate(data)
     except ValidationError as exc:
@@ -427,16 +453,25 @@ def list_scenarios() -> list[str]:
     return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
 
 
-def load_scenario(name_or_path: str | Path) -> Scenario:
-    """Load a shipped scenario by name (e.g. ``"elbows-12in"``) or a scenario TOML path."""
+def _scenario_path(name_or_path: str | Path, source: str | None = None) -> Path:
+    """A shipped scenario's file, or a TOML path (relative to ``source``'s directory if that is a file)."""
     p = Path(name_or_path)
+    if source is not None and not p.is_absolute() and Path(source).is_file() and p.suffix == ".toml":
+        p = Path(source).parent / p
     if p.suffix == ".toml" or p.exists():
         if not p.is_file():
-            raise ConfigError(f"{p}: scenario file not found")
-    else:
-        p = SCENARIO_DIR / f"{name_or_path}.toml"
-        if not p.is_file():
-            raise ConfigError(
-                f"unknown scenario {str(name_or_path)!r}: expected a TOML path or one of {', '.join(list_scenarios())}"
-            )
+            raise ConfigError(f"{p}: scenario file not found" + (f" (base of {source})" if source else ""))
+        return p
+    p = SCENARIO_DIR / f"{name_or_path}.toml"
+    if not p.is_file():
+        raise ConfigError(
+            (f"{source}: base " if source else "")
+            + f"unknown scenario {str(name_or_path)!r}: expected a TOML path or one of {', '.join(list_scenarios())}"
+        )
+    return p
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Load a shipped scenario by name (e.g. ``"elbows-12in"``) or a scenario TOML path."""
+    p = _scenario_path(name_or_path)
     return scenario_from_toml(p.read_text(encoding="utf-8"), str(p))

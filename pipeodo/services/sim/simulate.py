@@ -57,6 +57,7 @@ from pipeodo.core.lie import R_to_quat_wxyz
 log = logging.getLogger(__name__)
 
 ALL_SENSORS: tuple[str, ...] = ("imu", "can", "camera", "lidar", "gps", "wheel_odometry")
+DEFAULT_SENSORS: tuple[str, ...] = ALL_SENSORS[:5]  # the reference crawler's; wheel odometry on request
 DEFAULT_T0_NS = 1_767_225_600 * 1_000_000_000  # 2026-01-01T00:00:00Z
 TOPIC_SCENARIO = "/sim/scenario"
 TOPIC_IMU_TRUTH = "/ground_truth/imu"
@@ -173,7 +174,7 @@ def simulate(
     scenario,
     out: str | Path,
     duration_s: float | None = None,
-    sensors: str | Iterable[str] = ALL_SENSORS,
+    sensors: str | Iterable[str] = DEFAULT_SENSORS,
     seed: int | None = None,
     progress: bool = True,
     *,
