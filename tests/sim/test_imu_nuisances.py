@@ -195,3 +195,32 @@ def test_rates_below_10_hz_are_refused():
         simulate_motion(sc, PipeWorld.from_scenario(sc), 5.0, np.random.default_rng(1), 5.0)
     with pytest.raises(Exception, match="rate_hz"):
         RobotDescription.model_validate({"imu": {"rate_hz": 5.0}})
+
+
+def test_motor_vibration_aliases_into_a_low_rate_imu_and_shocks_are_pulses():
+    base = load_scenario("elbows-12in").source_toml
+    text = base.replace("[environment]", "[crawler]\nmotor_vibration_hz = 25.0\nmotor_vibration_rad = 1e-3\n"
+                        "shocks_per_100m = 20.0\nshock_m = 0.004\nvibration_rad = 0.0\nvibration_m = 0.0\n"
+                        "[environment]", 1)
+    from pipeodo.services.sim.scenario import scenario_from_toml
+
+    sc = scenario_from_toml(text, "motor.toml")
+    k = truth_oversampling(30.0)
+    tr = simulate_motion(sc, PipeWorld.from_scenario(sc), 30.0, np.random.default_rng(3), 60.0, oversample=k)
+    speed = np.linalg.norm(tr.v_W, axis=1)
+    cruise = (tr.t_s > 15.0) & (tr.t_s < 45.0) & (np.abs(speed - 0.2) < 0.02)
+    w_imu = tr.w_B[::k, 1][cruise[::k]]  # pitch rate as a 30-Hz IMU samples it
+    f = np.fft.rfftfreq(w_imu.size, 1 / 30.0)
+    spec = np.abs(np.fft.rfft(w_imu - w_imu.mean()))
+    band = f > 2.0
+    assert abs(f[band][np.argmax(spec[band])] - 5.0) < 0.5  # 25 Hz seen at |25 - 30| = 5 Hz
+    w_true = tr.w_B[:, 1][cruise]
+    ft = np.fft.rfftfreq(w_true.size, 1 / (30.0 * k))
+    st = np.abs(np.fft.rfft(w_true - w_true.mean()))
+    assert abs(ft[ft > 2.0][np.argmax(st[ft > 2.0])] - 25.0) < 1.5  # at 25 Hz in the dense truth
+    # shocks: vertical half-sine pulses of the configured peak along the body's z
+    tr0 = simulate_motion(scenario_from_toml(text.replace("shocks_per_100m = 20.0", "shocks_per_100m = 0.0"),
+                                             "m.toml"), PipeWorld.from_scenario(sc), 30.0,
+                          np.random.default_rng(3), 60.0, oversample=k)
+    dz = np.einsum("ni,ni->n", tr.p_WB - tr0.p_WB, tr.R_WB[:, :, 2])
+    assert 0.5 * 0.004 < np.max(np.abs(dz)) < 2.5 * 0.004

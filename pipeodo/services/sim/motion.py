@@ -45,6 +45,7 @@ from scipy.interpolate import make_interp_spline
 from pipeodo.core.errors import ConfigError
 from pipeodo.core.lie import R_to_quat_wxyz, quat_wxyz_to_R, se3_from_Rp
 from pipeodo.services.sim import pipe_geometry as pg
+from pipeodo.services.sim.ride import extra_ride
 from pipeodo.services.sim.scenario import Scenario
 from pipeodo.services.sim.speed_profile import mission_phases, profile
 
@@ -294,6 +295,9 @@ def simulate_motion(
     pitch = cr.vibration_rad * _multisine(t, cr.vibration_hz, rng) * moving
     yaw = cr.vibration_rad * _multisine(t, cr.vibration_hz, rng) * moving
     z_vib = cr.vibration_m * _multisine(t, cr.vibration_hz, rng) * moving
+    d_pitch, d_yaw, d_z = extra_ride(cr, t, u, m.cruise_speed_m_s, moving, rng)  # off by default: no draws
+    if cr.motor_vibration_hz > 0 or cr.shocks_per_100m > 0:
+        pitch, yaw, z_vib = pitch + d_pitch, yaw + d_yaw, z_vib + d_z
 
     R_PB = _rx(phi_b + 0.5 * np.pi + wobble) @ _ry(pitch) @ _rz(yaw)
     if sign < 0:

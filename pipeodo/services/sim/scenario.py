@@ -20,11 +20,18 @@ from typing import Annotated, Any, Literal, Union
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from pipeodo.core import tomlio
-from pipeodo.core.config import RobotDescription, load_robot, robot_from_dict
+from pipeodo.core.config import RobotDescription, robot_from_dict
 from pipeodo.core.errors import ConfigError
+from pipeodo.services.sim.scenario_files import (  # noqa: F401 - list_* and the directories are public here too
+    ROBOT_DIR,
+    SCENARIO_DIR,
+    scenario_path,
+    list_robots,
+    list_scenarios,
+    load_robot_base,
+    merge_base,
+)
 
-SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
-ROBOT_DIR = Path(__file__).resolve().parent / "robots"
 
 Pos = Annotated[float, Field(gt=0)]
 NonNeg = Annotated[float, Field(ge=0)]
@@ -294,6 +301,13 @@ class Crawler(_Strict):
     jerks_per_min: NonNeg = 2.0  # short speed surges/stalls while cruising
     jerk_speed_m_s: NonNeg = 0.03
     jerk_duration_s: Pos = 0.25
+    motor_vibration_hz: Annotated[float, Field(ge=0, le=40)] = 0.0  # at cruise speed, scales with speed; 0 = off
+    motor_vibration_rad: NonNeg = 2e-3  # pitch/yaw, RMS
+    motor_vibration_m: NonNeg = 1e-4  # vertical, RMS
+    shocks_per_100m: NonNeg = 0.0  # half-sine pitch/vertical pulses (joints, kerbs), Poisson in distance
+    shock_rad: NonNeg = 0.02
+    shock_m: NonNeg = 0.005
+    shock_duration_s: Annotated[float, Field(ge=0.025)] = 0.08
 
     @model_validator(mode="after")
     def _nyquist(self) -> "Crawler":
@@ -357,28 +371,6 @@ def _merge(base: Any, over: Any) -> Any:
     return copy.deepcopy(over)
 
 
-def _replace_lists(base: Any, over: Any) -> Any:
-    """Deep-merge ``over`` into ``base``: tables by key, anything else (lists too) replaced."""
-    if isinstance(base, dict) and isinstance(over, dict):
-        return {**base, **{k: _replace_lists(base[k], v) if k in base else copy.deepcopy(v) for k, v in over.items()}}
-    return copy.deepcopy(over)
-
-
-def merge_base(data: dict, source: str, _depth: int = 0) -> dict:
-    """A scenario with ``base = NAME_OR_PATH``: the base scenario's tables with this file's keys over them
-    (tables merged key by key, lists such as ``stops`` or ``segments`` replaced; ``[robot]`` then merges
-    over the robot defaults as always). Without ``base``: ``data`` unchanged."""
-    name = data.get("base")
-    if name is None:
-        return data
-    if _depth > 8:
-        raise ConfigError(f"{source}: base scenarios nest more than 8 deep (a cycle?)")
-    p = _scenario_path(str(name), source)
-    base = merge_base(tomlio.loads(p.read_text(encoding="utf-8"), str(p)), str(p), _depth + 1)
-    over = {k: v for k, v in data.items() if k != "base"}
-    return _replace_lists({k: v for k, v in base.items() if k != "base"}, over)
-
-
 def scenario_from_toml(text: str, source: str = "scenario") -> Scenario:
     data = tomlio.loads(text, source)
     if "base" in data:  # the log must rebuild the world from its /sim/scenario alone: keep the merged text
@@ -414,25 +406,6 @@ def ground_segments(env: Environment) -> list[Segment]:
     return out
 
 
-def list_robots() -> list[str]:
-    """Names of the shipped robot descriptions (pipeodo/services/sim/robots/)."""
-    return sorted(p.stem for p in ROBOT_DIR.glob("*.toml"))
-
-
-def load_robot_base(name_or_path: str, source: str = "scenario") -> RobotDescription:
-    """A shipped robot description by name (``list_robots()``) or a robot TOML path (relative to the
-    scenario file's directory when ``source`` is a path)."""
-    p = ROBOT_DIR / f"{name_or_path}.toml"
-    if not p.is_file():
-        p = Path(name_or_path)
-        if not p.is_absolute() and Path(source).parent.is_dir():
-            p = Path(source).parent / p
-    if not p.is_file():
-        raise ConfigError(f"{source}: robot_base {name_or_path!r} is neither a shipped robot "
-                          f"({', '.join(list_robots())}) nor a robot TOML file")
-    return load_robot(p)
-
-
 def network_length_estimate(env: Environment) -> float:
     """Centreline length of the network (elbow arc length = angle * bend_radius_D * D)."""
     total, d = 0.0, env.diameter_m
@@ -448,30 +421,7 @@ def network_length_estimate(env: Environment) -> float:
     return total
 
 
-def list_scenarios() -> list[str]:
-    """Names of the shipped scenarios (files in pipeodo/services/sim/scenarios/)."""
-    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
-
-
-def _scenario_path(name_or_path: str | Path, source: str | None = None) -> Path:
-    """A shipped scenario's file, or a TOML path (relative to ``source``'s directory if that is a file)."""
-    p = Path(name_or_path)
-    if source is not None and not p.is_absolute() and Path(source).is_file() and p.suffix == ".toml":
-        p = Path(source).parent / p
-    if p.suffix == ".toml" or p.exists():
-        if not p.is_file():
-            raise ConfigError(f"{p}: scenario file not found" + (f" (base of {source})" if source else ""))
-        return p
-    p = SCENARIO_DIR / f"{name_or_path}.toml"
-    if not p.is_file():
-        raise ConfigError(
-            (f"{source}: base " if source else "")
-            + f"unknown scenario {str(name_or_path)!r}: expected a TOML path or one of {', '.join(list_scenarios())}"
-        )
-    return p
-
-
 def load_scenario(name_or_path: str | Path) -> Scenario:
     """Load a shipped scenario by name (e.g. ``"elbows-12in"``) or a scenario TOML path."""
-    p = _scenario_path(name_or_path)
+    p = scenario_path(name_or_path)
     return scenario_from_toml(p.read_text(encoding="utf-8"), str(p))
