@@ -2,10 +2,12 @@
 
 Construction (every number from the scenario's [mission] and [crawler] tables):
 
-1. Travel u(t) along the centreline: rest, then legs between stops, each leg a cosine
-   acceleration ramp (peak acceleration pi/4 * accel_limit), cruise and a mirrored ramp;
-   speed ripple and short jerks (surges/stalls) multiply/add while moving. Chainage
-   s(t) = start +- u(t).
+1. Travel u(t) along the centreline (:mod:`pipeodo.services.sim.speed_profile`): rest, then legs
+   between stops, each leg a cosine acceleration ramp (peak acceleration pi/4 * accel_limit),
+   cruise and a mirrored ramp; with ``mission.start_speed_m_s`` > 0 the first leg starts at that
+   speed at t = 0 (no rest). Speed ripple and short jerks (surges/stalls) multiply/add while
+   moving. Chainage s(t) = start +- u(t). A ground environment is a level network of straights
+   and turns: the same path, with no axis offset and no roll wander.
 2. Path: a rigid crawler does not follow the centreline's curvature steps at elbow ends; its
    body spans its wheelbase L (``crawler.wheelbase_m``, default 0.2 m), so
    the reference pose is the centreline averaged over the wheelbase with a Hann kernel
@@ -19,17 +21,20 @@ Construction (every number from the scenario's [mission] and [crawler] tables):
 3. Pose: the body B rides at ``axis_offset_m`` from the axis toward the pipe angle
    phi_b(t) = invert angle(s) + slow wander(u); its z axis points from the wall to the axis
    (so it rolls with phi_b), plus roll wobble, pitch/yaw and vertical vibration that scale
-   with speed (a parked crawler is exactly still):
+   with speed (a parked crawler is exactly still), and the optional motor vibration and shocks of
+   :mod:`pipeodo.services.sim.ride`:
    R_WB = R~(s) Rx(phi_b + pi/2 + wobble) Ry(pitch) Rz(yaw) [Rz(pi) when reversing],
    p_WB = c~(s) + R~(s) (0, e cos phi_b, e sin phi_b) + R_WB (0, 0, z_vib).
-4. p_WB(t) and the (sign-continuous) quaternion of R_WB(t), sampled at the IMU rate, are
-   interpolated by quintic splines; v_W, a_W are the position spline's derivatives and
-   w_B = 2 vec(q* dq/dt) of the normalised quaternion spline, so pose, velocity,
-   acceleration and rate are exact derivatives of one another (and ``pose_at`` evaluates
-   the same splines at any time, e.g. camera frames).
+4. p_WB(t) and the (sign-continuous) quaternion of R_WB(t), sampled at the IMU rate times
+   ``oversample`` (>= 200 Hz in the simulator, :func:`truth_oversampling`), are interpolated by
+   quintic splines; v_W, a_W are the position spline's derivatives, w_B = 2 vec(q* dq/dt) and
+   alpha_B = 2 vec(q* d2q/dt2) of the normalised quaternion spline, so pose, velocity,
+   acceleration, rate and angular acceleration are exact derivatives of one another (and
+   ``pose_at`` evaluates the same splines at any time, e.g. camera frames).
 5. ``wheel_distance_m`` integrates the body's forward speed times (1 + slip_fraction) during
-   slip bursts of robot.encoders[0].sim (Poisson in distance); the encoder scale error is
-   applied by the encoder model, not here.
+   slip bursts of robot.encoders[0].sim (robot.wheel_odometry.sim without encoders; Poisson in
+   distance); ``wheel_speed_m_s`` is its rate. The encoder's and the wheel odometry's scale
+   errors are applied by their models, not here.
 """
 
 from __future__ import annotations
