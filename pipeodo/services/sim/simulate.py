@@ -241,9 +241,8 @@ def _sensor_models(sc, world, tl: _TruthTimeline, sensors: set[str], rngs, t0_ns
         raise ConfigError(f"scenario {sc.name!r}: a ground environment has no walls to render for "
                           f"{', '.join(sorted(walls))}; simulate it with --sensors imu,can,wheel_odometry,gps")
     if "imu" in sensors:
-        from pipeodo.services.sim.imu_model import ImuModel
-
         from pipeodo.services.sim.imu_faults import freeze_schedule
+        from pipeodo.services.sim.imu_model import ImuModel
 
         models.imu = ImuModel(robot.imu, rngs["imu"])
         models.imu_freezes = freeze_schedule(robot.imu.sim, tl.duration_s, rngs["imu_faults"])
