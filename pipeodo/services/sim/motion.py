@@ -2,10 +2,12 @@
 
 Construction (every number from the scenario's [mission] and [crawler] tables):
 
-1. Travel u(t) along the centreline: rest, then legs between stops, each leg a cosine
-   acceleration ramp (peak acceleration pi/4 * accel_limit), cruise and a mirrored ramp;
-   speed ripple and short jerks (surges/stalls) multiply/add while moving. Chainage
-   s(t) = start +- u(t).
+1. Travel u(t) along the centreline (:mod:`pipeodo.services.sim.speed_profile`): rest, then legs
+   between stops, each leg a cosine acceleration ramp (peak acceleration pi/4 * accel_limit),
+   cruise and a mirrored ramp; with ``mission.start_speed_m_s`` > 0 the first leg starts at that
+   speed at t = 0 (no rest). Speed ripple and short jerks (surges/stalls) multiply/add while
+   moving. Chainage s(t) = start +- u(t). A ground environment is a level network of straights
+   and turns: the same path, with no axis offset and no roll wander.
 2. Path: a rigid crawler does not follow the centreline's curvature steps at elbow ends; its
    body spans its wheelbase L (``crawler.wheelbase_m``, default 0.2 m), so
    the reference pose is the centreline averaged over the wheelbase with a Hann kernel
@@ -19,17 +21,20 @@ Construction (every number from the scenario's [mission] and [crawler] tables):
 3. Pose: the body B rides at ``axis_offset_m`` from the axis toward the pipe angle
    phi_b(t) = invert angle(s) + slow wander(u); its z axis points from the wall to the axis
    (so it rolls with phi_b), plus roll wobble, pitch/yaw and vertical vibration that scale
-   with speed (a parked crawler is exactly still):
+   with speed (a parked crawler is exactly still), and the optional motor vibration and shocks of
+   :mod:`pipeodo.services.sim.ride`:
    R_WB = R~(s) Rx(phi_b + pi/2 + wobble) Ry(pitch) Rz(yaw) [Rz(pi) when reversing],
    p_WB = c~(s) + R~(s) (0, e cos phi_b, e sin phi_b) + R_WB (0, 0, z_vib).
-4. p_WB(t) and the (sign-continuous) quaternion of R_WB(t), sampled at the IMU rate, are
-   interpolated by quintic splines; v_W, a_W are the position spline's derivatives and
-   w_B = 2 vec(q* dq/dt) of the normalised quaternion spline, so pose, velocity,
-   acceleration and rate are exact derivatives of one another (and ``pose_at`` evaluates
-   the same splines at any time, e.g. camera frames).
+4. p_WB(t) and the (sign-continuous) quaternion of R_WB(t), sampled at the IMU rate times
+   ``oversample`` (>= 200 Hz in the simulator, :func:`truth_oversampling`), are interpolated by
+   quintic splines; v_W, a_W are the position spline's derivatives, w_B = 2 vec(q* dq/dt) and
+   alpha_B = 2 vec(q* d2q/dt2) of the normalised quaternion spline, so pose, velocity,
+   acceleration, rate and angular acceleration are exact derivatives of one another (and
+   ``pose_at`` evaluates the same splines at any time, e.g. camera frames).
 5. ``wheel_distance_m`` integrates the body's forward speed times (1 + slip_fraction) during
-   slip bursts of robot.encoders[0].sim (Poisson in distance); the encoder scale error is
-   applied by the encoder model, not here.
+   slip bursts of robot.encoders[0].sim (robot.wheel_odometry.sim without encoders; Poisson in
+   distance); ``wheel_speed_m_s`` is its rate. The encoder's and the wheel odometry's scale
+   errors are applied by their models, not here.
 """
 
 from __future__ import annotations
@@ -45,7 +50,9 @@ from scipy.interpolate import make_interp_spline
 from pipeodo.core.errors import ConfigError
 from pipeodo.core.lie import R_to_quat_wxyz, quat_wxyz_to_R, se3_from_Rp
 from pipeodo.services.sim import pipe_geometry as pg
+from pipeodo.services.sim.ride import extra_ride
 from pipeodo.services.sim.scenario import Scenario
+from pipeodo.services.sim.speed_profile import mission_phases, profile
 
 log = logging.getLogger(__name__)
 
@@ -63,6 +70,7 @@ class CrawlerTruth:
     s_m: np.ndarray  # (N,) chainage of the nearest centreline point of the path
     wheel_distance_m: np.ndarray  # (N,) signed distance the wheel rolled (slip included)
     slipping: np.ndarray  # (N,) bool, inside a slip burst
+    wheel_speed_m_s: np.ndarray | None = None  # (N,) d wheel_distance_m / dt (forward speed, slip included)
     _p_spline: object = field(repr=False, default=None)
     _q_spline: object = field(repr=False, default=None)
     _s_spline: object = field(repr=False, default=None)
@@ -97,6 +105,14 @@ class CrawlerTruth:
         t = self._clip(t_s)
         R, w = _rotation_and_rate(self._q_spline, t)
         return R, self._p_spline(t), self._p_spline(t, 1), self._p_spline(t, 2), w
+
+    def angular_acceleration_at(self, t_s) -> np.ndarray:
+        """(..., 3) alpha_B = d w_B / dt at arbitrary times, analytic from the quaternion spline."""
+        return _angular_acceleration(self._q_spline, self._clip(t_s))
+
+    def wheel_speed_at(self, t_s) -> np.ndarray:
+        """Forward wheel speed (slip included), linear between the samples."""
+        return np.interp(np.asarray(t_s, dtype=np.float64), self.t_s, self.wheel_speed_m_s)
 
 
 # --------------------------------------------------------------------------------------
@@ -159,78 +175,6 @@ def wheelbase_centreline(world, s, wheelbase_m: float) -> tuple[np.ndarray, np.n
     return c, R
 
 
-# --------------------------------------------------------------------------------------
-# speed profile
-# --------------------------------------------------------------------------------------
-def _leg_phases(dist: float, vc: float, amax: float) -> list[tuple[str, float, float]]:
-    """(kind, duration, peak speed) phases of one leg from rest to rest."""
-    vp = vc
-    if 2.0 * vc * vc / amax > dist:
-        vp = math.sqrt(dist * amax / 2.0)
-    tr = 2.0 * vp / amax
-    cruise = (dist - vp * tr) / vp
-    return [("up", tr, vp), ("cruise", max(cruise, 0.0), vp), ("down", tr, vp)]
-
-
-def _profile(t: np.ndarray, phases: list[tuple[str, float, float]]) -> tuple[np.ndarray, np.ndarray]:
-    """Travel u(t) and speed du/dt of a list of (kind, duration, vp) phases (analytic)."""
-    u = np.zeros_like(t)
-    v = np.zeros_like(t)
-    t0, u0 = 0.0, 0.0
-    for kind, dur, vp in phases:
-        m = (t >= t0) & (t < t0 + dur)
-        tau = t[m] - t0
-        if kind == "rest":
-            u[m], v[m] = u0, 0.0
-            du = 0.0
-        elif kind == "cruise":
-            u[m], v[m] = u0 + vp * tau, vp
-            du = vp * dur
-        elif kind == "up":
-            w = math.pi / dur
-            u[m] = u0 + 0.5 * vp * (tau - np.sin(w * tau) / w)
-            v[m] = 0.5 * vp * (1.0 - np.cos(w * tau))
-            du = 0.5 * vp * dur
-        else:  # down
-            w = math.pi / dur
-            u[m] = u0 + 0.5 * vp * (tau + np.sin(w * tau) / w)
-            v[m] = 0.5 * vp * (1.0 + np.cos(w * tau))
-            du = 0.5 * vp * dur
-        t0 += dur
-        u0 += du
-    m = t >= t0
-    u[m], v[m] = u0, 0.0
-    return u, v
-
-
-def _phases(scenario: Scenario, length_m: float) -> tuple[list, float, float]:
-    m = scenario.mission
-    s0 = m.start_chainage_m
-    sign = 1.0 if m.direction == "forward" else -1.0
-    if m.distance_m is not None:
-        dist = m.distance_m
-    else:
-        dist = (length_m - 1.0 - s0) if sign > 0 else (s0 - 1.0)
-    s_end = s0 + sign * dist
-    if not (0.0 <= s_end <= length_m) or not (0.0 <= s0 <= length_m):
-        raise ConfigError(
-            f"{scenario.source}: mission from chainage {s0} m over {dist} m ({m.direction}) leaves the "
-            f"network [0, {length_m:.3f}] m; check mission.distance_m and mission.start_chainage_m"
-        )
-    stops = sorted((abs(st.at_m - s0), st.duration_s) for st in m.stops)
-    phases: list[tuple[str, float, float]] = [("rest", m.start_rest_s, 0.0)]
-    done = 0.0
-    for d, dur in stops:
-        if d <= done + 1e-6 or d >= dist - 1e-6:
-            raise ConfigError(f"{scenario.source}: mission stop at {s0 + sign * d} m is outside the driven range")
-        phases += _leg_phases(d - done, m.cruise_speed_m_s, m.accel_limit_m_s2)
-        phases.append(("rest", dur, 0.0))
-        done = d
-    phases += _leg_phases(dist - done, m.cruise_speed_m_s, m.accel_limit_m_s2)
-    phases.append(("rest", m.end_rest_s, 0.0))
-    return phases, s0, sign
-
-
 def _rx(a: np.ndarray) -> np.ndarray:
     c, s = np.cos(a), np.sin(a)
     R = np.zeros(a.shape + (3, 3))
@@ -278,31 +222,57 @@ def _rotation_and_rate(q_spline, t) -> tuple[np.ndarray, np.ndarray]:
     return quat_wxyz_to_R(qh), w_B
 
 
+def _angular_acceleration(q_spline, t) -> np.ndarray:
+    """alpha_B = d/dt 2 vec(qh* dqh) = 2 vec(qh* ddqh) (the qh'* qh' term is a scalar)."""
+    q, dq, ddq = q_spline(t), q_spline(t, 1), q_spline(t, 2)
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    qd = np.sum(q * dq, axis=-1, keepdims=True)
+    ddqh = (ddq / n - 2.0 * dq * qd / n**3 - q * (np.sum(dq * dq, axis=-1, keepdims=True)
+            + np.sum(q * ddq, axis=-1, keepdims=True)) / n**3 + 3.0 * q * qd**2 / n**5)
+    qh = q / n
+    w0, v = qh[..., :1], qh[..., 1:]
+    return 2.0 * (w0 * ddqh[..., 1:] - ddqh[..., :1] * v - np.cross(v, ddqh[..., 1:]))
+
+
+MIN_TRUTH_RATE_HZ = 200.0  # the truth is sampled at a multiple of the IMU rate at least this fast
+
+
+def truth_oversampling(imu_rate_hz: float) -> int:
+    """Truth samples per IMU sample: 1 from 200 Hz up (as always), else enough for >= 200 Hz."""
+    return max(1, int(math.ceil(MIN_TRUTH_RATE_HZ / float(imu_rate_hz) - 1e-9)))
+
+
 def simulate_motion(
     scenario: Scenario,
     world,
     rate_hz: float | None = None,
     rng: np.random.Generator | None = None,
     duration_s: float | None = None,
+    oversample: int = 1,
 ) -> CrawlerTruth:
-    """True trajectory sampled at ``rate_hz`` (default robot.imu.rate_hz) from t = 0."""
-    rate = float(rate_hz if rate_hz is not None else scenario.robot.imu.rate_hz)
-    if rate < 50.0:
-        raise ConfigError(f"simulate_motion: rate_hz {rate} is below 50 Hz; use at least the IMU rate")
+    """True trajectory from t = 0, sampled at ``rate_hz`` (default robot.imu.rate_hz) times
+    ``oversample``; the samples k * oversample fall on the ``rate_hz`` grid and the last sample is one
+    of them (the IMU samples every ``oversample``-th truth sample, see :func:`truth_oversampling`)."""
+    base = float(rate_hz if rate_hz is not None else scenario.robot.imu.rate_hz)
+    if base < 10.0:
+        raise ConfigError(f"simulate_motion: rate_hz {base} is below 10 Hz; use at least the IMU rate")
+    if oversample < 1:
+        raise ConfigError(f"simulate_motion: oversample must be >= 1 (got {oversample})")
+    rate = base * oversample
     rng = rng if rng is not None else np.random.default_rng(scenario.seed)
     cr = scenario.crawler
     m = scenario.mission
-    phases, s0, sign = _phases(scenario, world.length_m)
+    phases, s0, sign = mission_phases(scenario, world.length_m)
     total = sum(p[1] for p in phases)
     if m.duration_s is not None:
         total = m.duration_s
     if duration_s is not None:
         total = min(total, float(duration_s))
-    n = int(math.floor(total * rate + 1e-9)) + 1
+    n = (int(math.floor(total * base + 1e-9))) * oversample + 1
     if n < 8:
         raise ConfigError(f"simulate_motion: duration {total} s is too short (need at least 8 samples)")
     t = np.arange(n) / rate
-    u_base, v_base = _profile(t, phases)
+    u_base, v_base = profile(t, phases)
     moving = v_base / m.cruise_speed_m_s  # 0 at rest, ~1 cruising
 
     # speed ripple and jerks, integrated (trapezoid at the sample rate; the spline follows)
@@ -323,18 +293,22 @@ def simulate_motion(
     g_P = -R_WP[:, 2, :]  # gravity direction in the (averaged) pipe frame, as PipeWorld.invert_angle
     phi_inv = np.unwrap(np.arctan2(g_P[:, 2], g_P[:, 1]))
     cruise_dist = m.cruise_speed_m_s * cr.roll_wander_period_s
-    wander = math.radians(cr.roll_wander_deg) * _multisine(u / cruise_dist, 1.0, rng, 2)
+    ground = scenario.environment.kind == "ground"  # flat ground: no roll wander, B on the path itself
+    wander = (0.0 if ground else math.radians(cr.roll_wander_deg)) * _multisine(u / cruise_dist, 1.0, rng, 2)
     phi_b = phi_inv + wander
     wobble = math.radians(cr.roll_wobble_deg) * _multisine(t, cr.roll_wobble_hz, rng) * moving
     pitch = cr.vibration_rad * _multisine(t, cr.vibration_hz, rng) * moving
     yaw = cr.vibration_rad * _multisine(t, cr.vibration_hz, rng) * moving
     z_vib = cr.vibration_m * _multisine(t, cr.vibration_hz, rng) * moving
+    d_pitch, d_yaw, d_z = extra_ride(cr, t, u, m.cruise_speed_m_s, moving, rng)  # off by default: no draws
+    if cr.motor_vibration_hz > 0 or cr.shocks_per_100m > 0:
+        pitch, yaw, z_vib = pitch + d_pitch, yaw + d_yaw, z_vib + d_z
 
     R_PB = _rx(phi_b + 0.5 * np.pi + wobble) @ _ry(pitch) @ _rz(yaw)
     if sign < 0:
         R_PB = R_PB @ _rz(np.full_like(t, np.pi))
     R_WB = R_WP @ R_PB
-    e = cr.axis_offset_m
+    e = 0.0 if ground else cr.axis_offset_m
     off_P = np.stack([np.zeros_like(t), e * np.cos(phi_b), e * np.sin(phi_b)], axis=-1)
     p = c + (R_WP @ off_P[..., None])[..., 0] + R_WB[..., :, 2] * z_vib[:, None]
 
@@ -348,24 +322,31 @@ def simulate_motion(
     v_W = p_spl(t, 1)
     a_W = p_spl(t, 2)
 
-    # wheel distance with slip bursts (encoder 0)
+    wheel, wheel_rate, slipping = _wheel(scenario.robot, t, u, v_W, R_s, rng, rate)
+    log.debug("crawler truth: %d samples at %.0f Hz, %.2f m travelled", n, rate, u[-1])
+    return CrawlerTruth(t, R_s, p_spl(t), v_W, a_W, w_B, s, wheel, slipping, wheel_speed_m_s=wheel_rate,
+                        _p_spline=p_spl, _q_spline=q_spl, _s_spline=s_spl)
+
+
+def _slip_process(robot):
+    """The slip bursts of the wheels: robot.encoders[0].sim, or robot.wheel_odometry.sim without encoders."""
+    return robot.encoders[0].sim if robot.encoders else robot.wheel_odometry.sim
+
+
+def _wheel(robot, t, u, v_W, R_WB, rng, rate) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(wheel distance, wheel speed, slipping) with slip bursts Poisson in distance (module docstring, 5)."""
+    n = t.size
     slip_w = np.zeros(n)
-    if scenario.robot.encoders:
-        es = scenario.robot.encoders[0].sim
-        n_slip = rng.poisson(es.slip_bursts_per_100m * abs(u[-1]) / 100.0)
-        if n_slip and es.slip_burst_duration_s > 0:
-            u_c = rng.uniform(0.0, u[-1], n_slip)
-            t_c = np.interp(u_c, u, t)
-            for tc in t_c:
-                x = (t - tc) / es.slip_burst_duration_s
-                slip_w = np.maximum(slip_w, np.where(np.abs(x) < 0.5, np.cos(np.pi * x) ** 2, 0.0))
-        slip_frac = es.slip_fraction
-    else:
-        slip_frac = 0.0
-    v_fwd = np.einsum("ni,ni->n", v_W, R_s[:, :, 0])
-    wheel_rate = v_fwd * (1.0 + slip_frac * slip_w)
+    es = _slip_process(robot)
+    n_slip = rng.poisson(es.slip_bursts_per_100m * abs(u[-1]) / 100.0)
+    if n_slip and es.slip_burst_duration_s > 0:
+        u_c = rng.uniform(0.0, u[-1], n_slip)
+        t_c = np.interp(u_c, u, t)
+        for tc in t_c:
+            x = (t - tc) / es.slip_burst_duration_s
+            slip_w = np.maximum(slip_w, np.where(np.abs(x) < 0.5, np.cos(np.pi * x) ** 2, 0.0))
+    v_fwd = np.einsum("ni,ni->n", v_W, R_WB[:, :, 0])
+    wheel_rate = v_fwd * (1.0 + es.slip_fraction * slip_w)
     wheel = np.concatenate([[0.0], np.cumsum(0.5 * (wheel_rate[1:] + wheel_rate[:-1]) / rate)])
     slipping = (slip_w > 0.05) & (np.abs(v_fwd) > 1e-4)
-
-    log.debug("crawler truth: %d samples at %.0f Hz, %.2f m travelled", n, rate, u[-1])
-    return CrawlerTruth(t, R_s, p_spl(t), v_W, a_W, w_B, s, wheel, slipping, p_spl, q_spl, s_spl)
+    return wheel, wheel_rate, slipping

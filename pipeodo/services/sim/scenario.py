@@ -22,8 +22,16 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from pipeodo.core import tomlio
 from pipeodo.core.config import RobotDescription, robot_from_dict
 from pipeodo.core.errors import ConfigError
+from pipeodo.services.sim.scenario_files import (  # noqa: F401 - list_* and the directories are public here too
+    ROBOT_DIR,
+    SCENARIO_DIR,
+    scenario_path,
+    list_robots,
+    list_scenarios,
+    load_robot_base,
+    merge_base,
+)
 
-SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 
 Pos = Annotated[float, Field(gt=0)]
 NonNeg = Annotated[float, Field(ge=0)]
@@ -53,9 +61,20 @@ class Mission(_Strict):
     cruise_speed_m_s: Annotated[float, Field(gt=0, le=3.0)] = 0.15
     accel_limit_m_s2: Annotated[float, Field(gt=0, le=5.0)] = 0.1
     start_rest_s: NonNeg = 2.0  # standing still at the start (static IMU initialisation)
+    start_speed_m_s: Annotated[float, Field(ge=0, le=3.0)] = 0.0  # > 0: already moving at t = 0 (no start rest)
     end_rest_s: NonNeg = 1.0
     stops: list[Stop] = Field(default_factory=list)
     direction: Literal["forward", "reverse"] = "forward"  # reverse: drives toward the entry, backwards
+
+    @model_validator(mode="after")
+    def _moving_start(self) -> "Mission":
+        if self.start_speed_m_s > 0:
+            if "start_rest_s" in self.model_fields_set and self.start_rest_s > 0:
+                raise ValueError(f"start_speed_m_s = {self.start_speed_m_s} is a moving start: start_rest_s must be 0")
+            if self.start_speed_m_s > self.cruise_speed_m_s:
+                raise ValueError(f"start_speed_m_s ({self.start_speed_m_s}) must not exceed cruise_speed_m_s "
+                                 f"({self.cruise_speed_m_s})")
+        return self
 
 
 # --------------------------------------------------------------------------------------
@@ -68,21 +87,27 @@ class Segment(_Strict):
     diameters), ``plane_deg`` (direction of the bend about the tangent, measured from the
     pipe frame's column 1 toward column 2: 0 = toward +y (left at the entry), 90 = up,
     -90 = down). reducer: ``length_m`` and the outlet ``diameter_m`` (a straight cone).
+    turn (ground paths only): ``angle_deg``, ``radius_m``, ``direction`` left / right; it becomes
+    a level elbow of bend radius ``radius_m`` (see :func:`ground_segments`).
     """
 
-    kind: Literal["straight", "elbow", "reducer"]
+    kind: Literal["straight", "elbow", "reducer", "turn"]
     length_m: Pos | None = None
     angle_deg: Annotated[float, Field(gt=0, le=180)] | None = None
     bend_radius_D: Annotated[float, Field(ge=1.0)] = 1.5
     plane_deg: float = 0.0
     diameter_m: Pos | None = None
+    radius_m: Pos | None = None
+    direction: Literal["left", "right"] = "left"
 
     @model_validator(mode="after")
     def _complete(self) -> "Segment":
         if self.kind in ("straight", "reducer") and self.length_m is None:
             raise ValueError(f"a {self.kind} segment needs length_m")
-        if self.kind == "elbow" and self.angle_deg is None:
-            raise ValueError("an elbow segment needs angle_deg")
+        if self.kind in ("elbow", "turn") and self.angle_deg is None:
+            raise ValueError(f"an {self.kind} segment needs angle_deg")
+        if (self.kind == "turn") != (self.radius_m is not None):
+            raise ValueError("radius_m is for turns, and a turn needs it (its radius in metres)")
         if self.kind == "reducer" and self.diameter_m is None:
             raise ValueError("a reducer segment needs diameter_m (the outlet diameter)")
         if self.kind != "reducer" and self.diameter_m is not None:
@@ -226,6 +251,10 @@ Material = Literal["cast_iron", "steel", "concrete", "painted", "pvc"]
 
 
 class Environment(_Strict):
+    """The true world. ``kind = "ground"``: a robot driving on flat ground (no walls: no camera or
+    LiDAR); ``segments`` are straights and turns, ``diameter_m`` only bounds the turn radius."""
+
+    kind: Literal["pipe", "ground"] = "pipe"
     diameter_m: Pos = 0.3048  # true inner diameter at the entry
     material: Material = "cast_iron"
     slope_deg: Annotated[float, Field(ge=-60, le=60)] = 0.0  # pitch of the first segment, + up
@@ -238,6 +267,18 @@ class Environment(_Strict):
     fog: list[Fog] = Field(default_factory=list)
     lighting: Lighting = Lighting()
     georef: Georef = Georef()
+
+    @model_validator(mode="after")
+    def _segment_kinds(self) -> "Environment":
+        allowed = {"straight", "turn"} if self.kind == "ground" else {"straight", "elbow", "reducer"}
+        for i, sg in enumerate(self.segments):
+            if sg.kind not in allowed:
+                raise ValueError(f"segments.{i}: a {self.kind} environment has {' / '.join(sorted(allowed))} "
+                                 f"segments, not {sg.kind!r}")
+            if sg.kind == "turn" and sg.radius_m < self.diameter_m:
+                raise ValueError(f"segments.{i}: turn radius_m {sg.radius_m} must be at least diameter_m "
+                                 f"({self.diameter_m}, the virtual corridor's width)")
+        return self
 
 
 # --------------------------------------------------------------------------------------
@@ -260,6 +301,13 @@ class Crawler(_Strict):
     jerks_per_min: NonNeg = 2.0  # short speed surges/stalls while cruising
     jerk_speed_m_s: NonNeg = 0.03
     jerk_duration_s: Pos = 0.25
+    motor_vibration_hz: Annotated[float, Field(ge=0, le=40)] = 0.0  # at cruise speed, scales with speed; 0 = off
+    motor_vibration_rad: NonNeg = 2e-3  # pitch/yaw, RMS
+    motor_vibration_m: NonNeg = 1e-4  # vertical, RMS
+    shocks_per_100m: NonNeg = 0.0  # half-sine pitch/vertical pulses (joints, kerbs), Poisson in distance
+    shock_rad: NonNeg = 0.02
+    shock_m: NonNeg = 0.005
+    shock_duration_s: Annotated[float, Field(ge=0.025)] = 0.08
 
     @model_validator(mode="after")
     def _nyquist(self) -> "Crawler":
@@ -269,11 +317,13 @@ class Crawler(_Strict):
 
 
 class _ScenarioFile(_Strict):
+    base: str | None = None  # a shipped scenario or a TOML path this file is merged over (see merge_base)
     name: str
     description: str = ""
     seed: int = 0
     mission: Mission = Mission()
     environment: Environment
+    robot_base: str | None = None  # a shipped robot (pipeodo/services/sim/robots/NAME.toml) or a TOML path
     robot: dict[str, Any] = Field(default_factory=dict)
     crawler: Crawler = Crawler()
 
@@ -323,6 +373,9 @@ def _merge(base: Any, over: Any) -> Any:
 
 def scenario_from_toml(text: str, source: str = "scenario") -> Scenario:
     data = tomlio.loads(text, source)
+    if "base" in data:  # the log must rebuild the world from its /sim/scenario alone: keep the merged text
+        data = merge_base(data, source)
+        text = f"# {source}: merged over its base scenario by pipeodo\n" + tomlio.dumps(data)
     try:
         f = _ScenarioFile.model_validate(data)
     except ValidationError as exc:
@@ -334,8 +387,23 @@ def scenario_from_toml(text: str, source: str = "scenario") -> Scenario:
                 f"{source}: defect '{d.kind}' at_m = {d.at_m} lies beyond the network "
                 f"(length {network_length_estimate(env):.3f} m)"
             )
-    robot = robot_from_dict(_merge(RobotDescription().model_dump(mode="python"), f.robot), f"{source} [robot]")
+    base = RobotDescription() if f.robot_base is None else load_robot_base(f.robot_base, source)
+    robot = robot_from_dict(_merge(base.model_dump(mode="python"), f.robot), f"{source} [robot]")
+    if env.kind == "ground":
+        env = env.model_copy(update={"segments": ground_segments(env)})
     return Scenario(f.name, f.description, f.seed, f.mission, env, robot, f.crawler, text, source)
+
+
+def ground_segments(env: Environment) -> list[Segment]:
+    """A ground path as the level pipe network the world builds: a turn of ``radius_m`` is an elbow of
+    ``bend_radius_D = radius_m / diameter_m`` in plane 0 deg (left) or 180 deg (right)."""
+    out = []
+    for sg in env.segments:
+        if sg.kind == "turn":
+            sg = Segment(kind="elbow", angle_deg=sg.angle_deg, bend_radius_D=sg.radius_m / env.diameter_m,
+                         plane_deg=0.0 if sg.direction == "left" else 180.0)
+        out.append(sg)
+    return out
 
 
 def network_length_estimate(env: Environment) -> float:
@@ -344,6 +412,8 @@ def network_length_estimate(env: Environment) -> float:
     for seg in env.segments:
         if seg.kind == "elbow":
             total += math.radians(seg.angle_deg) * seg.bend_radius_D * d
+        elif seg.kind == "turn":
+            total += math.radians(seg.angle_deg) * seg.radius_m
         else:
             total += seg.length_m
             if seg.kind == "reducer":
@@ -351,21 +421,7 @@ def network_length_estimate(env: Environment) -> float:
     return total
 
 
-def list_scenarios() -> list[str]:
-    """Names of the shipped scenarios (files in pipeodo/services/sim/scenarios/)."""
-    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
-
-
 def load_scenario(name_or_path: str | Path) -> Scenario:
     """Load a shipped scenario by name (e.g. ``"elbows-12in"``) or a scenario TOML path."""
-    p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
-        if not p.is_file():
-            raise ConfigError(f"{p}: scenario file not found")
-    else:
-        p = SCENARIO_DIR / f"{name_or_path}.toml"
-        if not p.is_file():
-            raise ConfigError(
-                f"unknown scenario {str(name_or_path)!r}: expected a TOML path or one of {', '.join(list_scenarios())}"
-            )
+    p = scenario_path(name_or_path)
     return scenario_from_toml(p.read_text(encoding="utf-8"), str(p))
