@@ -91,6 +91,9 @@ class Estimator(EstimateQueries):
         self.queue = MeasurementQueue(self.max_lag_ns)
         self.propagator = Propagator(robot.imu, self.layout, per_sample=fc.covariance_propagation == "per_sample",
                                      monitor=robot.health.estimator)
+        # samples arrive in I; the filter works in B's axes (rotated after the input checks)
+        R_BI = np.asarray(robot.imu.T_BI.matrix())[:3, :3]
+        self.R_BI: np.ndarray | None = None if np.array_equal(R_BI, np.eye(3)) else R_BI
         self.gap_ns = int(self.propagator.gap_s * 1e9)
         self.input_checks: checks.ImuInputMonitor = checks.ImuInputChecks(robot.imu, self.health, self.propagator.gap_s,
                                                                                    robot.health.estimator)
@@ -104,6 +107,11 @@ class Estimator(EstimateQueries):
                          else None)
         self.link = None
         if refine_window:
+            if self.propagator.t_BI is not None:
+                raise EstimatorError(
+                    f"refine_window: the keyframe window's IMU preintegration does not model the IMU lever arm "
+                    f"(robot.imu.T_BI.translation_m = {tuple(robot.imu.T_BI.translation_m)}); run without "
+                    "refine_window (--refine-window) for a robot whose IMU is not at the body origin")
             from fusion.window_link import WindowLink
 
             self.link = WindowLink(robot, refine_budget_fraction)
@@ -193,6 +201,10 @@ class Estimator(EstimateQueries):
         verdict = self.input_checks.check(t_ns, self.t0_ns, vals)
         if verdict == checks.DROP:
             return
+        if self.R_BI is not None:  # raw values were judged above; from here on, B's axes
+            R = self.R_BI
+            g_B, a_B = R @ vals[:3], R @ vals[3:]
+            vals = (float(g_B[0]), float(g_B[1]), float(g_B[2]), float(a_B[0]), float(a_B[1]), float(a_B[2]))
         if verdict == checks.LATE:
             self._insert_late_imu(t_ns, vals)
             return

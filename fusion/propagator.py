@@ -3,13 +3,19 @@
 
 As OpenVINS's Propagator: the estimator hands it samples and asks for the state at a time; the
 index ``k`` of the last sample integrated is part of every rewind snapshot.
+
+Lever arm. The state is T_WB of the body B; the buffered samples are in B's axes (the estimator
+rotates them with R_BI) but measured at the IMU point ``t_BI``. With a non-zero lever arm the
+state is shifted to the IMU point before the kernel runs and back after it (:mod:`fusion.lever_arm`):
+``p_I = p_B + R t_BI``, ``v_I = v_B + R (w x t_BI)`` with ``w`` the bias-corrected rate at each
+end; the kernel's trajectory rows are converted back to B. A zero lever arm does no shift at all.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from fusion import propagation
+from fusion import lever_arm, propagation
 from fusion.imu_buffer import ImuBuffer
 from fusion.state import Layout
 
@@ -27,6 +33,24 @@ def imu_gap_s(rate_hz: float, monitor: SourceMonitorConfig | None = None) -> flo
     return max(cfg.gap_periods * (1.0 / rate_hz), cfg.gap_min_s)
 
 
+def body_rate_at(buffer: ImuBuffer, t: float, x) -> np.ndarray:
+    """The bias-corrected angular rate ``w_B = w_m(t) - b_g`` (rad/s, B) at t, on the kernel's signal
+    model: linear between buffered samples, the nearest sample held outside them; zeros if empty."""
+    n = buffer.n
+    if n == 0:
+        return np.zeros(3)
+    bt, g = buffer.t, buffer.g
+    if t <= bt[0]:
+        w = g[0].copy()
+    elif t >= bt[n - 1]:
+        w = g[n - 1].copy()
+    else:
+        i = int(np.searchsorted(bt[:n], t, side="right")) - 1
+        u = (t - bt[i]) / (bt[i + 1] - bt[i])
+        w = g[i] + u * (g[i + 1] - g[i])
+    return w - x[Layout.nominal_b_g]
+
+
 class Propagator:
     """IMU buffer + integration for one filter. imu: :class:`pipeodo.core.config` IMU section."""
 
@@ -41,23 +65,40 @@ class Propagator:
         self.ika = layout.nominal_k_a
         self.eka = layout.k_a.start if layout.accel_scale else -1
         self.k = 0  # index of the last sample integrated
+        t_BI = np.asarray(imu.T_BI.translation_m, dtype=np.float64)
+        self.t_BI: np.ndarray | None = t_BI if np.any(t_BI != 0.0) else None  # None: no lever arm
 
-    def propagate(self, x, P, t0: float, t1: float, rec_t=_EMPTY_T, rec_x=_EMPTY_X, n_rec: int = 0) -> int:
-        """Integrate (x, P) in place from t0 to t1, writing trajectory rows from n_rec; new n_rec."""
+    def rate_at(self, t: float, x) -> np.ndarray:
+        """The bias-corrected angular rate w_B at t: :func:`body_rate_at` on this buffer."""
+        return body_rate_at(self.buffer, t, x)
+
+    def _run(self, x, P, t0: float, t1: float, rec_t, rec_x, n_rec: int) -> int:
+        """The kernel from t0 to t1 (shifted to the IMU point and back with a lever arm); new n_rec."""
         b = self.buffer
+        arm = self.t_BI
+        if arm is not None:
+            lever_arm.to_imu_point(x, P, arm, self.rate_at(t0, x))
+        n0 = n_rec
         self.k, n_rec = propagation.propagate(
             x, P, t0, t1, b.t, b.g, b.a, self.k, b.n, self.q, self.gap_s, self.gap_q, self.per_sample,
             rec_t, rec_x, n_rec, self.ika, self.eka,
         )
+        if arm is not None:
+            lever_arm.to_body(x, P, arm, self.rate_at(t1, x))
+            lever_arm.rows_to_body(rec_x[n0:n_rec], arm)
         return n_rec
+
+    def propagate(self, x, P, t0: float, t1: float, rec_t=_EMPTY_T, rec_x=_EMPTY_X, n_rec: int = 0) -> int:
+        """Integrate (x, P) in place from t0 to t1, writing trajectory rows from n_rec; new n_rec."""
+        return self._run(x, P, t0, t1, rec_t, rec_x, n_rec)
 
     def predict(self, x, P, t0: float, t1: float):
         """(x, P) at t1 >= t0, by propagating copies (the filter itself is not touched)."""
         x, P = x.copy(), P.copy()
         if t1 > t0:
-            b = self.buffer
-            propagation.propagate(x, P, t0, t1, b.t, b.g, b.a, self.k, b.n, self.q, self.gap_s, self.gap_q,
-                                  self.per_sample, _EMPTY_T, _EMPTY_X, 0, self.ika, self.eka)
+            k = self.k
+            self._run(x, P, t0, t1, _EMPTY_T, _EMPTY_X, 0)
+            self.k = k
         return x, P
 
     def pose_ahead(self, x, P, t0: float, t1: float):

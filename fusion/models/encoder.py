@@ -5,7 +5,11 @@ pipeline), the counter increment is unwrapped modulo ``2**bits``
 (``d = ((t_k - t_{k-1} + 2^(b-1)) mod 2^b) - 2^(b-1)``), turned into the nominal distance
 ``dd = d * metres_per_tick * direction`` and into the mean forward speed ``z = dd / dt``.
 
-    h(x) = (R_WB^T v_W)_x / s          s: scale state, true / nominal metres per tick
+    h(x) = (R_WB^T v_W + w_B x c_B)_x / s      s: scale state, true / nominal metres per tick
+
+where ``c_B`` is the encoder's ``contact_point_B_m`` (where the wheel or tether meets the wall) and
+``w_B = w_m - b_g`` the bias-corrected gyro rate near the stamp, which the caller provides; a zero
+contact point (the reference crawler) is the body origin's speed, ``(R_WB^T v_W)_x / s``.
 
 R = 2 sigma_r^2 / dt^2 (two readings, each with the configured ``distance_noise_m``) plus
 ``(a_max dt / 2)^2`` for the mean-versus-end-of-interval velocity difference.
@@ -27,23 +31,29 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from fusion.errors import EstimatorError
 from fusion.models._kinematics import body_velocity
 from fusion.models.measurement import Measurement, ModelOutput, Rejection
-from fusion.state import ES, NS, Layout
+from fusion.state import EBG, ES, NS, Layout
 
 
 @njit(cache=True)
 def residual(x, X, z, params):
-    """Y[i] = z - v_Bx,i / s_i; params[0] = index of this encoder's scale state."""
+    """Y[i] = z - (v_B,i + w_i x c_B)_x / s_i; params[0] = index of this encoder's scale state, then
+    (only with a contact point) w_B (3) and c_B (3), w_i = w_B - db_g,i."""
     N = X.shape[0]
     j = int(params[0])
+    arm = params.shape[0] > 1
     Y = np.empty((N, 1))
     E = np.empty((3, 3))
     vb = np.empty(3)
     for i in range(N):
         body_velocity(x, X[i], E, vb)
         s = x[NS + j] + X[i, ES + j]
-        Y[i, 0] = z[0] - vb[0] / s
+        u = vb[0]
+        if arm:
+            u += (params[2] - X[i, EBG + 1]) * params[6] - (params[3] - X[i, EBG + 2]) * params[5]
+        Y[i, 0] = z[0] - u / s
     return Y
 
 
@@ -76,6 +86,8 @@ class EncoderModel:
         self.slip_inflation = slip_inflation
         self.max_rejects = max_consecutive_rejects
         self.params = np.array([float(index)])
+        self.contact_B = np.asarray(cfg.contact_point_B_m, dtype=np.float64)
+        self.has_contact_arm = bool(np.any(self.contact_B != 0.0))
         self.modulus = None
         # mutable state (snapshot/restore for the queue's rewind)
         self.last_ticks: int | None = None
@@ -122,9 +134,18 @@ class EncoderModel:
             self.last_ticks, self.last_t = int(ticks), t
             self.last_motion_t = t
 
-    def measurement(self, t: float, ticks: int, bits: int) -> ModelOutput:
+    def _params(self, w_B) -> np.ndarray:
+        if not self.has_contact_arm:
+            return self.params
+        if w_B is None:
+            raise EstimatorError(f"{self.name}: contact_point_B_m = {tuple(self.contact_B)} m is not the body origin, "
+                                 "so the encoder measurement needs the body rate w_B near the stamp (got None)")
+        return np.concatenate([self.params, np.asarray(w_B, dtype=np.float64).reshape(3), self.contact_B])
+
+    def measurement(self, t: float, ticks: int, bits: int, w_B: np.ndarray | None = None) -> ModelOutput:
         """The speed measurement of the increment since the last reading, or a rejection
-        ('first', 'duplicate', 'gap', 'jump') when no increment is fused."""
+        ('first', 'duplicate', 'gap', 'jump') when no increment is fused. w_B: bias-corrected gyro rate
+        near t (rad/s, B), needed when the contact point is not the body origin."""
         if self.last_ticks is None:
             self.last_ticks, self.last_t = int(ticks), t
             self.last_motion_t = t
@@ -150,11 +171,15 @@ class EncoderModel:
         if self.consecutive_rejects >= self.max_rejects:
             var *= self.slip_inflation
             force = True
-        return Measurement(residual, np.array([z]), np.array([[var]]), self.params, force)
+        return Measurement(residual, np.array([z]), np.array([[var]]), self._params(w_B), force)
 
-    def predicted_speed(self, x: np.ndarray) -> float:
+    def predicted_speed(self, x: np.ndarray, w_B: np.ndarray | None = None) -> float:
+        """The speed the encoder should read at the nominal state x (w_B as in :meth:`measurement`)."""
         R = x[Layout.nominal_R].reshape(3, 3)
-        return float((R.T @ x[Layout.nominal_v])[0] / x[Layout.nominal_scale_start + self.index])
+        u = (R.T @ x[Layout.nominal_v])[0]
+        if self.has_contact_arm and w_B is not None:
+            u += float(np.cross(np.asarray(w_B, dtype=np.float64), self.contact_B)[0])
+        return float(u / x[Layout.nominal_scale_start + self.index])
 
     def after_update(self, t: float, accepted: bool, z: float, z_hat: float) -> bool:
         """Slip bookkeeping; returns True if this reading opened a new slip burst."""

@@ -13,6 +13,7 @@ from fusion.models.measurement import Measurement, Rejection
 from fusion.models.nonholonomic import NonholonomicModel
 from fusion.models.wheel_odometry import WheelOdometryModel
 from fusion.models.zupt import ZuptModel
+from fusion.propagator import body_rate_at
 from fusion.state import Layout
 from fusion.updaters.shared import FilterView, SharedUpdate
 
@@ -34,7 +35,7 @@ class KinematicUpdater:
         self.nhc = NonholonomicModel(fc.nonholonomic_sigma_m_s, robot.crawler.axis_offset_m)
         self.zupt = ZuptModel(fc.zupt_velocity_sigma_m_s, imu.rate_hz, imu.gyro_noise_density_rad_s_sqrt_hz,
                               imu.accel_noise_density_m_s2_sqrt_hz)
-        self.wheel = WheelOdometryModel()
+        self.wheel = WheelOdometryModel(robot.wheel_odometry)
         self.use_encoder = "encoder" in sensors
         self.use_nhc = "nonholonomic" in sensors
         self.use_zupt = "zupt" in sensors
@@ -62,7 +63,8 @@ class KinematicUpdater:
         if model is None:
             h.reject(f"encoder:{m.source}", "unknown_source")
             return None
-        out = model.measurement(t, int(m.ticks), int(m.bits))
+        out = model.measurement(t, int(m.ticks), int(m.bits),
+                                w_B=body_rate_at(self.f.imu, t, self.f.x) if model.has_contact_arm else None)
         if isinstance(out, Rejection):
             if out.reason in ("jump", "gap", "duplicate"):
                 h.reject(model.name, out.reason)
@@ -83,7 +85,7 @@ class KinematicUpdater:
         if not h.enabled(model.name, t):
             h.reject(model.name, "switched_off")
             return False
-        z_hat = model.predicted_speed(f.x)
+        z_hat = model.predicted_speed(f.x, body_rate_at(f.imu, t, f.x) if model.has_contact_arm else None)
         nis = None
         if use_nhc and not z.force and h.enabled(model.name, t) and h.enabled("nonholonomic", t):
             # encoder and NHC in one joint update (marginal NIS gated per model)
@@ -135,7 +137,7 @@ class KinematicUpdater:
     # -- wheel odometry -------------------------------------------------------------------
     def wheel_twist(self, m) -> bool:
         """Apply a :class:`pipeodo.core.types.TwistMeasurement`; False if it was unusable."""
-        out = self.wheel.measurement(m)
+        out = self.wheel.measurement(m, body_rate_at(self.f.imu, self.f.t_s, self.f.x))
         if isinstance(out, Rejection):
             self.f.health.reject(self.wheel.name, out.reason)
             return False
