@@ -67,7 +67,12 @@ def command(
     from pipeodo.app.check.result import summary_dict
     from pipeodo.core.config import load_robot
 
-    robot = load_robot(robot_path) if robot_path is not None else None
+    from pipeodo.app.extrinsics import robot_for_log
+    from pipeodo.services.io import open_log
+
+    # the robot: -c or the log's own, with extrinsics from /tf_static where it gives none
+    with open_log(log_path, load_robot(robot_path) if robot_path is not None else None) as lg:
+        robot = robot_for_log(lg)
     opts = CheckOptions(
         trajectory=trajectory,
         ground_truth=ground_truth,

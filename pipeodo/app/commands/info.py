@@ -17,6 +17,7 @@ def command(
     from rich.console import Console
     from rich.table import Table
 
+    from pipeodo.app.extrinsics import describe, robot_for_log
     from pipeodo.core.config import load_robot
     from pipeodo.services.io import open_log
     from pipeodo.services.io.stats import timing
@@ -26,6 +27,7 @@ def command(
     if not console.is_terminal:  # piped or captured: do not squeeze the table to 80 columns
         console = Console(width=160)
     with open_log(log_path, robot) as log:
+        robot_for_log(log)
         stamps = log.stamps()
         cfg = log.robot.health.info
         gap_factor = cfg.gap_periods if gap_factor is None else gap_factor
@@ -51,6 +53,8 @@ def command(
         console.print(table)
         console.print(f"robot: {log.robot.name}")
         console.print(f"duration: {log.duration_s:.3f} s, {log.message_count} messages, {len(log.topics)} topics")
+        for f in log.extrinsics_from_tf:
+            console.print(f"extrinsic from /tf_static: {describe(f)}")
         if log.missing:
             console.print("not in the log: " + ", ".join(f"{k} ({t})" for k, t in log.missing))
         if log.lost:

@@ -54,29 +54,24 @@ def command(
     ),
 ) -> None:
     """Estimate the trajectory of LOG; write OUT/trajectory.tum, OUT/summary.json and an odometry bag."""
+    from pipeodo.app.extrinsics import robot_for_log
     from pipeodo.app.pipeline import run_log
     from pipeodo.core.config import apply_overrides, load_robot
+    from pipeodo.services.io import open_log
 
-    robot = None
-    if config is not None or overrides:
-        if config is not None:
-            robot = load_robot(config)
-        else:
-            from pipeodo.services.io import open_log
-
-            with open_log(log) as lg:
-                robot = lg.robot
+    # the robot: -c or the log's own, then extrinsics from /tf_static where it gives none, then --set
+    with open_log(log, load_robot(config) if config is not None else None) as lg:
+        robot = robot_for_log(lg)
         if overrides:
-            robot = apply_overrides(robot, list(overrides))
-    s = run_log(
-        log,
-        out,
-        robot=robot,
-        sensors=sensors,
-        progress=False if quiet else rich_progress,
-        rates=rates,
-        estimator_options={"refine_window": refine_window},
-    )
+            lg.robot = robot = apply_overrides(robot, list(overrides))
+        s = run_log(
+            lg,
+            out,
+            sensors=sensors,
+            progress=False if quiet else rich_progress,
+            rates=rates,
+            estimator_options={"refine_window": refine_window},
+        )
     nis = ", ".join(
         f"{k} {v['mean']:.2f} (m={v['dim']}, {100 * v['band_fraction']:.0f}% in band)"
         for k, v in s["nis"].items()

@@ -12,7 +12,8 @@ Behaviour on bad input (each is tested):
   warning saying how many messages/seconds were lost (when metadata.yaml still knows the
   totals) or how many bytes of the incomplete tail were dropped; ``log.lost`` keeps the text;
 * a mapped topic whose type in the bag differs from the expected one: LogError naming
-  the topic, the type found and the type expected;
+  the topic, the type found and the type(s) expected (wheel odometry: nav_msgs/Odometry or
+  geometry_msgs/TwistWithCovarianceStamped, :data:`pipeodo.services.io.ros_types.ACCEPTED_TYPES`);
 * a mapped topic absent from the bag: reported (logged at info, ``log.missing``), an error
   only through :meth:`RunLog.require`;
 * NaN/inf in a message: the message **is yielded** (the health monitor must see the
@@ -234,6 +235,8 @@ class RunLog:
                 "%s: topics of the topic map not in the log: %s", path, ", ".join(f"{k}={t}" for k, t in self.missing)
             )
         self._warned: set[tuple[str, str]] = set()
+        # extrinsics taken from /tf_static (pipeodo.app.extrinsics.robot_for_log fills robot and this)
+        self.extrinsics_from_tf: list = []
         self.fast_decode = True  # False: every message through the generic deserialiser (tests, benchmarks)
 
     # ------------------------------------------------------------ set-up
@@ -300,10 +303,10 @@ class RunLog:
             if info is None:
                 continue
             found = rt.normalize_msgtype(info.msgtype)
-            expected = rt.TOPIC_TYPES[key]
-            if found != expected:
+            expected = rt.accepted_types(key)
+            if found not in expected:
                 raise LogError(
-                    f"{self.path}: topic {topic} (topic map '{key}') has type {found}, expected {expected}"
+                    f"{self.path}: topic {topic} (topic map '{key}') has type {found}, expected {' or '.join(expected)}"
                 )
 
     # ------------------------------------------------------------ queries

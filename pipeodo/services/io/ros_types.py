@@ -37,12 +37,25 @@ TOPIC_TYPES: dict[str, str] = {
 
 STRING_TYPE = "std_msgs/msg/String"
 
-# TF frame ids written by pipeodo
+# topic-map keys whose topic may carry another type as well (the converter reads each); the first is
+# the one pipeodo writes (TOPIC_TYPES)
+ACCEPTED_TYPES: dict[str, tuple[str, ...]] = {
+    "wheel_odometry": ("nav_msgs/msg/Odometry", "geometry_msgs/msg/TwistWithCovarianceStamped"),
+}
+
+
+def accepted_types(key: str) -> tuple[str, ...]:
+    """The ROS 2 message types a topic-map key reads (``TOPIC_TYPES[key]`` first)."""
+    return ACCEPTED_TYPES.get(key, (TOPIC_TYPES[key],))
+
+# TF frame ids written by pipeodo (the defaults of robot.topics.frames, pipeodo.core.config.FrameNames)
 FRAME_WORLD = "world"
 FRAME_BODY = "base_link"
+FRAME_IMU = "imu_link"
 FRAME_CAMERA = "camera"
 FRAME_LIDAR = "lidar"
 FRAME_GPS = "gps"
+FRAME_WHEEL_ODOMETRY = "wheel_odom"  # child frame of the simulated wheel odometry when frames.wheel_odometry = ""
 
 
 def normalize_msgtype(msgtype: str) -> str:

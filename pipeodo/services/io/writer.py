@@ -49,16 +49,26 @@ _MCAP_MSG = struct.Struct("<BQHIQQ")
 _MCAP_MSG_FIXED = 2 + 4 + 8 + 8
 
 
+def wheel_odometry_frame(robot: RobotDescription) -> str:
+    """The child frame of the wheel odometry pipeodo writes (``topics.frames.wheel_odometry`` or a default)."""
+    return robot.topics.frames.wheel_odometry or rt.FRAME_WHEEL_ODOMETRY
+
+
 def robot_static_transforms(robot: RobotDescription, t_ns: int) -> list[pt.StaticTransform]:
-    """T_BC and T_BL of the robot as /tf_static entries (base_link -> camera, lidar)."""
+    """The robot's extrinsics as /tf_static entries from the body frame: T_BC, T_BL, T_BI and T_BO
+    (frame names from ``robot.topics.frames``)."""
     import numpy as np
 
+    fr = robot.topics.frames
     out = []
-    for child, ext in ((rt.FRAME_CAMERA, robot.camera.T_BC), (rt.FRAME_LIDAR, robot.lidar.T_BL)):
+    for child, ext in ((fr.camera, robot.camera.T_BC), (fr.lidar, robot.lidar.T_BL), (fr.imu, robot.imu.T_BI),
+                       (wheel_odometry_frame(robot), robot.wheel_odometry.T_BO)):
+        if not child:
+            continue
         out.append(
             pt.StaticTransform(
                 t_ns=int(t_ns),
-                parent=rt.FRAME_BODY,
+                parent=fr.body,
                 child=child,
                 translation=np.array(ext.translation_m, dtype=np.float64),
                 quat_wxyz=np.array(ext.quat_wxyz, dtype=np.float64),
@@ -311,7 +321,8 @@ class LogWriter:
         elif isinstance(msg, pt.Odometry):
             self._put(T.odometry, "nav_msgs/msg/Odometry", msg.t_ns, cv.odometry_to_ros(msg))
         elif isinstance(msg, pt.TwistMeasurement):
-            self._put(T.wheel_odometry, "nav_msgs/msg/Odometry", msg.t_ns, cv.twist_to_ros(msg))
+            self._put(T.wheel_odometry, "nav_msgs/msg/Odometry", msg.t_ns,
+                      cv.twist_to_ros(msg, child_frame_id=wheel_odometry_frame(self.robot)))
         elif isinstance(msg, pt.GpsFix):
             self._put(T.gps, "sensor_msgs/msg/NavSatFix", msg.t_ns, cv.gps_to_ros(msg))
         elif isinstance(msg, pt.CameraIntrinsics):
