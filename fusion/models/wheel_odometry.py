@@ -27,11 +27,18 @@ from pipeodo.core.types import TwistMeasurement
 
 @njit(cache=True)
 def residual(x, X, z, params):
-    """Y[i] = z - R_BO^T (v_B,i + (w_B - db_g,i) x t_BO); params = [R_BO row-major (9), w_B (3), t_BO (3)]."""
+    """Y[i] = z - R_BO^T (v_B,i + (w_B - db_g,i) x t_BO); params = [R_BO row-major (9), w_B (3), t_BO (3)],
+    or fewer values for O = B (``Y[i] = z - v_B,i``)."""
     N = X.shape[0]
     Y = np.empty((N, 3))
     E = np.empty((3, 3))
     vb = np.empty(3)
+    if params.shape[0] < 15:
+        for i in range(N):
+            body_velocity(x, X[i], E, vb)
+            for a in range(3):
+                Y[i, a] = z[a] - vb[a]
+        return Y
     tx, ty, tz = params[12], params[13], params[14]
     for i in range(N):
         body_velocity(x, X[i], E, vb)
@@ -60,7 +67,8 @@ class WheelOdometryModel:
         self.R_BO = T[:3, :3].copy()
         self.t_BO = T[:3, 3].copy()
         self.has_lever_arm = bool(np.any(self.t_BO != 0.0))
-        self._params = np.concatenate([self.R_BO.ravel(), np.zeros(3), self.t_BO])
+        self.is_body = not self.has_lever_arm and bool(np.array_equal(self.R_BO, np.eye(3)))  # O = B
+        self._params = np.zeros(1) if self.is_body else np.concatenate([self.R_BO.ravel(), np.zeros(3), self.t_BO])
 
     def measurement(self, m: TwistMeasurement, w_B: np.ndarray | None = None) -> ModelOutput:
         """The linear twist as a velocity measurement of O's origin, or Rejection('nonfinite').
@@ -72,6 +80,8 @@ class WheelOdometryModel:
         R = R + np.eye(3) * self.floor
         if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))):
             return Rejection("nonfinite")
+        if self.is_body:
+            return Measurement(residual, z, R, self._params)
         params = self._params.copy()
         if w_B is not None:
             params[9:12] = np.asarray(w_B, dtype=np.float64).reshape(3)
