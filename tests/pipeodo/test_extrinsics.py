@@ -151,3 +151,21 @@ def test_a_wrong_wheel_odometry_type_names_both_accepted_types(tmp_path):
     from pipeodo.services.io.ros_types import accepted_types
 
     assert accepted_types("wheel_odometry") == ("nav_msgs/msg/Odometry", "geometry_msgs/msg/TwistWithCovarianceStamped")
+
+
+def test_info_prints_the_extrinsics_from_tf(tmp_path):
+    from typer.testing import CliRunner
+
+    from pipeodo.app.cli import app
+
+    robot = robot_from_toml('[imu.T_BI]\ntranslation_m = [0.0, 0.3, 0.52]\n')
+    with LogWriter(tmp_path / "run", robot) as w:
+        w.write(pt.ImuSample(5_000_000_000, np.zeros(3), np.zeros(3)))
+    toml = tmp_path / "bare.toml"
+    toml.write_text('name = "bare"\n')
+    res = CliRunner().invoke(app, ["info", str(tmp_path / "run"), "-c", str(toml)])
+    assert res.exit_code == 0, res.output
+    assert "extrinsic from /tf_static: imu.T_BI (base_link -> imu_link: t = (0.000, 0.300, 0.520) m" in res.output
+    toml.write_text('[topics.frames]\nimu = "imu"\n')
+    res = CliRunner().invoke(app, ["info", str(tmp_path / "run"), "-c", str(toml)])
+    assert res.exit_code != 0 and "no transform chain from 'base_link'" in str(res.exception)

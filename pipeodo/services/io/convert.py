@@ -414,11 +414,11 @@ class CdrTemplates:
     _POSE = struct.Struct("<7d")
     _CAN = struct.Struct("<I4B8s")
 
-    def __init__(self, store) -> None:
+    def __init__(self, store, imu_frame: str = rt.FRAME_BODY) -> None:
         self.store = store
-        self.imu = bytes(
-            store.serialize_cdr(imu_to_ros(pt.ImuSample(0, np.zeros(3), np.zeros(3))), "sensor_msgs/msg/Imu")
-        )
+        self.imu_frame = imu_frame  # header.frame_id of the IMU messages (the IMU's tf2 frame)
+        self.imu = bytes(store.serialize_cdr(imu_to_ros(pt.ImuSample(0, np.zeros(3), np.zeros(3)), imu_frame),
+                                             "sensor_msgs/msg/Imu"))
         self.pose = bytes(store.serialize_cdr(pose_to_ros(pt.Pose(0, np.array([1.0, 0, 0, 0]), np.zeros(3))),
                                               "geometry_msgs/msg/PoseStamped"))
         self.can = bytes(store.serialize_cdr(can_to_ros(pt.CanFrame(0, 0, b"")), "can_msgs/msg/Frame"))
@@ -472,7 +472,8 @@ class CdrTemplates:
                     rng.standard_normal(4),
                     rng.standard_normal(3),
                 )
-                if bytes(self.imu_cdr(t, g, a)) != bytes(ser(imu_to_ros(pt.ImuSample(t, g, a)), "sensor_msgs/msg/Imu")):
+                imu = ser(imu_to_ros(pt.ImuSample(t, g, a), self.imu_frame), "sensor_msgs/msg/Imu")
+                if bytes(self.imu_cdr(t, g, a)) != bytes(imu):
                     return False
                 if bytes(self.pose_cdr(t, q, p)) != bytes(
                     ser(pose_to_ros(pt.Pose(t, q, p)), "geometry_msgs/msg/PoseStamped")

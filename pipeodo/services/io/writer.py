@@ -8,7 +8,8 @@ of *log time* has passed since the last flush, so a power cut loses at most that
 :mod:`pipeodo.services.io.mcap_scan`). It calls ``McapWriter.close_chunk()`` of rosbags 0.11, and
 checks that it exists at open.
 
-Header stamps are the measurement times and the bag log time equals the stamp. The robot
+Header stamps are the measurement times and the bag log time equals the stamp. IMU messages carry
+the IMU's frame (``topics.frames.imu``) as ``frame_id``: their values are in I, its mounting on /tf_static. The robot
 description (/pipeodo/robot), the extrinsics (/tf_static) and the intrinsics
 (/camera/camera_info) are written first, stamped with the time of the first message
 (or ``t0_ns`` if given).
@@ -138,7 +139,7 @@ class LogWriter:
         # storage has the attributes McapWriter.write updates (rosbags 0.10-0.11).
         from rosbags.rosbag2.writer import CompressionMode
 
-        self._cdr = cv.CdrTemplates(self._store)
+        self._cdr = cv.CdrTemplates(self._store, robot.topics.frames.imu or rt.FRAME_IMU)
         self._fast = (
             self._cdr.self_check()
             and getattr(self._writer, "compression_mode", None) != CompressionMode.MESSAGE
@@ -303,7 +304,7 @@ class LogWriter:
                 self._put_cdr(T.can, "can_msgs/msg/Frame", msg.t_ns, self._cdr.can_cdr(msg))
                 return
         if isinstance(msg, pt.ImuSample):
-            self._put(T.imu, "sensor_msgs/msg/Imu", msg.t_ns, cv.imu_to_ros(msg))
+            self._put(T.imu, "sensor_msgs/msg/Imu", msg.t_ns, cv.imu_to_ros(msg, self._cdr.imu_frame))
         elif isinstance(msg, pt.ImageFrame):
             if msg.kind == "visual":
                 topic = T.camera_visual
