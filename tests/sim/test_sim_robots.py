@@ -203,9 +203,11 @@ def test_a_log_without_freezes_has_no_fault_truth(tmp_path):
 
 
 # sha256 of each topic's raw CDR messages in `pipeodo simulate elbows-12in --duration 10 --sensors imu,can`
-# as the simulator wrote them before issue #13 (commit 89b7890): the defaults keep every reading
+# as the simulator wrote them before issue #13 (commit 89b7890): the defaults keep every reading. /imu/data
+# differs from then only by its header frame_id ("imu_link", the frame the values are in, since rr-frames);
+# its stamps and the six values of all 2001 samples were compared equal to the 89b7890 log
 GOLDEN_10S = {
-    "/imu/data": "e17a6d3336cfdfef848f85ea173bc5aff279bd8b68d622659009949bff005981",
+    "/imu/data": "68fc8f294147a04aa19eae12d2995c49ff0950df40a733c168ced62b0097cf65",
     "/can/rx": "187dcf2ab53bff2f64a57389db09cc12f061487a61f16e25973758de083583c7",
     "/ground_truth/pose": "3e0cd7b19ec6b78a63958bdaaca8ce80af23b43e40be89e14d9304bbb8964776",
     "/ground_truth/imu": "86dda04897c2ea8a2a20040e762be3020045c1b94be12f8cd697b74ddf4aa209",

@@ -8,7 +8,8 @@ of *log time* has passed since the last flush, so a power cut loses at most that
 :mod:`pipeodo.services.io.mcap_scan`). It calls ``McapWriter.close_chunk()`` of rosbags 0.11, and
 checks that it exists at open.
 
-Header stamps are the measurement times and the bag log time equals the stamp. The robot
+Header stamps are the measurement times and the bag log time equals the stamp. IMU messages carry
+the IMU's frame (``topics.frames.imu``) as ``frame_id``: their values are in I, its mounting on /tf_static. The robot
 description (/pipeodo/robot), the extrinsics (/tf_static) and the intrinsics
 (/camera/camera_info) are written first, stamped with the time of the first message
 (or ``t0_ns`` if given).
@@ -49,16 +50,20 @@ _MCAP_MSG = struct.Struct("<BQHIQQ")
 _MCAP_MSG_FIXED = 2 + 4 + 8 + 8
 
 
+def wheel_odometry_frame(robot: RobotDescription) -> str:
+    """The child frame of the wheel odometry pipeodo writes (``topics.frames.wheel_odometry`` or a default)."""
+    return robot.topics.frames.wheel_odometry or rt.FRAME_WHEEL_ODOMETRY
+
+
 def robot_static_transforms(robot: RobotDescription, t_ns: int) -> list[pt.StaticTransform]:
-    """The robot's extrinsics as /tf_static entries, parent ``topics.frames.body``: T_BC and T_BL (camera,
-    lidar), T_BI (imu) and T_BO (wheel odometry), children named by ``robot.topics.frames``; a frame whose
-    name is empty is left out (and one named like the body, whose transform would be to itself)."""
+    """The robot's extrinsics as /tf_static entries from the body frame: T_BC, T_BL, T_BI and T_BO
+    (frame names from ``robot.topics.frames``)."""
     import numpy as np
 
     fr = robot.topics.frames
     out = []
     for child, ext in ((fr.camera, robot.camera.T_BC), (fr.lidar, robot.lidar.T_BL), (fr.imu, robot.imu.T_BI),
-                       (fr.wheel_odometry, robot.wheel_odometry.T_BO)):
+                       (wheel_odometry_frame(robot), robot.wheel_odometry.T_BO)):
         if not child or child == fr.body:
             continue
         out.append(
@@ -134,7 +139,7 @@ class LogWriter:
         # storage has the attributes McapWriter.write updates (rosbags 0.10-0.11).
         from rosbags.rosbag2.writer import CompressionMode
 
-        self._cdr = cv.CdrTemplates(self._store)
+        self._cdr = cv.CdrTemplates(self._store, robot.topics.frames.imu or rt.FRAME_IMU)
         self._fast = (
             self._cdr.self_check()
             and getattr(self._writer, "compression_mode", None) != CompressionMode.MESSAGE
@@ -299,7 +304,7 @@ class LogWriter:
                 self._put_cdr(T.can, "can_msgs/msg/Frame", msg.t_ns, self._cdr.can_cdr(msg))
                 return
         if isinstance(msg, pt.ImuSample):
-            self._put(T.imu, "sensor_msgs/msg/Imu", msg.t_ns, cv.imu_to_ros(msg))
+            self._put(T.imu, "sensor_msgs/msg/Imu", msg.t_ns, cv.imu_to_ros(msg, self._cdr.imu_frame))
         elif isinstance(msg, pt.ImageFrame):
             if msg.kind == "visual":
                 topic = T.camera_visual
@@ -317,7 +322,8 @@ class LogWriter:
         elif isinstance(msg, pt.Odometry):
             self._put(T.odometry, "nav_msgs/msg/Odometry", msg.t_ns, cv.odometry_to_ros(msg))
         elif isinstance(msg, pt.TwistMeasurement):
-            self._put(T.wheel_odometry, "nav_msgs/msg/Odometry", msg.t_ns, cv.twist_to_ros(msg))
+            self._put(T.wheel_odometry, "nav_msgs/msg/Odometry", msg.t_ns,
+                      cv.twist_to_ros(msg, child_frame_id=wheel_odometry_frame(self.robot)))
         elif isinstance(msg, pt.GpsFix):
             self._put(T.gps, "sensor_msgs/msg/NavSatFix", msg.t_ns, cv.gps_to_ros(msg))
         elif isinstance(msg, pt.CameraIntrinsics):
