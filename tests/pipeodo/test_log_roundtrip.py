@@ -63,7 +63,9 @@ def test_robot_extrinsics_and_intrinsics_are_embedded(tmp_path):
         first = [type(m) for m in log.messages()][:3]
     assert first[0] is pt.RobotDescriptionMessage  # robot first, then /tf_static and camera_info
     assert info[0].fx == 201.5 and info[0].model == "equidistant" and info[0].t_ns == 5_000_000_000
-    assert set(tfs) == {"camera", "lidar"} and all(m.parent == "base_link" for m in tfs.values())
+    # the IMU's mounting too (identity here); no wheel-odometry frame without a name in topics.frames
+    assert set(tfs) == {"camera", "lidar", "imu_link"} and all(m.parent == "base_link" for m in tfs.values())
+    np.testing.assert_allclose(tfs["imu_link"].quat_wxyz, [1.0, 0.0, 0.0, 0.0])
     np.testing.assert_allclose(tfs["lidar"].translation, [0.2, 0.01, 0.06])
     np.testing.assert_allclose(tfs["camera"].quat_wxyz, QUAT_B_OPTICAL_WXYZ)
 
