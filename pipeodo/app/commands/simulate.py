@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-_VALID = "imu,can,camera,lidar,gps"
+_VALID = "imu,can,camera,lidar,gps"  # the reference crawler; wheel_odometry on request
 
 
 def _looks_like_run_log(path: Path) -> bool:
@@ -24,7 +24,8 @@ def command(
     out: Path = typer.Option(..., "-o", "--out", help="Run log directory to create (rosbag2/MCAP)."),
     duration: Optional[float] = typer.Option(None, "--duration", help="Simulate only the first S seconds."),
     sensors: str = typer.Option(
-        _VALID, "--sensors", help="Comma-separated sensors to simulate; ground truth is always written."
+        _VALID, "--sensors", help="Comma-separated sensors to simulate (also wheel_odometry, as nav_msgs/Odometry); "
+        "ground truth is always written."
     ),
     seed: Optional[int] = typer.Option(
         None, "--seed", help="Random seed (default: the scenario's); same seed, same log."
@@ -37,7 +38,7 @@ def command(
 
     selected = parse_sensors(sensors)
     if not selected:
-        raise ConfigError(f"--sensors: no sensor given; valid: {_VALID}")
+        raise ConfigError(f"--sensors: no sensor given; valid: {_VALID},wheel_odometry")
     if out.exists():
         if not force:
             raise LogError(f"{out}: exists already; pass --force to replace it")
