@@ -52,8 +52,9 @@ PERCEPTION = ("visual_velocity", "cylinder_axis", "icp")
 ALL_SENSORS = BASE_SENSORS + PERCEPTION
 # queue: (health source, rank among equal stamps, sensor that must be on, source in the key?)
 _ROUTES = {
-    EncoderReading: ("encoder", 0, ("encoder", "zupt"), True),
-    TwistMeasurement: ("wheel_odometry", 1, ("wheel_odometry",), False),
+    EncoderReading: ("encoder", 0, ("encoder", "zupt", "nonholonomic"), True),
+    # a twist is fused with "wheel_odometry"; with "zupt" / "nonholonomic" it is also their witness
+    TwistMeasurement: ("wheel_odometry", 1, ("wheel_odometry", "zupt", "nonholonomic"), False),
     BodyVelocity: ("visual_velocity", 2, ("visual_velocity",), True),
     CylinderAxisObservation: ("cylinder_axis", 3, ("cylinder_axis",), True),
     RelativePose: ("icp", 4, ("icp",), True),
@@ -85,7 +86,9 @@ class Estimator(EstimateQueries):
             raise EstimatorError(f"unknown sensor(s) {sorted(unknown)}; expected a subset of {list(ALL_SENSORS)}")
         # clone slots: straight pipe (slot 0, as StraightPipeModel expects), cylinder reference, ICP scan
         slots = [s for s in ("straight_pipe", "cylinder_axis", "icp") if s in self.sensors]
-        self.layout = Layout(n_encoders=len(robot.encoders), n_clones=len(slots), accel_scale=estimate_accel_scale)
+        wheel_scale = "wheel_odometry" in self.sensors and robot.wheel_odometry.scale_prior_sigma > 0.0
+        self.layout = Layout(n_encoders=len(robot.encoders), n_clones=len(slots), accel_scale=estimate_accel_scale,
+                             wheel_scale=wheel_scale)
         self.max_lag_ns = round(fc.max_lag_s * 1e9)
         self.health = Health()
         self.queue = MeasurementQueue(self.max_lag_ns)
@@ -259,6 +262,7 @@ class Estimator(EstimateQueries):
         if start is None:
             return
         self.x, self.P, self.t_s = start
+        self.kinematics.prior(self.P)  # the wheel-odometry scale's prior (the initialiser sets the rest)
         self.initialised = True
         self._next_tick_ns = (self._ns(self.t_s) // self.tick_ns + 1) * self.tick_ns
         self.propagator.k = max(0, int(np.searchsorted(self.imu.t[: self.imu.n], self.t_s, side="right")) - 1)
@@ -305,6 +309,7 @@ class Estimator(EstimateQueries):
                         self.kinematics.set_reference(t, m.source, int(m.ticks))
                 else:
                     self._propagate_to(t)
+                    self.kinematics.tick(t)  # IMU-only stillness when no speed sensor speaks
                 self._save()
                 applied = True
                 continue
@@ -343,7 +348,9 @@ class Estimator(EstimateQueries):
             if link is not None:
                 link.add("vel", self._ns(t), lambda tn: link.window.add_body_velocity(tn, z.z, z.R))
         elif isinstance(m, TwistMeasurement):
-            odometry = self.kinematics.wheel_twist(m)
+            odometry = self.kinematics.wheel_twist(t, m)
+            if odometry and self.straight is not None and not self.kinematics.encoder_present(t):
+                self.straight.step(t)  # the twist is the speed sensor: straight-pipe steps at its rate
         elif isinstance(m, CylinderAxisObservation):
             odometry = False
             if self.perception.cylinder_axis(t, m) and link is not None:
@@ -393,7 +400,14 @@ class Estimator(EstimateQueries):
         self._save()
 
     def stats(self) -> dict:
+        """The health summary (:meth:`fusion.health.Health.summary`) with ``fused`` the accepted updates per
+        model (only models with at least one), ``fused_models`` their sorted names (what was actually
+        fused, whatever the sensor set allowed), ``stillness`` the stillness detections per trigger
+        (encoder, twist, imu), rewinds, refinement, and the state summary."""
         s = self.health.summary()
+        s["fused"] = {k: v for k, v in s["fused"].items() if v > 0}
+        s["fused_models"] = sorted(s["fused"])
+        s["stillness"] = dict(self.kinematics.stillness.fired)
         s["rewinds"] = self.rewinds
         if self.link is not None:
             s["refinement"] = self.link.stats()

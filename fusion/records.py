@@ -176,10 +176,15 @@ def relative_motion(R0, p0, S0, R1, p1, S1):
 
 
 def state_summary(x: np.ndarray, P: np.ndarray, layout: Layout) -> dict:
-    """Biases and encoder scales (with the scales' sigmas) of a state, as lists for JSON."""
-    return {
+    """Biases and speed-sensor scales (with the scales' sigmas) of a state, as lists for JSON; the
+    wheel-odometry scale (true / reported speed) only when the state carries it."""
+    out = {
         "b_g": x[layout.nominal_b_g].tolist(),
         "b_a": x[layout.nominal_b_a].tolist(),
         "encoder_scale": x[layout.nominal_scale].tolist(),
         "sigma_encoder_scale": np.sqrt(np.diag(P)[layout.scale]).tolist(),
     }
+    if layout.wheel_scale:
+        out["wheel_odometry_scale"] = float(x[layout.nominal_wheel_scale])
+        out["sigma_wheel_odometry_scale"] = float(np.sqrt(P[layout.wheel_scale_index, layout.wheel_scale_index]))
+    return out

@@ -5,10 +5,12 @@ Nominal state (one flat float64 array ``x``, preallocated, numba-friendly):
     x[0:9]    R_WB, row-major            x[9:12]  p_WB        x[12:15] v_W
     x[15:18]  b_g (gyro bias, rad/s)     x[18:21] b_a (accelerometer bias, m/s^2)
     x[21:21+E]  encoder scale s_e = true metres per tick / nominal metres per tick
+    then, if ``wheel_scale``, the wheel-odometry speed scale s_w = true speed / reported speed
+    (one more scale state right after the encoders'; ``S = E + wheel_scale`` scale states in all)
     then C clone slots of a past pose, 12 each: R (9, row-major), p (3)
     then, if ``accel_scale``, k_a (3): accelerometer scale errors, f_m - b_a = (1 + k_a) * f
 
-Error state (tangent space, dimension ``n = 15 + E + 6 C``), right perturbation as in
+Error state (tangent space, dimension ``n = 15 + S + 6 C``), right perturbation as in
 :mod:`pipeodo.core.lie`:
 
     R = R_hat @ Exp(dtheta), p = p_hat + dp, v = v_hat + dv, b = b_hat + db, s = s_hat + ds,
@@ -43,24 +45,41 @@ class Layout:
     n_encoders: int = 1
     n_clones: int = 0
     accel_scale: bool = False
+    wheel_scale: bool = False
+
+    @property
+    def n_scales(self) -> int:
+        """Scale states of the speed sensors: the encoders', then wheel odometry's if carried. The
+        compiled kernels (plus/minus, the update) take this count as their ``n_enc``."""
+        return self.n_encoders + (1 if self.wheel_scale else 0)
 
     @property
     def nominal_dim(self) -> int:
-        return NS + self.n_encoders + 12 * self.n_clones + (3 if self.accel_scale else 0)
+        return NS + self.n_scales + 12 * self.n_clones + (3 if self.accel_scale else 0)
 
     @property
     def dim(self) -> int:
-        return ES + self.n_encoders + 6 * self.n_clones + (3 if self.accel_scale else 0)
+        return ES + self.n_scales + 6 * self.n_clones + (3 if self.accel_scale else 0)
 
     @property
     def nominal_k_a(self) -> int:
         """Nominal index of k_a (-1 without accelerometer scale states)."""
-        return NS + self.n_encoders + 12 * self.n_clones if self.accel_scale else -1
+        return NS + self.n_scales + 12 * self.n_clones if self.accel_scale else -1
 
     @property
     def k_a(self) -> slice:
-        a = ES + self.n_encoders + 6 * self.n_clones
+        a = ES + self.n_scales + 6 * self.n_clones
         return slice(a, a + 3) if self.accel_scale else slice(a, a)
+
+    @property
+    def nominal_wheel_scale(self) -> int:
+        """Nominal index of the wheel-odometry speed scale (-1 without it)."""
+        return NS + self.n_encoders if self.wheel_scale else -1
+
+    @property
+    def wheel_scale_index(self) -> int:
+        """Error-state index of the wheel-odometry speed scale (-1 without it)."""
+        return ES + self.n_encoders if self.wheel_scale else -1
 
     # error-state slices
     theta = slice(ETH, ETH + 3)
@@ -83,20 +102,22 @@ class Layout:
 
     @property
     def scale(self) -> slice:
+        """The encoders' scale states (error state; wheel odometry's is :attr:`wheel_scale_index`)."""
         return slice(ES, ES + self.n_encoders)
 
     def clone(self, i: int) -> slice:
         """Error-state slice [dtheta_c, dp_c] of clone slot i."""
-        a = ES + self.n_encoders + 6 * i
+        a = ES + self.n_scales + 6 * i
         return slice(a, a + 6)
 
     def nominal_clone(self, i: int) -> slice:
-        a = NS + self.n_encoders + 12 * i
+        a = NS + self.n_scales + 12 * i
         return slice(a, a + 12)
 
     def names(self) -> list[str]:
         out = [f"{b}_{a}" for b in ("theta", "p", "v", "bg", "ba") for a in "xyz"]
         out += [f"scale_{i}" for i in range(self.n_encoders)]
+        out += ["scale_wheel_odometry"] if self.wheel_scale else []
         for c in range(self.n_clones):
             out += [f"clone{c}_{b}_{a}" for b in ("theta", "p") for a in "xyz"]
         if self.accel_scale:
@@ -105,10 +126,10 @@ class Layout:
 
 
 def new_nominal(layout: Layout) -> np.ndarray:
-    """Identity attitude, zero position, velocity and biases, unit encoder scales."""
+    """Identity attitude, zero position, velocity and biases, unit encoder and wheel scales."""
     x = np.zeros(layout.nominal_dim)
     x[NR:NR + 9] = np.eye(3).ravel()
-    x[NS:NS + layout.n_encoders] = 1.0
+    x[NS:NS + layout.n_scales] = 1.0
     for c in range(layout.n_clones):
         s = layout.nominal_clone(c)
         x[s.start:s.start + 9] = np.eye(3).ravel()
@@ -182,13 +203,13 @@ def minus(x1, x2, n_enc, n_clones):
 def plus(x: np.ndarray, dx: np.ndarray, layout: Layout) -> np.ndarray:
     """Return x (+) dx (copy)."""
     y = np.array(x, dtype=np.float64, copy=True)
-    plus_inplace(y, np.ascontiguousarray(dx, dtype=np.float64), layout.n_encoders, layout.n_clones)
+    plus_inplace(y, np.ascontiguousarray(dx, dtype=np.float64), layout.n_scales, layout.n_clones)
     return y
 
 
 def state_minus(x1: np.ndarray, x2: np.ndarray, layout: Layout) -> np.ndarray:
     """Return x1 (-) x2."""
-    return minus(np.ascontiguousarray(x1), np.ascontiguousarray(x2), layout.n_encoders, layout.n_clones)
+    return minus(np.ascontiguousarray(x1), np.ascontiguousarray(x2), layout.n_scales, layout.n_clones)
 
 
 @njit(cache=True)

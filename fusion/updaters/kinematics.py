@@ -1,10 +1,12 @@
-"""Kinematic updates at the encoder rate: the CAN encoders' speed, the non-holonomic constraint
-(joint with the main encoder's speed when both are due), the zero-velocity and zero-rate
-updates when encoder and IMU both say the crawler stands still, and wheel-odometry twists."""
+"""Kinematic updates of the speed sensors: the CAN encoders' speed and wheel-odometry twists (with
+their scale and slip checks), the non-holonomic constraint (joint with the main encoder's speed when
+both are due, at the twist rate when the twist is the speed sensor and does not carry it itself), and
+the stillness updates (:class:`fusion.updaters.stillness.StillnessUpdater`) that they trigger."""
 
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 
 import numpy as np
 
@@ -12,42 +14,73 @@ from fusion.models.encoder import EncoderModel
 from fusion.models.measurement import Measurement, Rejection
 from fusion.models.nonholonomic import NonholonomicModel
 from fusion.models.wheel_odometry import WheelOdometryModel
-from fusion.models.zupt import ZuptModel
+from fusion.models.wheel_slip import WheelSlip
+from fusion.models.wheel_speed_scale import predicted_twist, residual, twist_params
 from fusion.state import Layout
 from fusion.updaters.shared import FilterView, SharedUpdate
+from fusion.updaters.stillness import ZARU_MIN_SAMPLES, StillnessUpdater, twist_noise
 
+__all__ = ["ZARU_MIN_SAMPLES", "KinematicUpdater"]
 log = logging.getLogger(__name__)
 
-ZARU_MIN_SAMPLES = 10  # fresh gyro samples a zero-rate update needs
+_B_G = Layout.nominal_b_g
 _B_GX = Layout.nominal_b_g.start  # nominal index of the gyro bias about body x
 
 
 class KinematicUpdater:
-    """sensors: the estimator's sensor set ("encoder", "nonholonomic", "zupt" used here)."""
+    """sensors: the estimator's sensor set ("encoder", "wheel_odometry", "nonholonomic", "zupt" used here).
+    A twist is fused as a velocity only with "wheel_odometry"; with "zupt" or "nonholonomic" alone it is
+    a stillness witness and the trigger of the constraint."""
 
     def __init__(self, f: FilterView, update: SharedUpdate, robot, sensors: set[str]):
-        fc, imu = robot.filter, robot.imu
+        fc = robot.filter
         self.f = f
         self.update = update
         self.encoders = {e.name: EncoderModel(e, i) for i, e in enumerate(robot.encoders)}
-        self.main_encoder = robot.encoders[0].name
+        self.main_encoder = robot.encoders[0].name if robot.encoders else ""
         self.nhc = NonholonomicModel(fc.nonholonomic_sigma_m_s, robot.crawler.axis_offset_m)
-        self.zupt = ZuptModel(fc.zupt_velocity_sigma_m_s, imu.rate_hz, imu.gyro_noise_density_rad_s_sqrt_hz,
-                              imu.accel_noise_density_m_s2_sqrt_hz)
-        self.wheel = WheelOdometryModel()
+        self.stillness = StillnessUpdater(f, update, robot, self.encoders)
+        wo = robot.wheel_odometry
+        self.wheel = WheelOdometryModel(wo.velocity_sigma_floor_m_s)  # rr-frames: WheelOdometryModel(wo)
+        self.wheel_T_BO = wo.T_BO.matrix()
+        self.wheel_floor_m_s = wo.velocity_sigma_floor_m_s
+        self.wheel_rate_window_s = min(0.1, 1.0 / wo.rate_hz)
+        self.wheel_scale_sigma = wo.scale_prior_sigma
+        self.slip = WheelSlip(wo.rate_hz)
         self.use_encoder = "encoder" in sensors
+        self.use_wheel = "wheel_odometry" in sensors
         self.use_nhc = "nonholonomic" in sensors
         self.use_zupt = "zupt" in sensors
-        self.zaru_t = -np.inf  # newest gyro sample used by a zero-rate update
+
+    zupt = property(lambda self: self.stillness.zupt)
+
+    def prior(self, P: np.ndarray) -> None:
+        """Write the priors of this updater's states into a fresh covariance (the wheel-odometry scale)."""
+        i = self.f.layout.wheel_scale_index
+        if i >= 0:
+            P[i, :] = 0.0
+            P[:, i] = 0.0
+            P[i, i] = self.wheel_scale_sigma ** 2
 
     # -- rewind ---------------------------------------------------------------------------
     def snapshot(self) -> tuple:
-        return tuple(e.snapshot() for e in self.encoders.values()), self.zaru_t
+        return tuple(e.snapshot() for e in self.encoders.values()), self.stillness.snapshot(), self.slip.snapshot()
 
     def restore(self, s: tuple) -> None:
-        encs, self.zaru_t = s
+        encs, still, slip = s
         for e, es in zip(self.encoders.values(), encs):
             e.restore(es)
+        self.stillness.restore(still)
+        self.slip.restore(slip)
+
+    def encoder_present(self, t: float) -> bool:
+        """True while a CAN encoder speaks (read within the stillness detector's silence)."""
+        return bool(self.stillness.present_encoders(t))
+
+    def tick(self, t: float) -> None:
+        """On the estimator's propagation tick grid: IMU-only stillness (when no speed sensor speaks)."""
+        if self.use_zupt:
+            self.stillness.on_tick(t)
 
     # -- encoders -------------------------------------------------------------------------
     def set_reference(self, t: float, source: str, ticks: int) -> None:
@@ -73,7 +106,7 @@ class KinematicUpdater:
         if use_nhc and not done_nhc:
             self.update("nonholonomic", self.nhc.measurement(self._roll_rate(t)))
         if self.use_zupt:
-            self._zero_velocity(t, model)
+            self.stillness.on_encoder(t, model)
         return model
 
     def _encoder_update(self, t: float, model: EncoderModel, z: Measurement, use_nhc: bool) -> bool:
@@ -112,32 +145,65 @@ class KinematicUpdater:
             return 0.0
         return float(f.imu.g[i0:i1, 0].sum()) / (i1 - i0) - float(f.x[_B_GX])  # sum / n: a third of mean()'s cost
 
-    def _zero_velocity(self, t: float, model: EncoderModel) -> None:
-        """ZUPT when encoder and IMU both stand still for the window; ZARU on fresh samples."""
-        zu = self.zupt
-        still = model.still_for(t)
-        if still < zu.window_s:
-            return
+    def _body_rate(self, t: float) -> np.ndarray:
+        """Mean body rate (gyro minus bias) over the twist's lever-arm window up to t (0 without a lever arm)."""
+        if not np.any(self.wheel_T_BO[:3, 3]):
+            return np.zeros(3)
         f = self.f
-        b = f.imu
         i1 = f.k + 1
-        i0 = max(0, int(np.searchsorted(b.t[:i1], t - zu.window_s)))
-        if not zu.is_stationary(still, b.g[i0:i1], b.a[i0:i1]):
-            return
-        self.update("zupt", zu.measurement())
-        # zero-rate update on samples not used by the previous one
-        if t - self.zaru_t >= zu.window_s:
-            j0 = max(i0, int(np.searchsorted(b.t[:i1], self.zaru_t, side="right")))
-            if i1 - j0 >= ZARU_MIN_SAMPLES:
-                self.update("zaru", zu.rate_measurement(b.g[j0:i1]))
-                self.zaru_t = b.t[i1 - 1]
+        i0 = int(f.imu.t[:i1].searchsorted(t - self.wheel_rate_window_s))
+        i0 = min(i0, i1 - 1)
+        if i1 <= 0:
+            return np.zeros(3)
+        return f.imu.g[i0:i1].sum(axis=0) / (i1 - i0) - f.x[_B_G]
 
     # -- wheel odometry -------------------------------------------------------------------
-    def wheel_twist(self, m) -> bool:
-        """Apply a :class:`pipeodo.core.types.TwistMeasurement`; False if it was unusable."""
+    def _twist_measurement(self, m, w_B: np.ndarray):
+        """The twist as a measurement of v_O / s_w (:mod:`fusion.models.wheel_speed_scale`), or a Rejection.
+
+        Local adapter: the noise (covariance floored) and the rejection come from WheelOdometryModel;
+        the residual with lever arm and scale from wheel_speed_scale (see docs/estimator.md)."""
         out = self.wheel.measurement(m)
+        if isinstance(out, Rejection):
+            return out
+        j = self.f.layout.nominal_wheel_scale if self.use_wheel else -1
+        return Measurement(residual, out.z, out.R, twist_params(j, self.wheel_T_BO, w_B))
+
+    def wheel_twist(self, t: float, m) -> bool:
+        """Apply a :class:`pipeodo.core.types.TwistMeasurement`: fused with "wheel_odometry", and a
+        stillness witness and NHC trigger; False if it was unusable."""
+        out = self._twist_measurement(m, self._body_rate(t))
         if isinstance(out, Rejection):
             self.f.health.reject(self.wheel.name, out.reason)
             return False
-        self.update(self.wheel.name, out)
+        self.stillness.twist_witness(t, out.z, twist_noise(m.covariance, self.wheel_floor_m_s))
+        if self.use_wheel:
+            self._twist_update(t, out)
+        # the NHC: a fused twist carries it in its own lateral components unless its covariance says it
+        # does not measure them; with a CAN encoder present the encoder's readings apply it
+        nhc_var = self.nhc.R[0, 0]
+        lateral_measured = self.use_wheel and max(out.R[1, 1], out.R[2, 2]) <= nhc_var
+        if self.use_nhc and not lateral_measured and not self.encoder_present(t):
+            self.update("nonholonomic", self.nhc.measurement(self._roll_rate(t)))
+        if self.use_zupt:
+            self.stillness.on_twist(t)
         return True
+
+    def _twist_update(self, t: float, z: Measurement) -> None:
+        """The gated twist update with its slip bookkeeping (bursts are not fused)."""
+        f, sl, name = self.f, self.slip, self.wheel.name
+        h = f.health
+        if not h.enabled(name, t):
+            h.reject(name, "switched_off")
+            return
+        if sl.in_slip(t):
+            h.reject(name, "slip")
+            return
+        z_hat = predicted_twist(f.x, f.layout.dim, z.params)
+        if sl.force_due:
+            z = replace(z, R=z.R * sl.inflation, force=True)
+        res = self.update(name, z)
+        if sl.after_update(t, res.accepted, float(np.linalg.norm(z.z)), float(np.linalg.norm(z_hat))):
+            log.debug("slip burst on %s at t=%.3f s", name, t)
+        if sl.in_slip(t):
+            h.interval(name, "slip", sl.burst_t0, sl.slip_until)

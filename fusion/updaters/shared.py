@@ -32,7 +32,7 @@ class SharedUpdate:
     def __init__(self, f: FilterView, gate_probability: float):
         self.f = f
         self.weights = merwe_weights(f.layout.dim)
-        self.n_enc = f.layout.n_encoders
+        self.n_enc = f.layout.n_scales  # every scale state (encoders, wheel odometry)
         self.n_clones = f.layout.n_clones
         self.gate_p = gate_probability
 

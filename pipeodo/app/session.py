@@ -115,6 +115,8 @@ class SessionPlan:
             sensors is None or "camera" in str(sensors) or "visual_velocity" in chosen)
         fe = [n for n in PERCEPTION_MODELS if n in chosen] + (["ring"] if want_ring else [])
         twist = "wheel_odometry" in chosen and robot.topics.wheel_odometry in topics
+        if robot.topics.wheel_odometry not in topics:
+            chosen.discard("wheel_odometry")  # no twist to fuse: no wheel-scale state, not listed as fused
         return cls(frozenset(chosen), tuple(fe), twist)
 
     @property
