@@ -203,7 +203,7 @@ class KinematicUpdater:
         if sl.force_due:
             z = replace(z, R=z.R * sl.inflation, force=True)
         res = self.update(name, z)
-        if sl.after_update(t, res.accepted, float(np.linalg.norm(z.z)), float(np.linalg.norm(z_hat))):
+        if sl.after_update(t, res.accepted, float(z.z[0]), float(z_hat[0]), float(np.sqrt(z.R[0, 0]))):
             log.debug("slip burst on %s at t=%.3f s", name, t)
         if sl.in_slip(t):
             h.interval(name, "slip", sl.burst_t0, sl.slip_until)

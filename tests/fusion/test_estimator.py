@@ -248,7 +248,8 @@ def test_accelerometer_scale_states(robot):
     assert np.all(np.abs(ka - [0.004, -0.003, 0.0]) < 3 * 3e-3)
     err, _, _ = _pos_err(est, run)
     assert np.linalg.norm(err[-1]) < 0.05 * run.s_m[-1] + 0.02
-    assert est.layout.dim == 16 + 3 and len(est.layout.names()) == est.layout.dim
+    # 15 core + encoder scale + wheel-odometry scale ("wheel_odometry" is among the sensors) + k_a
+    assert est.layout.dim == 16 + 1 + 3 and len(est.layout.names()) == est.layout.dim
 
 
 def test_stuck_and_saturated_imu_reported(robot):
