@@ -151,10 +151,9 @@ class KinematicUpdater:
             return np.zeros(3)
         f = self.f
         i1 = f.k + 1
-        i0 = int(f.imu.t[:i1].searchsorted(t - self.wheel_rate_window_s))
-        i0 = min(i0, i1 - 1)
         if i1 <= 0:
             return np.zeros(3)
+        i0 = min(int(f.imu.t[:i1].searchsorted(t - self.wheel_rate_window_s)), i1 - 1)  # at least one sample
         return f.imu.g[i0:i1].sum(axis=0) / (i1 - i0) - f.x[_B_G]
 
     # -- wheel odometry -------------------------------------------------------------------

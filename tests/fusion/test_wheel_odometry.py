@@ -131,3 +131,32 @@ def test_straight_pipe_steps_on_twists_without_encoders(robot):
     run = make_ground_run(robot, seed=3, stops=(), turns="none")
     s = _run(robot, run, ("imu", "wheel_odometry", "zupt", "nonholonomic", "straight_pipe")).stats()
     assert s["fused"].get("straight_pipe", 0) > 20
+
+
+def test_late_twists_within_the_lag_give_the_same_trajectory(robot):
+    """Twists arriving up to 0.2 s late rewind and replay: stillness, slip and scale states come back
+    with the snapshots (the run has a stop and a slip burst)."""
+    run = make_ground_run(robot, 34.0, seed=4, stops=((18.0, 26.0),), slip=((10.0, 11.0),))
+    ms = run.measurements()
+    sensors = ("imu", "wheel_odometry", "zupt", "nonholonomic")
+    ref = Estimator(robot, sensors=sensors)
+    for m in ms:
+        ref.feed(m)
+    ref.flush()
+    rng = np.random.default_rng(0)
+    delay = np.array([0.0 if isinstance(m, type(run.imu[0])) else rng.uniform(0, 0.8 * robot.filter.max_lag_s)
+                      for m in ms]) * 1e9
+    arrival = np.array([m.t_ns for m in ms]) + delay
+    est = Estimator(robot, sensors=sensors)
+    for i in np.argsort(arrival, kind="stable"):
+        est.feed(ms[i])
+    est.flush()
+    t0, p0, q0 = ref.trajectory_arrays()
+    t1, p1, q1 = est.trajectory_arrays()
+    np.testing.assert_array_equal(t0, t1)
+    np.testing.assert_allclose(p1, p0, atol=1e-9)
+    np.testing.assert_allclose(q1, q0, atol=1e-9)
+    s0, s1 = ref.stats(), est.stats()
+    assert s1["rewinds"] > 0 and s1["fused"] == s0["fused"] and s1["stillness"] == s0["stillness"]
+    assert s1["intervals"] == s0["intervals"]
+    assert s0["rejected"].get("wheel_odometry:slip", 0) > 0 and s0["stillness"]["twist"] > 0
