@@ -55,11 +55,12 @@ def _quantise(x, lsb):
 
 def make_ground_run(robot, duration_s=45.0, *, seed=0, v0=0.3, stops=((18.0, 28.0),), turn_rate=0.08,
                     vibration=0.0, wheel_scale_error=0.01, wheel_noise=0.005, slip=(), slip_fraction=0.5,
-                    bias_walk=None, gyro_bias=(0.001, -0.001, 0.002), turns="wave") -> GroundRun:
+                    bias_walk=None, gyro_bias=(0.001, -0.001, 0.002), turns="wave", T_BO=None) -> GroundRun:
     """vibration: accelerometer vibration amplitude (m/s^2) while moving (gyro: a tenth, rad/s), a sum of
     three sines at 11-23 Hz with random phases plus white noise; bias_walk: the gyro-bias random-walk
     density (default the robot's); turns: "wave" (turn rate turn_rate sin(2 pi t / 17 s)), "steady"
-    (turn_rate throughout the drive) or "none"."""
+    (turn_rate throughout the drive) or "none"; T_BO: the twists report the velocity of O's origin in O
+    (robot.wheel_odometry.T_BO's convention; None: O = B)."""
     rng = np.random.default_rng(seed)
     imu = robot.imu
     dt = 1.0 / imu.rate_hz
@@ -101,8 +102,14 @@ def make_ground_run(robot, duration_s=45.0, *, seed=0, v0=0.3, stops=((18.0, 28.
     reported = vs * (1.0 + wheel_scale_error) * np.where(slipping, 1.0 + slip_fraction, 1.0)
     cov = np.diag([wheel_noise ** 2] * 3 + [1e-4] * 3)
     tws = []
+    T = np.eye(4) if T_BO is None else np.asarray(T_BO, dtype=float)
+    rw = np.interp(tw, t, r)
     for k, tk in enumerate(tw):
         noise = rng.normal(0, wheel_noise, 3) if vs[k] > 1e-6 else np.zeros(3)  # a parked wheel reads 0
-        v_B = np.array([reported[k], 0.0, 0.0]) + noise
+        if T_BO is None:
+            v_B = np.array([reported[k], 0.0, 0.0]) + noise
+        else:  # scale and slip as a wheel-radius error: the whole reported twist
+            v_O = T[:3, :3].T @ (np.array([vs[k], 0.0, 0.0]) + np.cross([0.0, 0.0, rw[k]], T[:3, 3]))
+            v_B = v_O * (reported[k] / vs[k] if vs[k] > 1e-6 else 1.0) + noise
         tws.append(TwistMeasurement(T0_NS + int(round(tk * 1e9)), v_B, np.zeros(3), cov))
     return GroundRun(t, psi, p, v, b_g, ims, tws, moving)

@@ -160,3 +160,22 @@ def test_late_twists_within_the_lag_give_the_same_trajectory(robot):
     assert s1["rewinds"] > 0 and s1["fused"] == s0["fused"] and s1["stillness"] == s0["stillness"]
     assert s1["intervals"] == s0["intervals"]
     assert s0["rejected"].get("wheel_odometry:slip", 0) > 0 and s0["stillness"]["twist"] > 0
+
+
+def test_twists_of_a_rotated_offset_frame_are_read_through_T_BO(robot):
+    """Twists of a frame O yawed -90 deg, 0.3 m beside and 0.5 m above B: with T_BO in the robot the
+    track is as good as with twists of B; ignoring T_BO is far worse (the lever arm in turns, the axes)."""
+    from pipeodo.core.config import Extrinsic
+
+    q = (np.cos(-np.pi / 4), 0.0, 0.0, np.sin(-np.pi / 4))
+    ext = Extrinsic(translation_m=(0.0, 0.3, 0.5), quat_wxyz=q)
+    r_o = robot.model_copy(update={"wheel_odometry": robot.wheel_odometry.model_copy(update={"T_BO": ext})})
+    sensors = ("imu", "wheel_odometry", "zupt", "nonholonomic")
+    for seed in SEEDS:
+        kw = dict(seed=seed, stops=((18.0, 24.0),), turn_rate=0.3)
+        run_b = make_ground_run(robot, **kw)
+        run_o = make_ground_run(robot, **kw, T_BO=ext.matrix())
+        e_b = _final_error(_run(robot, run_b, sensors), run_b)
+        e_o = _final_error(_run(r_o, run_o, sensors), run_o)
+        assert e_o < 1.2 * e_b + 0.02, (seed, e_o, e_b)
+    assert _final_error(_run(robot, run_o, sensors), run_o) > 3.0 * e_b
