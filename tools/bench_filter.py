@@ -18,6 +18,7 @@ import numpy as np
 
 from fusion.estimator import Estimator
 from fusion.models import wheel_odometry
+from fusion.models.wheel_speed_scale import twist_params
 from fusion.sigma_points import merwe_weights
 from fusion.synthetic import make_run
 from fusion.update import unscented_update
@@ -65,10 +66,11 @@ def main(argv=None) -> int:
     z = np.array([0.3, 0.0, 0.0])
     R = np.eye(3) * 1e-4
     reps = 2000
+    twist_at_b = twist_params(-1, np.eye(4), np.zeros(3))
     t0 = time.perf_counter()
     for _ in range(reps):
         xx, PP = x.copy(), P.copy()
-        unscented_update(xx, PP, w, 1, 0, wheel_odometry.residual, z, R, 1e9, np.zeros(1))
+        unscented_update(xx, PP, w, 1, 0, wheel_odometry.residual, z, R, 1e9, twist_at_b)
     ours = (time.perf_counter() - t0) / reps
     t0 = time.perf_counter()
     xv = np.zeros(n)

@@ -15,7 +15,7 @@ from fusion import lever_arm
 from fusion.estimator import Estimator
 from fusion.models.encoder import EncoderModel
 from fusion.models.wheel_odometry import WheelOdometryModel
-from fusion.models.wheel_odometry import residual as wheel_residual
+from fusion.models.wheel_speed_scale import residual as wheel_residual
 from fusion.propagator import Propagator
 from fusion.state import EBG, EP, ETH, EV, Layout, plus, state_minus
 from pipeodo.core.config import EncoderConfig, Extrinsic, RobotDescription, WheelOdometryConfig

@@ -6,12 +6,16 @@ import pytest
 from fusion.models import encoder, nonholonomic, wheel_odometry, zupt
 from fusion.models.encoder import EncoderModel
 from fusion.models.measurement import Measurement, Rejection
+from fusion.models.wheel_speed_scale import twist_params
 from fusion.sigma_points import merwe_weights, sigma_points
 from fusion.state import Layout, new_nominal
 from pipeodo.core.config import RobotDescription
 from pipeodo.core.lie import so3_exp
 from pipeodo.core.types import TwistMeasurement
 
+
+# the twist residual's params for O = B, no speed-scale state, no rotation (fusion.models.wheel_speed_scale)
+_TWIST_AT_B = twist_params(-1, np.eye(4), np.zeros(3))
 
 def _state(v_B, scale=1.01):
     lay = Layout(1)
@@ -34,7 +38,7 @@ def test_residuals_zero_at_true_state():
     Y = encoder.residual(x, X0, np.array([0.25 / 1.01]), np.array([0.0]))
     np.testing.assert_allclose(Y, 0.0, atol=1e-15)
     np.testing.assert_allclose(nonholonomic.residual(x, X0, np.zeros(2), np.zeros(1)), 0.0, atol=1e-15)
-    np.testing.assert_allclose(wheel_odometry.residual(x, X0, v_B, np.zeros(1)), 0.0, atol=1e-15)
+    np.testing.assert_allclose(wheel_odometry.residual(x, X0, v_B, _TWIST_AT_B), 0.0, atol=1e-15)
     lay, xs = _state(np.zeros(3))
     np.testing.assert_allclose(zupt.residual(xs, X0, np.zeros(3), np.zeros(1)), 0.0, atol=1e-15)
 
@@ -118,16 +122,16 @@ def test_velocity_models_noise_consistent():
     X0 = np.zeros((2 * lay.dim + 1, lay.dim))
     R_WB = x[0:9].reshape(3, 3)
     cases = [
-        (nonholonomic.residual, np.zeros(2), np.eye(2) * 0.02 ** 2),
-        (wheel_odometry.residual, R_WB.T @ x[Layout.nominal_v], np.diag([1e-4, 4e-4, 9e-4])),
-        (zupt.residual_rate, x[Layout.nominal_b_g], np.eye(3) * 1e-8),
+        (nonholonomic.residual, np.zeros(2), np.eye(2) * 0.02 ** 2, np.zeros(1)),
+        (wheel_odometry.residual, R_WB.T @ x[Layout.nominal_v], np.diag([1e-4, 4e-4, 9e-4]), _TWIST_AT_B),
+        (zupt.residual_rate, x[Layout.nominal_b_g], np.eye(3) * 1e-8, np.zeros(1)),
     ]
-    for fn, h_true, R in cases:
+    for fn, h_true, R, params in cases:
         L = np.linalg.cholesky(R)
         nis = []
         for _ in range(3000):
             z = h_true + L @ rng.standard_normal(h_true.size)
-            r = fn(x, X0, z, np.zeros(1))[0]
+            r = fn(x, X0, z, params)[0]
             nis.append(r @ np.linalg.solve(R, r))
         assert abs(np.mean(nis) / h_true.size - 1.0) < 0.08, fn
     lay, xs = _state(np.zeros(3))
