@@ -1,6 +1,7 @@
 """Simulated hand-held IMU sets with motion-capture attitude truth, for tools/bench_attitude.py.
 
-Each set is a rig moved by hand: smooth random rotations (peak body rate 2-3 rad/s), pauses,
+Each set is a rig moved by hand: smooth random rotations (peak body rate 2-3 rad/s in the
+liveliest segment, 0.2-1 times that in the others), pauses,
 small translations (RMS 3-15 cm), 30-120 s long, starting and ending at rest (as a
 motion-capture take does). The IMU frame is the rig's body frame (mocap tracks the IMU board).
 The sensor is a consumer MEMS part read through a 10-bit ADC at 100 Hz, simulated by
@@ -112,7 +113,10 @@ def handheld_imu(rate_hz: float = 100.0, bits: int = 10) -> ImuConfig:
 
 
 def _envelope(t: np.ndarray, rng: np.random.Generator, duration: float):
-    """Motion envelope in [0, 1] (0 at rest) and the list of full-motion intervals [(a, b)]."""
+    """Motion envelope in [0, 1] (0 at rest) and the list of full-motion intervals [(a, b)].
+
+    Each motion segment has its own level (uniform in [0.2, 1], the largest scaled to 1): a hand
+    tilts a rig slowly at times and turns it fast at others."""
     edges = []  # motion segments (start, end)
     s = REST_START_S
     while True:
@@ -122,11 +126,13 @@ def _envelope(t: np.ndarray, rng: np.random.Generator, duration: float):
             break
         edges.append((s, e))
         s = e + rng.uniform(1.0, 3.0)  # a pause
+    levels = rng.uniform(0.2, 1.0, len(edges))
+    levels /= levels.max()
     env = np.zeros_like(t)
-    for a, b in edges:
+    for (a, b), level in zip(edges, levels):
         up = np.clip((t - a) / RAMP_S, 0.0, 1.0)
         down = np.clip((b - t) / RAMP_S, 0.0, 1.0)
-        env = np.maximum(env, 0.5 - 0.5 * np.cos(np.pi * np.minimum(up, down)))
+        env = np.maximum(env, level * (0.5 - 0.5 * np.cos(np.pi * np.minimum(up, down))))
     full = [(a + RAMP_S, b - RAMP_S) for a, b in edges]
     return env, full
 
@@ -176,7 +182,7 @@ def make_set(spec: SetSpec) -> HandheldSet:
     # accelerations on the fine grid are exact derivatives, not finite differences
     t_c = np.arange(0.0, t_f[-1] + 2 * KNOT_S, KNOT_S)
     env, full = _envelope(t_c, rng, duration)
-    peak = rng.uniform(2.0, 3.0)  # rad/s, the 99.5th percentile of |w| in motion
+    peak = rng.uniform(2.0, 3.0)  # rad/s, the 99.5th percentile of |w| in the liveliest segment
     w_c = _smooth_noise(t_c, RATE_SMOOTHING_S, rng)
     w_c *= peak / np.quantile(np.linalg.norm(w_c[env > 0.99], axis=1), 0.995) * env[:, None]
     w_B = CubicSpline(t_c, w_c, axis=0)(t_f)
