@@ -202,11 +202,11 @@ def evaluate(s: hs.HandheldSet, methods: dict) -> dict:
 def table(rows: list[dict], names: list[str]) -> str:
     """Markdown table: one row per set, 'full / tilt' per method, the best peer and whether pipeodo beats it."""
     peers = [n for n in names if n in PEERS]
-    head = ["set", "IMU", "s", "gyro frozen s", *names, "best peer", "pipeodo below best peer"]
+    head = ["set", "seed", "IMU", "s", "gyro frozen s", *names, "best peer", "pipeodo below best peer"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         res = r["results"]
-        cells = [r["set"], r["imu"], f"{r['duration_s']:.0f}", f"{r['frozen_s']:.1f}"]
+        cells = [r["set"], str(r["seed"]), r["imu"], f"{r['duration_s']:.0f}", f"{r['frozen_s']:.1f}"]
         cells += [f"{res[n][0]:.1f} / {res[n][1]:.1f}" for n in names]
         if peers:
             bf, bt = min(res[n][0] for n in peers), min(res[n][1] for n in peers)
@@ -220,7 +220,7 @@ def table(rows: list[dict], names: list[str]) -> str:
     for label, group in (("mean H", [r for r in rows if r["set"].startswith("H")]),
                          ("mean L", [r for r in rows if r["set"].startswith("L")])):
         if group:
-            cells = [label, "", "", ""] + [
+            cells = [label, "", "", "", ""] + [
                 f"{np.mean([r['results'][n][0] for r in group]):.1f} / "
                 f"{np.mean([r['results'][n][1] for r in group]):.1f}" for n in names] + ["", ""]
             lines.append("| " + " | ".join(cells) + " |")
@@ -286,7 +286,8 @@ def main(argv=None) -> int:
         rows.append({"set": n, "seed": s.spec.seed, "imu": f"{s.spec.rate_hz:g} Hz {s.spec.bits} bit",
                      "duration_s": s.duration_s, "frozen_s": sum(b - a for a, b in s.freezes), "results": res})
         print(f"{n}: " + ", ".join(f"{k} {v[0]:.1f}/{v[1]:.1f}" for k, v in res.items()), file=sys.stderr)
-    text = section(rows, list(methods), [x for x in argv if x != "--write-benchmarks"])
+    shown = ["--sets", a.sets] if a.sets else []  # the command as it reproduces the table
+    text = section(rows, list(methods), shown)
     print(text)
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
