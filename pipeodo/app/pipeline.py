@@ -7,7 +7,9 @@
   on the robot's odometry topic at every fused encoder/twist time;
 * ``OUT/summary.json``: path_length_m, duration_s, realtime_factor (log seconds per wall
   second of processing), per-sensor counts, fused and rejected measurements with reasons,
-  NIS per model (mean, band fraction), health intervals, CAN decoder stats, final state.
+  NIS per model (mean, band fraction), health intervals, CAN decoder stats, final state;
+  ``fusion`` (:func:`pipeodo.app.fusion_report.fusion_report`: configured against actually fused,
+  the speed sensors the log had) and ``plausibility`` (:mod:`pipeodo.app.plausibility`).
 
 Memory stays flat over any run length: the session hands the estimator's final rows to
 :class:`pipeodo.app.session.StreamedOutputs` every ``FORGET_EVERY_S`` of log time.
@@ -27,11 +29,13 @@ from typing import Protocol
 
 import numpy as np
 
+from pipeodo.app.fusion_report import fusion_report
+from pipeodo.app.plausibility import PlausibilityInputs, SpeedSensorDistances, assess, peak_speed
 from pipeodo.app.session import EstimationSession, SessionPlan, StreamedOutputs
 from pipeodo.core.errors import LogError
 from pipeodo.core.jsonio import write_json
 from pipeodo.core.units import M_PER_IN
-from pipeodo.core.types import CameraIntrinsics, CanFrame, ImageFrame, PointCloud, RingProfile
+from pipeodo.core.types import CameraIntrinsics, CanFrame, ImageFrame, PointCloud, RingProfile, TwistMeasurement
 
 log = logging.getLogger(__name__)
 
@@ -94,11 +98,12 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool | Progre
             raise LogError(f"{log_path}: no IMU topic {robot.topics.imu} (topics: {', '.join(sorted(runlog.topics))}); "
                            "set topics.imu with -c or --set")
         outputs = StreamedOutputs(out, robot, write_bag, odometry_rate_hz)
+        speeds = SpeedSensorDistances(robot.encoders)
         session = EstimationSession(robot, plan, rates=rates, image_filter=image_filter,
                                     estimator_options=estimator_options, on_final_rows=outputs.add,
-                                    start_ns=runlog.start_ns)
+                                    start_ns=runlog.start_ns, observers=(speeds,))
         duration = runlog.duration_s
-        wall, cpu = _replay(runlog, session, _progress(progress, duration))
+        wall, cpu = _replay(runlog, session, _progress(progress, duration), speeds)
         est = session.estimator
         if not est.initialised:
             outputs.close()
@@ -108,6 +113,11 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool | Progre
         outputs.add(t_ns, p, q, est.odometry_arrays())
         bag_path = outputs.close()
         summary = _summary(log_path, robot, session, outputs, duration, wall, cpu)
+        summary["fusion"] = fusion_report(robot, plan.sensors, summary["fused"], summary["counts"], runlog.topics,
+                                          session.counts.readings, est.initialised)
+        summary["plausibility"] = _plausibility(robot, est, summary, outputs, speeds, duration).to_dict()
+        if summary["plausibility"]["status"] != "ok":
+            log.warning("%s: %s", log_path, "; ".join(r["message"] for r in summary["plausibility"]["reasons"]))
         summary["outputs"] = {"trajectory": str(out / "trajectory.tum"),
                               "odometry_bag": str(bag_path) if bag_path else None}
         write_json(out / "summary.json", summary)
@@ -117,8 +127,8 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool | Progre
             runlog.close()
 
 
-def _replay(runlog, session: EstimationSession, bar: Progress) -> tuple[float, float]:
-    """Feed the log into the session; (wall, cpu) seconds it took."""
+def _replay(runlog, session: EstimationSession, bar: Progress, speeds: SpeedSensorDistances) -> tuple[float, float]:
+    """Feed the log into the session (the wheel twists to ``speeds`` too); (wall, cpu) seconds it took."""
     start_ns = runlog.start_ns
     wall0, cpu0 = time.perf_counter(), time.process_time()
     feed = session.feed
@@ -127,6 +137,8 @@ def _replay(runlog, session: EstimationSession, bar: Progress) -> tuple[float, f
     try:
         for m in runlog.messages(types=list(session.types)):
             feed(m)
+            if type(m) is TwistMeasurement:
+                speeds.on_twist(m)
             if type(m) not in fe_types:
                 ts = (m.t_ns - start_ns) * 1e-9
                 if ts >= next_tick:
@@ -156,6 +168,21 @@ def _summary(log_path, robot, session: EstimationSession, outputs: StreamedOutpu
         **s,
         "ring_diameter": _ring_report(session.estimator, outputs, robot) if session.frontends is not None else None,
     }
+
+
+def _plausibility(robot, est, summary: dict, outputs: StreamedOutputs, speeds: SpeedSensorDistances,
+                  duration: float):
+    """The verdict on the path (:func:`pipeodo.app.plausibility.assess`) from the summary's numbers,
+    the speed sensors' distances and the final position covariance."""
+    P_pp = est.P[est.layout.p, est.layout.p]
+    ev = np.linalg.eigvalsh(0.5 * (P_pp + P_pp.T))
+    sigma = float(np.sqrt(max(ev[-1], 0.0))) if np.all(np.isfinite(ev)) else float("inf")
+    t_ns, d = outputs.distance_table()
+    nis = {k: {"mean": v.get("mean"), "dim": v.get("dim")} for k, v in (summary.get("nis") or {}).items()}
+    return assess(PlausibilityInputs(
+        duration_s=float(duration), path_length_m=float(outputs.length_m),
+        max_speed_m_s=float(robot.crawler.max_speed_m_s), speed_distance_m=speeds.distances(),
+        fused=summary["fused"], nis=nis, position_sigma_m=sigma, peak_speed_m_s=peak_speed(t_ns * 1e-9, d)))
 
 
 def _ring_report(est, outputs: StreamedOutputs, robot) -> dict:

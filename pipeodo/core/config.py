@@ -300,9 +300,14 @@ class CrawlerGeometry(_Strict):
     ``p_WB + R_WB (0, 0, axis_offset_m)`` stays on the axis: that point is what the straight-pipe
     constraint holds on a line (0 holds B itself). For a crawler on the invert: the pipe radius
     minus the height of B above the wheel contacts.
+
+    ``max_speed_m_s``: the fastest the robot can travel, m/s; a path longer than this times the
+    run's duration is flagged implausible (:mod:`pipeodo.app.plausibility`). 1 m/s for the
+    reference crawler (5x the cruise of the shipped scenarios); set a ground robot's top speed.
     """
 
     axis_offset_m: NonNeg = 0.03
+    max_speed_m_s: Pos = 1.0
 
 
 class FilterConfig(_Strict):

@@ -87,6 +87,10 @@ def command(
         f"path {s['path_length_m']:.2f} m, {s['rejected_total']} measurements rejected"
     )
     typer.echo(f"NIS mean per model: {nis}")
+    if s.get("fusion"):
+        from pipeodo.app.fusion_report import fusion_line
+
+        typer.echo(fusion_line(s["fusion"]))
     if s["intervals"]:
         from collections import Counter
 
@@ -121,3 +125,15 @@ def command(
         f"wrote {out / 'trajectory.tum'}, {out / 'summary.json'}"
         + (f", {s['outputs']['odometry_bag']}" if s["outputs"]["odometry_bag"] else "")
     )
+    _plausibility_line(s.get("plausibility"))
+
+
+def _plausibility_line(pl: dict | None) -> None:
+    """The verdict on the path, last, where a tired operator sees it: a WARNING unless ok."""
+    if not pl:
+        return
+    if pl["status"] == "ok":
+        typer.echo(f"plausibility: ok (position {pl['position']})")
+        return
+    text = f"WARNING: estimate {pl['status'].upper()}: " + "; ".join(r["message"] for r in pl["reasons"])
+    typer.secho(text, fg="red" if pl["status"] == "implausible" else "yellow", bold=True)
