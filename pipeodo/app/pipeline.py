@@ -116,8 +116,8 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool | Progre
         summary["fusion"] = fusion_report(robot, plan.sensors, summary["fused"], summary["counts"], runlog.topics,
                                           session.counts.readings, est.initialised)
         summary["plausibility"] = _plausibility(robot, est, summary, outputs, speeds, duration).to_dict()
-        if summary["plausibility"]["status"] != "ok":
-            log.warning("%s: %s", log_path, "; ".join(r["message"] for r in summary["plausibility"]["reasons"]))
+        if summary["plausibility"]["status"] != "ok":  # the command prints the WARNING line
+            log.info("%s: %s", log_path, "; ".join(r["message"] for r in summary["plausibility"]["reasons"]))
         summary["outputs"] = {"trajectory": str(out / "trajectory.tum"),
                               "odometry_bag": str(bag_path) if bag_path else None}
         write_json(out / "summary.json", summary)

@@ -9,22 +9,26 @@ from pipeodo.app.check.thresholds import (
     MAX_CAN_LOST_FRACTION,
     MAX_RING_LOST_FRACTION,
 )
-from pipeodo.app.check.watch import CanHealth, ImuHealth
+from pipeodo.app.check.watch import CanHealth, ImuHealth, TwistHealth
 from pipeodo.core.health_config import SourceMonitorConfig
 from pipeodo.services.io.stats import TopicTiming, log_timing
 
 
 def stamp_health(log, robot) -> tuple[dict[str, SensorVerdict], list[str]]:
-    """({sensor: verdict} in the order imu, camera, lidar, encoders, gps; the missing sensors)
-    from the stamps of the open RunLog ``log``: rate against the configured rate, gaps, time jumps."""
+    """({sensor: verdict} in the order imu, camera, lidar, encoders, wheel_odometry, gps; the missing
+    sensors) from the stamps of the open RunLog ``log``: rate against the configured rate, gaps, time
+    jumps. The wheel-odometry row is there when its topic is, or when the log has no CAN topic either."""
     t = robot.topics
     plan = {
         "imu": ([t.imu], robot.imu.rate_hz),
         "camera": ([t.camera_visual, t.camera_profile], robot.camera.rate_hz),
         "lidar": ([t.lidar], robot.lidar.rate_hz),
         "encoders": ([t.can], None),
+        "wheel_odometry": ([t.wheel_odometry], robot.wheel_odometry.rate_hz),
         "gps": ([t.gps], None),
     }
+    if t.wheel_odometry not in log.topics and t.can in log.topics:
+        del plan["wheel_odometry"]  # a robot on CAN encoders without wheel odometry: no row, not "missing"
     present = [tp for tps, _ in plan.values() for tp in tps if tp in log.topics]
     timing = log_timing(log, present) if present else {}
     sensors: dict[str, SensorVerdict] = {}
@@ -79,7 +83,9 @@ def _stream_verdict(
 
 def _sensor_of_source(src: str) -> str | None:
     """The check's sensor an estimator interval's source belongs to."""
-    if src in ("encoder", "can", "wheel", "wheel_odometry") or src.startswith("wheel"):
+    if src.startswith("wheel_odometry") or src.startswith("twist"):
+        return "wheel_odometry"
+    if src in ("encoder", "can", "wheel") or src.startswith("wheel"):
         return "encoders"
     return "imu" if src.startswith("imu") else None
 
@@ -107,9 +113,10 @@ def apply_pass_health(
     ring_lost_fraction: float,
     can: CanHealth | None,
     imu: ImuHealth | None,
+    twist: TwistHealth | None = None,
 ) -> None:
     """Verdicts from the log pass: camera (fogged intervals, laser ring lost), encoders (lost,
-    garbled and error frames), IMU (saturation, NaN/inf)."""
+    garbled and error frames), IMU (saturation, NaN/inf), wheel odometry (NaN/inf, stuck)."""
     cam = sensors.get("camera")
     if cam is not None and cam.verdict != "missing":
         _camera_health(cam, fogged, ring_lost_fraction)
@@ -123,6 +130,13 @@ def apply_pass_health(
             sv.degrade(f"{imu.saturated} saturated sample(s) in {len(imu.saturated_intervals)} interval(s)")
         if imu.nonfinite:
             sv.degrade(f"{imu.nonfinite} NaN/inf sample(s)")
+    wo = sensors.get("wheel_odometry")
+    if wo is not None and twist is not None:
+        wo.nonfinite_samples = twist.nonfinite
+        if twist.nonfinite:
+            wo.degrade(f"{twist.nonfinite} NaN/inf message(s)")
+        if twist.stuck_intervals:
+            wo.degrade(f"stuck (a non-zero twist repeated) {', '.join(_span_text(iv) for iv in twist.stuck_intervals)}")
 
 
 def _camera_health(cam: SensorVerdict, fogged: list[HealthInterval], ring_lost_fraction: float) -> None:

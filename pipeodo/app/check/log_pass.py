@@ -1,6 +1,7 @@
 """The check's own pass over the log: CAN, IMU, GPS, fog, and the laser rings (coarse to fine).
 
-CAN frames -> encoder distance and losses; IMU samples -> saturation / NaN; GPS fixes; visual
+CAN frames -> encoder distance and losses; wheel odometry -> distance (the integral of its speed),
+NaN and stuck; IMU samples -> saturation / NaN; GPS fixes; visual
 frames -> fog monitor (every third, half-size grey decode) and ring-map colours; every
 ``stride``-th profiling frame -> laser ring -> profile + PLY (the coarse pass). Then, with
 ``refine``, defects are detected on the coarse profile and a second, full-rate pass reads only
@@ -32,10 +33,10 @@ from pipeodo.app.check.thresholds import (
     STOP_STRIDE_FACTOR,
     lateral_only,
 )
-from pipeodo.app.check.watch import CanHealth, EncoderDistance, ImuHealth, ImuWatch, runs
+from pipeodo.app.check.watch import CanHealth, EncoderDistance, ImuHealth, ImuWatch, TwistHealth, TwistWatch, runs
 from pipeodo.core import lie
 from pipeodo.core.camera import FisheyeCamera
-from pipeodo.core.types import CanFrame, GpsFix, ImageFrame, ImuSample
+from pipeodo.core.types import CanFrame, GpsFix, ImageFrame, ImuSample, TwistMeasurement
 
 PLY_NAME = "ring_map.ply"
 
@@ -46,7 +47,9 @@ class LogPassResult:
     more) and every defect on it (elbows included), for the map's registration."""
 
     encoder_m: float | None = None
+    wheel_odometry_m: float | None = None
     can: CanHealth | None = None
+    twist: TwistHealth | None = None
     imu: ImuHealth | None = None
     fixes: list[GpsFix] = field(default_factory=list)
     fogged: list[HealthInterval] = field(default_factory=list)
@@ -112,12 +115,15 @@ class LogPass:
         self.enc = EncoderDistance(robot) if "encoders" not in missing and robot.encoders else None
         self.camera = "camera" not in missing
         self.imu = ImuWatch(robot.imu, log.start_ns, robot.health.check) if "imu" not in missing else None
+        self.twist = (TwistWatch(robot.wheel_odometry, log.start_ns, robot.health.check)
+                      if "wheel_odometry" not in missing else None)
         self.types: set[type] = {
             t
             for t, on in (
                 (CanFrame, self.enc is not None),
                 (GpsFix, "gps" not in missing),
                 (ImuSample, self.imu is not None),
+                (TwistMeasurement, self.twist is not None),
                 (ImageFrame, self.camera),
             )
             if on
@@ -163,6 +169,8 @@ class LogPass:
             self.imu.feed(m)
         elif isinstance(m, CanFrame):
             self.enc.feed(m)
+        elif isinstance(m, TwistMeasurement):
+            self.twist.feed(m)
         elif isinstance(m, GpsFix):
             self.res.fixes.append(m)
         elif isinstance(m, ImageFrame):
@@ -212,8 +220,11 @@ class LogPass:
     def _map(self, pts, rp) -> None:
         """The map takes a ring only once the wheels have turned since the last one: at a stop
         the rings repeat the same wall while the filter's pose may still move (a stop's
-        correction: 0.4 m back and 0.25 m up on the gas main), and the profile keeps them."""
+        correction: 0.4 m back and 0.25 m up on the gas main), and the profile keeps them. Without
+        encoders the wheel odometry's distance says whether the wheels turned."""
         enc_now = self.enc.result() if self.enc is not None else None
+        if enc_now is None and self.twist is not None:
+            enc_now = self.twist.distance.result()
         if self.writer is None or not (
             enc_now is None
             or self.enc_last_map is None
@@ -258,6 +269,9 @@ class LogPass:
             res.can = self.enc.health()
         if self.imu is not None:
             res.imu = self.imu.health(gap_s=self.robot.health.check.merge_s)
+        if self.twist is not None:
+            res.wheel_odometry_m = self.twist.distance.result()
+            res.twist = self.twist.health(gap_s=self.robot.health.check.merge_s)
         n_fail = len(self.fail_t)
         if n_fail:
             self.notes.append(f"{n_fail} of {self.n_tried} profiling frame(s) without a usable laser ring")

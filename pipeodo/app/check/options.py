@@ -11,6 +11,9 @@ from pathlib import Path
 # front-ends as well (estimator ~50 s; 102.58 m, drift 0.33 %) and 56 s with IMU + CAN + LiDAR
 # (102.94 m, drift 0.60 %): IMU + CAN is what meets "a 10-minute log in under 60 s" and the
 # +-1 ft of the issue; --sensors imu,can,camera,lidar buys the better estimate with the time
+# ... on the logs that have CAN encoders. The default (``sensors=None``) is the IMU and the speed
+# sensors the log has (:func:`pipeodo.app.check.trajectory.sensors_in_log`: CAN when its frames
+# decode, wheel odometry when its topic has messages); ESTIMATOR_SENSORS is that choice on a crawler log
 ESTIMATOR_SENSORS = "imu,can"
 
 
@@ -20,7 +23,8 @@ class CheckOptions:
 
     trajectory: a TUM trajectory to use instead of running the estimator.
     ground_truth: simulated logs: /ground_truth/pose as the trajectory.
-    sensors: what the ES-UKF fuses when it gives the trajectory (``--sensors`` text of ``pipeodo run``).
+    sensors: what the ES-UKF fuses when it gives the trajectory (``--sensors`` text of ``pipeodo run``);
+        None: the IMU and the speed sensors the log has (CAN encoders, wheel odometry).
     ring_stride: coarse pass: every N-th profiling frame (sooner after D/12 of travel, every 8 N-th at a stop).
     refine: full-rate second pass around the defects the coarse pass found (coarse-to-fine).
     voxel_m: ring-map voxel edge, m.
@@ -31,7 +35,7 @@ class CheckOptions:
 
     trajectory: Path | None = None
     ground_truth: bool = False
-    sensors: str = ESTIMATOR_SENSORS
+    sensors: str | None = None
     ring_stride: int = 4
     refine: bool = True
     voxel_m: float = 0.005

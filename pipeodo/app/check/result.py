@@ -50,7 +50,7 @@ class SensorVerdict:
     decoders: dict[str, dict] | None = None  # encoders: per decoder counters
     error_frames: int | None = None  # encoders: the bus's error frames
     saturated_samples: int | None = None  # imu
-    nonfinite_samples: int | None = None  # imu
+    nonfinite_samples: int | None = None  # imu, wheel_odometry
 
     def degrade(self, note: str) -> None:
         """Note a problem; an ``ok`` sensor becomes ``degraded`` (a worse verdict stays)."""
@@ -71,15 +71,19 @@ class SensorVerdict:
             d.update(decoders=self.decoders, error_frames=self.error_frames)
         if self.saturated_samples is not None:
             d.update(saturated_samples=self.saturated_samples, nonfinite_samples=self.nonfinite_samples)
+        elif self.nonfinite_samples is not None:  # wheel odometry
+            d["nonfinite_samples"] = self.nonfinite_samples
         return d
 
 
 @dataclass
 class Distance:
-    """Distance travelled, m: by the encoders (tether, else the mean of the wheels) and along the trajectory."""
+    """Distance travelled, m: by the encoders (tether, else the mean of the wheels), along the
+    trajectory, and by wheel odometry (the integral of its twist's speed)."""
 
     encoder_m: float | None = None
     estimate_m: float | None = None
+    wheel_odometry_m: float | None = None
 
 
 @dataclass
@@ -169,6 +173,10 @@ class CheckResult:
     ring_passes: RingPasses
     ring_map_anchor: MapAnchor | None = None
     cpu_s: dict[str, float] = field(default_factory=dict)
+    #: :meth:`pipeodo.app.plausibility.Plausibility.to_dict` of the trajectory (None: no trajectory)
+    plausibility: dict | None = None
+    #: the estimator's :func:`pipeodo.app.fusion_report.fusion_report` (None: the estimator did not run)
+    fusion: dict | None = None
 
 
 def summary_dict(r: CheckResult) -> dict[str, Any]:
@@ -179,7 +187,7 @@ def summary_dict(r: CheckResult) -> dict[str, Any]:
         "diameter_tolerance_mm": dm.tolerance_mm,
         "diameter_mm": dm.measured.median_mm if dm.measured is not None else None,
         "elbows": None if r.elbows is None else [e.to_dict() for e in r.elbows],
-        "defects": None if r.defects is None else [d.to_dict() for d in r.defects],
+        "defects": None if r.defects is None else [_defect_dict(d, r.plausibility) for d in r.defects],
         "georef": r.georef.to_dict() if r.georef is not None else None,
         "outputs": {k: v for k, v in asdict(r.outputs).items() if v is not None},
     }
@@ -210,4 +218,25 @@ def summary_dict(r: CheckResult) -> dict[str, Any]:
         else {**r.ring_map_anchor.anchor, "bends_bridged": [asdict(b) for b in r.ring_map_anchor.bends_bridged]},
         ring_passes=asdict(r.ring_passes),
     )
+    if r.plausibility is not None:
+        s["plausibility"] = r.plausibility
+    if r.fusion is not None:
+        s["fusion"] = r.fusion
     return s
+
+
+def geometry_trusted(plausibility: dict | None) -> bool:
+    """Whether the trajectory's geometry (elbows, chainages) may be reported (no verdict: yes)."""
+    return plausibility is None or bool(plausibility.get("geometry_trusted", True))
+
+
+def _defect_dict(d: Defect, plausibility: dict | None) -> dict:
+    """A defect's summary.json form; on an untrusted trajectory without its chainage (the ring
+    itself, its size and kind, stays true)."""
+    out = d.to_dict()
+    if not geometry_trusted(plausibility):
+        for k in ("chainage_m", "chainage_ft"):
+            if k in out:
+                out[k] = None
+        out["chainage_suppressed"] = "the trajectory is not trusted (see plausibility)"
+    return out

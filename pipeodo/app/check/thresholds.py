@@ -47,3 +47,8 @@ def lateral_only(defect, diameter_m: float) -> bool:
 def confirmed_dislocation(defect, diameter_m: float) -> bool:
     """A dislocation with a diameter step (a joint, whatever the trajectory)."""
     return defect.kind == "dislocation" and not lateral_only(defect, diameter_m)
+
+
+#: wheel odometry is stuck when one non-zero twist repeats exactly for this long (a twist at rest
+#: repeats zeros legitimately; a steady speed from coarse ticks may repeat for a few periods)
+TWIST_STUCK_S = 2.0

@@ -11,6 +11,7 @@ from pipeodo.app.check.options import CheckOptions
 from pipeodo.app.pipeline import run_log
 from pipeodo.core.errors import PipeodoError
 from pipeodo.core.tomlio import loads
+from pipeodo.core.types import CanFrame
 from pipeodo.core.trajectory import Trajectory, read_tum
 from pipeodo.services.io.ground_truth import ground_truth_from_log
 
@@ -45,8 +46,9 @@ def choose_trajectory(log, out: Path, opts: CheckOptions, notes: list[str], prog
             notes.append("--ground-truth: the log has no /ground_truth/pose; running the estimator instead")
         else:
             return TrajectoryChoice(ground_truth_from_log(log), "ground truth (simulated log)")
+    sensors = opts.sensors if opts.sensors is not None else sensors_in_log(log)
     try:
-        est = run_log(log, out / "estimate", sensors=opts.sensors, progress=progress, write_bag=False)
+        est = run_log(log, out / "estimate", sensors=sensors, progress=progress, write_bag=False)
         return TrajectoryChoice(read_tum(out / "estimate" / "trajectory.tum"), ESTIMATE, est)
     except PipeodoError as exc:
         notes.append(f"estimator: {exc}")
@@ -55,6 +57,40 @@ def choose_trajectory(log, out: Path, opts: CheckOptions, notes: list[str], prog
             notes.append("falling back to the simulated ground truth for the map")
             return TrajectoryChoice(ground_truth_from_log(log), "ground truth (estimator failed)")
         return TrajectoryChoice(None, "none")
+
+
+#: CAN frames read to decide whether the bus carries the robot's encoders
+CAN_PROBE_FRAMES = 2000
+
+
+def can_decodes(log, robot, max_frames: int = CAN_PROBE_FRAMES) -> bool:
+    """Whether any of the first ``max_frames`` CAN frames of the log decode into an encoder reading
+    (the robot's decoder bank, :mod:`drivers.can.bank`)."""
+    from drivers.can.bank import DecoderBank
+
+    if robot.topics.can not in log.topics or not robot.encoders:
+        return False
+    bank = DecoderBank(robot.encoders)
+    for i, m in enumerate(log.messages(types={CanFrame})):
+        if not m.is_error and bank.decode(m):
+            return True
+        if i + 1 >= max_frames:
+            break
+    return False
+
+
+def sensors_in_log(log) -> str:
+    """The check's default ``--sensors``: the IMU and the speed sensors the log has: ``can`` when
+    CAN frames decode into encoder readings, ``wheel_odometry`` when its topic has messages (never
+    an encoder that is not there)."""
+    robot = log.robot
+    out = ["imu"]
+    if can_decodes(log, robot):
+        out.append("can")
+    wo = log.topics.get(robot.topics.wheel_odometry)
+    if wo is not None and wo.count > 0:
+        out.append("wheel_odometry")
+    return ",".join(out)
 
 
 def scenario_start_chainage(log, notes: list[str]) -> float:

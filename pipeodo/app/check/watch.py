@@ -1,4 +1,5 @@
-"""Watchers the log pass feeds one message at a time: encoder distance and CAN losses, IMU saturation."""
+"""Watchers the log pass feeds one message at a time: encoder distance and CAN losses, IMU
+saturation, wheel odometry (distance, NaN, stuck)."""
 
 from __future__ import annotations
 
@@ -8,9 +9,10 @@ import numpy as np
 
 from drivers.can.bank import DecoderBank, EncoderOdometer
 from pipeodo.app.check.result import HealthInterval
-from pipeodo.app.check.thresholds import IMU_BLOCK
+from pipeodo.app.check.thresholds import IMU_BLOCK, TWIST_STUCK_S
+from pipeodo.app.plausibility import TwistDistance
 from pipeodo.core.health_config import SourceMonitorConfig
-from pipeodo.core.monitor import FLAG_NONFINITE, FLAG_SATURATED, SourceMonitor
+from pipeodo.core.monitor import FLAG_NONFINITE, FLAG_SATURATED, FLAG_STUCK, SourceMonitor
 
 
 @dataclass
@@ -100,6 +102,51 @@ class ImuWatch:
             self.n_nonfinite,
             runs(self.saturated_t, gap_s=gap_s, min_len=1, source="imu", cause="IMU saturated"),
         )
+
+
+@dataclass
+class TwistHealth:
+    """Wheel-odometry messages checked, non-finite, and the stretches where a non-zero twist repeated."""
+
+    samples: int
+    nonfinite: int
+    stuck_intervals: list[HealthInterval] = field(default_factory=list)
+
+
+class TwistWatch:
+    """Wheel odometry (TwistMeasurement) fed one message at a time: the distance integrated from
+    the twist's speed (:class:`pipeodo.app.plausibility.TwistDistance`) and, at the end, the one
+    source monitor over [v_B, w_B] (the robot's ``[health.check]`` thresholds, ``stuck_repeats``
+    raised to :data:`~pipeodo.app.check.thresholds.TWIST_STUCK_S` of messages): non-finite
+    messages, and stuck ones where the repeated twist is not zero (at rest zeros repeat)."""
+
+    def __init__(self, cfg, start_ns: int, monitor: SourceMonitorConfig):
+        self.rate_hz = float(cfg.rate_hz)
+        repeats = max(int(monitor.stuck_repeats), int(round(TWIST_STUCK_S * self.rate_hz)))
+        self.monitor_cfg = monitor.model_copy(update={"stuck_repeats": repeats})
+        self.start_ns = start_ns
+        self.distance = TwistDistance()
+        self._t: list[int] = []
+        self._v: list = []
+
+    def feed(self, m) -> None:
+        self._t.append(m.t_ns)
+        self._v.append(np.r_[m.v_B, m.w_B])
+        self.distance.push(m.t_ns, m.v_B)
+
+    def health(self, gap_s: float) -> TwistHealth:
+        if not self._t:
+            return TwistHealth(0, 0)
+        t = np.array(self._t, dtype=np.int64)
+        v = np.array(self._v, dtype=np.float64).reshape(-1, 6)
+        mon = SourceMonitor("wheel_odometry", self.monitor_cfg, period_ns=1e9 / self.rate_hz, n_channels=6)
+        flags = mon.feed(t, v)
+        nonfinite = (flags & FLAG_NONFINITE) != 0
+        moving = np.any(np.abs(np.nan_to_num(v)) > 0.0, axis=1)
+        stuck = ((flags & FLAG_STUCK) != 0) & moving
+        stuck_t = ((t[stuck] - self.start_ns) * 1e-9).tolist()
+        ivs = runs(stuck_t, gap_s=gap_s, min_len=1, source="wheel_odometry", cause="wheel odometry stuck")
+        return TwistHealth(int(t.size), int(nonfinite.sum()), ivs)
 
 
 def runs(

@@ -15,8 +15,10 @@ from pipeodo.app.check.options import ESTIMATOR_SENSORS  # light: the engine is 
 from pipeodo.core.units import M_PER_FT
 
 SENSORS_HELP = (
-    "Sensors the ES-UKF fuses for the trajectory (as pipeodo run --sensors). IMU + CAN by default: a 10-minute log is "
-    "checked in ~45 s; imu,can,camera,lidar takes ~85 s for a better estimate (gas-main drift 0.33 % against 0.56 %)."
+    "Sensors the ES-UKF fuses for the trajectory (as pipeodo run --sensors). Default: the IMU and the speed sensors "
+    f"the log has (CAN encoders if their frames decode, wheel odometry if its topic has messages; {ESTIMATOR_SENSORS} "
+    "on a crawler log: a 10-minute log is checked in ~45 s); imu,can,camera,lidar takes ~85 s for a better estimate "
+    "(gas-main drift 0.33 % against 0.56 %)."
 )
 STRIDE_HELP = (
     "Coarse pass: every N-th profiling frame (4 = a ring every ~2.7 cm at 0.2 m/s and 30 Hz), sooner after D/12 of "
@@ -46,7 +48,7 @@ def command(
     ground_truth: Annotated[
         bool, typer.Option("--ground-truth", help="Simulated logs: use /ground_truth/pose as the trajectory.")
     ] = False,
-    sensors: Annotated[str, typer.Option("--sensors", help=SENSORS_HELP)] = ESTIMATOR_SENSORS,
+    sensors: Annotated[str | None, typer.Option("--sensors", help=SENSORS_HELP)] = None,
     ring_stride: Annotated[int, typer.Option(min=1, help=STRIDE_HELP)] = 4,
     refine: Annotated[
         bool, typer.Option(help="Full-rate second pass around the defects found by the coarse pass (coarse-to-fine).")
@@ -128,9 +130,9 @@ def print_summary(console, s: dict) -> None:
             v["verdict"], "white"
         )
         notes = "; ".join(v.get("notes") or [])
-        console.print(f"  {name:9s} [{colour}]{v['verdict'].upper():9s}[/] {notes}")
+        console.print(f"  {name:14s} [{colour}]{v['verdict'].upper():9s}[/] {notes}")
     d = s["distance"]
-    for label, key in (("encoder", "encoder_m"), ("estimate", "estimate_m")):
+    for label, key in (("encoder", "encoder_m"), ("wheel odometry", "wheel_odometry_m"), ("estimate", "estimate_m")):
         if d.get(key) is not None:
             console.print(f"  distance by {label}: {d[key]:.2f} m ({_ft(d[key]):.1f} ft)")
     if s.get("diameter_mm") is not None:
@@ -142,7 +144,9 @@ def print_summary(console, s: dict) -> None:
     for e in s.get("elbows") or []:
         console.print(f"  elbow {e['angle_deg']:.1f} deg at {e['chainage_m']:.2f} m ({e['chainage_ft']:.1f} ft)")
     for df in s.get("defects") or []:
-        console.print(f"  {df['kind']} {df['size_mm']:.1f} mm at {df['chainage_m']:.2f} m ({df['chainage_ft']:.1f} ft)")
+        where = (f"at {df['chainage_m']:.2f} m ({df['chainage_ft']:.1f} ft)" if df.get("chainage_m") is not None
+                 else "(chainage not trusted)")
+        console.print(f"  {df['kind']} {df['size_mm']:.1f} mm {where}")
     for iv in s.get("intervals") or []:
         where = ""
         if iv.get("start_chainage_m") is not None:
@@ -153,3 +157,18 @@ def print_summary(console, s: dict) -> None:
     for n in s.get("notes") or []:
         console.print(f"  [bright_black]{n}[/]")
     console.print(f"  report: {s['outputs'].get('report')}")
+    _print_plausibility(console, s.get("plausibility"))
+
+
+def _print_plausibility(console, pl: dict | None) -> None:
+    """The verdict on the trajectory, last: a WARNING line unless ok."""
+    if not pl:
+        return
+    if pl["status"] == "ok":
+        console.print(f"  plausibility: [green]ok[/] (position {pl['position']})")
+        return
+    from rich.markup import escape
+
+    colour = "bold red" if pl["status"] == "implausible" else "bold yellow"
+    text = escape("; ".join(r["message"] for r in pl.get("reasons") or []))
+    console.print(f"[{colour}]WARNING: trajectory {pl['status'].upper()}: {text}[/]", markup=True, highlight=False)

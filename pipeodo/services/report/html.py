@@ -121,11 +121,24 @@ def _sensors(summary: dict) -> str:
     return "\n".join(out)
 
 
+def _plausibility(summary: dict) -> str:
+    """The verdict on the trajectory (pipeodo.app.plausibility): a banner unless ok."""
+    pl = summary.get("plausibility")
+    if not pl:
+        return ""
+    if pl.get("status") == "ok":
+        return f"<p>Trajectory plausibility: {_badge('ok')} (position {_e(pl.get('position', ''))}).</p>"
+    items = "".join(f"<li>{_e(r.get('message', ''))}</li>" for r in pl.get("reasons") or [])
+    return (f'<div class="banner">TRAJECTORY {_e(str(pl.get("status", "")).upper())}</div>'
+            f"<h2>Plausibility</h2><ul>{items}</ul>")
+
+
 def _distance(summary: dict) -> str:
     d = summary.get("distance") or {}
-    enc, est = d.get("encoder_m"), d.get("estimate_m")
+    enc, est, wo = d.get("encoder_m"), d.get("estimate_m"), d.get("wheel_odometry_m")
     out = ["<h2>Distance</h2><table><tr><th>source</th><th>metres</th><th>feet</th></tr>"]
-    for label, v in (("encoder", enc), ("estimate (odometry)", est)):
+    rows = [("encoder", enc)] + ([("wheel odometry", wo)] if wo is not None else []) + [("estimate (odometry)", est)]
+    for label, v in rows:
         ft = None if v is None else float(v) / M_PER_FT
         out.append(
             f"<tr><td>{label}</td><td class='num big'>{_num(v, 2, ' m')}</td><td "
@@ -191,7 +204,10 @@ def _clock(deg) -> str:
 def _elbows_defects(summary: dict) -> str:
     out = ["<h2>Elbows</h2>"]
     elbows = summary.get("elbows")
-    if elbows is None:
+    trusted = (summary.get("plausibility") or {}).get("geometry_trusted", True)
+    if elbows is None and not trusted:
+        out.append('<p class="missing">Elbows not reported: the trajectory is not trusted (see Plausibility).</p>')
+    elif elbows is None:
         out.append('<p class="muted">No trajectory: elbows not evaluated.</p>')
     elif not elbows:
         out.append("<p>No elbows found (straight run).</p>")
@@ -220,7 +236,7 @@ def _elbows_defects(summary: dict) -> str:
             "[ft]</th><th>size</th><th>position</th><th>detail</th><th>confidence</th></tr>"
         )
         for i, d in enumerate(defects, 1):
-            s = float(d["chainage_m"])
+            s = float(d["chainage_m"]) if d.get("chainage_m") is not None else None
             detail = []
             if d.get("diameter_step_mm") is not None:
                 detail.append(f"diameter step {float(d['diameter_step_mm']):+.1f} mm")
@@ -232,7 +248,7 @@ def _elbows_defects(summary: dict) -> str:
                 detail.append(str(d["direction"]))
             out.append(
                 f"<tr><td>{i}</td><td class='big'>{_e(d.get('kind', '?'))}</td><td class='num big'>{_num(s, 2)}</td>"
-                f"<td class='num'>{_num(s / M_PER_FT, 1)}</td><td class='num "
+                f"<td class='num'>{_num(None if s is None else s / M_PER_FT, 1)}</td><td class='num "
                 f"big'>{_num(d.get('size_mm'), 1, ' mm')}</td>"
                 f"<td>{_clock(d.get('angle_deg'))}</td><td>{_e(', '.join(detail))}</td>"
                 f"<td class='num'>{_num(d.get('confidence'), 2)}</td></tr>"
@@ -282,6 +298,7 @@ def render_report(
         f"<p class='muted'>log <b>{_e(summary.get('log', '?'))}</b> &middot; "
         f"duration {_num(summary.get('duration_s'), 1, ' s')} &middot; "
         f"{_e(when)}</p>",
+        _plausibility(summary),
         _sensors(summary),
         _distance(summary),
         _diameter(summary),
