@@ -192,7 +192,8 @@ def peak_speed(t_s: np.ndarray, d_m: np.ndarray, window_s: float = PEAK_WINDOW_S
     t_s, d_m = np.asarray(t_s, np.float64), np.asarray(d_m, np.float64)
     if t_s.size < 2 or t_s[-1] - t_s[0] < window_s:
         return None
-    grid = np.arange(t_s[0], t_s[-1] - window_s + 1e-9, 0.5)
+    t_s = t_s - t_s[0]  # log seconds: epoch stamps leave no room for small offsets
+    grid = np.r_[np.arange(0.0, t_s[-1] - window_s, 0.5), t_s[-1] - window_s]
     a = np.interp(grid, t_s, d_m)
     b = np.interp(grid + window_s, t_s, d_m)
     return float(np.max(b - a) / window_s)

@@ -1,4 +1,5 @@
-"""``pipeodo check`` with the ES-UKF trajectory: IMU + CAN by default, ``sensors`` otherwise; one open of the log."""
+"""``pipeodo check`` with the ES-UKF trajectory: the IMU and the speed sensors of the log by default (IMU + CAN
+here), ``sensors`` otherwise; one open of the log."""
 
 import json
 import re
@@ -45,9 +46,14 @@ def test_default_estimator_fuses_imu_and_can_and_the_log_is_opened_once(short_lo
     monkeypatch.setattr(reader, "open_log", counting)
     r = run_check(log, tmp / "rep")
     assert opened == [log]
-    assert ESTIMATOR_SENSORS == "imu,can" and CheckOptions().sensors == ESTIMATOR_SENSORS == check_cmd.ESTIMATOR_SENSORS
+    assert ESTIMATOR_SENSORS == "imu,can" and CheckOptions().sensors is None  # None: what the log has
+    from pipeodo.app.check.trajectory import sensors_in_log
+
+    with real(log) as lg:
+        assert sensors_in_log(lg) == ESTIMATOR_SENSORS == check_cmd.ESTIMATOR_SENSORS
     assert r.trajectory_source == "ES-UKF estimate"
-    assert "encoder" in r.estimator_sensors and "imu" in r.estimator_sensors
+    # what fused, honestly: models with accepted updates only
+    assert "encoder:wheel" in r.estimator_sensors and "imu" in r.estimator_sensors
     assert not {"visual_velocity", "cylinder_axis", "icp"} & set(r.estimator_sensors)
     est = json.loads((tmp / "rep" / "estimate" / "summary.json").read_text())
     assert est["frontends"] is None and est["counts"]["imu"] > 1000
@@ -60,7 +66,10 @@ def test_default_estimator_fuses_imu_and_can_and_the_log_is_opened_once(short_lo
 
     con = Console(record=True, width=200)
     check_cmd.print_summary(con, s)
-    assert "trajectory: ES-UKF estimate fusing encoder, imu, nonholonomic, straight_pipe, zupt" in con.export_text()
+    fused = ", ".join(r.estimator_sensors)
+    assert f"trajectory: ES-UKF estimate fusing {fused}" in con.export_text()
+    assert set(r.estimator_sensors) == {"imu", *(k for k, n in est["fused"].items() if n > 0)}
+    assert s["plausibility"]["status"] == "ok" and s["plausibility"] == est["plausibility"]
 
 
 def test_sensors_option_reaches_the_estimator(short_log):

@@ -1,5 +1,6 @@
-"""The ring map on the pipe: elbows of the estimate bridged by the encoder before the rings are
-placed, and the written map registered on a locally fitted pipe axis afterwards."""
+"""The ring map on the pipe: elbows of the estimate bridged by the encoder (or, without one, the
+wheel odometry) before the rings are placed, and the written map registered on a locally fitted
+pipe axis afterwards."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from mapping.profile_types import Defect, Elbow
 from mapping.ring_map import shift_ply
 from pipeodo.app.check.result import BendBridge
 from pipeodo.app.check.thresholds import BRIDGE_MARGIN_M, CHAINAGE_STEP_M, confirmed_dislocation
-from pipeodo.core.types import CanFrame
+from pipeodo.core.types import CanFrame, TwistMeasurement
 
 
 def encoder_track(log, robot) -> tuple[np.ndarray, np.ndarray]:
@@ -36,11 +37,28 @@ def encoder_track(log, robot) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(t), np.asarray(d)
 
 
-def bridge_elbows(log, robot, traj, elbows: list[Elbow], start_chainage_m: float) -> tuple[object, list[BendBridge]]:
+def twist_track(log, robot) -> tuple[np.ndarray, np.ndarray]:
+    """(t_s, signed distance m along x since the first message) from the wheel odometry: the
+    forward speed ``v_B[0]`` integrated by trapezoids, at increasing times (non-finite skipped)."""
+    t, v = [], []
+    for m in log.messages(types={TwistMeasurement}):
+        ts, vx = m.t_ns * 1e-9, float(m.v_B[0])
+        if np.isfinite(vx) and (not t or ts > t[-1]):
+            t.append(ts)
+            v.append(vx)
+    t_a, v_a = np.asarray(t), np.asarray(v)
+    if t_a.size < 2:
+        return t_a, np.zeros_like(t_a)
+    return t_a, np.r_[0.0, np.cumsum(0.5 * (v_a[1:] + v_a[:-1]) * np.diff(t_a))]
+
+
+def bridge_elbows(log, robot, traj, elbows: list[Elbow], start_chainage_m: float,
+                  use_twist: bool = False) -> tuple[object, list[BendBridge]]:
     """The trajectory the rings are placed with: the estimate, with each elbow (its span widened
-    by D + 0.3 m) bridged by dead reckoning on the encoder (:func:`mapping.bend_bridge.bridge_bends`:
-    the filter corrects its vertical drift there in a second or two). Returns (trajectory, bridges)."""
-    t, d = encoder_track(log, robot)
+    by D + 0.3 m) bridged by dead reckoning on the encoder (``use_twist``: on the wheel odometry,
+    :func:`twist_track`; :func:`mapping.bend_bridge.bridge_bends`: the filter corrects its
+    vertical drift there in a second or two). Returns (trajectory, bridges)."""
+    t, d = twist_track(log, robot) if use_twist else encoder_track(log, robot)
     if t.size < 2:
         return traj, []
     ch = chainage_at(traj, traj.t_s, start_chainage_m, CHAINAGE_STEP_M)

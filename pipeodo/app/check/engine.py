@@ -142,8 +142,11 @@ def _map_pass(
     traj, D = choice.traj, robot.pipe.nominal_diameter_m
     elbows = detect_elbows(traj, s0, ElbowParams(diameter_m=D)) if (traj is not None and trusted) else None
     map_traj, bridges = traj, []
-    if opts.anchor_map and choice.estimated and elbows and "encoders" not in missing and robot.encoders:
-        map_traj, bridges = bridge_elbows(log, robot, traj, elbows, s0)
+    if opts.anchor_map and choice.estimated and elbows:
+        if "encoders" not in missing and robot.encoders:
+            map_traj, bridges = bridge_elbows(log, robot, traj, elbows, s0)
+        elif robot.topics.wheel_odometry in log.topics:
+            map_traj, bridges = bridge_elbows(log, robot, traj, elbows, s0, use_twist=True)
     lp = LogPass(
         log,
         robot,
