@@ -186,3 +186,21 @@ def test_encoder_scale_wrong_by_five_is_implausible(crawler_log, capsys):
     assert "faster_than_robot" in [x["code"] for x in pl["reasons"]]
     assert pl["measures"]["path_length_m"] > 3.0 * 0.2 * 25.0
     assert "WARNING: estimate IMPLAUSIBLE" in r.output.splitlines()[-1]
+
+
+def test_report_shows_the_verdict_and_no_chainage_from_an_untrusted_path(tmp_path):
+    from pipeodo.app.check.result import _defect_dict
+    from pipeodo.services.report.html import render_report
+    from mapping.profile_types import Defect
+
+    v = assess(PlausibilityInputs(30.0, 3.0, 1.0, {}, fused={"zupt": 10})).to_dict()
+    d = _defect_dict(Defect("bump", 12.5, 4.0, 0.9), v)
+    assert d["chainage_m"] is None and d["chainage_ft"] is None and d["size_mm"] == 4.0 and d["chainage_suppressed"]
+    assert _defect_dict(Defect("bump", 12.5, 4.0, 0.9), None)["chainage_m"] == 12.5
+    page = render_report({"log": "x", "plausibility": v, "elbows": None, "defects": [d], "nominal_diameter_mm": 304.8},
+                         {}, tmp_path / "r.html").read_text()
+    assert "TRAJECTORY DEGRADED" in page and "attitude only; position unbounded" in page
+    assert "Elbows not reported: the trajectory is not trusted" in page
+    ok = assess(PlausibilityInputs(30.0, 3.0, 1.0, {"encoder": 3.0}, fused={"encoder:wheel": 10})).to_dict()
+    page = render_report({"log": "x", "plausibility": ok, "elbows": [], "defects": []}, {}, tmp_path / "o.html")
+    assert "TRAJECTORY" not in page.read_text() and "position bounded" in page.read_text()
