@@ -81,6 +81,7 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool | Progre
     ``sensors``: text as ``--sensors`` or a set of fusion sensor names; perception models whose
     topics are missing from the log are dropped. ``rates``: :class:`pipeodo.app.frontends.FrontendRates`
     or its text form."""
+    from pipeodo.app.extrinsics import robot_for_log
     from pipeodo.services.io import open_log
     from pipeodo.services.io.reader import RunLog
 
@@ -92,6 +93,8 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool | Progre
     runlog = open_log(log_path, robot) if own else log_path
     log_path = log_path if own else runlog.path
     try:
+        if own and robot is None:
+            robot_for_log(runlog)  # the extrinsics its /tf_static carries, where the log's TOML gives none
         robot = runlog.robot
         plan = SessionPlan.for_topics(robot, sensors, runlog.topics)
         if robot.topics.imu not in runlog.topics:

@@ -45,6 +45,7 @@ from pipeodo.app.check.result import (
     summary_dict,
 )
 from pipeodo.app.check.trajectory import TrajectoryChoice, choose_trajectory, scenario_start_chainage
+from pipeodo.app.extrinsics import robot_for_log
 from pipeodo.app.plausibility import PlausibilityInputs, assess
 from pipeodo.core.jsonio import write_json
 from pipeodo.services.io import reader
@@ -77,7 +78,8 @@ def run_check(
 ) -> CheckResult:
     """Check the run in ``log_path`` (see the module docstring) into the directory ``out_dir``.
 
-    ``robot``: the robot description for a foreign bag (None: the log's own). ``progress``: told
+    ``robot``: the robot description for a foreign bag (None: the log's own, with the extrinsics of its
+    /tf_static where that gives none). ``progress``: told
     how far the log pass has got (None: nothing shown)."""
     options = options or CheckOptions()
     progress = progress or NullProgress()
@@ -86,6 +88,8 @@ def run_check(
     out.mkdir(parents=True, exist_ok=True)
     # the log is opened once: every pass below (stamps, estimator, log pass) reads the same RunLog
     with reader.open_log(log_path, robot) as log:  # looked up at the call: tools and tests wrap it
+        if robot is None:
+            robot_for_log(log)  # the extrinsics its /tf_static carries, where the log's TOML gives none
         result = _check(log, str(log_path), out, options, progress, stages)
     write_json(out / "summary.json", summary_dict(result))
     return result
