@@ -23,12 +23,14 @@ from fusion import input_checks as checks
 from fusion.errors import EstimatorError
 from fusion.health import Health
 from fusion.init import Initialiser, reanchor_state
+from fusion.propagation import noise_densities
 from fusion.propagator import Propagator
 from fusion.queries import EstimateQueries
 from fusion.queue import MeasurementQueue
 from fusion.records import ODO_COLS, Records, state_summary
 from fusion.snapshot import Snapshot
 from fusion.state import Layout
+from fusion.updaters.gravity import GravityTick, GravityUpdater
 from fusion.updaters.kinematics import KinematicUpdater
 from fusion.updaters.perception import PerceptionUpdater
 from fusion.updaters.shared import SharedUpdate
@@ -47,7 +49,7 @@ from pipeodo.core.types import (
 __all__ = ["ALL_SENSORS", "BASE_SENSORS", "ODO_COLS", "PERCEPTION", "Estimator", "EstimatorError"]
 log = logging.getLogger(__name__)
 
-BASE_SENSORS = ("imu", "encoder", "wheel_odometry", "zupt", "nonholonomic", "straight_pipe")
+BASE_SENSORS = ("imu", "encoder", "wheel_odometry", "zupt", "nonholonomic", "straight_pipe", "gravity")
 PERCEPTION = ("visual_velocity", "cylinder_axis", "icp")
 ALL_SENSORS = BASE_SENSORS + PERCEPTION
 # queue: (health source, rank among equal stamps, sensor that must be on, source in the key?)
@@ -59,6 +61,7 @@ _ROUTES = {
     RelativePose: ("icp", 4, ("icp",), True),
 }
 _TICK = -1  # queue rank of propagation ticks
+_GRAVITY = 5  # queue rank of the tilt updates' grid (after every measurement of the same stamp)
 
 
 class Estimator(EstimateQueries):
@@ -108,6 +111,9 @@ class Estimator(EstimateQueries):
 
             self.link = WindowLink(robot, refine_budget_fraction)
         self.initialiser = Initialiser(robot, self.layout, init_pose, init_velocity_W, self.max_lag_ns)
+        self.propagator.q = noise_densities(robot.imu, fc)  # with the bias-walk floors of robot.filter
+        self.gravity = GravityUpdater(self, self.update, robot) if "gravity" in self.sensors else None
+        self._next_gravity_ns = 0
         # propagation ticks on a fixed absolute time grid (deterministic under reordering)
         self.tick_ns = round(chunk / robot.imu.rate_hz * 1e9)
         self._next_tick_ns = 0
@@ -211,6 +217,7 @@ class Estimator(EstimateQueries):
         while t_ns >= self._next_tick_ns:
             self.queue.push((self._next_tick_ns, _TICK, ""), None)
             self._next_tick_ns += self.tick_ns
+        self._schedule_gravity(t_ns)
         if self.queue.has_due(t_ns):
             self._advance()
 
@@ -253,6 +260,17 @@ class Estimator(EstimateQueries):
         self._next_tick_ns = (self._ns(self.t_s) // self.tick_ns + 1) * self.tick_ns
         self._save()
 
+    def _schedule_gravity(self, t_ns: int) -> None:
+        """Queue the tilt updates of the grid points up to t_ns (after a long jump, only the last)."""
+        g = self.gravity
+        if g is None:
+            return
+        if t_ns - self._next_gravity_ns > 600 * g.period_ns:
+            self._next_gravity_ns = (t_ns // g.period_ns) * g.period_ns
+        while t_ns >= self._next_gravity_ns:
+            self.queue.push((self._next_gravity_ns, _GRAVITY, ""), GravityTick())
+            self._next_gravity_ns += g.period_ns
+
     # ------------------------------------------------------------------ initialisation
     def _try_init(self) -> None:
         start = self.initialiser.attempt(self.imu, self.t0_ns, self.health)
@@ -261,6 +279,8 @@ class Estimator(EstimateQueries):
         self.x, self.P, self.t_s = start
         self.initialised = True
         self._next_tick_ns = (self._ns(self.t_s) // self.tick_ns + 1) * self.tick_ns
+        if self.gravity is not None:
+            self._next_gravity_ns = (self._ns(self.t_s) // self.gravity.period_ns + 1) * self.gravity.period_ns
         self.propagator.k = max(0, int(np.searchsorted(self.imu.t[: self.imu.n], self.t_s, side="right")) - 1)
         self.records.trajectory_row(self.t_s, self.x)
         # measurements before the start only set the encoder references
@@ -324,6 +344,9 @@ class Estimator(EstimateQueries):
     def _apply(self, t: float, m) -> None:
         """Route one measurement to its updater, then to the window and the records."""
         link, odometry = self.link, True
+        if isinstance(m, GravityTick):
+            self.gravity.step(t)
+            return
         if isinstance(m, EncoderReading):
             model = self.kinematics.encoder(t, m)
             if model is None:
@@ -398,6 +421,7 @@ class Estimator(EstimateQueries):
         if self.link is not None:
             s["refinement"] = self.link.stats()
         s["initialised"] = self.initialised
+        s["start"] = self.initialiser.start
         if self.initialised:
             s["state"] = state_summary(self.x, self.P, self.layout)
         return s

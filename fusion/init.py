@@ -7,6 +7,15 @@ The accelerometer bias cannot be told apart from tilt at rest; it keeps its prio
 tilt error it induces is put into P as a correlation: with R = R_hat Exp(dtheta),
 ``dtheta = [f]x b_a / |f|^2``, so ``P_theta = J P_ba J^T``, ``P_theta,ba = J P_ba``,
 ``J = [f]x / |f|^2``.
+
+Start-up decision (``robot.filter.start``; docs/estimator.md "Start-up"): :func:`still_window` judges the
+first ``static_init_s`` from the IMU statistics (per-axis spread within ``STILL_K_SIGMA`` of the white
+noise including quantisation, ``sqrt(sigma_n^2 + lsb^2 / 12)``; the mean rate small against the gyro-bias
+prior; ``|f|`` close to g). Still: the static initialisation above. Moving: :func:`moving_init` at the
+window's first sample: the specific force de-rotated into the first sample's frame with the gyro and
+averaged gives the gravity direction (roll, pitch), yaw 0, the tilt sigma from the spread of the
+de-rotated force, the biases 0 with their full priors (motion is never taken as bias) and the velocity 0
+with a wide sigma that the first speed measurements pull in.
 """
 
 from __future__ import annotations
@@ -17,7 +26,7 @@ import numpy as np
 
 from fusion.state import NBA, NBG, NP, NR, NV, Layout, new_nominal
 from pipeodo.core.errors import PipeodoError
-from pipeodo.core.lie import hat, quat_wxyz_to_R
+from pipeodo.core.lie import hat, quat_wxyz_to_R, so3_exp
 
 log = logging.getLogger(__name__)
 
@@ -27,6 +36,9 @@ GYRO_BIAS_PRIOR_RAD_S = 5e-3
 ACCEL_SCALE_PRIOR = 3e-3  # relative, per axis (BMI088 class sensitivity tolerance)
 YAW_PRIOR_RAD = 1e-3  # the world frame is defined by the initial heading
 VELOCITY_PRIOR_M_S = 0.05  # for an external-pose start while moving: overridden by the caller
+STILL_K_SIGMA = 3.0  # still-window test: spread, mean rate and |f| - g within this many sigma
+G_M_S2 = 9.80665
+MOVING_TILT_FLOOR_M_S2 = 0.02  # least unexplained specific force in a moving start's gravity direction
 
 
 class InitialisationError(PipeodoError):
@@ -118,21 +130,101 @@ def pose_init(
     return x, P
 
 
+def white_sigmas(imu_cfg) -> tuple[float, float]:
+    """Per-sample white sigma of gyro and accelerometer including quantisation: sqrt(sigma_n^2 + lsb^2 / 12)."""
+    r = float(imu_cfg.rate_hz)
+    sg = np.hypot(imu_cfg.gyro_noise_density_rad_s_sqrt_hz * np.sqrt(r), imu_cfg.gyro_lsb_rad_s / np.sqrt(12.0))
+    sa = np.hypot(imu_cfg.accel_noise_density_m_s2_sqrt_hz * np.sqrt(r), imu_cfg.accel_lsb_m_s2 / np.sqrt(12.0))
+    return float(sg), float(sa)
+
+
+def still_window(gyro_B: np.ndarray, accel_B: np.ndarray, imu_cfg, k: float = STILL_K_SIGMA) -> tuple[bool, str]:
+    """(still?, reason) for a window of IMU samples: every axis's spread within k white sigmas, the mean
+    rate within k sigma of the gyro-bias prior, |mean f| within k sigma of g (accelerometer-bias prior)."""
+    g = np.asarray(gyro_B, dtype=np.float64)
+    a = np.asarray(accel_B, dtype=np.float64)
+    n = g.shape[0]
+    if n < 2 or not (np.all(np.isfinite(g)) and np.all(np.isfinite(a))):
+        return False, f"{n} samples, or non-finite ones"
+    sg, sa = white_sigmas(imu_cfg)
+    g_std, a_std = g.std(axis=0), a.std(axis=0)
+    if np.any(g_std > k * sg):
+        return False, f"gyro spread {g_std.max():.2g} rad/s > {k:g} x {sg:.2g}"
+    if np.any(a_std > k * sa):
+        return False, f"accelerometer spread {a_std.max():.2g} m/s^2 > {k:g} x {sa:.2g}"
+    w = np.abs(g.mean(axis=0)).max()
+    w_max = k * np.hypot(GYRO_BIAS_PRIOR_RAD_S, sg / np.sqrt(n))
+    if w > w_max:
+        return False, f"mean rate {w:.3g} rad/s > {w_max:.2g} (turning)"
+    dev = abs(float(np.linalg.norm(a.mean(axis=0))) - G_M_S2)
+    dev_max = k * np.hypot(np.sqrt(3.0) * ACCEL_BIAS_PRIOR_M_S2, sa / np.sqrt(n))
+    if dev > dev_max:
+        return False, f"| |f| - g | = {dev:.2f} m/s^2 > {dev_max:.2f}"
+    return True, f"IMU still over {n} samples"
+
+
+def derotated_force(t: np.ndarray, gyro_B: np.ndarray, accel_B: np.ndarray) -> np.ndarray:
+    """The specific force of each sample rotated into the first sample's body axes with the gyro
+    (midpoint rule, bias unknown and taken as 0): (N, 3) R_0k f_k."""
+    n = t.shape[0]
+    R = np.eye(3)
+    out = np.empty((n, 3))
+    out[0] = accel_B[0]
+    for i in range(1, n):
+        R = R @ so3_exp(0.5 * (gyro_B[i - 1] + gyro_B[i]) * (t[i] - t[i - 1]))
+        out[i] = R @ accel_B[i]
+    return out
+
+
+def moving_init(t: np.ndarray, gyro_B: np.ndarray, accel_B: np.ndarray, layout: Layout, encoder_scale_sigmas,
+                vel_sigma: float):
+    """(x, P, info) at the first sample of a window over which the robot moves (see the module text)."""
+    t = np.asarray(t, dtype=np.float64)
+    gyro_B = np.asarray(gyro_B, dtype=np.float64)
+    accel_B = np.asarray(accel_B, dtype=np.float64)
+    if t.shape[0] < 2:
+        raise InitialisationError(f"moving start needs at least 2 IMU samples (got {t.shape[0]})")
+    if not (np.all(np.isfinite(gyro_B)) and np.all(np.isfinite(accel_B))):
+        raise InitialisationError("moving start: non-finite IMU samples in the window")
+    f0 = derotated_force(t, gyro_B, accel_B)
+    f = f0.mean(axis=0)
+    fn = float(np.linalg.norm(f))
+    if not (0.5 * G_M_S2 < fn < 1.5 * G_M_S2):
+        raise InitialisationError(f"moving start: mean de-rotated specific force {fn:.2f} m/s^2 is not gravity")
+    spread = float(np.sqrt(np.mean(np.sum((f0 - f) ** 2, axis=1)) / 3.0))
+    tilt_sigma = float(np.sqrt(spread ** 2 + (fn - G_M_S2) ** 2 + MOVING_TILT_FLOOR_M_S2 ** 2)) / fn
+    x = new_nominal(layout)
+    x[NR:NR + 9] = rotation_from_gravity(f).ravel()
+    P = initial_covariance(layout, encoder_scale_sigmas, vel_sigma=vel_sigma)
+    J = hat(f) / fn ** 2
+    Pba = P[layout.b_a, layout.b_a]
+    P[layout.theta, layout.theta] = J @ Pba @ J.T + np.diag([tilt_sigma ** 2, tilt_sigma ** 2, YAW_PRIOR_RAD ** 2])
+    P[layout.theta, layout.b_a] = J @ Pba
+    P[layout.b_a, layout.theta] = (J @ Pba).T
+    return x, P, {"tilt_sigma_rad": tilt_sigma, "force_spread_m_s2": spread}
+
+
 class Initialiser:
     """When and from what the filter starts: an external pose (once the IMU reaches its time), or
-    the static window [first sample, first + ``static_init_s``] once the lag has passed beyond it,
-    so that late samples are in (initialisation independent of arrival order). A window that is
-    not static slides: its oldest half is dropped from the buffer."""
+    the window [first sample, first + ``static_init_s``] once the lag has passed beyond it, so that
+    late samples are in (initialisation independent of arrival order). ``robot.filter.start``
+    ``auto``: still window -> static start at its end, else a moving start at its first sample;
+    ``still``: a window that is not still slides (its oldest half is dropped from the buffer);
+    ``moving``: a moving start. :attr:`start` says which start was used (None before)."""
 
     def __init__(self, robot, layout: Layout, init_pose=None, init_velocity_W=None, max_lag_ns: int = 0):
         self.layout = layout
         self.scale_sigmas = [e.scale_prior_sigma for e in robot.encoders]
         self.static_s = robot.filter.static_init_s
+        self.mode = robot.filter.start
+        self.moving_vel_sigma = robot.filter.moving_start_velocity_sigma_m_s
+        self.imu_cfg = robot.imu
         self.gyro_density = robot.imu.gyro_noise_density_rad_s_sqrt_hz
         self.rate_hz = robot.imu.rate_hz
         self.pose = init_pose
         self.velocity_W = init_velocity_W
         self.max_lag_ns = max_lag_ns
+        self.start: dict | None = None
 
     def attempt(self, imu, t0_ns: int, health):
         """(x, P, t_s) to start from, or None while the buffer (``fusion.imu_buffer.ImuBuffer``)
@@ -145,20 +237,33 @@ class Initialiser:
                 return None
             x, P = pose_init(p.quat_wxyz, p.p_WB, p.covariance, self.layout, self.scale_sigmas, v_W=self.velocity_W,
                              v_sigma=0.01)
+            self.start = {"kind": "pose", "t_s": float(t_init), "reason": "external pose"}
             return x, P, t_init
         t_end = imu.t[0] + self.static_s
         if imu.t[n - 1] < t_end + self.max_lag_ns * 1e-9 - 1e-9:
             return None
         n_win = int(np.searchsorted(imu.t[:n], t_end + 1e-9))
+        g, a = imu.g[:n_win], imu.a[:n_win]
+        if self.mode == "moving":
+            still, why = False, "robot.filter.start = moving"
+        else:
+            still, why = still_window(g, a, self.imu_cfg)
         try:
-            x, P = static_init(imu.g[:n_win], imu.a[:n_win], self.layout, self.scale_sigmas, self.gyro_density,
-                               self.rate_hz)
+            if still:
+                x, P = static_init(g, a, self.layout, self.scale_sigmas, self.gyro_density, self.rate_hz)
+                self.start = {"kind": "still", "t_s": float(imu.t[n_win - 1]), "reason": why}
+                return x, P, imu.t[n_win - 1]
+            if self.mode == "still":
+                raise InitialisationError(f"start window not still ({why}; robot.filter.start = still)")
+            x, P, info = moving_init(imu.t[:n_win], g, a, self.layout, self.scale_sigmas, self.moving_vel_sigma)
         except InitialisationError as exc:
             health.reject_input("imu", "init_not_static", imu.t[n - 1])
-            log.debug("static init deferred: %s", exc)
+            log.debug("initialisation deferred: %s", exc)
             imu.drop_front(n // 2)
             return None
-        return x, P, imu.t[n_win - 1]
+        self.start = {"kind": "moving", "t_s": float(imu.t[0]), "reason": why, **info}
+        log.info("moving start at t=%.3f s: %s", imu.t[0], why)
+        return x, P, imu.t[0]
 
 
 def reanchor_state(x: np.ndarray, P: np.ndarray, pose) -> None:

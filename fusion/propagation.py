@@ -272,17 +272,27 @@ def _flush(P, T, aw, af, R0, q, gap_q, eka):
     R0[:, :] = Rm @ dR
 
 
-def noise_densities(imu_cfg) -> np.ndarray:
+def noise_densities(imu_cfg, filter_cfg=None) -> np.ndarray:
     """q = [sigma_g^2, sigma_a^2, sigma_bg^2, sigma_ba^2] from the robot's IMU noise figures.
 
-    The bias instability (flicker floor) is folded into the random walk over a 100 s horizon
-    so that a first-order random-walk bias model covers it: sigma_rw_eff^2 = rw^2 + bi^2 / 100 s.
+    White noise: the ADC's quantisation is a white error of variance lsb^2 / 12 per sample, i.e. a
+    density lsb^2 / (12 rate) added to the sensor's (``imu_cfg.gyro_lsb_rad_s``; 16 bits add ~0.1 %,
+    10 bits dominate). The bias instability (flicker floor) is folded into the random walk over a
+    100 s horizon so that a first-order random-walk bias model covers it:
+    sigma_rw_eff^2 = rw^2 + bi^2 / 100 s, then floored by ``filter_cfg``'s ``*_bias_walk_floor_*``
+    (None: no floor), so that a bias never gets more certain than the floor walk allows.
     """
+    rate = float(imu_cfg.rate_hz)
+    rw_g = imu_cfg.gyro_random_walk_rad_s2_sqrt_hz ** 2 + imu_cfg.gyro_bias_instability_rad_s ** 2 / 100.0
+    rw_a = imu_cfg.accel_random_walk_m_s3_sqrt_hz ** 2 + imu_cfg.accel_bias_instability_m_s2 ** 2 / 100.0
+    if filter_cfg is not None:
+        rw_g = max(rw_g, filter_cfg.gyro_bias_walk_floor_rad_s2_sqrt_hz ** 2)
+        rw_a = max(rw_a, filter_cfg.accel_bias_walk_floor_m_s3_sqrt_hz ** 2)
     return np.array(
         [
-            imu_cfg.gyro_noise_density_rad_s_sqrt_hz ** 2,
-            imu_cfg.accel_noise_density_m_s2_sqrt_hz ** 2,
-            imu_cfg.gyro_random_walk_rad_s2_sqrt_hz ** 2 + imu_cfg.gyro_bias_instability_rad_s ** 2 / 100.0,
-            imu_cfg.accel_random_walk_m_s3_sqrt_hz ** 2 + imu_cfg.accel_bias_instability_m_s2 ** 2 / 100.0,
+            imu_cfg.gyro_noise_density_rad_s_sqrt_hz ** 2 + imu_cfg.gyro_lsb_rad_s ** 2 / (12.0 * rate),
+            imu_cfg.accel_noise_density_m_s2_sqrt_hz ** 2 + imu_cfg.accel_lsb_m_s2 ** 2 / (12.0 * rate),
+            rw_g,
+            rw_a,
         ]
     )

@@ -51,7 +51,7 @@ from pipeodo.core.types import (
 log = logging.getLogger(__name__)
 
 SENSORS = ("imu", "can", "wheel_odometry", "camera", "lidar")
-CONSTRAINTS = ("zupt", "nonholonomic", "straight_pipe")
+CONSTRAINTS = ("zupt", "nonholonomic", "straight_pipe", "gravity")
 # models a sensor brings (each can be dropped with a minus, e.g. imu,can,lidar,-icp)
 PERCEPTION = {"camera": ("visual_velocity",), "lidar": ("cylinder_axis", "icp")}
 PERCEPTION_MODELS = ("visual_velocity", "cylinder_axis", "icp")

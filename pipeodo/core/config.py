@@ -306,11 +306,30 @@ class CrawlerGeometry(_Strict):
 
 
 class FilterConfig(_Strict):
-    """Estimator tuning that is not a sensor noise figure."""
+    """Estimator tuning that is not a sensor noise figure.
+
+    ``start``: how the filter starts (docs/estimator.md "Start-up"): ``auto`` decides from the IMU
+    statistics of the first ``static_init_s`` whether the robot stands still (then the static
+    initialisation) or moves (attitude from the gyro-de-rotated specific force, zero biases with their
+    full priors, velocity 0 with ``moving_start_velocity_sigma_m_s``); ``still`` waits for a still
+    window (sliding); ``moving`` always starts moving. ``gravity_*``: the accelerometer tilt update
+    (fusion/models/gravity.py), at ``gravity_rate_hz`` on the mean specific force of the last
+    1 / rate s, used while ``| |f| - g |`` and ``|w|`` stay below their maxima, sigma per axis at least
+    ``gravity_sigma_floor_m_s2``. ``*_bias_walk_floor_*``: the least bias random walk the propagation
+    assumes, whatever the IMU's noise figures say (so the filter never claims a bias it cannot know).
+    """
 
     max_lag_s: NonNeg = 0.25
     chi2_gate_probability: Annotated[float, Field(gt=0.5, lt=1)] = 0.999
     static_init_s: Pos = 1.0
+    start: Literal["auto", "still", "moving"] = "auto"
+    moving_start_velocity_sigma_m_s: Pos = 1.0
+    gravity_rate_hz: Annotated[float, Field(gt=0, le=200)] = 10.0
+    gravity_sigma_floor_m_s2: Pos = 0.05
+    gravity_max_deviation_m_s2: Pos = 1.5
+    gravity_max_rate_rad_s: Pos = 3.0
+    gyro_bias_walk_floor_rad_s2_sqrt_hz: NonNeg = 2.0e-5
+    accel_bias_walk_floor_m_s3_sqrt_hz: NonNeg = 3.0e-4
     zupt_velocity_sigma_m_s: Pos = 0.005
     nonholonomic_sigma_m_s: Pos = 0.02
     straight_pipe_lateral_sigma_m: Pos = 0.01

@@ -1,0 +1,51 @@
+"""When the tilt update (:mod:`fusion.models.gravity`) is applied: on a fixed time grid of
+``robot.filter.gravity_rate_hz`` (absolute, so that a rewind replays the same updates), whatever the
+IMU rate, on the samples of the last grid period that the filter has integrated. The estimator queues a
+:class:`GravityTick` per grid point (a queue rank of its own) and hands it here when it comes out."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fusion.init import white_sigmas
+from fusion.models.gravity import CONTEXT_S, GravityModel
+from fusion.models.measurement import Rejection
+from fusion.state import Layout
+from fusion.updaters.shared import FilterView, SharedUpdate
+
+
+class GravityTick:
+    """Queue item: apply the tilt update at this grid time."""
+
+    __slots__ = ()
+
+
+TICK = GravityTick()
+
+
+class GravityUpdater:
+    def __init__(self, f: FilterView, update: SharedUpdate, robot):
+        fc, imu = robot.filter, robot.imu
+        self.f = f
+        self.update = update
+        self.period_s = 1.0 / fc.gravity_rate_hz
+        self.period_ns = round(self.period_s * 1e9)
+        _, sa = white_sigmas(imu)
+        layout = f.layout
+        self.model = GravityModel(sa, fc.gravity_sigma_floor_m_s2, fc.gravity_max_deviation_m_s2,
+                                  fc.gravity_max_rate_rad_s, imu.T_BI.translation_m, layout.nominal_k_a,
+                                  layout.k_a.start if layout.accel_scale else -1)
+
+    def step(self, t: float) -> bool:
+        """Tilt update at filter time t on the samples in (t - period, t]; True if it was applied."""
+        f = self.f
+        b = f.imu
+        i1 = min(f.k + 1, b.n)
+        i0 = int(np.searchsorted(b.t[:i1], t - self.period_s, side="right"))
+        i1 = int(np.searchsorted(b.t[:i1], t + 1e-9, side="right"))
+        ic = int(np.searchsorted(b.t[:i1], t - CONTEXT_S, side="right"))
+        out = self.model.measurement(b.t[i0:i1], b.g[i0:i1], b.a[i0:i1], f.x[Layout.nominal_b_g], b.a[ic:i1])
+        if isinstance(out, Rejection):
+            f.health.reject(self.model.name, out.reason)
+            return False
+        return self.update(self.model.name, out).accepted
