@@ -1,6 +1,12 @@
 """When the tilt update (:mod:`fusion.models.gravity`) is applied: on a fixed time grid of
 ``robot.filter.gravity_rate_hz`` (absolute, so that a rewind replays the same updates), whatever the
-IMU rate, on the samples of the last grid period that the filter has integrated. The estimator queues a
+IMU rate, on the samples of the last grid period that the filter has integrated, unless the filter
+knows its velocity to better than ``robot.filter.gravity_velocity_sigma_m_s`` (largest axis): then a
+speed sensor (encoder, wheel odometry, ZUPT, visual velocity) already observes tilt through the
+integrated specific force (dv/dt = R f + g), and fusing the same samples a second time as a
+gravity direction would count them twice and add the robot's acceleration as a tilt error. So the
+update carries the attitude whenever nothing else does: IMU only, a moving start, a speed-sensor
+outage. The estimator queues a
 :class:`GravityTick` per grid point (a queue rank of its own) and hands it here when it comes out."""
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ class GravityUpdater:
         self.update = update
         self.period_s = 1.0 / fc.gravity_rate_hz
         self.period_ns = round(self.period_s * 1e9)
+        self.aside_var = fc.gravity_velocity_sigma_m_s ** 2
         _, sa = white_sigmas(imu)
         layout = f.layout
         self.model = GravityModel(sa, fc.gravity_sigma_floor_m_s2, fc.gravity_max_deviation_m_s2,
@@ -39,6 +46,8 @@ class GravityUpdater:
     def step(self, t: float) -> bool:
         """Tilt update at filter time t on the samples in (t - period, t]; True if it was applied."""
         f = self.f
+        if np.max(np.diag(f.P[Layout.v, Layout.v])) < self.aside_var:
+            return False  # stands aside: the velocity route observes tilt (not a rejection)
         b = f.imu
         i1 = min(f.k + 1, b.n)
         i0 = int(np.searchsorted(b.t[:i1], t - self.period_s, side="right"))

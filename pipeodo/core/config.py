@@ -315,8 +315,11 @@ class FilterConfig(_Strict):
     window (sliding); ``moving`` always starts moving. ``gravity_*``: the accelerometer tilt update
     (fusion/models/gravity.py), at ``gravity_rate_hz`` on the mean specific force of the last
     1 / rate s, used while ``| |f| - g |`` and ``|w|`` stay below their maxima, sigma per axis at least
-    ``gravity_sigma_floor_m_s2``. ``*_bias_walk_floor_*``: the least bias random walk the propagation
-    assumes, whatever the IMU's noise figures say (so the filter never claims a bias it cannot know).
+    ``gravity_sigma_floor_m_s2``; it stands aside while the velocity's sigma is below
+    ``gravity_velocity_sigma_m_s`` (a speed sensor then carries the accelerometer's tilt information
+    through the velocity, and the same samples must not count twice). ``*_bias_walk_floor_*``: the
+    least bias random walk the propagation assumes, whatever the IMU's noise figures say (so the filter
+    never claims a bias it cannot know).
     """
 
     max_lag_s: NonNeg = 0.25
@@ -328,6 +331,7 @@ class FilterConfig(_Strict):
     gravity_sigma_floor_m_s2: Pos = 0.05
     gravity_max_deviation_m_s2: Pos = 1.5
     gravity_max_rate_rad_s: Pos = 3.0
+    gravity_velocity_sigma_m_s: NonNeg = 0.05
     gyro_bias_walk_floor_rad_s2_sqrt_hz: NonNeg = 2.0e-5
     accel_bias_walk_floor_m_s3_sqrt_hz: NonNeg = 3.0e-4
     zupt_velocity_sigma_m_s: Pos = 0.005
