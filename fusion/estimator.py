@@ -272,8 +272,29 @@ class Estimator(EstimateQueries):
             self._next_gravity_ns += g.period_ns
 
     # ------------------------------------------------------------------ initialisation
+    def _start_witness(self, t0_s: float, t1_s: float) -> str | None:
+        """Why the speed sensors say the robot moves in [t0_s, t1_s] (None: they do not, or there are
+        none): an encoder that counted more than one tick, or a wheel-odometry speed over 3 sigma."""
+        lo, hi = self._ns(t0_s), self._ns(t1_s)
+        ticks: dict[str, list[tuple[int, int, int]]] = {}
+        v_max = 3.0 * self.robot.wheel_odometry.velocity_sigma_floor_m_s
+        for (t_ns, _, _), m in self.queue.pending():
+            if not lo <= t_ns <= hi:
+                continue
+            if isinstance(m, EncoderReading):
+                ticks.setdefault(m.source, []).append((t_ns, int(m.ticks), int(m.bits)))
+            elif isinstance(m, TwistMeasurement) and float(np.linalg.norm(m.v_B)) > v_max:
+                return f"wheel odometry reports {float(np.linalg.norm(m.v_B)):.3f} m/s"
+        for source, rows in ticks.items():
+            rows.sort()
+            wrap = 1 << rows[0][2]
+            d = (rows[-1][1] - rows[0][1]) % wrap
+            if min(d, wrap - d) > 1:
+                return f"encoder {source} counted {min(d, wrap - d)} ticks"
+        return None
+
     def _try_init(self) -> None:
-        start = self.initialiser.attempt(self.imu, self.t0_ns, self.health)
+        start = self.initialiser.attempt(self.imu, self.t0_ns, self.health, self._start_witness)
         if start is None:
             return
         self.x, self.P, self.t_s = start

@@ -24,6 +24,7 @@ import logging
 
 import numpy as np
 
+from fusion.propagation import quantisation_bias_variances
 from fusion.state import NBA, NBG, NP, NR, NV, Layout, new_nominal
 from pipeodo.core.errors import PipeodoError
 from pipeodo.core.lie import hat, quat_wxyz_to_R, so3_exp
@@ -75,8 +76,10 @@ def initial_covariance(layout: Layout, encoder_scale_sigmas, theta_sigma=(1e-3, 
 
 
 def static_init(gyro_B: np.ndarray, accel_B: np.ndarray, layout: Layout, encoder_scale_sigmas, gyro_density: float,
-                rate_hz: float):
-    """(x, P) from IMU samples of a static interval ((N, 3) gyro, (N, 3) accel)."""
+                rate_hz: float, quantisation_var=(0.0, 0.0)):
+    """(x, P) from IMU samples of a static interval ((N, 3) gyro, (N, 3) accel). quantisation_var: the
+    bias-like quantisation variances (gyro, accel) of :func:`fusion.propagation.quantisation_bias_variances`
+    (0 for a dithered IMU: today's numbers exactly), added to the gyro- and accelerometer-bias sigmas."""
     gyro_B = np.asarray(gyro_B, dtype=np.float64)
     accel_B = np.asarray(accel_B, dtype=np.float64)
     if gyro_B.shape[0] < 10:
@@ -94,7 +97,13 @@ def static_init(gyro_B: np.ndarray, accel_B: np.ndarray, layout: Layout, encoder
     x[NBG:NBG + 3] = gyro_B.mean(axis=0)
     N = gyro_B.shape[0]
     sigma_bg = np.sqrt((gyro_density * np.sqrt(rate_hz)) ** 2 / N + 2e-5 ** 2)
-    P = initial_covariance(layout, encoder_scale_sigmas, bg_sigma=sigma_bg)
+    qg, qa = quantisation_var
+    if qg > 0.0 or qa > 0.0:
+        sigma_bg = np.sqrt(sigma_bg ** 2 + qg)
+        P = initial_covariance(layout, encoder_scale_sigmas, bg_sigma=sigma_bg,
+                               ba_sigma=np.sqrt(ACCEL_BIAS_PRIOR_M_S2 ** 2 + qa))
+    else:
+        P = initial_covariance(layout, encoder_scale_sigmas, bg_sigma=sigma_bg)
     J = hat(f) / fn ** 2
     Pba = P[layout.b_a, layout.b_a]
     P[layout.theta, layout.theta] = J @ Pba @ J.T + np.diag([1e-6, 1e-6, YAW_PRIOR_RAD ** 2])
@@ -153,7 +162,7 @@ def still_window(gyro_B: np.ndarray, accel_B: np.ndarray, imu_cfg, k: float = ST
     if np.any(a_std > k * sa):
         return False, f"accelerometer spread {a_std.max():.2g} m/s^2 > {k:g} x {sa:.2g}"
     w = np.abs(g.mean(axis=0)).max()
-    w_max = k * np.hypot(GYRO_BIAS_PRIOR_RAD_S, sg / np.sqrt(n))
+    w_max = k * np.sqrt(GYRO_BIAS_PRIOR_RAD_S ** 2 + sg ** 2 / n + quantisation_bias_variances(imu_cfg)[0])
     if w > w_max:
         return False, f"mean rate {w:.3g} rad/s > {w_max:.2g} (turning)"
     dev = abs(float(np.linalg.norm(a.mean(axis=0))) - G_M_S2)
@@ -177,7 +186,7 @@ def derotated_force(t: np.ndarray, gyro_B: np.ndarray, accel_B: np.ndarray) -> n
 
 
 def moving_init(t: np.ndarray, gyro_B: np.ndarray, accel_B: np.ndarray, layout: Layout, encoder_scale_sigmas,
-                vel_sigma: float):
+                vel_sigma: float, quantisation_var=(0.0, 0.0)):
     """(x, P, info) at the first sample of a window over which the robot moves (see the module text)."""
     t = np.asarray(t, dtype=np.float64)
     gyro_B = np.asarray(gyro_B, dtype=np.float64)
@@ -195,7 +204,10 @@ def moving_init(t: np.ndarray, gyro_B: np.ndarray, accel_B: np.ndarray, layout: 
     tilt_sigma = float(np.sqrt(spread ** 2 + (fn - G_M_S2) ** 2 + MOVING_TILT_FLOOR_M_S2 ** 2)) / fn
     x = new_nominal(layout)
     x[NR:NR + 9] = rotation_from_gravity(f).ravel()
-    P = initial_covariance(layout, encoder_scale_sigmas, vel_sigma=vel_sigma)
+    qg, qa = quantisation_var
+    P = initial_covariance(layout, encoder_scale_sigmas, vel_sigma=vel_sigma,
+                           bg_sigma=np.sqrt(GYRO_BIAS_PRIOR_RAD_S ** 2 + qg),
+                           ba_sigma=np.sqrt(ACCEL_BIAS_PRIOR_M_S2 ** 2 + qa))
     J = hat(f) / fn ** 2
     Pba = P[layout.b_a, layout.b_a]
     P[layout.theta, layout.theta] = J @ Pba @ J.T + np.diag([tilt_sigma ** 2, tilt_sigma ** 2, YAW_PRIOR_RAD ** 2])
@@ -219,6 +231,7 @@ class Initialiser:
         self.mode = robot.filter.start
         self.moving_vel_sigma = robot.filter.moving_start_velocity_sigma_m_s
         self.imu_cfg = robot.imu
+        self.quant_var = quantisation_bias_variances(robot.imu)
         self.gyro_density = robot.imu.gyro_noise_density_rad_s_sqrt_hz
         self.rate_hz = robot.imu.rate_hz
         self.pose = init_pose
@@ -226,9 +239,11 @@ class Initialiser:
         self.max_lag_ns = max_lag_ns
         self.start: dict | None = None
 
-    def attempt(self, imu, t0_ns: int, health):
+    def attempt(self, imu, t0_ns: int, health, witness=None):
         """(x, P, t_s) to start from, or None while the buffer (``fusion.imu_buffer.ImuBuffer``)
-        does not allow it yet."""
+        does not allow it yet. witness(t0_s, t1_s) -> reason or None: the speed sensors' say on
+        whether the robot moves over the window (an IMU cannot tell a straight constant-speed drive
+        from standing still)."""
         n = imu.n
         if self.pose is not None:
             p = self.pose
@@ -248,14 +263,19 @@ class Initialiser:
             still, why = False, "robot.filter.start = moving"
         else:
             still, why = still_window(g, a, self.imu_cfg)
+            moving_why = witness(float(imu.t[0]), float(imu.t[n_win - 1])) if still and witness else None
+            if moving_why is not None:
+                still, why = False, moving_why
         try:
             if still:
-                x, P = static_init(g, a, self.layout, self.scale_sigmas, self.gyro_density, self.rate_hz)
+                x, P = static_init(g, a, self.layout, self.scale_sigmas, self.gyro_density, self.rate_hz,
+                                   self.quant_var)
                 self.start = {"kind": "still", "t_s": float(imu.t[n_win - 1]), "reason": why}
                 return x, P, imu.t[n_win - 1]
             if self.mode == "still":
                 raise InitialisationError(f"start window not still ({why}; robot.filter.start = still)")
-            x, P, info = moving_init(imu.t[:n_win], g, a, self.layout, self.scale_sigmas, self.moving_vel_sigma)
+            x, P, info = moving_init(imu.t[:n_win], g, a, self.layout, self.scale_sigmas, self.moving_vel_sigma,
+                                     self.quant_var)
         except InitialisationError as exc:
             health.reject_input("imu", "init_not_static", imu.t[n - 1])
             log.debug("initialisation deferred: %s", exc)

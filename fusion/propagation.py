@@ -272,6 +272,28 @@ def _flush(P, T, aw, af, R0, q, gap_q, eka):
     R0[:, :] = Rm @ dR
 
 
+QUANTISATION_CORRELATION_S = 10.0  # an undithered quantisation error changes on this time scale
+
+
+def quantisation_bias_variances(imu_cfg) -> tuple[float, float]:
+    """(gyro, accelerometer) variance of the part of the quantisation error that behaves as a bias.
+
+    With white noise well above one LSB the rounding error is white (dithered); with noise below an
+    LSB (a 10-bit part at rest or turning slowly) the reading stays on one level and the error
+    ``<= lsb / 2`` holds until the signal crosses the next level: a slowly varying bias of variance
+    ``rho lsb^2 / 12``, ``rho = exp(-(2 sigma_n / lsb)^2)`` the undithered fraction (1e-71 at 16 bits
+    for the reference IMU: exactly 0 below 1e-6)."""
+    out = []
+    for lsb, nd in ((imu_cfg.gyro_lsb_rad_s, imu_cfg.gyro_noise_density_rad_s_sqrt_hz),
+                    (imu_cfg.accel_lsb_m_s2, imu_cfg.accel_noise_density_m_s2_sqrt_hz)):
+        if lsb <= 0.0:
+            out.append(0.0)
+            continue
+        rho = float(np.exp(-(2.0 * nd * np.sqrt(imu_cfg.rate_hz) / lsb) ** 2))
+        out.append(rho * lsb ** 2 / 12.0 if rho > 1e-6 else 0.0)
+    return out[0], out[1]
+
+
 def noise_densities(imu_cfg, filter_cfg=None) -> np.ndarray:
     """q = [sigma_g^2, sigma_a^2, sigma_bg^2, sigma_ba^2] from the robot's IMU noise figures.
 
@@ -280,7 +302,9 @@ def noise_densities(imu_cfg, filter_cfg=None) -> np.ndarray:
     10 bits dominate). The bias instability (flicker floor) is folded into the random walk over a
     100 s horizon so that a first-order random-walk bias model covers it:
     sigma_rw_eff^2 = rw^2 + bi^2 / 100 s, then floored by ``filter_cfg``'s ``*_bias_walk_floor_*``
-    (None: no floor), so that a bias never gets more certain than the floor walk allows.
+    (None: no floor), so that a bias never gets more certain than the floor walk allows. The undithered
+    part of the quantisation (:func:`quantisation_bias_variances`) wanders as a bias would: it adds
+    ``var / QUANTISATION_CORRELATION_S`` to the bias walk.
     """
     rate = float(imu_cfg.rate_hz)
     rw_g = imu_cfg.gyro_random_walk_rad_s2_sqrt_hz ** 2 + imu_cfg.gyro_bias_instability_rad_s ** 2 / 100.0
@@ -288,6 +312,9 @@ def noise_densities(imu_cfg, filter_cfg=None) -> np.ndarray:
     if filter_cfg is not None:
         rw_g = max(rw_g, filter_cfg.gyro_bias_walk_floor_rad_s2_sqrt_hz ** 2)
         rw_a = max(rw_a, filter_cfg.accel_bias_walk_floor_m_s3_sqrt_hz ** 2)
+    qg, qa = quantisation_bias_variances(imu_cfg)
+    rw_g += qg / QUANTISATION_CORRELATION_S
+    rw_a += qa / QUANTISATION_CORRELATION_S
     return np.array(
         [
             imu_cfg.gyro_noise_density_rad_s_sqrt_hz ** 2 + imu_cfg.gyro_lsb_rad_s ** 2 / (12.0 * rate),

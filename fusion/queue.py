@@ -51,6 +51,10 @@ class MeasurementQueue:
     def __len__(self) -> int:
         return len(self._heap)
 
+    def pending(self):
+        """The waiting (key, item) pairs, in no particular order (read-only use)."""
+        return iter(self._heap)
+
     # -- snapshots -------------------------------------------------------------------------
     def save(self, t_ns: int, snapshot) -> None:
         self._snaps.append((int(t_ns), self._hist_base + len(self._history), snapshot))

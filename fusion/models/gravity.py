@@ -100,18 +100,21 @@ class GravityModel:
     """The tilt measurement from a window of IMU samples (``measurement``); see the module text.
 
     accel_sigma_m_s2: per-sample white sigma of the accelerometer (quantisation included);
-    t_BI: the IMU's lever arm in B (m); ika/eka: nominal/error index of k_a (-1: not estimated)."""
+    t_BI: the IMU's lever arm in B (m); ika/eka: nominal/error index of k_a (-1: not estimated);
+    quantisation_var_m2_s4: the undithered part of the quantisation (it does not average down over the
+    window: :func:`fusion.propagation.quantisation_bias_variances`), added to sigma^2."""
 
     name = "gravity"
     dim = 3
 
     def __init__(self, accel_sigma_m_s2: float, floor_m_s2: float, max_deviation_m_s2: float, max_rate_rad_s: float,
-                 t_BI=(0.0, 0.0, 0.0), ika: int = -1, eka: int = -1):
+                 t_BI=(0.0, 0.0, 0.0), ika: int = -1, eka: int = -1, quantisation_var_m2_s4: float = 0.0):
         self.sigma_w = float(accel_sigma_m_s2)
         self.floor = float(floor_m_s2)
         self.max_dev = float(max_deviation_m_s2)
         self.max_rate = float(max_rate_rad_s)
         self.t_BI = np.asarray(t_BI, dtype=np.float64).reshape(3)
+        self.quant_var = float(quantisation_var_m2_s4)  # undithered quantisation: does not average down
         self.ika, self.eka = float(ika), float(eka)
 
     def measurement(self, t: np.ndarray, gyro_B: np.ndarray, accel_B: np.ndarray, b_g: np.ndarray,
@@ -144,7 +147,7 @@ class GravityModel:
         recent2 = float(np.mean((np.linalg.norm(ctx, axis=1) - G_M_S2) ** 2)) - self.sigma_w ** 2
         dev = max(dev, np.sqrt(max(0.0, recent2)))
         spread2 = float(np.mean(f.var(axis=0))) if n > 1 else 0.0
-        var = (self.floor ** 2 + self.sigma_w ** 2 / n + (DEVIATION_FACTOR * dev) ** 2
+        var = (self.floor ** 2 + self.quant_var + self.sigma_w ** 2 / n + (DEVIATION_FACTOR * dev) ** 2
                + max(0.0, spread2 - self.sigma_w ** 2) + (RATE_SIGMA_M_S2_PER_RAD_S * rate) ** 2)
         params = np.array([G_M_S2, self.ika, self.eka, w_mean[0], w_mean[1], w_mean[2]])
         return Measurement(residual, z, np.eye(3) * var, params)

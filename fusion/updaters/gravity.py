@@ -16,6 +16,7 @@ import numpy as np
 from fusion.init import white_sigmas
 from fusion.models.gravity import CONTEXT_S, GravityModel
 from fusion.models.measurement import Rejection
+from fusion.propagation import quantisation_bias_variances
 from fusion.state import Layout
 from fusion.updaters.shared import FilterView, SharedUpdate
 
@@ -41,7 +42,7 @@ class GravityUpdater:
         layout = f.layout
         self.model = GravityModel(sa, fc.gravity_sigma_floor_m_s2, fc.gravity_max_deviation_m_s2,
                                   fc.gravity_max_rate_rad_s, imu.T_BI.translation_m, layout.nominal_k_a,
-                                  layout.k_a.start if layout.accel_scale else -1)
+                                  layout.k_a.start if layout.accel_scale else -1, quantisation_bias_variances(imu)[1])
 
     def step(self, t: float) -> bool:
         """Tilt update at filter time t on the samples in (t - period, t]; True if it was applied."""
