@@ -274,17 +274,21 @@ class Estimator(EstimateQueries):
     # ------------------------------------------------------------------ initialisation
     def _start_witness(self, t0_s: float, t1_s: float) -> str | None:
         """Why the speed sensors say the robot moves in [t0_s, t1_s] (None: they do not, or there are
-        none): an encoder that counted more than one tick, or a wheel-odometry speed over 3 sigma."""
+        none): an encoder that counted more than one tick, or a wheel odometry whose wheels turn (the
+        forward speed v_x over 3 sigma; a sideways reading alone is not taken as motion)."""
         lo, hi = self._ns(t0_s), self._ns(t1_s)
         ticks: dict[str, list[tuple[int, int, int]]] = {}
-        v_max = 3.0 * self.robot.wheel_odometry.velocity_sigma_floor_m_s
+        floor2 = self.robot.wheel_odometry.velocity_sigma_floor_m_s ** 2
         for (t_ns, _, _), m in self.queue.pending():
             if not lo <= t_ns <= hi:
                 continue
             if isinstance(m, EncoderReading):
                 ticks.setdefault(m.source, []).append((t_ns, int(m.ticks), int(m.bits)))
-            elif isinstance(m, TwistMeasurement) and float(np.linalg.norm(m.v_B)) > v_max:
-                return f"wheel odometry reports {float(np.linalg.norm(m.v_B)):.3f} m/s"
+            elif isinstance(m, TwistMeasurement):
+                C = np.asarray(m.covariance, dtype=np.float64)
+                var = floor2 + (float(C[0, 0]) if C.shape == (6, 6) and np.isfinite(C[0, 0]) else 0.0)
+                if abs(float(m.v_B[0])) > 3.0 * np.sqrt(var):
+                    return f"wheel odometry reports {float(m.v_B[0]):.3f} m/s forward"
         for source, rows in ticks.items():
             rows.sort()
             wrap = 1 << rows[0][2]

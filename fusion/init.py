@@ -263,7 +263,8 @@ class Initialiser:
             still, why = False, "robot.filter.start = moving"
         else:
             still, why = still_window(g, a, self.imu_cfg)
-            moving_why = witness(float(imu.t[0]), float(imu.t[n_win - 1])) if still and witness else None
+            auto = self.mode == "auto" and witness is not None
+            moving_why = witness(float(imu.t[0]), float(imu.t[n_win - 1])) if still and auto else None
             if moving_why is not None:
                 still, why = False, moving_why
         try:

@@ -281,15 +281,17 @@ def quantisation_bias_variances(imu_cfg) -> tuple[float, float]:
     With white noise well above one LSB the rounding error is white (dithered); with noise below an
     LSB (a 10-bit part at rest or turning slowly) the reading stays on one level and the error
     ``<= lsb / 2`` holds until the signal crosses the next level: a slowly varying bias of variance
-    ``rho lsb^2 / 12``, ``rho = exp(-(2 sigma_n / lsb)^2)`` the undithered fraction (1e-71 at 16 bits
-    for the reference IMU: exactly 0 below 1e-6)."""
+    ``rho lsb^2 / 12``. ``rho = exp(-2 pi^2 (sigma_n / lsb)^2)`` is the undithered fraction: the
+    characteristic function of the Gaussian noise at 2 pi / lsb, which (Widrow's quantisation theorem)
+    measures how far the rounding error is from a white uniform one (~0 at 16 bits for the reference
+    IMU, taken as exactly 0 below 1e-6; 0.8 for a 10-bit part)."""
     out = []
     for lsb, nd in ((imu_cfg.gyro_lsb_rad_s, imu_cfg.gyro_noise_density_rad_s_sqrt_hz),
                     (imu_cfg.accel_lsb_m_s2, imu_cfg.accel_noise_density_m_s2_sqrt_hz)):
         if lsb <= 0.0:
             out.append(0.0)
             continue
-        rho = float(np.exp(-(2.0 * nd * np.sqrt(imu_cfg.rate_hz) / lsb) ** 2))
+        rho = float(np.exp(-2.0 * np.pi ** 2 * (nd * np.sqrt(imu_cfg.rate_hz) / lsb) ** 2))
         out.append(rho * lsb ** 2 / 12.0 if rho > 1e-6 else 0.0)
     return out[0], out[1]
 

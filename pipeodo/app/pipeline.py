@@ -103,7 +103,7 @@ def run_log(log_path, out_dir, robot=None, sensors=None, progress: bool | Progre
         if not est.initialised:
             outputs.close()
             raise LogError(f"{log_path}: the estimator never initialised (needs {robot.filter.static_init_s} s "
-                           "of IMU at rest at the start)")
+                           f"of usable IMU at the start; robot.filter.start = {robot.filter.start!r})")
         t_ns, p, q = est.trajectory_arrays()
         outputs.add(t_ns, p, q, est.odometry_arrays())
         bag_path = outputs.close()
@@ -154,6 +154,7 @@ def _summary(log_path, robot, session: EstimationSession, outputs: StreamedOutpu
         "path_length_m": float(outputs.length_m),
         "poses": int(outputs.n_poses),
         **s,
+        "start": session.estimator.stats().get("start"),
         "ring_diameter": _ring_report(session.estimator, outputs, robot) if session.frontends is not None else None,
     }
 

@@ -34,8 +34,8 @@ def ground_truth(T: float, turn_s: float = 1.5, speed: float = 0.3):
     return t, yaw, R, a_W, w_B, speed
 
 
-def run(start: str = "auto", T: float = 20.0, seed: int = 1):
-    t, yaw, R, a_W, w_B, speed = ground_truth(T)
+def run(start: str = "auto", T: float = 20.0, seed: int = 1, turn_s: float = 1.5, twist: bool = True):
+    t, yaw, R, a_W, w_B, speed = ground_truth(T, turn_s)
     robot = RobotDescription(imu=ImuConfig(rate_hz=RATE), filter=FilterConfig(start=start))
     t_ns = (t * 1e9).astype(np.int64) + 10**9
     b = ImuModel(robot.imu, np.random.default_rng(seed)).measure(t_ns, R, a_W, w_B)
@@ -44,7 +44,7 @@ def run(start: str = "auto", T: float = 20.0, seed: int = 1):
     est = Estimator(robot, sensors={"imu", "wheel_odometry", "gravity"})
     for i in range(t.size):
         est.feed(ImuSample(int(t_ns[i]), b.gyro_B[i], b.accel_B[i]))
-        if i % 10 == 5:  # 10 Hz twist
+        if twist and i % 10 == 5:  # 10 Hz twist
             v = np.array([speed, 0.0, 0.0]) + 0.005 * rng.standard_normal(3)
             est.feed(TwistMeasurement(int(t_ns[i]), v, w_B[i], cov))
     est.flush()
@@ -65,6 +65,15 @@ def test_moving_start_with_a_turn_in_the_first_second():
     # no heading reference: the error is the unknown yaw-rate bias times the time (20 s), far from
     # the 0.24 rad/s x 20 s a turn taken as bias would give
     assert np.max(np.abs(yaw_est - yaw_true)) < np.radians(5.0)
+
+
+def test_wheel_odometry_witnesses_a_straight_moving_start():
+    """Driving straight at constant speed looks still to an IMU; the turning wheels say otherwise."""
+    est, *_ = run(T=3.0, turn_s=-1.0)
+    st = est.stats()["start"]
+    assert st["kind"] == "moving" and "wheel odometry" in st["reason"]
+    imu_only, *_ = run(T=3.0, turn_s=-1.0, twist=False)
+    assert imu_only.stats()["start"]["kind"] == "still"  # no speed sensor: the documented blind spot
 
 
 def test_still_mode_waits_for_a_still_window():

@@ -86,6 +86,9 @@ def command(
         f"{s['duration_s']:.1f} s of log in {s['wall_s']:.1f} s ({s['realtime_factor']:.0f}x real time), "
         f"path {s['path_length_m']:.2f} m, {s['rejected_total']} measurements rejected"
     )
+    st = s.get("start")
+    if st:
+        typer.echo(f"start: {st['kind']} at t={st['t_s']:.2f} s ({st['reason']})")
     typer.echo(f"NIS mean per model: {nis}")
     if s["intervals"]:
         from collections import Counter
