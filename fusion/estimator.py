@@ -61,7 +61,7 @@ _ROUTES = {
     RelativePose: ("icp", 4, ("icp",), True),
 }
 _TICK = -1  # queue rank of propagation ticks
-_GRAVITY = 5  # queue rank of the tilt updates' grid (after every measurement of the same stamp)
+_GRAVITY = 9  # queue rank of the tilt updates' grid (after every measurement of the same stamp)
 
 
 class Estimator(EstimateQueries):
