@@ -116,7 +116,8 @@ def test_large_deviation_and_rate_are_rejected():
     t = np.arange(5) * 0.01
     m = _model()
     assert m.measurement(t, np.zeros((5, 3)), np.tile([0, 0, 12.0], (5, 1)), np.zeros(3)).reason == "accelerating"
-    assert m.measurement(t, np.tile([0, 0, 4.0], (5, 1)), np.tile([0, 0, 9.8], (5, 1)), np.zeros(3)).reason == "rotating"
+    spin = m.measurement(t, np.tile([0, 0, 4.0], (5, 1)), np.tile([0, 0, 9.8], (5, 1)), np.zeros(3))
+    assert spin.reason == "rotating"
 
 
 def test_derotation_brings_the_force_into_the_last_samples_axes():

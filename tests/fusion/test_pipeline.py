@@ -20,8 +20,9 @@ def sim_log(tmp_path_factory):
 
 
 def test_parse_sensors():
-    assert parse_sensors("imu,can") == {"imu", "encoder", "zupt", "nonholonomic", "straight_pipe"}
-    assert parse_sensors("imu,can,-straight_pipe") == {"imu", "encoder", "zupt", "nonholonomic"}
+    assert parse_sensors("imu,can") == {"imu", "encoder", "zupt", "nonholonomic", "straight_pipe", "gravity"}
+    assert parse_sensors("imu,can,-straight_pipe") == {"imu", "encoder", "zupt", "nonholonomic", "gravity"}
+    assert parse_sensors("imu,-gravity") == {"imu", "zupt", "nonholonomic", "straight_pipe"}
     with pytest.raises(ConfigError, match="unknown sensor"):
         parse_sensors("imu,lidarr")
     with pytest.raises(ConfigError, match="'imu' must be in the list"):

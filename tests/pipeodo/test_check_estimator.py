@@ -60,7 +60,8 @@ def test_default_estimator_fuses_imu_and_can_and_the_log_is_opened_once(short_lo
 
     con = Console(record=True, width=200)
     check_cmd.print_summary(con, s)
-    assert "trajectory: ES-UKF estimate fusing encoder, imu, nonholonomic, straight_pipe, zupt" in con.export_text()
+    fused = "trajectory: ES-UKF estimate fusing encoder, gravity, imu, nonholonomic, straight_pipe, zupt"
+    assert fused in con.export_text()
 
 
 def test_sensors_option_reaches_the_estimator(short_log):

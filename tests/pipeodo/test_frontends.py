@@ -246,6 +246,7 @@ def test_pipeline_with_all_sensors_reports_frontends(tmp_path):
         "zupt",
         "nonholonomic",
         "straight_pipe",
+        "gravity",
         "visual_velocity",
         "cylinder_axis",
     }
