@@ -4,10 +4,22 @@ out-of-order samples, a stuck sensor, saturation, gaps and clock jumps.
 The estimator talks to them through :class:`ImuInputMonitor` only, so that the shared source
 monitor (``pipeodo.core.monitor``) can be plugged in in their place. The thresholds are the
 robot description's ``[health.estimator]`` section (:class:`pipeodo.core.health_config.SourceMonitorConfig`,
-the monitor's own): by default stuck after 2 exact repeats of all six values, a gap after
-``max(5 / rate, 0.05)`` s, a clock jump after 10 s, saturation at 0.999 of the range; a stalled
-clock after 3 repeated stamps. They stay inline here (not a SourceMonitor per sample) because they
-sit on the filter's hottest path: ~2 us per sample against ~18 us for the monitor's scalar path.
+the monitor's own): a gap after ``max(5 / rate, 0.05)`` s, a clock jump after 10 s, saturation at
+0.999 of the range; a stalled clock after 3 repeated stamps. They stay inline here (not a
+SourceMonitor per sample) because they sit on the filter's hottest path.
+
+Stuck values are judged per channel by the source monitor's own freeze detector
+(:class:`pipeodo.core.freeze.FreezeDetector`, with the IMU's quantisation step
+``robot.imu.resolution_bits`` and noise densities): one axis, a triad (the gyros alone) or the
+whole sample, each when it repeats longer than noise, quantisation and motion make plausible.
+A sample with a stuck channel is dropped: its frozen values are not integrated as if true, and
+the propagation bridges the drop as an IMU gap (no inertial information, the crawler-motion process
+noise). Dropping the whole sample for one frozen accelerometer axis loses its good channels too,
+but the propagation has no partial-sample mode, and a frozen axis is rare and short. Each stuck
+entity is reported as an interval ``stuck`` of source ``imu`` (all six), ``imu gyro`` /
+``imu accel`` (a triad) or ``imu gyro_x`` ... (one axis), from its first repeated sample (the
+samples before the verdict were already integrated), and its dropped samples as
+``rejected["<source>:stuck"]``.
 """
 
 from __future__ import annotations
@@ -15,6 +27,7 @@ from __future__ import annotations
 import math
 from typing import Protocol
 
+from pipeodo.core.freeze import IMU_GROUPS, FreezeDetector, imu_channel_model, imu_entity_name
 from pipeodo.core.health_config import HealthConfig, SourceMonitorConfig
 
 # verdicts of a check
@@ -48,11 +61,12 @@ class ImuInputChecks:
         self.stuck_repeats = cfg.stuck_repeats
         self.gyro_limit = cfg.saturation_fraction * imu.gyro_range_rad_s
         self.accel_limit = cfg.saturation_fraction * imu.accel_range_m_s2
+        lsb, sigma = imu_channel_model(imu)
+        limit = [self.gyro_limit] * 3 + [self.accel_limit] * 3
+        self.freeze = FreezeDetector(6, cfg, imu.rate_hz, lsb, sigma, IMU_GROUPS, limit)
         self.last_ns: int | None = None
         self._stall = 0
         self._stall_t0 = 0.0
-        self._stuck = 0
-        self._last_vals = None
 
     def check(self, t_ns: int, t0_ns: int, vals) -> int:
         h = self.health
@@ -73,20 +87,16 @@ class ImuInputChecks:
                 h.interval("imu", "stalled_clock", self._stall_t0, t + self._stall * self.dt)
             return DROP
         self._stall = 0
-        # stuck sensor: a noisy MEMS IMU never repeats all six values exactly
-        if vals == self._last_vals:
-            self._stuck += 1
-            if self._stuck >= self.stuck_repeats:
-                h.reject_input("imu", "stuck", t)
-                h.interval("imu", "stuck", t - self._stuck * self.dt, t, input=True)
-                return DROP  # the propagation bridges it as a gap
-        else:
-            self._stuck = 0
-        self._last_vals = vals
         if max(abs(g0), abs(g1), abs(g2)) >= self.gyro_limit or max(abs(a0), abs(a1), abs(a2)) >= self.accel_limit:
             # clipped: still the best rate available; reported with its interval
             h.reject_input("imu", "saturated", t)
             h.interval("imu", "saturated", t - self.dt, t, input=True)
+        if self.freeze.update(t_ns, vals):  # a channel repeats longer than plausible
+            for r in self.freeze.runs:
+                src = imu_entity_name(r.kind, r.index)
+                h.reject_input(src, "stuck", t)
+                h.interval(src, "stuck", (r.t0_ns - t0_ns) * 1e-9, t, input=True)
+            return DROP  # the propagation bridges it as a gap
         self.last_ns = t_ns
         if last is None:
             return ACCEPT

@@ -27,10 +27,17 @@ class SourceMonitorConfig(_Strict):
     clock jump one longer than ``clock_jump_s`` (or back by more than that); the rate is counted in
     windows of ``rate_window_s`` and is out of band outside ``[rate_min_fraction,
     rate_max_fraction]`` times the nominal rate; a value is saturated at ``saturation_fraction`` of
-    its full scale; a sample is stuck when all its channels repeat ``stuck_repeats`` times in a row,
-    one channel when it repeats ``stuck_channel_repeats`` times; flagged samples within ``merge_s``
-    of each other make one interval. The defaults here are the ones the project converges on
-    (see :class:`HealthConfig`).
+    its full scale; flagged samples within ``merge_s`` of each other make one interval.
+
+    Stuck values (:mod:`pipeodo.core.freeze`): a channel is stuck when it repeats its value ``k``
+    times with ``q**k < freeze_alpha``, ``q`` the largest probability that it repeats once given its
+    quantisation step and the spread of its first differences before the run (RMS over
+    ``freeze_window_s`` and, the smaller of the two, over ``freeze_local_window_s``), and ``k`` at
+    least ``stuck_channel_repeats``; a group of channels (an IMU triad) repeating together is judged
+    on the product of its members' ``q`` (also from ``stuck_channel_repeats`` repeats), all channels
+    together from ``stuck_repeats`` repeats. ``freeze_alpha`` is the chance of a false alarm per run
+    start: a 200-Hz IMU starts at most 1200 runs a second, so 1e-8 is ~0.04 false alarm an hour at
+    worst. The defaults here are the ones the project converges on (see :class:`HealthConfig`).
     """
 
     gap_periods: _finite(1.0, 1000.0) = 3.0
@@ -41,7 +48,10 @@ class SourceMonitorConfig(_Strict):
     rate_max_fraction: _finite(1.0, 100.0, lo_open=True) = 1.25
     saturation_fraction: _finite(0.5, 1.0, lo_open=True) = 0.999
     stuck_repeats: Annotated[int, Field(ge=1, le=100_000)] = 2
-    stuck_channel_repeats: Annotated[int, Field(ge=1, le=1_000_000)] = 200
+    stuck_channel_repeats: Annotated[int, Field(ge=1, le=1_000_000)] = 3
+    freeze_alpha: _finite(1e-300, 0.1) = 1e-8
+    freeze_window_s: _finite(0.01, 60.0) = 1.0
+    freeze_local_window_s: _finite(0.001, 60.0) = 0.1
     merge_s: _finite(0.0, 60.0) = 0.5
 
     @model_validator(mode="after")

@@ -13,11 +13,15 @@ one source and reports :class:`MonitorInterval` s with a cause:
   ``[rate_min_fraction, rate_max_fraction]`` times the nominal rate (only with a nominal period);
 * ``nonfinite``: a NaN or inf in any channel; ``saturated``: a finite sample with a channel at or
   beyond ``saturation_fraction`` of its full scale (only with a full scale);
-* ``stuck``: all channels repeat the previous sample's values exactly ``stuck_repeats`` times or
-  more in a row; ``stuck_channel``: one channel (``channel``) repeats its value
-  ``stuck_channel_repeats`` times or more. Values are compared between *accepted* samples only:
-  finite and stamped later than every sample before them (a late, duplicate or NaN sample neither
-  breaks nor extends a frozen stretch).
+* ``stuck`` (all channels), ``stuck_group`` (``channel``: the index of a group of channels given
+  to the monitor, e.g. the gyro triad) and ``stuck_channel`` (one channel, ``channel``): values
+  repeated longer than their noise, quantisation and recent motion make plausible
+  (:class:`pipeodo.core.freeze.FreezeDetector`, thresholds ``stuck_repeats``,
+  ``stuck_channel_repeats``, ``freeze_*``); an entity inside a larger stuck one is not reported
+  apart. The interval starts at the first repeated sample (the detector knows the run's start when
+  it judges it implausible); ``n_samples`` counts the repeats from there. Values are compared
+  between *accepted* samples only: finite and stamped later than every sample before them (a late,
+  duplicate or NaN sample neither breaks nor extends a frozen stretch).
 
 Per-sample causes (reordered, duplicate, nonfinite, saturated, stuck, stuck_channel) are joined into
 one interval while the flagged samples follow each other within ``merge_s``: ``t0_ns``/``t1_ns`` are
@@ -41,8 +45,9 @@ from itertools import pairwise
 
 import numpy as np
 
-from pipeodo.core.health_config import SourceMonitorConfig
+from pipeodo.core import freeze as fz
 from pipeodo.core.errors import PipeodoError
+from pipeodo.core.health_config import SourceMonitorConfig
 
 FLAG_GAP = 1
 FLAG_CLOCK_JUMP_FORWARD = 2
@@ -53,12 +58,15 @@ FLAG_NONFINITE = 32
 FLAG_SATURATED = 64
 FLAG_STUCK = 128
 FLAG_STUCK_CHANNEL = 256
+FLAG_STUCK_GROUP = 512
+FLAGS_STUCK = FLAG_STUCK | FLAG_STUCK_GROUP | FLAG_STUCK_CHANNEL
+_STUCK_FLAG = {fz.ALL: FLAG_STUCK, fz.GROUP: FLAG_STUCK_GROUP, fz.CHANNEL: FLAG_STUCK_CHANNEL}
 
 #: per-sample causes and their flag, in the order their intervals are built
 _SAMPLE_CAUSES = (("reordered", FLAG_REORDERED), ("duplicate", FLAG_DUPLICATE), ("nonfinite", FLAG_NONFINITE),
-                  ("saturated", FLAG_SATURATED), ("stuck", FLAG_STUCK))
+                  ("saturated", FLAG_SATURATED))
 CAUSES = ("gap", "clock_jump_forward", "clock_jump_back", "reordered", "duplicate", "rate_low", "rate_high",
-          "nonfinite", "saturated", "stuck", "stuck_channel")
+          "nonfinite", "saturated", "stuck", "stuck_group", "stuck_channel")
 
 
 class MonitorError(PipeodoError):
@@ -74,7 +82,7 @@ class MonitorInterval:
     t0_ns: int
     t1_ns: int
     n_samples: int
-    channel: int = -1  # stuck_channel: the channel; -1 for every other cause
+    channel: int = -1  # stuck_channel: the channel, stuck_group: the group; -1 for every other cause
     value: float = 0.0  # gap / clock jump: the step, s; rate: the extreme rate, Hz
 
     @property
@@ -93,15 +101,6 @@ class _Run:
     value: float = 0.0
 
 
-def _run_lengths(eq: np.ndarray, carry: np.ndarray | int) -> np.ndarray:
-    """Length of the run of True ending at each row of ``eq`` (m,) or (m, k), the run before the
-    block being ``carry`` long."""
-    m = eq.shape[0]
-    idx = np.arange(1, m + 1).reshape((m,) + (1,) * (eq.ndim - 1))
-    last_false = np.maximum.accumulate(np.where(eq, 0, idx), axis=0)
-    return idx - last_false + np.where(last_false == 0, carry, 0)
-
-
 class SourceMonitor:
     """Watches one source: ``SourceMonitor(source, config, period_ns=None, full_scale=None, n_channels=0)``.
 
@@ -109,10 +108,15 @@ class SourceMonitor:
     period_ns: nominal period in ns (``1e9 / rate_hz``; None: no gap and rate tests).
     full_scale: per-channel (or one) full scale of the values (None: no saturation test).
     n_channels: channels per sample (0: stamps only, e.g. camera frames).
+    lsb, noise_sigma, groups: the channels' quantisation step and white-noise sigma per sample
+    (None: the step is learned from the data, no noise model) and the groups judged together, for
+    the stuck tests (:class:`pipeodo.core.freeze.FreezeDetector`; for an IMU
+    :func:`pipeodo.core.freeze.imu_channel_model` and :data:`pipeodo.core.freeze.IMU_GROUPS`).
     """
 
     def __init__(self, source: str, config: SourceMonitorConfig, period_ns: float | None = None,
-                 full_scale: np.ndarray | float | None = None, n_channels: int = 0) -> None:
+                 full_scale: np.ndarray | float | None = None, n_channels: int = 0, lsb=None,
+                 noise_sigma=None, groups=()) -> None:
         self.source, self.cfg, self.k = source, config, int(n_channels)
         self.period_ns = None if period_ns is None or period_ns <= 0 else float(period_ns)
         self.gap_ns = (
@@ -136,9 +140,8 @@ class SourceMonitor:
         self.intervals: list[MonitorInterval] = []  # closed intervals, in the order they closed
         self._prev: int | None = None  # stamp of the previous sample
         self._ref: int | None = None  # latest stamp since the last clock reset
-        self._last_v: tuple[float, ...] | None = None  # values of the last accepted sample
-        self._run_all = 0
-        self._run_c = [0] * self.k
+        rate = None if self.period_ns is None else 1e9 / self.period_ns
+        self.freeze = fz.FreezeDetector(self.k, config, rate, lsb, noise_sigma, groups, self.sat) if self.k else None
         self._open: dict[tuple[str, int], _Run] = {}
         self._bin: tuple[int, int, int] | None = None  # (origin ns, open window index, its count)
         self._rate_open: _Run | None = None
@@ -147,12 +150,17 @@ class SourceMonitor:
     @property
     def repeats(self) -> int:
         """How many times in a row the last accepted sample repeated all its channels (0: it did not)."""
-        return self._run_all
+        return self.freeze.repeats if self.freeze is not None else 0
 
     @property
     def channel_repeats(self) -> tuple[int, ...]:
         """The same, per channel."""
-        return tuple(self._run_c)
+        return tuple(self.freeze.run) if self.freeze is not None else ()
+
+    @property
+    def stuck_mask(self) -> int:
+        """Bit mask of the channels stuck at the last accepted sample (0: none)."""
+        return self.freeze.mask if self.freeze is not None else 0
 
     # -- input ---------------------------------------------------------------------------
     def update(self, t_ns: int, values=None) -> int:
@@ -233,23 +241,33 @@ class SourceMonitor:
             f |= FLAG_SATURATED
         if f & (FLAG_REORDERED | FLAG_DUPLICATE):
             return f
-        last = self._last_v
-        if last is None:
-            self._run_c, self._run_all = [0] * self.k, 0
-        else:
-            eq = [a == b for a, b in zip(vals, last)]
-            self._run_c = [r + 1 if e else 0 for r, e in zip(self._run_c, eq)]
-            self._run_all = self._run_all + 1 if all(eq) else 0
-        self._last_v = vals
-        if self._run_all >= self.cfg.stuck_repeats:
-            f |= FLAG_STUCK
-        rep = self.cfg.stuck_channel_repeats
-        for ch, r in enumerate(self._run_c):
-            if r >= rep:
-                f |= FLAG_STUCK_CHANNEL
-                self.counts["stuck_channel"] += 1
-                self._run_one("stuck_channel", t, ch)
+        return f | self._freeze_one(t, vals)
+
+    def _freeze_one(self, t: int, vals) -> int:
+        """Feed an accepted sample to the freeze detector; count and join its stuck entities."""
+        fr = self.freeze
+        fr.update(t, vals)
+        f = 0
+        for r in fr.runs:
+            f |= _STUCK_FLAG[r.kind]
+            if r in fr.started:  # judged now, stuck since its first repeat
+                self.counts[r.kind] += r.n
+                self._run_from(r.kind, r.t0_ns, t, r.n, r.index)
+            else:
+                self.counts[r.kind] += 1
+                self._run_one(r.kind, t, r.index)
         return f
+
+    def _run_from(self, cause: str, t0: int, t: int, n: int, ch: int) -> None:
+        """Open (or extend) the interval of ``cause`` with a run of ``n`` samples from ``t0`` to ``t``."""
+        key = (cause, ch)
+        run = self._open.get(key)
+        if run is not None and t0 - run.last <= self.merge_ns:
+            run.t0, run.t1, run.n, run.last = min(run.t0, t0), max(run.t1, t), run.n + n, t
+            return
+        if run is not None:
+            self._close(cause, run, ch)
+        self._open[key] = _Run(t0, t, n, t)
 
     def _run_one(self, cause: str, t: int, ch: int) -> None:
         key = (cause, ch)
@@ -372,20 +390,8 @@ class SourceMonitor:
         acc = np.flatnonzero(finite & ((flags & (FLAG_REORDERED | FLAG_DUPLICATE)) == 0))
         if acc.size == 0:
             return
-        u = v[acc]
-        prev = u[:-1] if self._last_v is None else np.concatenate((np.asarray(self._last_v)[None, :], u[:-1]))
-        eq = u[1:] == prev if self._last_v is None else u == prev
-        if self._last_v is None:
-            eq = np.concatenate((np.zeros((1, self.k), dtype=bool), eq))
-        run_c = _run_lengths(eq, np.asarray(self._run_c, dtype=np.int64))
-        run_all = _run_lengths(eq.all(axis=1), self._run_all)
-        flags[acc[run_all >= self.cfg.stuck_repeats]] |= FLAG_STUCK
-        stuck_c = run_c >= self.cfg.stuck_channel_repeats
-        flags[acc[stuck_c.any(axis=1)]] |= FLAG_STUCK_CHANNEL
-        self._run_c, self._run_all, self._last_v = run_c[-1].tolist(), int(run_all[-1]), tuple(u[-1].tolist())
-        for ch in np.flatnonzero(stuck_c.any(axis=0)).tolist():
-            self.counts["stuck_channel"] += int(stuck_c[:, ch].sum())
-            self._runs("stuck_channel", t[acc[stuck_c[:, ch]]], ch)
+        for i, row in zip(acc.tolist(), v[acc].tolist()):
+            flags[i] |= self._freeze_one(int(t[i]), row)
 
     # -- intervals -----------------------------------------------------------------------
     def _sample_intervals(self, t: np.ndarray, flags: np.ndarray) -> None:

@@ -75,12 +75,14 @@ def test_frozen_channel_and_frozen_sample():
     ivs = mon.finish()
     assert causes(ivs) == ["stuck_channel", "stuck"]
     ch, allc = ivs
-    # flagged from the 200th repeat (sample 1200) on
-    assert (ch.channel, ch.t0_ns, ch.t1_ns, ch.n_samples) == (2, t[1200], t[1299], 100)
-    # two repeats of all channels: samples 2001.. are repeats, 2002.. the second and later
-    assert (allc.channel, allc.t0_ns, allc.t1_ns, allc.n_samples) == (-1, t[2001], t[2005], 5)
+    # unquantised noisy floats never repeat: judged at the 3rd repeat (stuck_channel_repeats),
+    # the interval starts at the first repeated sample (1001) and counts all 299 repeats
+    assert (ch.channel, ch.t0_ns, ch.t1_ns, ch.n_samples) == (2, t[1001], t[1299], 299)
+    assert (flags[1003:1300] & FLAG_STUCK_CHANNEL).all() and not (flags[:1003] & FLAG_STUCK_CHANNEL).any()
+    # all channels: samples 2000.. are repeats, judged from the second (stuck_repeats), stuck since 2000
+    assert (allc.channel, allc.t0_ns, allc.t1_ns, allc.n_samples) == (-1, t[2000], t[2005], 6)
     assert np.flatnonzero(flags & FLAG_STUCK).tolist() == list(range(2001, 2006))
-    assert (flags[1200:1300] & FLAG_STUCK_CHANNEL).all() and not (flags[:1200] & FLAG_STUCK_CHANNEL).any()
+    assert not (flags[2000:2006] & FLAG_STUCK_CHANNEL).any()  # inside the whole frozen sample
 
 
 def test_stuck_after_two_repeats_like_the_estimator():
@@ -104,8 +106,10 @@ def test_nan_burst_neither_breaks_nor_extends_a_frozen_stretch():
     assert causes(ivs) == ["nonfinite", "stuck", "nonfinite"]  # sorted by start; inf is not saturation
     assert (ivs[0].t0_ns, ivs[0].t1_ns, ivs[0].n_samples) == (t[500], t[509], 10)
     assert ivs[2].n_samples == 1 and ivs[2].t0_ns == t[3004]
-    # 2999, 3000, ... 3009 without 3004: repeats 1.. from 3000, stuck from the second one (3001)
-    assert ivs[1].n_samples == 8 and (ivs[1].t0_ns, ivs[1].t1_ns) == (t[3001], t[3009])
+    # 2999, 3000, ... 3009 without 3004: repeats 1.. from 3000, judged at the second one (3001),
+    # stuck since the first (3000): 9 repeated samples
+    assert ivs[1].n_samples == 9 and (ivs[1].t0_ns, ivs[1].t1_ns) == (t[3000], t[3009])
+    assert np.flatnonzero(flags & FLAG_STUCK).tolist() == [3001, 3002, 3003, 3005, 3006, 3007, 3008, 3009]
     assert flags[3004] == FLAG_NONFINITE
 
 
