@@ -1,7 +1,8 @@
 """Measure the per-channel freeze detection (issue #13) on simulated hand-held IMU data.
 
     PYTHONPATH=. python tools/freeze_detection.py [--seeds 1 2 3] [--bits 10 12 16] [--rate 100]
-                                                  [--duration 120] [--alpha 1e-8]
+                                                  [--duration 120] [--alpha 1e-8] [--turn 1.0 0.3]
+                                                  [--logs LOG ...]
 
 A rig at rest and turned by hand (smooth random rotations), measured by
 :class:`pipeodo.services.sim.imu_model.ImuModel` with ``robot.imu.resolution_bits`` set, and then
@@ -14,6 +15,9 @@ live: ``SourceMonitor`` with the robot's ``[health.check]`` thresholds, its inte
 estimator's input checks (``ImuInputChecks``, the intervals it reports to the estimator's health).
 Per line: frozen channel-time flagged (%, goal >= 90), unfrozen channel-time flagged while moving
 (%, goal <= 1), false intervals at rest (goal 0), and the frozen episodes detected.
+
+``--logs``: recorded logs (no freezes in them) instead: the stuck intervals that the monitor and
+the estimator's checks find in their IMU stream with the log's own robot description (goal: none).
 """
 
 from __future__ import annotations
@@ -158,6 +162,22 @@ def one(bits: int, seed: int, rate_hz: float, duration_s: float, alpha: float | 
             for user, fn in (("monitor", monitor_mask), ("estimator", estimator_mask))}
 
 
+def log_rows(path: str) -> None:
+    from pipeodo.core.types import ImuSample
+    from pipeodo.services.io import open_log
+
+    with open_log(path) as log:
+        robot = log.robot
+        rows = [(m.t_ns, *m.gyro_B, *m.accel_B) for m in log.messages([ImuSample])]
+    arr = np.array(rows, dtype=np.float64)
+    t_ns, v = np.array([r[0] for r in rows], dtype=np.int64), arr[:, 1:]
+    for user, fn in (("monitor", monitor_mask), ("estimator", estimator_mask)):
+        m = fn(robot, t_ns, v)
+        starts = int((np.diff(np.r_[0, m.any(axis=1).astype(int)]) == 1).sum())
+        print(f"| {path} | {robot.imu.resolution_bits} | {user} | {t_ns.size} | {starts} | "
+              f"{100.0 * m.any(axis=1).mean():.3f} |", flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
@@ -166,7 +186,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=120.0)
     ap.add_argument("--alpha", type=float, default=None, help="freeze_alpha (default: the robot's)")
     ap.add_argument("--turn", type=float, nargs="+", default=[1.0], help="sigma of the hand's turn rate, rad/s")
+    ap.add_argument("--logs", nargs="+", default=None, help="recorded logs to scan for (false) stuck intervals")
     args = ap.parse_args(argv)
+    if args.logs:
+        print("| log | bits | user | IMU samples | stuck intervals | samples flagged % |")
+        print("|---|---|---|---|---|---|")
+        for path in args.logs:
+            log_rows(path)
+        return 0
     print("| turn rad/s | bits | seed | user | frozen flagged % | moving unfrozen flagged % | false at rest "
           "| episodes found |")
     print("|---|---|---|---|---|---|---|---|")

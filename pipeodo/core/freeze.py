@@ -8,7 +8,8 @@ checks (:mod:`fusion.input_checks`), so that they agree.
 The test, per channel ``c`` with quantisation step ``L`` (one LSB):
 
 * the channel's expected first-difference spread ``s`` is the smaller of two exponential moving
-  RMS of its first differences (repeats included), one over ``freeze_window_s`` and one over
+  RMS of its first differences (a run of ``r`` repeats and the step that ends it counted as
+  ``r + 1`` steps of ``step / (r + 1)``), one over ``freeze_window_s`` and one over
   ``freeze_local_window_s``, both taken *before* the run starts. The long one starts from the
   noise model, ``sqrt(2) * noise_sigma`` (white noise of density ``n`` at rate ``f``:
   ``noise_sigma = n * sqrt(f)``); the short, local one sees the motion slow down before a
@@ -130,7 +131,8 @@ class FreezeDetector:
         n_short = config.freeze_local_window_s * rate_hz if rate_hz else _DEFAULT_WINDOW / 10
         self._b_long, self._b_short = 1.0 / max(1.0, n_long), 1.0 / max(1.0, n_short)
         self.n_local = max(1, round(n_short / 2))  # repeats judged on the spread before, without other evidence
-        self._hist: deque[list[float]] = deque(maxlen=max(2, round(n_short)) + 1)
+        self._win = max(2, round(n_short))  # samples of the local window
+        self._hist: deque[list[float]] = deque(maxlen=self._win + 1)
         self.floor_channel, self.floor_all = config.stuck_channel_repeats, config.stuck_repeats
         step = _broadcast(lsb, k)
         self._learn = [s <= 0.0 for s in step]
@@ -141,7 +143,11 @@ class FreezeDetector:
         self._long, self._short = list(s0), list(s0)
         self._w_long = self._w_short = 1.0 if self._prior else 0.0  # weight of the EMAs (bias correction)
         self._rest_span = [REST_SIGMA * x for x in sigma]
-        self._lq_rest = [self._log_q(c, math.sqrt(s0[c])) for c in range(k)]
+        # the spread of a channel at rest: the noise model's, or (without one) the quietest local
+        # spread seen so far; the repeat probability at rest of a run is fixed at its start
+        self._rest2 = list(s0) if self._prior else [math.inf] * k
+        self._lq_rest = [0.0] * k
+        self._n = 0
         self.groups = tuple(tuple(int(c) for c in g) for g in groups)
         for g in self.groups:
             if not g or min(g) < 0 or max(g) >= k:
@@ -165,15 +171,17 @@ class FreezeDetector:
         q = repeat_probability(self.lsb[c], spread)
         return math.log(q) if q > 0.0 else _LOG_TINY
 
-    def _moving(self) -> list[bool]:
-        """Which channels vary now (their range over the local window) beyond what noise and
-        quantisation span at rest; a channel frozen now does not."""
-        h, out = self._hist, []
-        for j in range(self.k):
-            col = [x[j] for x in h]
-            lsb = 0.0 if math.isinf(self.lsb[j]) else self.lsb[j]
-            out.append(self.run[j] == 0 and max(col) - min(col) > REST_LSB * lsb + self._rest_span[j])
-        return out
+    def _motion(self) -> list[bool]:
+        """Which channels vary now: moved over the local window (from its oldest sample, or from
+        its middle one) by more than noise and quantisation span at rest (``REST_LSB`` steps, a value
+        at a bin edge flipping, plus ``REST_SIGMA`` sigmas); one frozen over the window does not.
+        Worked out once per sample, when a judgement needs it."""
+        if self._mv is None:
+            h, cur, lsb, span = self._hist, self._prev, self.lsb, self._rest_span
+            old, mid = h[0], h[len(h) // 2]
+            self._mv = [max(abs(cur[j] - old[j]), abs(cur[j] - mid[j]))
+                        > (0.0 if lsb[j] == math.inf else REST_LSB * lsb[j]) + span[j] for j in range(self.k)]
+        return self._mv
 
     def update(self, t_ns: int, vals: Sequence[float]) -> int:
         """One accepted sample (finite, later than every one before); returns the mask of stuck channels."""
@@ -191,33 +199,46 @@ class FreezeDetector:
             if d == 0.0 and abs(vals[c]) < self._limit[c]:
                 if run[c] == 0:  # a run starts: its repeat probability from the spread before it
                     self._lq[c] = self._log_q(c, math.sqrt(min(long_[c] / wl, short[c] / ws)))
+                    rest2 = self._rest2[c]
+                    self._lq_rest[c] = 0.0 if rest2 == math.inf else self._log_q(c, math.sqrt(rest2))
                     self._t0[c] = t_ns
                     self._ell[c] = 0.0
                 run[c] += 1
             else:
-                run[c] = 0
                 if self._learn[c] and abs(d) < self.lsb[c]:
                     self.lsb[c] = abs(d)
+                if run[c]:  # the step that ends a run of r repeats was made over r + 1 samples:
+                    r1 = run[c] + 1  # as if each of them had moved by step / (r + 1)
+                    run[c] = 0
+                    dd = (d / r1) ** 2
+                    long_[c] = (1.0 - bl) * long_[c] + dd * (1.0 - (1.0 - bl) ** r1)
+                    short[c] = (1.0 - bs) * short[c] + dd * (1.0 - (1.0 - bs) ** r1)
+                    continue
             dd = d * d
             long_[c] += bl * (dd - long_[c])
             short[c] += bs * (dd - short[c])
         if not self._prior:
             self._w_long += bl * (1.0 - self._w_long)
             self._w_short += bs * (1.0 - self._w_short)
+            self._n += 1
+            if self._n > self._win:
+                w = self._w_short
+                self._rest2 = [min(r, x / w) for r, x in zip(self._rest2, short)]
         return self._judge(t_ns)
 
     def _add(self, members: Sequence[int], outside: Sequence[int], n: int) -> float:
         """Log plausibility of one more joint repeat of ``members``: the spread before the run while
-        a channel outside shows motion, else noise at rest; all channels together (nothing outside)
+        a channel outside shows motion over a window that lies inside the run (a rig that stops
+        stops all its channels within that window), else noise at rest; all channels together (nothing outside)
         on the spread before for their first ``n_local`` repeats (a stop that abrupt is a freeze:
         each member's own run no longer than that)."""
         if not outside:
             lim = self.n_local if n <= self.n_local else -1
             return sum(self._lq[c] if self.run[c] <= lim else self._lq_rest[c] for c in members)
-        if self._mv is None:
-            self._mv = self._moving()
-        if any(self._mv[j] for j in outside):
-            return sum(self._lq[c] for c in members)
+        if n > self._win:  # the evidence from a window inside the run: not the rig's own stop
+            mv = self._motion()
+            if any(mv[j] for j in outside):
+                return sum(self._lq[c] for c in members)
         return sum(self._lq_rest[c] for c in members)
 
     def _judge(self, t_ns: int) -> int:
@@ -252,12 +273,24 @@ class FreezeDetector:
                 if run[c] >= self.floor_channel and self._ell[c] < la and not covered >> c & 1:
                     runs.append(FrozenRun(CHANNEL, c, self._t0[c], run[c]))
                     covered |= 1 << c
-        # a run covered for a while by a larger one and reported again is not new
-        self.started = [r for r in runs if self._was.get((r.kind, r.index)) != r.t0_ns]
-        for r in self.started:
-            self._was[(r.kind, r.index)] = r.t0_ns
-        self.runs, self.mask = runs, covered
+        # a run covered for a while by a larger one and reported again is not new; one that comes
+        # out of a larger stuck entity (its other channels moved again) is reported from now on
+        started = []
+        for i, r in enumerate(runs):
+            key = (r.kind, r.index)
+            if self._was.get(key) == r.t0_ns:
+                continue
+            self._was[key] = r.t0_ns
+            if self.mask & self._bits(r):
+                r = runs[i] = FrozenRun(r.kind, r.index, t_ns, 1)
+            started.append(r)
+        self.started, self.runs, self.mask = started, runs, covered
         return covered
+
+    def _bits(self, r: FrozenRun) -> int:
+        if r.kind == ALL:
+            return (1 << self.k) - 1
+        return sum(1 << c for c in self.groups[r.index]) if r.kind == GROUP else 1 << r.index
 
     @property
     def repeats(self) -> int:
