@@ -39,20 +39,28 @@ from pipeodo.services.sim.imu_model import ImuModel
 GYRO, ACC = (0, 1, 2), (3, 4, 5)
 
 
+def smooth_noise(n: int, dt: float, tau_s: float, rng: np.random.Generator) -> np.ndarray:
+    """(n, 3) unit-variance noise low-passed twice (time constant ``tau_s`` each): smooth, with a
+    bounded derivative, as a hand moves (a once-filtered process jumps from sample to sample)."""
+    phi = np.exp(-dt / tau_s)
+    x = np.zeros((n, 3))
+    y = np.zeros((n, 3))
+    drive = np.sqrt(1 - phi**2) * rng.normal(0.0, 1.0, (n, 3))
+    for k in range(1, n):
+        x[k] = phi * x[k - 1] + drive[k]
+        y[k] = phi * y[k - 1] + (1 - phi) * x[k]
+    return y / y[n // 10:].std()
+
+
 def hand_truth(rate_hz: float, duration_s: float, rng: np.random.Generator, w_sigma: float = 1.0):
     """Stamps, R_WB, a_W, w_B and a 'moving' mask: 10 s at rest, then turning by hand with a 5-s
-    rest every 30 s, and 10 s at rest at the end. The rate is low-passed noise (``w_sigma`` rad/s,
-    correlation 0.4 s per axis), the linear acceleration small (0.3 m/s^2)."""
+    rest every 30 s, and 10 s at rest at the end. The rate is smooth noise (``w_sigma`` rad/s,
+    twice low-passed at 0.2 s per axis), the linear acceleration small (0.3 m/s^2)."""
     dt = 1.0 / rate_hz
     n = int(duration_s * rate_hz)
     t = np.arange(n) * dt
     moving = (t >= 10.0) & (t < duration_s - 10.0) & ((t - 10.0) % 30.0 < 25.0)
-    w = np.zeros((n, 3))
-    a = np.zeros((n, 3))
-    phi_w, phi_a = np.exp(-dt / 0.4), np.exp(-dt / 0.3)
-    for k in range(1, n):
-        w[k] = phi_w * w[k - 1] + np.sqrt(1 - phi_w**2) * rng.normal(0.0, w_sigma, 3)
-        a[k] = phi_a * a[k - 1] + np.sqrt(1 - phi_a**2) * rng.normal(0.0, 0.3, 3)
+    w, a = smooth_noise(n, dt, 0.2, rng) * w_sigma, smooth_noise(n, dt, 0.15, rng) * 0.3
     ramp = np.hanning(int(rate_hz))
     env = np.convolve(moving.astype(float), ramp / ramp.sum(), mode="same")  # smooth 1-s starts and stops
     w *= env[:, None]

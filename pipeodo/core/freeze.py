@@ -130,7 +130,7 @@ class FreezeDetector:
         n_long = config.freeze_window_s * rate_hz if rate_hz else _DEFAULT_WINDOW
         n_short = config.freeze_local_window_s * rate_hz if rate_hz else _DEFAULT_WINDOW / 10
         self._b_long, self._b_short = 1.0 / max(1.0, n_long), 1.0 / max(1.0, n_short)
-        self.n_local = max(1, round(n_short / 2))  # repeats judged on the spread before, without other evidence
+        self.n_local = max(1, round(n_short))  # repeats judged on the spread before, without other evidence
         self._win = max(2, round(n_short))  # samples of the local window
         self._hist: deque[list[float]] = deque(maxlen=self._win + 1)
         self.floor_channel, self.floor_all = config.stuck_channel_repeats, config.stuck_repeats

@@ -155,3 +155,48 @@ def test_input_checks_take_the_robots_estimator_thresholds():
     dflt = robot.health.estimator  # today's thresholds are the defaults
     assert (dflt.stuck_repeats, dflt.clock_jump_s, dflt.saturation_fraction) == (2, 10.0, 0.999)
     assert imu_gap_s(200.0) == max(5.0 / 200.0, 0.05)
+
+
+def _turning(bits: int = 10, seconds: float = 12.0, seed: int = 0):
+    """A 10-bit (or ``bits``) IMU at 100 Hz turned by hand: every gyro axis swings over many steps,
+    the accelerometer sees gravity turn; a second at rest at the start."""
+    robot = RobotDescription()
+    imu = robot.imu.model_copy(update={"rate_hz": 100.0, "resolution_bits": bits})
+    robot = robot.model_copy(update={"imu": imu})
+    imu, rng = robot.imu, np.random.default_rng(seed)
+    n = int(seconds * 100)
+    t = np.arange(n) / 100.0
+    on = np.clip(t - 1.0, 0.0, 1.0)[:, None]
+    w = on * np.column_stack([np.sin(5.1 * t), np.sin(3.3 * t + 1), np.cos(4.2 * t)])
+    tilt = on[:, 0] * 0.8 * np.sin(2.3 * t)
+    f = 9.81 * np.column_stack([np.sin(tilt), np.sin(0.5 * tilt), np.cos(tilt)])
+    g = np.round((w + rng.normal(0, 2.4e-3, (n, 3))) / imu.gyro_lsb_rad_s) * imu.gyro_lsb_rad_s
+    a = np.round((f + rng.normal(0, 1.8e-2, (n, 3))) / imu.accel_lsb_m_s2) * imu.accel_lsb_m_s2
+    return robot, np.round(t * 1e9).astype(np.int64), np.hstack([g, a])
+
+
+# a whole sample frozen has no other channel to show that the rig still turns: it is told from a
+# stop by its abruptness alone, which a 10-bit IMU in this smooth motion does not resolve (12 bit do)
+@pytest.mark.parametrize("channels, source, bits", [((0, 1, 2), "imu gyro", 10), ((2,), "imu gyro_z", 10),
+                                                    ((0, 1, 2), "imu gyro", 12), (tuple(range(6)), "imu", 12)])
+def test_input_checks_drop_a_frozen_gyro_triad_axis_or_sample_and_report_it_from_its_start(channels, source, bits):
+    robot, t_ns, v = _turning(bits)
+    k0, k1 = 500, 650  # 1.5 s while turning
+    v[k0:k1, list(channels)] = v[k0 - 1, list(channels)]
+    h = Health()
+    c = checks.ImuInputChecks(robot.imu, h, imu_gap_s(100.0), robot.health.estimator)
+    verdicts = np.array([c.check(int(a), 0, tuple(b)) for a, b in zip(t_ns, v.tolist())])
+    dropped = np.flatnonzero(verdicts == checks.DROP)
+    assert dropped.size and k0 < dropped[0] < k0 + 60 and dropped[-1] == k1 - 1  # judged within 0.6 s
+    assert (verdicts[dropped[0]:k1] == checks.DROP).all()  # from the verdict on, none integrated
+    stuck = [iv for iv in h.intervals if iv["cause"] == "stuck"]
+    assert [iv["source"] for iv in stuck] == [source]
+    assert stuck[0]["t0_s"] == pytest.approx(k0 / 100.0) and stuck[0]["t1_s"] == pytest.approx((k1 - 1) / 100.0)
+    assert h.input_rejected[f"{source}:stuck"] == k1 - dropped[0]
+
+
+def test_input_checks_take_quantised_rest_and_turning_as_healthy():
+    robot, t_ns, v = _turning()
+    c = checks.ImuInputChecks(robot.imu, Health(), imu_gap_s(100.0), robot.health.estimator)
+    assert all(c.check(int(a), 0, tuple(b)) == checks.ACCEPT for a, b in zip(t_ns, v.tolist()))
+    assert (np.diff(v[:100], axis=0) == 0).all(axis=1).mean() > 0.5  # at rest all six repeat, legitimately
