@@ -18,15 +18,19 @@ The test, per channel ``c`` with quantisation step ``L`` (one LSB):
   of spread ``s`` stays in one bin of width ``L`` with at most that probability (the worst case,
   the value at the centre of its bin). ``q`` is ~1 when the channel varies less than one LSB
   (quantised data at rest repeats legitimately) and ~``L / (sqrt(pi) s)`` when it varies a lot;
-* a run of ``k`` repeats is implausible, and the channel stuck from its first repeated sample
-  on, when ``q**k < freeze_alpha`` and ``k >= stuck_channel_repeats``.
+* each repeat adds ``log q`` to the run's log plausibility while a channel outside the run shows
+  motion over a local window that lies inside the run (a rig that stops stops all its channels
+  within that window), else ``log q_rest``, the same at rest (from the noise model, or without one
+  the quietest local spread seen); the run is implausible, and the channel stuck from its first
+  repeated sample on, when the sum falls below ``log(freeze_alpha)`` after at least
+  ``stuck_channel_repeats`` repeats (docs/health.md).
 
-Other channels are evidence too: a *group* of channels (the gyro triad, the accelerometer triad)
-that repeats together is judged on the product of its members' ``q`` over the samples they all
-repeat (``k >= stuck_channel_repeats``), and all channels together the same way
-(``k >= stuck_repeats``). So the three gyros frozen while they were turning are flagged sooner
-than any one of them alone, and a whole frozen sample of a noisy 16-bit IMU after
-``stuck_repeats`` repeats, as before.
+A *group* of channels (the gyro triad, the accelerometer triad) that repeats together is judged
+on the sum over its members (from ``stuck_channel_repeats`` repeats): the three gyros frozen while
+the accelerometer goes on are flagged sooner than any one of them alone. All channels together
+have nothing outside to show motion: they are judged on their spread before the run for their
+first local window only (from ``stuck_repeats`` repeats), i.e. on how abrupt the stop is; a whole
+frozen sample of a noisy 16-bit IMU is flagged after ``stuck_repeats`` repeats, as before.
 
 The quantisation step is the robot description's (``robot.imu.gyro_lsb_rad_s`` /
 ``accel_lsb_m_s2``, :func:`imu_channel_model`); a step of 0 (unknown) is learned from the data
