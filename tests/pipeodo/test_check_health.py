@@ -4,6 +4,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from pipeodo.core.config import ImuConfig
 from pipeodo.core.health_config import HealthConfig
 
 from pipeodo.app.check.health import apply_pass_health
@@ -16,11 +17,12 @@ def _imu(t_ns, gyro, accel):
 
 
 def test_imu_watch_counts_saturated_and_nonfinite_samples_in_blocks():
-    cfg = SimpleNamespace(gyro_range_rad_s=np.radians(1000.0), accel_range_m_s2=6 * 9.80665, rate_hz=200.0)
+    cfg = ImuConfig()  # 200 Hz, +-1000 deg/s, +-6 g
     w = ImuWatch(cfg, start_ns=0, monitor=HealthConfig().check, block=7)
-    for k in range(50):  # 200 Hz; saturated accel x at samples 10-12, NaN gyro at 30
-        a = [6 * 9.80665 if 10 <= k <= 12 else 0.1, 0.0, 9.81]
-        g = [np.nan, 0, 0] if k == 30 else [0.01, 0, 0]
+    rng = np.random.default_rng(3)
+    for k in range(50):  # 200 Hz; saturated accel x at samples 10-12, NaN gyro at 30; noisy as a MEMS part
+        a = [6 * 9.80665 if 10 <= k <= 12 else 0.1, 0.0, 9.81] + rng.normal(0, 0.025, 3) * (not 10 <= k <= 12)
+        g = [np.nan, 0, 0] if k == 30 else [0.01, 0, 0] + rng.normal(0, 3.4e-3, 3)
         w.feed(_imu(k * 5_000_000, g, a))
     w.flush()
     assert (w.n, w.n_saturated, w.n_nonfinite) == (50, 3, 1)
@@ -30,6 +32,30 @@ def test_imu_watch_counts_saturated_and_nonfinite_samples_in_blocks():
     assert iv.start_s == 0.05 and abs(iv.end_s - 0.06) < 1e-12
     h = w.health(gap_s=0.5)
     assert (h.samples, h.saturated, h.nonfinite) == (50, 3, 1) and h.saturated_intervals == [iv]
+    assert h.stuck_intervals == []  # noisy channels never repeat
+
+
+def test_imu_watch_flags_frozen_gyros_while_the_accelerometer_moves():
+    """Gyros alone frozen for 1 s while the rig moves (the accelerometer sees it): one 'imu gyro' interval
+    over the freeze; the IMU verdict is degraded by it."""
+    w = ImuWatch(ImuConfig(), start_ns=0, monitor=HealthConfig().check)
+    rng = np.random.default_rng(4)
+    g_frozen = None
+    for k in range(800):  # 4 s at 200 Hz, frozen 1.0-2.0 s
+        t = k / 200.0
+        g = np.array([0.5 * np.sin(2 * t), 0.3 * np.cos(3 * t), 0.2]) + rng.normal(0, 3.4e-3, 3)
+        if 200 <= k < 400:
+            g_frozen = g if g_frozen is None else g_frozen
+            g = g_frozen
+        a = np.array([0.8 * np.sin(2 * t), 0.5 * np.cos(3 * t), 9.81]) + rng.normal(0, 0.025, 3)
+        w.feed(_imu(k * 5_000_000, g, a))
+    h = w.health(gap_s=0.5)
+    (iv,) = h.stuck_intervals
+    assert iv.source == "imu gyro" and iv.cause == "IMU stuck"
+    assert abs(iv.start_s - 1.0) < 0.01 and abs(iv.end_s - 2.0) < 0.05
+    s = _sensors()
+    _pass(s, imu=h)
+    assert s["imu"].verdict == "degraded" and "imu gyro" in " ".join(s["imu"].notes)
 
 
 def _sensors():

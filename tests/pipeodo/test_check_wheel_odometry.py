@@ -74,7 +74,9 @@ def test_check_uses_the_wheel_odometry_and_has_its_row(wheel_log):
     con = Console(record=True, width=200)
     print_summary(con, s)
     text = con.export_text()
-    assert "fusing imu, wheel_odometry" in text and "encoder" not in text.split("\n")[0]
+    fusing = text.split("fusing ", 1)[1].split(")", 1)[0].split(", ")
+    assert {"imu", "wheel_odometry"} <= set(fusing) and not [m for m in fusing if "encoder" in m]
+    assert fusing == r.estimator_sensors  # the printout lists exactly what was fused
     assert "distance by wheel odometry" in text and "plausibility: ok" in text
 
 

@@ -40,7 +40,10 @@ class PacedSource:
 
 
 def _imu(t):
-    return pt.ImuSample(t, np.array([0.0, 0.0, 0.01]), np.array([0.0, 0.0, 9.81]) + 1e-3 * np.random.randn(3))
+    # noisy as a MEMS part at rest (the reference IMU's sigmas at 200 Hz): an exactly repeating gyro would be
+    # a frozen one (pipeodo.core.freeze)
+    return pt.ImuSample(t, np.array([0.0, 0.0, 0.01]) + 3.4e-3 * np.random.randn(3),
+                        np.array([0.0, 0.0, 9.81]) + 2.5e-2 * np.random.randn(3))
 
 
 def _img(t):

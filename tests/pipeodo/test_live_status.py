@@ -76,7 +76,9 @@ def test_sensor_health_is_the_source_monitor_with_the_live_thresholds():
     assert h.stuck and h.stuck_events == 1 and not h.as_dict(t)["healthy"]
     rng = np.random.default_rng(1)
     t += 50_000_000  # 5 periods: one gap (3 periods is the live threshold)
-    h.observe(pt.ImuSample(t, rng.normal(size=3), a), t)
+    # the freeze ends on all six channels (an accelerometer still repeating while the gyro moves would be a
+    # frozen accelerometer triad, pipeodo.core.freeze)
+    h.observe(pt.ImuSample(t, rng.normal(size=3), a + rng.normal(scale=0.01, size=3)), t)
     t += 10_000_000
     h.observe(pt.ImuSample(t, np.array([np.nan, 0.0, 0.0]), a), t)
     h.observe(pt.ImuSample(t - 5_000_000, rng.normal(size=3), a), t)  # older than the newest

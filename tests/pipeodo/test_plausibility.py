@@ -153,7 +153,8 @@ def test_good_run_is_ok_and_says_what_it_fused(crawler_log):
     # fused: only models with accepted updates, each with a count in "fused"
     assert fu["fused"][0] == "imu" and all(s["fused"][m] > 0 for m in fu["fused"][1:])
     assert "encoder:wheel" in fu["fused"]
-    assert fu["not_fused"]["wheel_odometry"] == "no /wheel/odometry in the log"
+    # a log without the twist topic: wheel odometry is not planned at all (as a camera without images)
+    assert "wheel_odometry" not in fu["configured"] and "wheel_odometry" not in fu["not_fused"]
     assert set(fu["configured"]) >= {"encoder", "zupt", "nonholonomic", "straight_pipe"}
 
 

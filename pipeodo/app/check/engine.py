@@ -112,7 +112,7 @@ def _check(log, log_name: str, out: Path, opts: CheckOptions, progress: PassProg
         plaus = _plausibility(log, robot, choice, lp)
     if not geometry_trusted(plaus):
         _suppress_geometry(mp, plaus, notes)
-    fog = lp.fogged + lp.ring_lost + (lp.imu.saturated_intervals if lp.imu is not None else [])
+    fog = lp.fogged + lp.ring_lost + (lp.imu.saturated_intervals + lp.imu.stuck_intervals if lp.imu is not None else [])
     fog += lp.twist.stuck_intervals if lp.twist is not None else []
     if geometry_trusted(plaus):
         add_chainage(fog, choice.traj, s0, log.start_ns)

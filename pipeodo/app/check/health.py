@@ -130,6 +130,8 @@ def apply_pass_health(
             sv.degrade(f"{imu.saturated} saturated sample(s) in {len(imu.saturated_intervals)} interval(s)")
         if imu.nonfinite:
             sv.degrade(f"{imu.nonfinite} NaN/inf sample(s)")
+        if imu.stuck_intervals:
+            sv.degrade(f"stuck {', '.join(f'{iv.source} {_span_text(iv)}' for iv in imu.stuck_intervals)}")
     wo = sensors.get("wheel_odometry")
     if wo is not None and twist is not None:
         wo.nonfinite_samples = twist.nonfinite

@@ -11,8 +11,9 @@ from drivers.can.bank import DecoderBank, EncoderOdometer
 from pipeodo.app.check.result import HealthInterval
 from pipeodo.app.check.thresholds import IMU_BLOCK, TWIST_STUCK_S
 from pipeodo.app.plausibility import TwistDistance
+from pipeodo.core.freeze import ALL, CHANNEL, GROUP, IMU_GROUPS, imu_channel_model, imu_entity_name
 from pipeodo.core.health_config import SourceMonitorConfig
-from pipeodo.core.monitor import FLAG_NONFINITE, FLAG_SATURATED, FLAG_STUCK, SourceMonitor
+from pipeodo.core.monitor import FLAG_NONFINITE, FLAG_SATURATED, SourceMonitor
 
 
 @dataclass
@@ -31,6 +32,7 @@ class ImuHealth:
     saturated: int
     nonfinite: int
     saturated_intervals: list[HealthInterval] = field(default_factory=list)
+    stuck_intervals: list[HealthInterval] = field(default_factory=list)  # "imu", "imu gyro", "imu gyro_z"
 
 
 class EncoderDistance:
@@ -61,11 +63,15 @@ class ImuWatch:
     """IMU samples fed one at a time, checked in vectorised blocks by the one source monitor
     (:class:`pipeodo.core.monitor.SourceMonitor`, the robot's ``[health.check]`` thresholds): samples
     with an axis at its range (saturated: ``>= saturation_fraction`` of ``gyro_range_rad_s`` /
-    ``accel_range_m_s2``) and non-finite samples, with the log seconds of the saturated ones."""
+    ``accel_range_m_s2``) and non-finite samples, with the log seconds of the saturated ones, and the
+    frozen channels (the per-channel freeze detector with the IMU's noise and quantisation,
+    :mod:`pipeodo.core.freeze`: all six, the gyro or accelerometer triad, or one axis)."""
 
     def __init__(self, cfg, start_ns: int, monitor: SourceMonitorConfig, block: int = IMU_BLOCK):
         scale = [float(cfg.gyro_range_rad_s)] * 3 + [float(cfg.accel_range_m_s2)] * 3
-        self.monitor = SourceMonitor("imu", monitor, period_ns=1e9 / cfg.rate_hz, full_scale=scale, n_channels=6)
+        lsb, sigma = imu_channel_model(cfg)
+        self.monitor = SourceMonitor("imu", monitor, period_ns=1e9 / cfg.rate_hz, full_scale=scale, n_channels=6,
+                                     lsb=lsb, noise_sigma=sigma, groups=IMU_GROUPS)
         self.start_ns, self.block = start_ns, block
         self._t: list[int] = []
         self._v: list = []
@@ -96,11 +102,15 @@ class ImuWatch:
     def health(self, gap_s: float) -> ImuHealth:
         """Flush and sum up; saturated samples closer than ``gap_s`` make one interval."""
         self.flush()
+        stuck = [HealthInterval(imu_entity_name(iv.cause, iv.channel), (iv.t0_ns - self.start_ns) * 1e-9,
+                                (iv.t1_ns - self.start_ns) * 1e-9, "IMU stuck")
+                 for iv in self.monitor.finish() if iv.cause in (ALL, GROUP, CHANNEL)]
         return ImuHealth(
             self.n,
             self.n_saturated,
             self.n_nonfinite,
             runs(self.saturated_t, gap_s=gap_s, min_len=1, source="imu", cause="IMU saturated"),
+            stuck,
         )
 
 
@@ -142,11 +152,20 @@ class TwistWatch:
         mon = SourceMonitor("wheel_odometry", self.monitor_cfg, period_ns=1e9 / self.rate_hz, n_channels=6)
         flags = mon.feed(t, v)
         nonfinite = (flags & FLAG_NONFINITE) != 0
-        moving = np.any(np.abs(np.nan_to_num(v)) > 0.0, axis=1)
-        stuck = ((flags & FLAG_STUCK) != 0) & moving
+        stuck = _repeated_nonzero(v, int(self.monitor_cfg.stuck_repeats))
         stuck_t = ((t[stuck] - self.start_ns) * 1e-9).tolist()
         ivs = runs(stuck_t, gap_s=gap_s, min_len=1, source="wheel_odometry", cause="wheel odometry stuck")
         return TwistHealth(int(t.size), int(nonfinite.sum()), ivs)
+
+
+def _repeated_nonzero(v: np.ndarray, repeats: int) -> np.ndarray:
+    """Rows of v (N, 6) inside a run of more than ``repeats`` identical, not all-zero rows: a noisy wheel
+    odometry never repeats a non-zero twist exactly (a robot at rest repeats zeros, which is fine)."""
+    same = np.r_[False, np.all(v[1:] == v[:-1], axis=1)]
+    start = np.flatnonzero(~same)
+    length = np.diff(np.r_[start, v.shape[0]])
+    run_len = np.repeat(length, length)
+    return (run_len > repeats) & np.any(np.abs(np.nan_to_num(v)) > 0.0, axis=1)
 
 
 def runs(

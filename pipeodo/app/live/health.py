@@ -9,6 +9,8 @@ from collections import deque
 import numpy as np
 
 from pipeodo.core import types as pt
+from pipeodo.core.config import ImuConfig
+from pipeodo.core.freeze import IMU_GROUPS, imu_channel_model
 from pipeodo.core.health_config import HealthConfig, SourceMonitorConfig
 from pipeodo.core.monitor import SourceMonitor
 
@@ -19,11 +21,15 @@ class SensorHealth:
     """What the runner sees of one source (the driver adds its own counters via ``health()``): the
     stream's stamps and values go through the one source monitor
     (:class:`pipeodo.core.monitor.SourceMonitor`, the robot's ``[health.live]`` thresholds: a gap
-    after 3 nominal periods, stuck after 50 identical IMU readings, healthy above 0.5 of the rate);
+    after 3 nominal periods, an IMU channel stuck when it repeats longer than its noise, quantisation
+    and the motion make plausible (the whole sample after at least 50 repeats), healthy above 0.5 of
+    the rate);
     the host-time rate and the age of the newest message are the runner's own."""
 
-    def __init__(self, rate_hz_expected: float | None = None, monitor: SourceMonitorConfig | None = None) -> None:
+    def __init__(self, rate_hz_expected: float | None = None, monitor: SourceMonitorConfig | None = None,
+                 imu: ImuConfig | None = None) -> None:
         self.rate_hz_expected = rate_hz_expected
+        self.imu_cfg = imu if imu is not None else ImuConfig()  # an IMU's noise and quantisation (freezes)
         self.cfg = monitor if monitor is not None else HealthConfig().live
         self._period_ns = 1e9 / rate_hz_expected if rate_hz_expected else None
         # made on the first message: six channels (stuck, NaN) for an IMU, stamps only otherwise
@@ -38,8 +44,12 @@ class SensorHealth:
         t = msg.t_ns
         imu = isinstance(msg, pt.ImuSample)
         if self.monitor is None:
-            name, k = ("imu", 6) if imu else ("source", 0)
-            self.monitor = SourceMonitor(name, self.cfg, self._period_ns, n_channels=k)
+            if imu:
+                lsb, sigma = imu_channel_model(self.imu_cfg)
+                self.monitor = SourceMonitor("imu", self.cfg, self._period_ns, n_channels=6, lsb=lsb,
+                                             noise_sigma=sigma, groups=IMU_GROUPS)
+            else:
+                self.monitor = SourceMonitor("source", self.cfg, self._period_ns, n_channels=0)
         if imu:
             vals = (*np.asarray(msg.gyro_B).tolist(), *np.asarray(msg.accel_B).tolist())
             was_stuck = self.stuck
@@ -69,8 +79,8 @@ class SensorHealth:
 
     @property
     def stuck(self) -> bool:
-        """The IMU repeats one reading (all six values) ``stuck_repeats`` times in a row now."""
-        return self.monitor is not None and self.monitor.k == 6 and self.monitor.repeats >= self.cfg.stuck_repeats
+        """Some IMU channel is frozen now (:mod:`pipeodo.core.freeze`: all six, a triad or one axis)."""
+        return self.monitor is not None and self.monitor.k == 6 and self.monitor.stuck_mask != 0
 
     def rate_hz(self, now_ns: int, window_s: float = 2.0) -> float:
         # a copy (one C call under the GIL): the dispatcher appends while the status thread reads

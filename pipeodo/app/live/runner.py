@@ -153,7 +153,7 @@ class LiveRunner:
         # the recorder has its own inbox and thread: an fsync on a slow SD card must not hold
         # up the estimator (IMU never dropped; a camera backlog beyond 4x cap is dropped, counted)
         self.rec_inbox = Inbox({k: (None if v is None else 4 * v) for k, v in caps.items()})
-        self.health = {s.name: SensorHealth(s.rate_hz, robot.health.live) for s in sources}
+        self.health = {s.name: SensorHealth(s.rate_hz, robot.health.live, robot.imu) for s in sources}
         self.tum = TumWriter(tum_path) if tum_path is not None else None
         self.status_pub = StatusPublisher(status_address) if status_address else None
         self.status_period_s = 1.0 / status_rate_hz
