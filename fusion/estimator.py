@@ -210,6 +210,8 @@ class Estimator(EstimateQueries):
         verdict = self.input_checks.check(t_ns, self.t0_ns, vals)
         if verdict == checks.DROP:
             return
+        if self.input_checks.frozen_gyro_mask:
+            vals = self._hold_frozen_gyro(vals, self.input_checks.frozen_gyro_mask)
         if self.R_BI is not None:  # raw values were judged above; from here on, B's axes
             R = self.R_BI
             g_B, a_B = R @ vals[:3], R @ vals[3:]
@@ -235,6 +237,15 @@ class Estimator(EstimateQueries):
         self._schedule_gravity(t_ns)
         if self.queue.has_due(t_ns):
             self._advance()
+
+    def _hold_frozen_gyro(self, vals, mask: int) -> tuple:
+        """A sample whose gyro axes in ``mask`` are frozen (the accelerometer is good): those axes read the
+        estimated bias (in I's axes), i.e. no rotation about them, until the gyro speaks again."""
+        b_I = np.zeros(3)
+        if self.initialised:
+            b_B = self.x[self.layout.nominal_b_g]
+            b_I = self.R_BI.T @ b_B if self.R_BI is not None else b_B
+        return tuple(float(b_I[i]) if mask >> i & 1 else vals[i] for i in range(3)) + tuple(vals[3:])
 
     def _insert_late_imu(self, t_ns: int, vals) -> None:
         t = self._ts(t_ns)
@@ -430,7 +441,8 @@ class Estimator(EstimateQueries):
         self.queue.save(self._ns(self.t_s), Snapshot(
             self.t_s, self.x.copy(), self.P.copy(), self.propagator.k, self.records.n_rec, self.records.n_odo,
             self.health.snapshot(), self.kinematics.snapshot(),
-            self.straight.snapshot() if self.straight is not None else None, self.perception.snapshot()))
+            self.straight.snapshot() if self.straight is not None else None, self.perception.snapshot(),
+            self.gravity.snapshot() if self.gravity is not None else 0))
 
     def _rewind(self, t_ns: int) -> bool:
         s: Snapshot | None = self.queue.rewind(t_ns)
@@ -443,6 +455,8 @@ class Estimator(EstimateQueries):
         if self.straight is not None:
             self.straight.restore(s.straight_pipe)
         self.perception.restore(s.perception)
+        if self.gravity is not None:
+            self.gravity.restore(s.gravity)
         self.rewinds += 1
         return True
 

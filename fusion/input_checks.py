@@ -12,10 +12,14 @@ Stuck values are judged per channel by the source monitor's own freeze detector
 (:class:`pipeodo.core.freeze.FreezeDetector`, with the IMU's quantisation step
 ``robot.imu.resolution_bits`` and noise densities): one axis, a triad (the gyros alone) or the
 whole sample, each when it repeats longer than noise, quantisation and motion make plausible.
-A sample with a stuck channel is dropped: its frozen values are not integrated as if true, and
-the propagation bridges the drop as an IMU gap (no inertial information, the crawler-motion process
-noise). Dropping the whole sample for one frozen accelerometer axis loses its good channels too,
-but the propagation has no partial-sample mode, and a frozen axis is rare and short. Each stuck
+A sample with a stuck accelerometer channel is dropped: its frozen values are not integrated as if
+true, and the propagation bridges the drop as an IMU gap (no inertial information, the crawler-motion
+process noise); dropping the whole sample loses its good channels too, but the propagation has no
+partial-sample mode, and a frozen accelerometer axis is rare and short. Gyros frozen while the
+accelerometer goes on (the common fault: a gyro's data-ready stalls) keep the sample: the check says
+which gyro axes (:attr:`ImuInputChecks.frozen_gyro_mask`) and the estimator holds them at the estimated
+bias (no rotation about them) while the accelerometer keeps velocity and, through the gravity update,
+the tilt. A 2-s gap instead would leave the velocity unobserved by the IMU for 2 s. Each stuck
 entity is reported as an interval ``stuck`` of source ``imu`` (all six), ``imu gyro`` /
 ``imu accel`` (a triad) or ``imu gyro_x`` ... (one axis), from its first repeated sample (the
 samples before the verdict were already integrated), and its dropped samples as
@@ -35,6 +39,7 @@ ACCEPT = 0  # store and integrate
 ACCEPT_AFTER_JUMP = 1  # store; the interval before it is a clock jump, not a journey
 LATE = 2  # older than the newest sample: insert it in time order (if still within the lag)
 DROP = 3  # unusable (reported)
+GYRO_BITS = 0b000111  # freeze-mask bits of the gyro axes (pipeodo.core.freeze channel order gx gy gz ax ay az)
 
 STALL_REPEATS = 3
 
@@ -43,6 +48,7 @@ class ImuInputMonitor(Protocol):
     """What the estimator needs from an IMU input check."""
 
     last_ns: int | None  # stamp of the newest sample accepted in order
+    frozen_gyro_mask: int  # of the last sample checked: the gyro axes frozen (bits 0-2) while the accelerometer is good
 
     def check(self, t_ns: int, t0_ns: int, vals: tuple[float, float, float, float, float, float]) -> int:
         """Verdict (ACCEPT, ACCEPT_AFTER_JUMP, LATE or DROP) for one sample (gyro xyz, accel xyz)."""
@@ -65,6 +71,7 @@ class ImuInputChecks:
         limit = [self.gyro_limit] * 3 + [self.accel_limit] * 3
         self.freeze = FreezeDetector(6, cfg, imu.rate_hz, lsb, sigma, IMU_GROUPS, limit)
         self.last_ns: int | None = None
+        self.frozen_gyro_mask = 0
         self._stall = 0
         self._stall_t0 = 0.0
 
@@ -91,12 +98,17 @@ class ImuInputChecks:
             # clipped: still the best rate available; reported with its interval
             h.reject_input("imu", "saturated", t)
             h.interval("imu", "saturated", t - self.dt, t, input=True)
-        if self.freeze.update(t_ns, vals):  # a channel repeats longer than plausible
+        mask = self.freeze.update(t_ns, vals)
+        self.frozen_gyro_mask = 0
+        if mask:  # a channel repeats longer than plausible
             for r in self.freeze.runs:
                 src = imu_entity_name(r.kind, r.index)
                 h.reject_input(src, "stuck", t)
                 h.interval(src, "stuck", (r.t0_ns - t0_ns) * 1e-9, t, input=True)
-            return DROP  # the propagation bridges it as a gap
+            if mask & ~GYRO_BITS:
+                return DROP  # an accelerometer axis frozen: the propagation bridges it as a gap
+            # gyros only: the accelerometer is good; the estimator holds the frozen axes at the bias
+            self.frozen_gyro_mask = mask
         self.last_ns = t_ns
         if last is None:
             return ACCEPT

@@ -21,3 +21,4 @@ class Snapshot:
     kinematics: tuple  # :meth:`fusion.updaters.kinematics.KinematicUpdater.snapshot`
     straight_pipe: tuple | None  # the straight-pipe model's, None without it
     perception: tuple  # :meth:`fusion.updaters.perception.PerceptionUpdater.snapshot`
+    gravity: int = 0  # :meth:`fusion.updaters.gravity.GravityUpdater.snapshot` (0 without it)

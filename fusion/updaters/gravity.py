@@ -30,11 +30,19 @@ class GravityTick:
 TICK = GravityTick()
 
 
+REACQUIRE_AFTER = 10  # gated rejections in a row (1 s at 10 Hz) of quiet windows before the tilt starts over
+REACQUIRE_TILT_SIGMA_RAD = 0.5  # the roll/pitch sigma it starts over from
+
+
 class GravityUpdater:
+    """The tilt update on the 10-Hz grid; after :data:`REACQUIRE_AFTER` gated rejections in a row it
+    widens the tilt covariance so that gravity is taken again (re-acquisition)."""
+
     def __init__(self, f: FilterView, update: SharedUpdate, robot):
         fc, imu = robot.filter, robot.imu
         self.f = f
         self.update = update
+        self.gated_in_row = 0
         self.period_s = 1.0 / fc.gravity_rate_hz
         self.period_ns = round(self.period_s * 1e9)
         self.aside_var = fc.gravity_velocity_sigma_m_s ** 2
@@ -58,4 +66,28 @@ class GravityUpdater:
         if isinstance(out, Rejection):
             f.health.reject(self.model.name, out.reason)
             return False
-        return self.update(self.model.name, out).accepted
+        if not f.health.enabled(self.model.name, f.t_s):
+            return self.update(self.model.name, out).accepted  # switched off (counted as such there)
+        if self.gated_in_row >= REACQUIRE_AFTER:
+            # a quiet window says where gravity is and the filter has refused it for a second: the tilt
+            # has diverged (an undetected gyro freeze, a shock); it starts over from a wide prior
+            self._widen_tilt()
+            self.gated_in_row = 0
+            f.health.reject(self.model.name, "reacquire")
+        accepted = self.update(self.model.name, out).accepted
+        self.gated_in_row = 0 if accepted else self.gated_in_row + 1
+        return accepted
+
+    def _widen_tilt(self) -> None:
+        """Add REACQUIRE_TILT_SIGMA_RAD^2 to the roll and pitch variance (in W's axes: the tilt about the
+        horizontal world axes, expressed in the right-perturbation body frame), keeping P symmetric PD."""
+        f = self.f
+        R_WB = f.x[Layout.nominal_R].reshape(3, 3)
+        G = R_WB.T @ np.diag([1.0, 1.0, 0.0]) @ R_WB  # body-frame projector onto the world-horizontal axes
+        f.P[Layout.theta, Layout.theta] += REACQUIRE_TILT_SIGMA_RAD ** 2 * G
+
+    def snapshot(self) -> int:
+        return self.gated_in_row
+
+    def restore(self, s: int) -> None:
+        self.gated_in_row = s

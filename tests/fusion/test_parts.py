@@ -179,20 +179,28 @@ def _turning(bits: int = 10, seconds: float = 12.0, seed: int = 0):
 # stop by its abruptness alone, which a 10-bit IMU in this smooth motion does not resolve (12 bit do)
 @pytest.mark.parametrize("channels, source, bits", [((0, 1, 2), "imu gyro", 10), ((2,), "imu gyro_z", 10),
                                                     ((0, 1, 2), "imu gyro", 12), (tuple(range(6)), "imu", 12)])
-def test_input_checks_drop_a_frozen_gyro_triad_axis_or_sample_and_report_it_from_its_start(channels, source, bits):
+def test_input_checks_hold_frozen_gyros_drop_a_frozen_sample_and_report_it_from_its_start(channels, source, bits):
+    """A frozen sample is dropped; frozen gyros alone keep the sample (the accelerometer is good) with the
+    frozen axes named in ``frozen_gyro_mask`` (the estimator holds them at the bias)."""
     robot, t_ns, v = _turning(bits)
     k0, k1 = 500, 650  # 1.5 s while turning
     v[k0:k1, list(channels)] = v[k0 - 1, list(channels)]
     h = Health()
     c = checks.ImuInputChecks(robot.imu, h, imu_gap_s(100.0), robot.health.estimator)
-    verdicts = np.array([c.check(int(a), 0, tuple(b)) for a, b in zip(t_ns, v.tolist())])
-    dropped = np.flatnonzero(verdicts == checks.DROP)
-    assert dropped.size and k0 < dropped[0] < k0 + 60 and dropped[-1] == k1 - 1  # judged within 0.6 s
-    assert (verdicts[dropped[0]:k1] == checks.DROP).all()  # from the verdict on, none integrated
+    out = [(c.check(int(a), 0, tuple(b)), c.frozen_gyro_mask) for a, b in zip(t_ns, v.tolist())]
+    verdicts, masks = np.array([o[0] for o in out]), np.array([o[1] for o in out])
+    gyro_only = max(channels) < 3
+    held = np.flatnonzero(masks != 0) if gyro_only else np.flatnonzero(verdicts == checks.DROP)
+    assert held.size and k0 < held[0] < k0 + 60 and held[-1] == k1 - 1  # judged within 0.6 s
+    if gyro_only:
+        assert (masks[held[0]:k1] == sum(1 << ch for ch in channels)).all()  # from the verdict on, held
+        assert (verdicts == checks.ACCEPT).all()  # the accelerometer's samples are all integrated
+    else:
+        assert (verdicts[held[0]:k1] == checks.DROP).all()  # from the verdict on, none integrated
     stuck = [iv for iv in h.intervals if iv["cause"] == "stuck"]
     assert [iv["source"] for iv in stuck] == [source]
     assert stuck[0]["t0_s"] == pytest.approx(k0 / 100.0) and stuck[0]["t1_s"] == pytest.approx((k1 - 1) / 100.0)
-    assert h.input_rejected[f"{source}:stuck"] == k1 - dropped[0]
+    assert h.input_rejected[f"{source}:stuck"] == k1 - held[0]
 
 
 def test_input_checks_take_quantised_rest_and_turning_as_healthy():
