@@ -21,6 +21,7 @@ import numpy as np
 
 from fusion import input_checks as checks
 from fusion.errors import EstimatorError
+from fusion.frozen_gyro import FrozenGyroHold
 from fusion.health import Health
 from fusion.init import Initialiser, reanchor_state
 from fusion.propagation import noise_densities
@@ -135,6 +136,7 @@ class Estimator(EstimateQueries):
         self.P: np.ndarray | None = None
         self.t_s = 0.0
         self.rewinds = 0
+        self.frozen_gyro = FrozenGyroHold(self.R_BI)
         self._latest_ns: int | None = None
 
     # ------------------------------------------------------------------ parts, as attributes
@@ -210,8 +212,11 @@ class Estimator(EstimateQueries):
         verdict = self.input_checks.check(t_ns, self.t0_ns, vals)
         if verdict == checks.DROP:
             return
-        if self.input_checks.frozen_gyro_mask:
-            vals = self._hold_frozen_gyro(vals, self.input_checks.frozen_gyro_mask)
+        mask = self.input_checks.frozen_gyro_mask
+        if mask and self.initialised:
+            vals = self.frozen_gyro.apply(vals, mask, self.imu, self.P, self.layout.theta, self.propagator.dt)
+        else:
+            self.frozen_gyro.reset()
         if self.R_BI is not None:  # raw values were judged above; from here on, B's axes
             R = self.R_BI
             g_B, a_B = R @ vals[:3], R @ vals[3:]
@@ -237,15 +242,6 @@ class Estimator(EstimateQueries):
         self._schedule_gravity(t_ns)
         if self.queue.has_due(t_ns):
             self._advance()
-
-    def _hold_frozen_gyro(self, vals, mask: int) -> tuple:
-        """A sample whose gyro axes in ``mask`` are frozen (the accelerometer is good): those axes read the
-        estimated bias (in I's axes), i.e. no rotation about them, until the gyro speaks again."""
-        b_I = np.zeros(3)
-        if self.initialised:
-            b_B = self.x[self.layout.nominal_b_g]
-            b_I = self.R_BI.T @ b_B if self.R_BI is not None else b_B
-        return tuple(float(b_I[i]) if mask >> i & 1 else vals[i] for i in range(3)) + tuple(vals[3:])
 
     def _insert_late_imu(self, t_ns: int, vals) -> None:
         t = self._ts(t_ns)

@@ -17,9 +17,10 @@ true, and the propagation bridges the drop as an IMU gap (no inertial informatio
 process noise); dropping the whole sample loses its good channels too, but the propagation has no
 partial-sample mode, and a frozen accelerometer axis is rare and short. Gyros frozen while the
 accelerometer goes on (the common fault: a gyro's data-ready stalls) keep the sample: the check says
-which gyro axes (:attr:`ImuInputChecks.frozen_gyro_mask`) and the estimator holds them at the estimated
-bias (no rotation about them) while the accelerometer keeps velocity and, through the gravity update,
-the tilt. A 2-s gap instead would leave the velocity unobserved by the IMU for 2 s. Each stuck
+which gyro axes (:attr:`ImuInputChecks.frozen_gyro_mask`), the estimator integrates the frozen rate
+(a crawler's roll and turn rates are steady) and widens the attitude about those axes as over a gap,
+while the accelerometer keeps the velocity; the speed sensors, crawler constraints and gravity take the
+attitude back. A 2-s gap instead would leave the velocity unobserved by the IMU for 2 s. Each stuck
 entity is reported as an interval ``stuck`` of source ``imu`` (all six), ``imu gyro`` /
 ``imu accel`` (a triad) or ``imu gyro_x`` ... (one axis), from its first repeated sample (the
 samples before the verdict were already integrated), and its dropped samples as
@@ -48,7 +49,7 @@ class ImuInputMonitor(Protocol):
     """What the estimator needs from an IMU input check."""
 
     last_ns: int | None  # stamp of the newest sample accepted in order
-    frozen_gyro_mask: int  # of the last sample checked: the gyro axes frozen (bits 0-2) while the accelerometer is good
+    frozen_gyro_mask: int  # of the last sample checked: gyro axes frozen (bits 0-2), the accelerometer good
 
     def check(self, t_ns: int, t0_ns: int, vals: tuple[float, float, float, float, float, float]) -> int:
         """Verdict (ACCEPT, ACCEPT_AFTER_JUMP, LATE or DROP) for one sample (gyro xyz, accel xyz)."""
@@ -107,7 +108,7 @@ class ImuInputChecks:
                 h.interval(src, "stuck", (r.t0_ns - t0_ns) * 1e-9, t, input=True)
             if mask & ~GYRO_BITS:
                 return DROP  # an accelerometer axis frozen: the propagation bridges it as a gap
-            # gyros only: the accelerometer is good; the estimator holds the frozen axes at the bias
+            # gyros only: the accelerometer is good; the estimator widens the attitude about the frozen axes
             self.frozen_gyro_mask = mask
         self.last_ns = t_ns
         if last is None:
