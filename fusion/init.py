@@ -75,17 +75,24 @@ def initial_covariance(layout: Layout, encoder_scale_sigmas, theta_sigma=(1e-3, 
     return P
 
 
+def _window(gyro_B, accel_B, n_min: int, what: str) -> tuple[np.ndarray, np.ndarray]:
+    """The start window's (N, 3) gyro and accel as float64; InitialisationError if shorter than n_min or
+    not finite."""
+    gyro_B = np.asarray(gyro_B, dtype=np.float64)
+    accel_B = np.asarray(accel_B, dtype=np.float64)
+    if gyro_B.shape[0] < n_min:
+        raise InitialisationError(f"{what} needs at least {n_min} IMU samples (got {gyro_B.shape[0]})")
+    if not (np.all(np.isfinite(gyro_B)) and np.all(np.isfinite(accel_B))):
+        raise InitialisationError(f"{what}: non-finite IMU samples in the window")
+    return gyro_B, accel_B
+
+
 def static_init(gyro_B: np.ndarray, accel_B: np.ndarray, layout: Layout, encoder_scale_sigmas, gyro_density: float,
                 rate_hz: float, quantisation_var=(0.0, 0.0)):
     """(x, P) from IMU samples of a static interval ((N, 3) gyro, (N, 3) accel). quantisation_var: the
     bias-like quantisation variances (gyro, accel) of :func:`fusion.propagation.quantisation_bias_variances`
     (0 for a dithered IMU: today's numbers exactly), added to the gyro- and accelerometer-bias sigmas."""
-    gyro_B = np.asarray(gyro_B, dtype=np.float64)
-    accel_B = np.asarray(accel_B, dtype=np.float64)
-    if gyro_B.shape[0] < 10:
-        raise InitialisationError(f"static initialisation needs at least 10 IMU samples (got {gyro_B.shape[0]})")
-    if not (np.all(np.isfinite(gyro_B)) and np.all(np.isfinite(accel_B))):
-        raise InitialisationError("static initialisation: non-finite IMU samples in the interval")
+    gyro_B, accel_B = _window(gyro_B, accel_B, 10, "static initialisation")
     f = accel_B.mean(axis=0)
     fn = np.linalg.norm(f)
     if not (7.0 < fn < 12.5):
@@ -189,12 +196,7 @@ def moving_init(t: np.ndarray, gyro_B: np.ndarray, accel_B: np.ndarray, layout: 
                 vel_sigma: float, quantisation_var=(0.0, 0.0)):
     """(x, P, info) at the first sample of a window over which the robot moves (see the module text)."""
     t = np.asarray(t, dtype=np.float64)
-    gyro_B = np.asarray(gyro_B, dtype=np.float64)
-    accel_B = np.asarray(accel_B, dtype=np.float64)
-    if t.shape[0] < 2:
-        raise InitialisationError(f"moving start needs at least 2 IMU samples (got {t.shape[0]})")
-    if not (np.all(np.isfinite(gyro_B)) and np.all(np.isfinite(accel_B))):
-        raise InitialisationError("moving start: non-finite IMU samples in the window")
+    gyro_B, accel_B = _window(gyro_B, accel_B, 2, "moving start")
     f0 = derotated_force(t, gyro_B, accel_B)
     f = f0.mean(axis=0)
     fn = float(np.linalg.norm(f))
